@@ -1,0 +1,39 @@
+# Two commands on a fresh machine: `make demo` and `make test`.
+PYTHON ?= python3
+VENV ?= .venv
+# CPU build by default; a GPU user overrides it, e.g. make TORCH_SPEC='torch==2.13.0' TORCH_INDEX=...
+TORCH_SPEC ?= torch==2.13.0
+PIP_EXTRA ?=
+BIN := $(VENV)/bin
+PY := $(BIN)/python
+export MUJOCO_GL ?= egl
+export PYOPENGL_PLATFORM ?= egl
+
+DEMO_DIR ?= demo
+DEMO_N ?= 48
+WORKERS ?= 2
+
+.PHONY: install test demo bench clean
+
+install: $(VENV)/.installed
+
+$(VENV)/.installed: pyproject.toml
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q $(PIP_EXTRA) "$(TORCH_SPEC)"
+	$(PY) -m pip install -q $(PIP_EXTRA) -e ".[dev]"
+	touch $@
+
+test: install
+	$(PY) -m pytest -q tests
+
+demo: install
+	$(BIN)/gesdata generate --n $(DEMO_N) --out $(DEMO_DIR)/data --workers $(WORKERS) --seed 0
+	$(BIN)/gesdata inspect $(DEMO_DIR)/data --sheet $(DEMO_DIR)/sheet.png --video $(DEMO_DIR)/sample0.mp4
+	@echo "demo: dataset in $(DEMO_DIR)/data (open the .mcap files in Foxglove), contact sheet $(DEMO_DIR)/sheet.png, video $(DEMO_DIR)/sample0.mp4"
+
+bench: install
+	$(PY) -m dataengine.bench
+
+clean:
+	rm -rf $(DEMO_DIR) bench-out .pytest_cache

@@ -1,0 +1,108 @@
+"""Camera geometry: back-projection (the paper's 3D grounding), projection, robust depth, planes."""
+from __future__ import annotations
+
+import numpy as np
+
+from schemas.scene import Intrinsics
+
+
+def backproject(u: float, v: float, z: float, K: Intrinsics) -> np.ndarray:
+    """p = ((u - cx) z / fx, (v - cy) z / fy, z): pixel (u, v) at depth z to the camera frame."""
+    return np.array([(u - K.cx) * z / K.fx, (v - K.cy) * z / K.fy, z], dtype=np.float64)
+
+
+def backproject_depth(depth: np.ndarray, K: Intrinsics, stride: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """All valid depth pixels (every `stride`-th) as camera-frame points; returns (points, (v, u))."""
+    d = depth[::stride, ::stride]
+    vs, us = np.nonzero(d > 0)
+    z = d[vs, us].astype(np.float64)
+    us = us * stride
+    vs = vs * stride
+    pts = np.stack([(us - K.cx) * z / K.fx, (vs - K.cy) * z / K.fy, z], axis=1)
+    return pts, np.stack([vs, us], axis=1)
+
+
+def project(points: np.ndarray, K: Intrinsics) -> np.ndarray:
+    """Camera-frame points (..., 3) to pixels (..., 2). Points behind the camera give inf."""
+    p = np.asarray(points, dtype=np.float64)
+    z = p[..., 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = np.where(z > 0, K.fx * p[..., 0] / z + K.cx, np.inf)
+        v = np.where(z > 0, K.fy * p[..., 1] / z + K.cy, np.inf)
+    return np.stack([u, v], axis=-1)
+
+
+def robust_depth(depth: np.ndarray, u: float, v: float, radius: int = 2) -> float:
+    """Median of the valid depths in a (2r+1)² window around (u, v); 0 if none is valid.
+
+    A single pixel is often a hole or an edge outlier in real captures; the window median keeps
+    the 3D target on the surface that the pixel sees.
+    """
+    h, w = depth.shape
+    iu, iv = int(round(u)), int(round(v))
+    if not (0 <= iu < w and 0 <= iv < h):
+        return 0.0
+    win = depth[max(0, iv - radius): iv + radius + 1, max(0, iu - radius): iu + radius + 1]
+    valid = win[win > 0]
+    return float(np.median(valid)) if valid.size else 0.0
+
+
+def fit_plane_ransac(points: np.ndarray, threshold: float, iters: int = 200,
+                     rng: np.random.Generator | None = None) -> tuple[np.ndarray, float, np.ndarray]:
+    """Fit n·p + d = 0 to 3D points with RANSAC, refined by least squares on the inliers.
+
+    Returns (unit normal n, offset d, inlier mask). The normal is oriented toward the camera
+    (d > 0 means the origin is on the positive side), so for a table seen from above it is the
+    table's "up" direction in the camera frame.
+    """
+    rng = rng or np.random.default_rng(0)
+    pts = np.asarray(points, dtype=np.float64)
+    if len(pts) < 3:
+        raise ValueError("need at least 3 points to fit a plane")
+    best_count, best = -1, None
+    for _ in range(iters):
+        a, b, c = pts[rng.choice(len(pts), 3, replace=False)]
+        n = np.cross(b - a, c - a)
+        norm = np.linalg.norm(n)
+        if norm < 1e-12:
+            continue
+        n /= norm
+        d = -n @ a
+        count = int(np.count_nonzero(np.abs(pts @ n + d) < threshold))
+        if count > best_count:
+            best_count, best = count, (n, d)
+    if best is None:
+        raise ValueError("points are degenerate (collinear)")
+    n, d = best
+    inliers = np.abs(pts @ n + d) < threshold
+    q = pts[inliers]
+    centroid = q.mean(axis=0)
+    _, _, vt = np.linalg.svd(q - centroid, full_matrices=False)
+    n = vt[-1]
+    d = -n @ centroid
+    if d < 0:  # orient toward the camera (origin)
+        n, d = -n, -d
+    inliers = np.abs(pts @ n + d) < threshold
+    return n, float(d), inliers
+
+
+def rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The smallest rotation matrix taking unit vector a to unit vector b."""
+    a = a / np.linalg.norm(a)
+    b = b / np.linalg.norm(b)
+    v = np.cross(a, b)
+    c = float(a @ b)
+    if c < -1 + 1e-9:  # opposite: rotate pi about any axis orthogonal to a
+        axis = np.cross(a, [1.0, 0, 0])
+        if np.linalg.norm(axis) < 1e-6:
+            axis = np.cross(a, [0, 1.0, 0])
+        axis /= np.linalg.norm(axis)
+        return 2 * np.outer(axis, axis) - np.eye(3)
+    vx = np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
+    return np.eye(3) + vx + vx @ vx / (1 + c)
+
+
+def angle_between(a: np.ndarray, b: np.ndarray) -> float:
+    """Angle in degrees between two vectors."""
+    c = float(np.dot(a, b) / (np.linalg.norm(a) * np.linalg.norm(b)))
+    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
