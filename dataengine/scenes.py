@@ -1,0 +1,632 @@
+"""Real RGB-D scene ingestion: find the scenes in a folder (`discover`), read one (`load_scene`).
+
+A user's captures will differ from every set we tried, so what is accepted is written down as
+rules: folder layouts, file names, intrinsics dialects and depth encodings in
+schemas/SCENE_LAYOUT.md, the candidates and intrinsics file formats in
+schemas/scene_layout.schema.json. Whatever cannot be used is said in one line that names the file:
+`discover` returns one warning per thing it skips, `load_scene` raises `SceneError`.
+
+`write_scene` writes the generic layout, so exported sim scenes and real ones load the same way.
+"""
+from __future__ import annotations
+
+import os
+
+# OpenCV decodes EXR only when this is set before its first EXR read.
+os.environ.setdefault("OPENCV_IO_ENABLE_OPENEXR", "1")
+
+import dataclasses
+import io
+import json
+import logging
+import math
+import re
+from dataclasses import dataclass, field
+from functools import lru_cache
+from importlib import resources
+from pathlib import Path
+
+import cv2
+import jsonschema
+import numpy as np
+import yaml
+
+from dataengine.errors import SceneError, UserError
+from dataengine.exr import read_exr
+from schemas.scene import Candidate, Intrinsics, Scene, default_role
+
+log = logging.getLogger("gesdata")
+
+COLOR_EXTS = (".png", ".jpg", ".jpeg")
+DEPTH_EXTS = (".png", ".npy", ".exr", ".tif", ".tiff")
+# A name part (between -, _ or .) that marks a file or folder as colour or depth.
+COLOR_TOKENS = ("color", "colour", "rgb")
+DEPTH_TOKENS = ("depth", "disparity")
+EPISODE_COLOR, EPISODE_DEPTH = "right_rgb_frame_0", "depth_frame_0"
+# Looked for in this order in each folder; the first one present is that folder's intrinsics.
+INTRINSICS_FILES = ("intrinsics.json", "intrinsics.yaml", "intrinsics.yml", "camera_params.json",
+                    "camera_intrinsics.yaml", "camera_intrinsics.yml", "camera_intrinsics.json")
+# Intrinsics keys by the names the dialects give them; the first name present wins.
+INTRINSICS_ALIASES = {
+    "fx": ("fx",), "fy": ("fy",),
+    "cx": ("cx", "x_offset", "ppx"), "cy": ("cy", "y_offset", "ppy"),
+    "width": ("width", "img_width", "image_width", "xres"),
+    "height": ("height", "img_height", "image_height", "yres"),
+}
+CAMERA_MATRIX_KEYS = ("K", "k", "camera_matrix")
+MILLIMETRE = 0.001  # depth_scale of integer depth that states none
+BOXES_FILE = "boxes.json"
+SIDECAR_SUFFIX = ".boxes.json"
+
+_DELIMITER = re.compile(r"([-_.])")
+
+
+@dataclass(frozen=True)
+class SceneRef:
+    """What to load for one scene, not the pixels: cheap to list, pickle and send to a worker."""
+
+    scene_id: str          # stable, unique within the root, e.g. "uoc_demo/000003"
+    layout: str            # "generic" | "episode" | "pairs" | "split"
+    color: str             # absolute path
+    depth: str             # absolute path
+    intrinsics: dict       # fx, fy, cx, cy and, if stated, width, height (validated at load)
+    intrinsics_file: str | None
+    depth_scale: float | None   # units -> metres for integer depth; None = the default for the encoding
+    boxes: str | None      # candidates file, if any
+    # Optional facts: "mask" (a scene-wide mask image), "meta" (meta.json), "depth_metric" (False
+    # when the intrinsics file says the depth is in relative units).
+    extra: dict = field(default_factory=dict)
+
+
+# ----------------------------------------------------------------------------------------------
+# discover
+
+
+def discover(root, *, intrinsics: Intrinsics | dict | None = None, depth_scale: float | None = None
+             ) -> tuple[list[SceneRef], list[str]]:
+    """All scenes under root (sorted by scene_id) and one warning line per thing skipped.
+
+    `intrinsics` (fx, fy, cx, cy and optionally width, height) replaces every intrinsics file;
+    `depth_scale` (metres per unit of integer depth) overrides the files' depth_scale. Raises
+    `UserError` when root is not a folder or holds nothing that looks like a scene.
+    """
+    path = Path(root).expanduser()
+    if not path.exists():
+        raise UserError(f"{root}: no such folder")
+    if not path.is_dir():
+        raise UserError(f"{root}: not a folder")
+    if intrinsics is not None:
+        intrinsics = intrinsics.to_dict() if isinstance(intrinsics, Intrinsics) else dict(intrinsics)
+        # Only the numbers can be checked here; the size is checked against each image at load.
+        _make_intrinsics(intrinsics, intrinsics.get("width", 1), intrinsics.get("height", 1),
+                         "intrinsics argument")
+    if depth_scale is not None:
+        _check_depth_scale(depth_scale, "depth_scale argument")
+    found = _Discovery(path.resolve(), intrinsics, depth_scale)
+    found.walk()
+    if not found.refs and not found.warnings:
+        raise UserError(f"{root}: no RGB-D scene found (colour + depth files in one of the "
+                        "layouts of schemas/SCENE_LAYOUT.md)")
+    return sorted(found.refs.values(), key=lambda r: r.scene_id), found.warnings
+
+
+class _Discovery:
+    """One walk over root: each folder is tried as each layout, in the order SCENE_LAYOUT.md gives."""
+
+    def __init__(self, root: Path, intrinsics: dict | None, depth_scale: float | None):
+        self.root = root
+        self.intrinsics = intrinsics
+        self.depth_scale = depth_scale
+        self.refs: dict[str, SceneRef] = {}
+        self.warnings: list[str] = []
+        self._nearest: dict[Path, Path | None] = {}
+        self._cameras: dict[Path, tuple[dict, float | None, bool] | SceneError] = {}
+
+    def walk(self) -> None:
+        for folder, dirs, files in os.walk(self.root):
+            folder = Path(folder)
+            dirs[:] = sorted(d for d in dirs if not d.startswith("."))
+            files = sorted(f for f in files if not f.startswith("."))
+            files = self._single_view(folder, files, "generic", COLOR_TOKENS, DEPTH_TOKENS)
+            files = self._single_view(folder, files, "episode", (EPISODE_COLOR,), (EPISODE_DEPTH,))
+            self._pairs(folder, files)
+            paired = self._split(folder, dirs)
+            dirs[:] = [d for d in dirs if d not in paired]
+
+    def _single_view(self, folder: Path, files: list[str], layout: str,
+                     color_stems: tuple[str, ...], depth_stems: tuple[str, ...]) -> list[str]:
+        """generic / episode: the folder is one scene. Returns the files it did not take."""
+        colors = [f for f in files if _stem(f).lower() in color_stems and _ext(f) in COLOR_EXTS]
+        depths = [f for f in files if _stem(f).lower() in depth_stems and _ext(f) in DEPTH_EXTS]
+        if colors or depths:
+            if self._one_each(folder, colors, depths):
+                extra = {"meta": str(folder / "meta.json")} if (folder / "meta.json").is_file() else {}
+                self._add(layout, self._scene_id(folder), folder / colors[0], folder / depths[0],
+                          folder / BOXES_FILE, extra)
+        return [f for f in files if f not in colors and f not in depths]
+
+    def _pairs(self, folder: Path, files: list[str]) -> None:
+        """pairs: NAME-color.png beside NAME-depth.png, the token in the same place of the name."""
+        groups: dict[str, dict] = {}  # pairing key -> scene stem and the files of each kind
+        for f in files:
+            kind = _name_kind(_stem(f))
+            if kind and _ext(f) in (COLOR_EXTS if kind[0] == "color" else DEPTH_EXTS):
+                token, key, scene_stem = kind
+                groups.setdefault(key, {"stem": scene_stem, "color": [], "depth": []})[token].append(f)
+        masks = {m.group(1): f for f in files if _ext(f) == ".png"
+                 and (m := re.fullmatch(r"(.+)[-_.]mask", _stem(f), re.IGNORECASE))}
+        for group in groups.values():
+            scene_stem, colors, depths = group["stem"], group["color"], group["depth"]
+            if self._one_each(folder, colors, depths):
+                mask = _mask_for(scene_stem, masks)
+                extra = {"mask": str(folder / mask)} if mask else {}
+                self._add("pairs", self._scene_id(folder, scene_stem), folder / colors[0],
+                          folder / depths[0], folder / f"{scene_stem}{SIDECAR_SUFFIX}", extra)
+
+    def _split(self, folder: Path, dirs: list[str]) -> set[str]:
+        """split: a colour folder and a depth folder side by side, files paired by stem.
+
+        Folders pair like file names (image_color with image_depth); failing that, the one colour
+        folder left pairs with the one depth folder left (image_color with disparity). Returns
+        the folders it paired, which the walk then leaves out.
+        """
+        kinds = {d: _name_kind(d) for d in dirs}
+        colors = [d for d in dirs if kinds[d] and kinds[d][0] == "color"]
+        depths = [d for d in dirs if kinds[d] and kinds[d][0] == "depth"]
+        pairs = []
+        for c in colors:
+            same = [d for d in depths if kinds[d][1] == kinds[c][1]]
+            if len(same) == 1:
+                pairs.append((c, same[0]))
+        left_colors = [c for c in colors if c not in {p[0] for p in pairs}]
+        left_depths = [d for d in depths if d not in {p[1] for p in pairs}]
+        if len(left_colors) == 1 and len(left_depths) == 1:
+            pairs.append((left_colors[0], left_depths[0]))
+        for c, d in pairs:
+            color_dir, depth_dir = folder / c, folder / d
+            color_files = _by_stem(color_dir, COLOR_EXTS)
+            depth_files = _by_stem(depth_dir, DEPTH_EXTS)
+            for stem in sorted(color_files.keys() | depth_files.keys()):
+                color_names = [f"{c}/{f}" for f in color_files.get(stem, [])]
+                depth_names = [f"{d}/{f}" for f in depth_files.get(stem, [])]
+                if self._one_each(folder, color_names, depth_names):
+                    # The colour file's path, not the stem alone: pairs side by side share stems.
+                    self._add("split", self._scene_id(color_dir, stem), folder / color_names[0],
+                              folder / depth_names[0], color_dir / f"{stem}{SIDECAR_SUFFIX}", {})
+        return {name for pair in pairs for name in pair}
+
+    def _one_each(self, folder: Path, colors: list[str], depths: list[str]) -> bool:
+        """True for exactly one colour and one depth file; otherwise warns why the scene is skipped."""
+        if len(colors) == 1 and len(depths) == 1:
+            return True
+        if not depths:
+            self.warnings.append(f"{_show(folder / colors[0])}: no depth file to pair with; skipped")
+        elif not colors:
+            self.warnings.append(f"{_show(folder / depths[0])}: no colour file to pair with; skipped")
+        else:
+            self.warnings.append(f"{_show(folder)}: several files for one scene "
+                                 f"({', '.join(colors + depths)}); keep one of each; skipped")
+        return False
+
+    def _scene_id(self, folder: Path, stem: str = "") -> str:
+        rel = folder.relative_to(self.root).as_posix()
+        return "/".join([self.root.name] + ([rel] if rel != "." else []) + ([stem] if stem else []))
+
+    def _add(self, layout: str, scene_id: str, color: Path, depth: Path, boxes: Path,
+             extra: dict) -> None:
+        if scene_id in self.refs:
+            self.warnings.append(f"{_show(color)}: scene id {scene_id} is already that of "
+                                 f"{_show(self.refs[scene_id].color)}; skipped")
+            return
+        intrinsics_file = None
+        if self.intrinsics is not None:
+            intrinsics, depth_scale, metric = self.intrinsics, None, True
+        else:
+            intrinsics_file = self._nearest_intrinsics(color.parent)
+            if intrinsics_file is None:
+                self.warnings.append(
+                    f"{_show(color)}: no intrinsics file in its folder or above it up to "
+                    f"{_show(self.root)}; add intrinsics.json (fx, fy, cx, cy) or pass "
+                    "--intrinsics fx,fy,cx,cy; skipped")
+                return
+            camera = self._camera(intrinsics_file)
+            if isinstance(camera, SceneError):
+                self.warnings.append(f"{camera}; {_show(color)} skipped")
+                return
+            intrinsics, depth_scale, metric = camera
+        if self.depth_scale is not None:
+            depth_scale = self.depth_scale
+        self.refs[scene_id] = SceneRef(
+            scene_id=scene_id, layout=layout, color=str(color), depth=str(depth),
+            intrinsics=dict(intrinsics),
+            intrinsics_file=str(intrinsics_file) if intrinsics_file else None,
+            depth_scale=depth_scale, boxes=str(boxes) if boxes.is_file() else None,
+            extra={**extra, **({} if metric else {"depth_metric": False})})
+
+    def _nearest_intrinsics(self, folder: Path) -> Path | None:
+        """The intrinsics file of folder, else of its nearest ancestor up to root."""
+        if folder not in self._nearest:
+            here = next((folder / n for n in INTRINSICS_FILES if (folder / n).is_file()), None)
+            if here is None and folder != self.root:
+                here = self._nearest_intrinsics(folder.parent)
+            self._nearest[folder] = here
+        return self._nearest[folder]
+
+    def _camera(self, path: Path) -> tuple[dict, float | None, bool] | SceneError:
+        """The intrinsics file read once per walk, or the error that every scene using it shares."""
+        if path not in self._cameras:
+            try:
+                self._cameras[path] = _read_camera_file(path)
+            except SceneError as e:
+                self._cameras[path] = e
+        return self._cameras[path]
+
+
+def _read_camera_file(path: Path) -> tuple[dict, float | None, bool]:
+    """An intrinsics file -> (intrinsics dict in our key names, depth_scale or None, depth_metric)."""
+    doc = _read_document(path)
+    _validate(doc, "intrinsics_file", path)
+    intrinsics = {}
+    matrix = next((doc[k] for k in CAMERA_MATRIX_KEYS if k in doc), None)
+    if matrix is not None:
+        m = np.asarray(matrix["data"] if isinstance(matrix, dict) else matrix, float).reshape(3, 3)
+        intrinsics = {"fx": m[0, 0], "fy": m[1, 1], "cx": m[0, 2], "cy": m[1, 2]}
+    for key, names in INTRINSICS_ALIASES.items():
+        name = next((n for n in names if n in doc), None)
+        if name is not None:
+            intrinsics[key] = doc[name]
+    intrinsics = {k: (int(v) if k in ("width", "height") else float(v)) for k, v in intrinsics.items()}
+    return intrinsics, doc.get("depth_scale"), doc.get("depth_metric", True)
+
+
+def _name_kind(stem: str) -> tuple[str, str, str] | None:
+    """("color" or "depth", pairing key, scene stem) for a name with exactly one colour/depth token.
+
+    The key is the name with the token replaced, so 000003-color and 000003-depth share one; the
+    scene stem is the name without the token and the delimiter before it (after it when the
+    token comes first): 000000080-opaque-rgb-img -> 000000080-opaque-img, rgb_0042 -> 0042.
+    """
+    parts = _DELIMITER.split(stem)  # tokens at even indices, delimiters between them
+    hits = [(i, kind) for i in range(0, len(parts), 2)
+            for kind, tokens in (("color", COLOR_TOKENS), ("depth", DEPTH_TOKENS))
+            if parts[i].lower() in tokens]
+    if len(hits) != 1:
+        return None
+    i, kind = hits[0]
+    key = "".join(parts[:i] + ["\0"] + parts[i + 1:])
+    scene_stem = "".join(parts[:i - 1] + parts[i + 1:] if i else parts[2:])
+    return kind, key, scene_stem
+
+
+def _mask_for(scene_stem: str, masks: dict[str, str]) -> str | None:
+    """The mask file PREFIX-mask.png whose PREFIX is the longest that starts scene_stem at a delimiter."""
+    fits = [p for p in masks if scene_stem == p or re.match(re.escape(p) + "[-_.]", scene_stem)]
+    return masks[max(fits, key=len)] if fits else None
+
+
+def _by_stem(folder: Path, exts: tuple[str, ...]) -> dict[str, list[str]]:
+    out: dict[str, list[str]] = {}
+    for f in sorted(os.listdir(folder)):
+        if not f.startswith(".") and _ext(f) in exts and (folder / f).is_file():
+            out.setdefault(_stem(f), []).append(f)
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+# load_scene
+
+
+def load_scene(ref: SceneRef) -> Scene:
+    """Read one scene's pixels, check them against each other, and build the `Scene`.
+
+    Raises only `SceneError`, with one line naming the file and the problem, for bad input.
+    """
+    rgb = _read_color(Path(ref.color))
+    height, width = rgb.shape[:2]
+    if ref.depth_scale is not None:
+        _check_depth_scale(ref.depth_scale, _show(ref.intrinsics_file) if ref.intrinsics_file
+                           else "depth_scale argument")
+    depth, metric = _read_depth(Path(ref.depth), ref.depth_scale)
+    if depth.shape != (height, width):
+        raise SceneError(f"{_show(ref.depth)}: depth is {depth.shape[1]}x{depth.shape[0]} but "
+                         f"{Path(ref.color).name} is {width}x{height}")
+    intrinsics = _make_intrinsics(ref.intrinsics, width, height, _show(ref.intrinsics_file)
+                                  if ref.intrinsics_file else "intrinsics argument")
+    candidates = []
+    if ref.boxes:
+        candidates = _fit_candidates(read_candidates(ref.boxes), width, height, Path(ref.boxes))
+    meta = _read_document(Path(ref.extra["meta"])) if "meta" in ref.extra else {}
+    if not isinstance(meta, dict):
+        raise SceneError(f"{_show(ref.extra['meta'])}: expected a JSON object")
+    if "mask" in ref.extra:
+        meta["mask"] = ref.extra["mask"]
+    return Scene(scene_id=ref.scene_id, rgb=rgb, depth=depth, intrinsics=intrinsics,
+                 candidates=candidates, depth_metric=metric and ref.extra.get("depth_metric", True),
+                 source=ref.color, meta=meta)
+
+
+def _read_color(path: Path) -> np.ndarray:
+    """8-bit colour as RGB H×W×3: gray expanded, alpha dropped."""
+    img = _imread(path, cv2.IMREAD_UNCHANGED)
+    if img.dtype != np.uint8:
+        raise SceneError(f"{_show(path)}: colour is {img.dtype}, expected 8-bit")
+    if img.ndim == 2 or img.shape[2] == 1:
+        return cv2.cvtColor(img, cv2.COLOR_GRAY2RGB)
+    return cv2.cvtColor(img, cv2.COLOR_BGRA2RGB if img.shape[2] == 4 else cv2.COLOR_BGR2RGB)
+
+
+def _read_depth(path: Path, depth_scale: float | None) -> tuple[np.ndarray, bool]:
+    """Depth as float32 with 0 = missing, and whether it is metric.
+
+    Float depth is metres. Integer depth is units of depth_scale metres, millimetres when none is
+    stated; 8-bit depth has no customary unit, so it needs a stated scale and counts as relative.
+    """
+    ext = path.suffix.lower()
+    if ext == ".npy":
+        raw = _load_npy(path)
+    elif ext == ".exr":
+        raw = _read_exr_depth(path)
+    else:
+        raw = _imread(path, cv2.IMREAD_UNCHANGED)
+    if raw.ndim == 3 and raw.shape[2] == 1:
+        raw = raw[..., 0]
+    if raw.ndim != 2:
+        raise SceneError(f"{_show(path)}: depth has shape {raw.shape}, expected one channel (H×W)")
+    metric = True
+    if raw.dtype.kind == "f":
+        depth = raw.astype(np.float32)
+    elif raw.dtype.kind in "ui":
+        if raw.dtype.itemsize == 1:
+            if depth_scale is None:
+                raise SceneError(f"{_show(path)}: depth is 8-bit, which has no standard unit; state "
+                                 "depth_scale in the intrinsics file or pass --depth-scale, or save "
+                                 "16-bit millimetres")
+            log.warning("%s: depth is 8-bit, treated as relative units, not metric", _show(path))
+            metric = False
+        depth = raw.astype(np.float32) * np.float32(depth_scale or MILLIMETRE)
+    else:
+        raise SceneError(f"{_show(path)}: depth has unsupported type {raw.dtype}")
+    depth[~np.isfinite(depth) | (depth < 0)] = 0
+    if not depth.any():
+        raise SceneError(f"{_show(path)}: depth has no valid pixel (all zero, negative or not finite)")
+    return depth, metric
+
+
+def _read_exr_depth(path: Path) -> np.ndarray:
+    """Channel 0 of an EXR: OpenCV's decoder when the installed build has one, else ours."""
+    if cv2.haveImageReader(str(path)):
+        img = _imread(path, cv2.IMREAD_ANYDEPTH | cv2.IMREAD_ANYCOLOR)
+    else:
+        try:
+            img = read_exr(path)
+        except (OSError, ValueError) as e:
+            raise SceneError(f"{_show(path)}: {e}; save depth as .npy (metres) or 16-bit PNG "
+                             "(millimetres) instead") from None
+    return img[..., 0] if img.ndim == 3 else img
+
+
+def _load_npy(path: Path) -> np.ndarray:
+    try:
+        raw = np.load(path, allow_pickle=False)
+    except (OSError, ValueError, EOFError) as e:
+        raise SceneError(f"{_show(path)}: cannot read as .npy ({e})") from None
+    if not isinstance(raw, np.ndarray):
+        raise SceneError(f"{_show(path)}: holds several arrays (.npz); expected one depth array")
+    return raw
+
+
+def _imread(path: Path, flags: int) -> np.ndarray:
+    """An image as OpenCV decodes it. Colour is not rotated by EXIF: depth never is, and they must align."""
+    try:
+        data = path.read_bytes()
+    except OSError as e:
+        raise SceneError(f"{_show(path)}: cannot read ({e.strerror})") from None
+    img = None
+    if data:
+        try:
+            img = cv2.imdecode(np.frombuffer(data, np.uint8), flags)
+        except cv2.error:
+            img = None
+    if img is None or img.size == 0:
+        raise SceneError(f"{_show(path)}: not a readable image (empty, corrupt or an unsupported "
+                         "format)")
+    return img
+
+
+def _make_intrinsics(d: dict, width: int, height: int, where: str) -> Intrinsics:
+    """`Intrinsics` for a width×height image from fx, fy, cx, cy (+ stated size); SceneError names `where`."""
+    try:
+        intrinsics = Intrinsics(float(d["fx"]), float(d["fy"]), float(d["cx"]), float(d["cy"]),
+                                int(width), int(height))
+    except KeyError as e:
+        raise SceneError(f"{where}: no {e.args[0]} (give fx, fy, cx, cy)") from None
+    except (TypeError, ValueError) as e:
+        raise SceneError(f"{where}: {e}") from None
+    stated = (d.get("width", width), d.get("height", height))
+    if stated != (width, height):
+        raise SceneError(f"{where}: intrinsics are for {stated[0]}x{stated[1]} images but the "
+                         f"image is {width}x{height}")
+    return intrinsics
+
+
+def _check_depth_scale(depth_scale, where: str) -> None:
+    if isinstance(depth_scale, bool) or not isinstance(depth_scale, (int, float)) or not (
+            math.isfinite(depth_scale) and depth_scale > 0):
+        raise SceneError(f"{where}: depth_scale must be a positive number, got {depth_scale!r}")
+
+
+def _fit_candidates(candidates: list[Candidate], width: int, height: int, boxes: Path
+                    ) -> list[Candidate]:
+    """Clip boxes to the image; drop, with a warning, those with nothing left inside it."""
+    kept = []
+    for i, c in enumerate(candidates):
+        box = tuple(float(min(max(b, 0), limit))
+                    for b, limit in zip(c.box, (width, height, width, height)))
+        if box[2] <= box[0] or box[3] <= box[1]:
+            log.warning("%s: candidate %d (%s) box %s is empty inside the %dx%d image; dropped",
+                        _show(boxes), i, c.label, list(c.box), width, height)
+            continue
+        if c.mask is not None and c.mask.shape != (height, width):
+            raise SceneError(f"{_show(boxes)}: candidate {i} ({c.label}) mask is "
+                             f"{c.mask.shape[1]}x{c.mask.shape[0]} but the image is {width}x{height}")
+        kept.append(dataclasses.replace(c, box=box))
+    return kept
+
+
+# ----------------------------------------------------------------------------------------------
+# candidates files
+
+
+def read_candidates(path) -> list[Candidate]:
+    """A candidates file (boxes.json) validated against the schema; masks read as H×W bool."""
+    path = Path(path)
+    doc = _read_document(path)
+    _validate(doc, "boxes_file", path)
+    items = doc if isinstance(doc, list) else doc["candidates"]
+    candidates = []
+    for i, item in enumerate(items):
+        if not all(math.isfinite(b) for b in item["box"]):
+            raise SceneError(f"{_show(path)}: candidate {i} box {item['box']} is not finite")
+        mask = None
+        if "mask" in item:
+            mask_path = path.parent / item["mask"]
+            img = _imread(mask_path, cv2.IMREAD_UNCHANGED)
+            mask = (img != 0) if img.ndim == 2 else (img != 0).any(axis=2)
+        candidates.append(Candidate(label=item["label"], box=tuple(float(b) for b in item["box"]),
+                                    role=item.get("role", default_role(item["label"])),
+                                    score=float(item.get("score", 1.0)), mask=mask))
+    return candidates
+
+
+def write_candidates(path, candidates: list[Candidate]) -> None:
+    """Write a candidates file (and each mask as a PNG under masks/ beside it), each atomically.
+
+    A mask is masks/<i>.png for boxes.json and masks/<NAME>.<i>.png for NAME.boxes.json, so
+    sidecar files in one folder do not overwrite each other's masks.
+    """
+    path = Path(path)
+    prefix = "" if path.name == BOXES_FILE else path.name.removesuffix(".json").removesuffix(
+        ".boxes") + "."
+    items = []
+    for i, c in enumerate(candidates):
+        item = c.to_dict()
+        if c.mask is not None:
+            item["mask"] = f"masks/{prefix}{i}.png"
+            _write_atomic(path.parent / item["mask"], _png(c.mask.astype(np.uint8) * 255))
+        items.append(item)
+    doc = {"version": 1, "candidates": items}
+    _validate(doc, "boxes_file", path)  # what we write, we can read back
+    _write_atomic(path, _json(doc))
+
+
+# ----------------------------------------------------------------------------------------------
+# write_scene
+
+
+def write_scene(scene: Scene, folder) -> Path:
+    """Write `scene` as a generic-layout folder; every file goes to a temp name and is renamed.
+
+    color.png, depth.png (uint16 millimetres, up to 65.535 m) or depth.npy (float32, when the depth
+    is not metric), intrinsics.json, boxes.json (+ masks/), meta.json. The other depth file is
+    removed, so a folder written twice holds one scene.
+    """
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    _write_atomic(folder / "color.png", _png(cv2.cvtColor(scene.rgb, cv2.COLOR_RGB2BGR)))
+    K = scene.intrinsics
+    intrinsics = {"fx": K.fx, "fy": K.fy, "cx": K.cx, "cy": K.cy, "width": scene.width,
+                  "height": scene.height, "depth_scale": MILLIMETRE}
+    if scene.depth_metric:
+        mm = np.clip(np.round(scene.depth / MILLIMETRE), 0, np.iinfo(np.uint16).max)
+        _write_atomic(folder / "depth.png", _png(mm.astype(np.uint16)))
+        (folder / "depth.npy").unlink(missing_ok=True)
+    else:
+        buffer = io.BytesIO()
+        np.save(buffer, scene.depth.astype(np.float32))
+        _write_atomic(folder / "depth.npy", buffer.getvalue())
+        (folder / "depth.png").unlink(missing_ok=True)
+        intrinsics["depth_metric"] = False
+    _write_atomic(folder / "intrinsics.json", _json(intrinsics))
+    write_candidates(folder / BOXES_FILE, scene.candidates)
+    _write_atomic(folder / "meta.json", _json(scene.meta))
+    return folder
+
+
+def _write_atomic(path: Path, data: bytes) -> None:
+    """Write to a hidden temp name in the same folder, then rename: no reader sees half a file."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        tmp.write_bytes(data)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def _png(img: np.ndarray) -> bytes:
+    ok, buffer = cv2.imencode(".png", img)
+    if not ok:
+        raise ValueError(f"OpenCV cannot encode a {img.dtype} {img.shape} array as PNG")
+    return buffer.tobytes()
+
+
+def _json(doc) -> bytes:
+    def plain(o):  # numpy scalars and arrays, common in sim metadata
+        if isinstance(o, (np.generic, np.ndarray)):
+            return o.tolist()
+        raise TypeError(f"{type(o).__name__} is not JSON-serialisable")
+    return (json.dumps(doc, indent=2, default=plain) + "\n").encode()
+
+
+# ----------------------------------------------------------------------------------------------
+# files in general
+
+
+def _read_document(path: Path):
+    """A JSON or YAML file (by extension) as Python data; SceneError naming the file otherwise."""
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as e:
+        raise SceneError(f"{_show(path)}: cannot read ({e.strerror})") from None
+    except UnicodeDecodeError:
+        raise SceneError(f"{_show(path)}: not a text file (expected UTF-8 JSON or YAML)") from None
+    is_json = path.suffix.lower() == ".json"
+    try:
+        return json.loads(text) if is_json else yaml.safe_load(text)
+    except (json.JSONDecodeError, yaml.YAMLError) as e:
+        problem = " ".join(str(e).split())
+        raise SceneError(f"{_show(path)}: not valid {'JSON' if is_json else 'YAML'}: {problem}") from None
+
+
+@lru_cache(maxsize=None)
+def _validator(definition: str) -> jsonschema.Draft202012Validator:
+    schema = json.loads(resources.files("schemas").joinpath("scene_layout.schema.json").read_text())
+    return jsonschema.Draft202012Validator({"$defs": schema["$defs"],
+                                            "$ref": f"#/$defs/{definition}"})
+
+
+def _validate(doc, definition: str, path: Path) -> None:
+    """Check doc against one definition of scene_layout.schema.json; SceneError at the first problem."""
+    error = jsonschema.exceptions.best_match(_validator(definition).iter_errors(doc))
+    if error is not None:
+        # When no alternative fits, the alternatives' own description says what was expected.
+        message = error.schema.get("description", error.message) if error.validator == "anyOf" \
+            else error.message
+        raise SceneError(f"{_show(path)}: {error.json_path}: {message}")
+
+
+def _show(path) -> str:
+    """A path as the user would type it: relative to the working folder when inside it."""
+    p = Path(path)
+    try:
+        return p.resolve().relative_to(Path.cwd()).as_posix()
+    except (ValueError, OSError):
+        return str(p)
+
+
+def _stem(name: str) -> str:
+    return name[: -len(_ext(name))] if _ext(name) else name
+
+
+def _ext(name: str) -> str:
+    return os.path.splitext(name)[1].lower()

@@ -1,0 +1,697 @@
+"""Specifications of real RGB-D scene ingestion (dataengine/scenes.py, schemas/SCENE_LAYOUT.md).
+
+Synthetic scenes are a few pixels, built in tmp_path; the shared real captures are used when
+present (../shared next to the repo root, or $GESVLA_SHARED) and skipped otherwise.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import os
+import pickle
+import struct
+import zlib
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import yaml
+
+from dataengine.errors import SceneError, UserError
+from dataengine.scenes import discover, load_scene, read_candidates, write_candidates, write_scene
+from schemas.scene import PLACE, ROLES, Candidate, Intrinsics, Scene
+
+SHARED = Path(os.environ.get("GESVLA_SHARED", Path(__file__).resolve().parents[2] / "shared"))
+RGBD = SHARED / "data" / "rgbd"
+
+W, H = 8, 6
+K = {"fx": 100.0, "fy": 101.0, "cx": 3.5, "cy": 2.5}
+EXPECTED_K = Intrinsics(100.0, 101.0, 3.5, 2.5, W, H)
+
+
+# ----------------------------------------------------------------------------------------------
+# fixtures
+
+
+def rgb_image(h=H, w=W) -> np.ndarray:
+    return np.random.default_rng(h * 100 + w).integers(0, 256, (h, w, 3), dtype=np.uint8)
+
+
+def depth_mm(h=H, w=W) -> np.ndarray:
+    d = np.full((h, w), 800, np.uint16)
+    d[0, 0] = 0  # a hole
+    return d
+
+
+def write_image(path: Path, img: np.ndarray) -> Path:
+    """Write with OpenCV; 3-channel images are given as RGB."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    out = cv2.cvtColor(img, cv2.COLOR_RGB2BGR) if img.ndim == 3 and img.shape[2] == 3 else img
+    assert cv2.imwrite(str(path), out)
+    return path
+
+
+def write_json(path: Path, doc) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(doc))
+    return path
+
+
+def generic_scene(folder: Path, depth: np.ndarray | None = None, depth_name="depth.png",
+                  intrinsics: dict | None = K, color_name="color.png") -> np.ndarray:
+    """color + depth (+ intrinsics.json) in folder; returns the colour image."""
+    rgb = rgb_image()
+    write_image(folder / color_name, rgb)
+    depth = depth_mm() if depth is None else depth
+    if depth_name.endswith(".npy"):
+        np.save(folder / depth_name, depth)
+    else:
+        write_image(folder / depth_name, depth)
+    if intrinsics is not None:
+        write_json(folder / "intrinsics.json", intrinsics)
+    return rgb
+
+
+def only_scene(root: Path, **kw) -> Scene:
+    refs, warnings = discover(root, **kw)
+    assert len(refs) == 1 and warnings == [], (refs, warnings)
+    return load_scene(refs[0])
+
+
+@pytest.fixture(autouse=True)
+def in_tmp_path(tmp_path, monkeypatch):
+    """Run in tmp_path, so messages show paths as a user in the capture folder would see them."""
+    monkeypatch.chdir(tmp_path)
+
+
+def names(error: pytest.ExceptionInfo, shown: str) -> bool:
+    """The one-line message starts with the file it is about, as shown to the user."""
+    message = str(error.value)
+    return message.startswith(f"{shown}: ") and "\n" not in message
+
+
+def write_exr(path: Path, channels: dict[str, np.ndarray], compression: str, dtype) -> Path:
+    """A single-part scanline OpenEXR file, per openexr.com "OpenEXR File Layout".
+
+    ZIP(S) chunks are byte-interleaved, delta-coded and deflated; a chunk that would not shrink
+    is stored raw, as OpenEXR itself does. PIZ chunks are left raw: only the header is read.
+    """
+    code, lines = {"NONE": (0, 1), "ZIPS": (2, 1), "ZIP": (3, 16), "PIZ": (4, 32)}[compression]
+    pixel_type = {np.float16: 1, np.float32: 2}[dtype]
+    order = sorted(channels)
+    h, w = channels[order[0]].shape
+
+    def attr(name, kind, value):
+        return name.encode() + b"\0" + kind.encode() + b"\0" + struct.pack("<i", len(value)) + value
+
+    chlist = b"".join(n.encode() + b"\0" + struct.pack("<iB3xii", pixel_type, 0, 1, 1)
+                      for n in order) + b"\0"
+    window = struct.pack("<4i", 0, 0, w - 1, h - 1)
+    header = (struct.pack("<ii", 20000630, 2) + attr("channels", "chlist", chlist)
+              + attr("compression", "compression", bytes([code]))
+              + attr("dataWindow", "box2i", window) + attr("displayWindow", "box2i", window)
+              + attr("lineOrder", "lineOrder", b"\0")
+              + attr("pixelAspectRatio", "float", struct.pack("<f", 1))
+              + attr("screenWindowCenter", "v2f", struct.pack("<2f", 0, 0))
+              + attr("screenWindowWidth", "float", struct.pack("<f", 1)) + b"\0")
+    chunks = []
+    for y in range(0, h, lines):
+        raw = b"".join(channels[n][row].astype(np.dtype(dtype).newbyteorder("<")).tobytes()
+                       for row in range(y, min(y + lines, h)) for n in order)
+        data = raw
+        if compression in ("ZIP", "ZIPS"):
+            b = np.frombuffer(raw, np.uint8)
+            t = np.concatenate([b[0::2], b[1::2]]).astype(np.int64)
+            t[1:] = (np.diff(t) + 128) % 256
+            packed = zlib.compress(t.astype(np.uint8).tobytes())
+            data = packed if len(packed) < len(raw) else raw
+        chunks.append(struct.pack("<ii", y, len(data)) + data)
+    offsets, pos = [], len(header) + 8 * len(chunks)
+    for chunk in chunks:
+        offsets.append(pos)
+        pos += len(chunk)
+    path.write_bytes(header + struct.pack(f"<{len(offsets)}Q", *offsets) + b"".join(chunks))
+    return path
+
+
+# ----------------------------------------------------------------------------------------------
+# layouts
+
+
+def test_generic_folder_is_one_scene(tmp_path):
+    root = tmp_path / "rgbd"
+    rgb = generic_scene(root / "a")
+    write_json(root / "a" / "boxes.json", {"version": 1, "candidates": [
+        {"label": "red block", "box": [1, 1, 4, 4]}]})
+    refs, warnings = discover(root)
+    assert warnings == []
+    (ref,) = refs
+    assert (ref.scene_id, ref.layout) == ("rgbd/a", "generic")
+    assert ref.color == str((root / "a" / "color.png").resolve())
+    assert ref.boxes == str((root / "a" / "boxes.json").resolve())
+    assert ref.intrinsics_file == str((root / "a" / "intrinsics.json").resolve())
+    scene = load_scene(ref)
+    assert np.array_equal(scene.rgb, rgb)
+    assert scene.depth.dtype == np.float32 and scene.depth[0, 0] == 0
+    assert scene.depth[1, 1] == pytest.approx(0.8)
+    assert scene.intrinsics == EXPECTED_K
+    assert [(c.label, c.box) for c in scene.candidates] == [("red block", (1, 1, 4, 4))]
+    assert scene.depth_metric and scene.scene_id == "rgbd/a" and scene.source == ref.color
+
+
+def test_root_itself_can_be_the_scene_folder(tmp_path):
+    generic_scene(tmp_path / "scene0")
+    refs, _ = discover(tmp_path / "scene0")
+    assert [r.scene_id for r in refs] == ["scene0"]
+
+
+def test_nearest_intrinsics_file_wins(tmp_path):
+    write_json(tmp_path / "intrinsics.json", K)
+    generic_scene(tmp_path / "a" / "deep", intrinsics=None)
+    generic_scene(tmp_path / "b", intrinsics=None)
+    (tmp_path / "b" / "intrinsics.yaml").write_text(yaml.safe_dump({**K, "fx": 200.0}))
+    refs, warnings = discover(tmp_path)
+    assert warnings == []
+    by_id = {r.scene_id.split("/", 1)[1]: r for r in refs}
+    assert by_id["a/deep"].intrinsics_file == str((tmp_path / "intrinsics.json").resolve())
+    assert load_scene(by_id["a/deep"]).intrinsics.fx == 100.0
+    assert load_scene(by_id["b"]).intrinsics.fx == 200.0
+
+
+def test_episodes_share_the_root_intrinsics(tmp_path):
+    root = tmp_path / "demo"
+    write_json(root / "camera_params.json", {"fx": 100, "fy": 101, "x_offset": 3.5, "y_offset": 2.5})
+    for name in ("episode_000", "episode_001"):
+        rgb = generic_scene(root / name, color_name="right_rgb_frame_0.png",
+                            depth_name="depth_frame_0.png", intrinsics=None)
+    write_json(root / "episode_001" / "boxes.json", [{"label": "cup", "box": [0, 0, 2, 2]}])
+    refs, warnings = discover(root)
+    assert warnings == []
+    assert [(r.scene_id, r.layout) for r in refs] == [("demo/episode_000", "episode"),
+                                                      ("demo/episode_001", "episode")]
+    assert refs[0].boxes is None and refs[1].boxes.endswith("episode_001/boxes.json")
+    scene = load_scene(refs[1])
+    assert np.array_equal(scene.rgb, rgb) and scene.intrinsics == EXPECTED_K
+
+
+def test_pairs_match_by_token_position_with_sidecar_boxes(tmp_path):
+    root = tmp_path / "uoc"
+    write_json(root / "camera_params.json", {"fx": 100, "fy": 101, "x_offset": 3.5, "y_offset": 2.5})
+    for n in ("000003", "000004"):
+        write_image(root / f"{n}-color.png", rgb_image())
+        write_image(root / f"{n}-depth.png", depth_mm())
+    write_image(root / "rgb_0042.jpg", rgb_image())
+    np.save(root / "depth_0042.npy", np.full((H, W), 0.5, np.float32))
+    write_json(root / "000003.boxes.json", [{"label": "bowl", "box": [0, 0, 3, 3]}])
+    refs, warnings = discover(root)
+    assert warnings == []
+    assert [(r.scene_id, r.layout) for r in refs] == [
+        ("uoc/000003", "pairs"), ("uoc/000004", "pairs"), ("uoc/0042", "pairs")]
+    assert refs[0].boxes == str((root / "000003.boxes.json").resolve())
+    assert refs[1].boxes is None
+    assert refs[2].depth.endswith("depth_0042.npy")
+    assert load_scene(refs[0]).candidates[0].role == PLACE
+
+
+def test_pairs_cleargrasp_style_share_the_number_mask(tmp_path):
+    root = tmp_path / "cg"
+    (root).mkdir()
+    (root / "camera_intrinsics.yaml").write_text(
+        "camera_name: 'D435'\nxres: 8\nyres: 6\nfx: 100\nfy: 101\ncx: 3.5\ncy: 2.5\n")
+    for kind in ("opaque", "transparent"):
+        write_image(root / f"000000080-{kind}-rgb-img.jpg", rgb_image())
+        write_image(root / f"000000080-{kind}-depth-img.png", depth_mm())
+    write_image(root / "000000080-mask.png", np.zeros((H, W), np.uint8))
+    write_image(root / "000000081-opaque-rgb-img.jpg", rgb_image())
+    write_image(root / "000000081-opaque-depth-img.png", depth_mm())
+    refs, warnings = discover(root)
+    assert warnings == []
+    assert [r.scene_id for r in refs] == ["cg/000000080-opaque-img", "cg/000000080-transparent-img",
+                                          "cg/000000081-opaque-img"]
+    mask = str((root / "000000080-mask.png").resolve())
+    assert [r.extra.get("mask") for r in refs] == [mask, mask, None]
+    scene = load_scene(refs[0])
+    assert scene.meta["mask"] == mask and scene.intrinsics == EXPECTED_K
+
+
+def test_split_folders_pair_files_by_stem(tmp_path):
+    root = tmp_path / "osd"
+    for stem in ("learn6", "test42"):
+        write_image(root / "image_color" / f"{stem}.png", rgb_image())
+        write_image(root / "disparity" / f"{stem}.png", depth_mm())
+    write_json(root / "image_color" / "test42.boxes.json", [{"label": "mug", "box": [0, 0, 2, 2]}])
+    refs, warnings = discover(root, intrinsics=K)
+    assert warnings == []
+    assert [(r.scene_id, r.layout) for r in refs] == [("osd/image_color/learn6", "split"),
+                                                      ("osd/image_color/test42", "split")]
+    assert refs[1].boxes == str((root / "image_color" / "test42.boxes.json").resolve())
+    assert load_scene(refs[0]).intrinsics == EXPECTED_K
+
+
+def test_split_folders_pair_by_token_position_when_several(tmp_path):
+    for side in ("left", "right"):
+        write_image(tmp_path / f"rgb_{side}" / "0001.png", rgb_image())
+        write_image(tmp_path / f"depth_{side}" / "0001.png", depth_mm())
+    refs, warnings = discover(tmp_path, intrinsics=K)
+    assert warnings == []
+    assert [r.scene_id.split("/", 1)[1] for r in refs] == ["rgb_left/0001", "rgb_right/0001"]
+    assert [Path(r.depth).parent.name for r in refs] == ["depth_left", "depth_right"]
+
+
+def test_unpaired_files_are_warned_about_and_skipped(tmp_path):
+    write_json(tmp_path / "intrinsics.json", K)
+    write_image(tmp_path / "a-color.png", rgb_image())
+    write_image(tmp_path / "b-depth.png", depth_mm())
+    write_image(tmp_path / "c-color.png", rgb_image())
+    write_image(tmp_path / "c-color.jpg", rgb_image())
+    write_image(tmp_path / "c-depth.png", depth_mm())
+    write_image(tmp_path / "d-color.png", rgb_image())
+    write_image(tmp_path / "d-depth.png", depth_mm())
+    refs, warnings = discover(tmp_path)
+    assert [r.scene_id.rsplit("/", 1)[1] for r in refs] == ["d"]
+    assert len(warnings) == 3
+    assert warnings[0] == "a-color.png: no depth file to pair with; skipped"
+    assert warnings[1] == "b-depth.png: no colour file to pair with; skipped"
+    assert "c-color.jpg, c-color.png, c-depth.png" in warnings[2]
+
+
+def test_a_taken_scene_id_keeps_the_first_scene(tmp_path):
+    write_json(tmp_path / "intrinsics.json", K)
+    write_image(tmp_path / "a" / "b-color.png", rgb_image())
+    write_image(tmp_path / "a" / "b-depth.png", depth_mm())
+    generic_scene(tmp_path / "a" / "b", intrinsics=None)
+    refs, warnings = discover(tmp_path)
+    assert [(r.scene_id, r.layout) for r in refs] == [(f"{tmp_path.name}/a/b", "pairs")]
+    (warning,) = warnings
+    assert warning.startswith(f"a/b/color.png: scene id {tmp_path.name}/a/b is already")
+
+
+def test_hidden_folders_are_not_searched(tmp_path):
+    generic_scene(tmp_path / "a")
+    generic_scene(tmp_path / ".ipynb_checkpoints" / "a")
+    refs, _ = discover(tmp_path)
+    assert [r.scene_id for r in refs] == [f"{tmp_path.name}/a"]
+
+
+def test_scene_refs_pickle_for_worker_processes(tmp_path):
+    generic_scene(tmp_path / "a")
+    refs, _ = discover(tmp_path)
+    assert pickle.loads(pickle.dumps(refs)) == refs
+
+
+# ----------------------------------------------------------------------------------------------
+# depth encodings
+
+
+@pytest.mark.parametrize("name", ["depth.png", "depth.tif", "depth.npy"])
+def test_integer_depth_is_millimetres_by_default(tmp_path, name):
+    generic_scene(tmp_path, depth=depth_mm(), depth_name=name)
+    scene = only_scene(tmp_path)
+    assert scene.depth.dtype == np.float32 and scene.depth_metric
+    assert scene.depth[0, 0] == 0 and np.allclose(scene.depth.ravel()[1:], 0.8)
+
+
+def test_depth_scale_from_the_file_and_the_argument(tmp_path):
+    generic_scene(tmp_path, intrinsics={**K, "depth_scale": 0.0001})
+    assert only_scene(tmp_path).depth[1, 1] == pytest.approx(0.08)
+    assert only_scene(tmp_path, depth_scale=0.002).depth[1, 1] == pytest.approx(1.6)
+
+
+def test_8bit_depth_needs_a_stated_scale_and_is_not_metric(tmp_path, caplog):
+    generic_scene(tmp_path, depth=np.full((H, W), 40, np.uint8))
+    (ref,), _ = discover(tmp_path)
+    with pytest.raises(SceneError, match="8-bit") as e:
+        load_scene(ref)
+    assert names(e, "depth.png")
+    with caplog.at_level(logging.WARNING, logger="gesdata"):
+        scene = only_scene(tmp_path, depth_scale=0.01)
+    assert not scene.depth_metric and np.allclose(scene.depth, 0.4)
+    assert any("8-bit" in r.getMessage() and "not metric" in r.getMessage() for r in caplog.records)
+
+
+def test_float_depth_is_metres_with_bad_values_missing(tmp_path):
+    depth = np.full((H, W), 0.75, np.float32)
+    depth[0, :4] = [np.nan, np.inf, -1.0, 0.0]
+    generic_scene(tmp_path, depth=depth, depth_name="depth.npy",
+                  intrinsics={**K, "depth_scale": 0.001})  # a scale does not apply to float depth
+    scene = only_scene(tmp_path)
+    assert scene.depth_metric and np.isfinite(scene.depth).all()
+    assert np.array_equal(scene.depth[0, :4], [0, 0, 0, 0]) and np.all(scene.depth[1:] == 0.75)
+
+
+def test_float_tiff_depth_is_metres(tmp_path):
+    generic_scene(tmp_path, depth=np.full((H, W), 0.625, np.float32), depth_name="depth.tiff")
+    assert np.all(only_scene(tmp_path).depth == 0.625)
+
+
+@pytest.mark.parametrize("compression", ["NONE", "ZIPS", "ZIP"])
+@pytest.mark.parametrize("dtype", [np.float16, np.float32])
+def test_exr_depth_is_channel_0_in_metres(tmp_path, compression, dtype):
+    h = 20  # two ZIP chunks of 16 lines, the second part-filled
+    rng = np.random.default_rng(0)
+    depth = np.linspace(0.3, 1.2, h * W).reshape(h, W)
+    depth[16:] = rng.uniform(0.3, 1.2, (h - 16, W))  # random rows: a chunk that may stay raw
+    depth[2, 3] = np.nan
+    write_image(tmp_path / "color.png", rgb_image(h, W))
+    write_json(tmp_path / "intrinsics.json", K)
+    write_exr(tmp_path / "depth.exr", {"B": depth, "G": depth + 5, "R": depth + 9}, compression, dtype)
+    scene = only_scene(tmp_path)
+    expected = depth.astype(dtype).astype(np.float32)
+    expected[2, 3] = 0
+    assert np.array_equal(scene.depth, expected)
+
+
+def test_exr_written_by_opencv_is_read(tmp_path):
+    depth = np.full((H, W), 0.9, np.float32)
+    try:
+        written = cv2.imwrite(str(tmp_path / "depth.exr"), depth)
+    except cv2.error:
+        written = False
+    if not written:
+        pytest.skip(f"this OpenCV build ({cv2.__version__}) cannot write EXR")
+    write_image(tmp_path / "color.png", rgb_image())
+    write_json(tmp_path / "intrinsics.json", K)
+    assert np.allclose(only_scene(tmp_path).depth, 0.9)
+
+
+def test_unsupported_exr_is_a_scene_error_naming_the_file(tmp_path):
+    generic_scene(tmp_path, depth_name="depth.png")
+    (tmp_path / "depth.png").unlink()
+    write_exr(tmp_path / "depth.exr", {"Z": np.ones((H, W))}, "PIZ", np.float32)
+    (ref,), _ = discover(tmp_path)
+    with pytest.raises(SceneError) as e:
+        load_scene(ref)
+    assert names(e, "depth.exr")
+
+
+# ----------------------------------------------------------------------------------------------
+# intrinsics files
+
+
+@pytest.mark.parametrize("name, text", [
+    ("intrinsics.json", json.dumps({**K, "width": W, "height": H})),
+    ("intrinsics.yaml", "fx: 100\nfy: 101\ncx: 3.5\ncy: 2.5\n"),
+    ("intrinsics.yml", "fx: 100\nfy: 101\ncx: 3.5\ncy: 2.5\nwidth: 8\nheight: 6\n"),
+    ("camera_params.json", json.dumps({"img_width": W, "img_height": H, "fx": 100, "fy": 101,
+                                       "x_offset": 3.5, "y_offset": 2.5})),
+    ("camera_intrinsics.yaml", "camera_name: 'D435'\nxres: 8\nyres: 6\nfx: 100\nfy: 101\n"
+                               "cx: 3.5\ncy: 2.5\n"),
+    ("camera_intrinsics.json", json.dumps({"xres": W, "yres": H, **K})),
+    ("intrinsics.json", json.dumps({"K": [[100, 0, 3.5], [0, 101, 2.5], [0, 0, 1]]})),
+    ("intrinsics.json", json.dumps({"K": [100, 0, 3.5, 0, 101, 2.5, 0, 0, 1]})),
+    ("intrinsics.yaml", "image_width: 8\nimage_height: 6\ncamera_matrix:\n  rows: 3\n  cols: 3\n"
+                        "  data: [100, 0, 3.5, 0, 101, 2.5, 0, 0, 1]\n"),
+])
+def test_intrinsics_dialects_give_the_same_camera(tmp_path, name, text):
+    generic_scene(tmp_path, intrinsics=None)
+    (tmp_path / name).write_text(text)
+    assert only_scene(tmp_path).intrinsics == EXPECTED_K
+
+
+def test_intrinsics_argument_replaces_the_files(tmp_path):
+    generic_scene(tmp_path / "a", intrinsics={**K, "depth_scale": 0.0001})
+    refs, _ = discover(tmp_path, intrinsics=Intrinsics(300.0, 300.0, 4.0, 3.0, W, H))
+    assert refs[0].intrinsics_file is None and refs[0].depth_scale is None
+    scene = load_scene(refs[0])
+    assert scene.intrinsics == Intrinsics(300.0, 300.0, 4.0, 3.0, W, H)
+    assert scene.depth[1, 1] == pytest.approx(0.8)
+
+
+@pytest.mark.parametrize("kw", [{"intrinsics": {**K, "fx": float("nan")}},
+                                {"intrinsics": {"fx": 1.0, "fy": 1.0, "cx": 0.0}},
+                                {"depth_scale": -1.0}])
+def test_bad_arguments_are_user_errors(tmp_path, kw):
+    generic_scene(tmp_path)
+    with pytest.raises(UserError, match="argument"):
+        discover(tmp_path, **kw)
+
+
+# ----------------------------------------------------------------------------------------------
+# candidates files
+
+
+def test_bare_list_candidates_get_default_role_and_score(tmp_path):
+    path = write_json(tmp_path / "boxes.json", [{"label": "red bowl", "box": [1, 2, 3, 4]},
+                                                {"label": "block", "box": [0, 0, 1, 1], "score": 0.5}])
+    a, b = read_candidates(path)
+    assert (a.label, a.box, a.role, a.score, a.mask) == ("red bowl", (1, 2, 3, 4), PLACE, 1.0, None)
+    assert (b.role, b.score) == ("object", 0.5)
+
+
+def test_boxes_are_clipped_and_empty_ones_dropped(tmp_path, caplog):
+    generic_scene(tmp_path)
+    write_json(tmp_path / "boxes.json", [{"label": "cup", "box": [-2, 1, 20, 4]},
+                                         {"label": "ghost", "box": [9, 0, 12, 3]}])
+    with caplog.at_level(logging.WARNING, logger="gesdata"):
+        scene = only_scene(tmp_path)
+    assert [(c.label, c.box) for c in scene.candidates] == [("cup", (0, 1, W, 4))]
+    assert any("ghost" in r.getMessage() and "dropped" in r.getMessage() for r in caplog.records)
+
+
+def test_candidate_masks_round_trip_beside_a_sidecar(tmp_path):
+    mask = np.zeros((H, W), bool)
+    mask[1:3, 2:5] = True
+    path = tmp_path / "000003.boxes.json"
+    write_candidates(path, [Candidate("cup", (2, 1, 5, 3), mask=mask),
+                            Candidate("tray", (0, 0, 8, 6), role=PLACE, score=0.25)])
+    assert (tmp_path / "masks" / "000003.0.png").is_file()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["000003.boxes.json", "masks"]  # no temps
+    cup, tray = read_candidates(path)
+    assert np.array_equal(cup.mask, mask) and tray.mask is None
+    assert (tray.label, tray.box, tray.role, tray.score) == ("tray", (0, 0, 8, 6), PLACE, 0.25)
+
+
+@pytest.mark.parametrize("doc, where", [
+    ({"version": 1, "candidates": [{"box": [0, 0, 1, 1]}]}, "$.candidates[0]"),
+    ({"version": 1, "candidates": [{"label": "a", "box": [0, 0, 1]}]}, "$.candidates[0].box"),
+    ([{"label": "a", "box": [0, 0, 1, 1], "role": "thing"}], "$[0].role"),
+    ([{"label": "a", "bbox": [0, 0, 1, 1], "box": [0, 0, 1, 1]}], "$[0]"),
+    ({"version": 2, "candidates": []}, "$.version"),
+])
+def test_boxes_file_failing_the_schema_names_file_and_json_path(tmp_path, doc, where):
+    path = write_json(tmp_path / "boxes.json", doc)
+    with pytest.raises(SceneError) as e:
+        read_candidates(path)
+    assert str(e.value).startswith(f"boxes.json: {where}: ")
+
+
+def test_schema_roles_are_the_scene_roles():
+    schema = json.loads((Path(__file__).resolve().parents[1] / "schemas"
+                         / "scene_layout.schema.json").read_text())
+    assert tuple(schema["$defs"]["candidate"]["properties"]["role"]["enum"]) == ROLES
+
+
+# ----------------------------------------------------------------------------------------------
+# write_scene
+
+
+def sim_like_scene(depth_metric=True) -> Scene:
+    rng = np.random.default_rng(1)
+    depth = rng.uniform(0.4, 1.4, (H, W)).astype(np.float32)
+    depth[0, 0] = 0
+    mask = np.zeros((H, W), bool)
+    mask[2:4, 2:6] = True
+    return Scene("sim:3", rgb_image(), depth, EXPECTED_K,
+                 [Candidate("red block", (2.0, 2.0, 6.0, 4.0), mask=mask),
+                  Candidate("blue plate", (0.5, 0.25, 3.75, 5.5), role=PLACE, score=0.75)],
+                 depth_metric=depth_metric, source="sim:3", meta={"seed": 3, "table_z": np.float64(0.7)})
+
+
+def test_write_scene_round_trips(tmp_path):
+    original = sim_like_scene()
+    folder = write_scene(original, tmp_path / "out")
+    assert sorted(p.name for p in folder.iterdir()) == [
+        "boxes.json", "color.png", "depth.png", "intrinsics.json", "masks", "meta.json"]
+    scene = only_scene(folder)
+    assert np.array_equal(scene.rgb, original.rgb)
+    assert np.abs(scene.depth - original.depth).max() <= 0.0005 and scene.depth[0, 0] == 0
+    assert scene.intrinsics == original.intrinsics and scene.depth_metric
+    assert [(c.label, c.box, c.role, c.score) for c in scene.candidates] == [
+        (c.label, c.box, c.role, c.score) for c in original.candidates]
+    assert np.array_equal(scene.candidates[0].mask, original.candidates[0].mask)
+    assert scene.meta == {"seed": 3, "table_z": 0.7}
+
+
+def test_relative_depth_round_trips_as_npy_and_rewriting_leaves_one_depth(tmp_path):
+    original = sim_like_scene(depth_metric=False)
+    write_scene(original, tmp_path)
+    scene = only_scene(tmp_path)
+    assert not scene.depth_metric and np.array_equal(scene.depth, original.depth)
+    write_scene(sim_like_scene(), tmp_path)
+    assert not (tmp_path / "depth.npy").exists() and only_scene(tmp_path).depth_metric
+
+
+# ----------------------------------------------------------------------------------------------
+# bad input: one line naming the file
+
+
+@pytest.mark.parametrize("content", [b"this is not a png", b"", "truncated"])
+def test_unreadable_colour_is_a_scene_error(tmp_path, content):
+    generic_scene(tmp_path)
+    color = tmp_path / "color.png"
+    data = color.read_bytes()
+    color.write_bytes(data[: len(data) // 2] if content == "truncated" else content)
+    with pytest.raises(SceneError, match="not a readable image") as e:
+        only_scene(tmp_path)
+    assert names(e, "color.png")
+
+
+def test_16bit_colour_is_a_scene_error(tmp_path):
+    generic_scene(tmp_path)
+    write_image(tmp_path / "color.png", rgb_image().astype(np.uint16) * 256)
+    with pytest.raises(SceneError, match="8-bit") as e:
+        only_scene(tmp_path)
+    assert names(e, "color.png")
+
+
+@pytest.mark.parametrize("img, rgb", [(np.full((H, W), 77, np.uint8), (77, 77, 77)),
+                                      (np.full((H, W, 4), (10, 20, 30, 0), np.uint8), (30, 20, 10))])
+def test_gray_colour_is_expanded_and_alpha_dropped(tmp_path, img, rgb):
+    generic_scene(tmp_path)
+    write_image(tmp_path / "color.png", img)  # as OpenCV stores it: BGRA for 4 channels
+    scene = only_scene(tmp_path)
+    assert scene.rgb.shape == (H, W, 3) and scene.rgb.dtype == np.uint8
+    assert np.all(scene.rgb == rgb)
+
+
+def test_depth_size_differs_from_colour(tmp_path):
+    generic_scene(tmp_path, depth=np.full((3, 4), 800, np.uint16))
+    with pytest.raises(SceneError) as e:
+        only_scene(tmp_path)
+    assert str(e.value) == "depth.png: depth is 4x3 but color.png is 8x6"
+
+
+def test_colour_depth_is_a_scene_error(tmp_path):
+    generic_scene(tmp_path, depth=np.full((H, W, 3), 80, np.uint8))
+    with pytest.raises(SceneError, match="one channel") as e:
+        only_scene(tmp_path)
+    assert names(e, "depth.png")
+
+
+def test_all_zero_depth_is_a_scene_error(tmp_path):
+    generic_scene(tmp_path, depth=np.zeros((H, W), np.uint16))
+    with pytest.raises(SceneError, match="no valid pixel") as e:
+        only_scene(tmp_path)
+    assert names(e, "depth.png")
+
+
+def test_missing_intrinsics_is_warned_and_skipped(tmp_path):
+    generic_scene(tmp_path / "a", intrinsics=None)
+    generic_scene(tmp_path / "b")
+    refs, warnings = discover(tmp_path)
+    assert [r.scene_id for r in refs] == [f"{tmp_path.name}/b"]
+    (warning,) = warnings
+    assert warning.startswith("a/color.png: no intrinsics file")
+    assert "intrinsics.json" in warning and "--intrinsics fx,fy,cx,cy" in warning
+
+
+@pytest.mark.parametrize("text, problem", [
+    ('{"fx": NaN, "fy": 101, "cx": 3.5, "cy": 2.5}', "fx is not a finite number"),
+    ('{"fx": 100, "fy": 101, "cx": 3.5, "cy": 2.5, "width": 640, "height": 480}',
+     "intrinsics are for 640x480 images but the image is 8x6"),
+])
+def test_bad_intrinsics_values_are_scene_errors_naming_the_file(tmp_path, text, problem):
+    generic_scene(tmp_path, intrinsics=None)
+    (tmp_path / "intrinsics.json").write_text(text)
+    with pytest.raises(SceneError, match=problem) as e:
+        only_scene(tmp_path)
+    assert names(e, "intrinsics.json")
+
+
+@pytest.mark.parametrize("text, problem", [
+    ('{"fx": -5, "fy": 101, "cx": 3.5, "cy": 2.5}', "$.fx: -5 is less than or equal to"),
+    ('{"fy": 101, "cx": 3.5, "cy": 2.5}', "$: 'fx' is a required property"),
+    ('{"fx": 100, "fy": 101, "cy": 2.5}', "$: needs cx"),
+    ('{"fx": 100, "fy": 101,', "not valid JSON"),
+])
+def test_unusable_intrinsics_file_skips_its_scenes_with_a_warning(tmp_path, text, problem):
+    generic_scene(tmp_path, intrinsics=None)
+    (tmp_path / "intrinsics.json").write_text(text)
+    refs, warnings = discover(tmp_path)
+    assert refs == [] and len(warnings) == 1
+    assert warnings[0].startswith(f"intrinsics.json: {problem}")
+
+
+def test_boxes_file_failing_the_schema_fails_the_scene(tmp_path):
+    generic_scene(tmp_path)
+    boxes = write_json(tmp_path / "boxes.json", {"candidates": [{"label": "a", "box": "wide"}]})
+    with pytest.raises(SceneError, match=r"\$\.candidates\[0\]\.box") as e:
+        only_scene(tmp_path)
+    assert names(e, "boxes.json")
+
+
+def test_mask_of_another_size_is_a_scene_error(tmp_path):
+    generic_scene(tmp_path)
+    write_image(tmp_path / "masks" / "0.png", np.full((3, 4), 255, np.uint8))
+    boxes = write_json(tmp_path / "boxes.json", [{"label": "a", "box": [0, 0, 2, 2],
+                                                  "mask": "masks/0.png"}])
+    with pytest.raises(SceneError, match="mask is 4x3 but the image is 8x6") as e:
+        only_scene(tmp_path)
+    assert names(e, "boxes.json")
+
+
+def test_root_that_is_not_a_scene_folder_is_a_user_error(tmp_path):
+    (tmp_path / "notes.txt").write_text("hello")
+    for root, problem in [(tmp_path / "missing", "no such folder"),
+                          (tmp_path / "notes.txt", "not a folder"),
+                          (tmp_path, "no RGB-D scene found")]:
+        with pytest.raises(UserError, match=problem) as e:
+            discover(root)
+        assert not isinstance(e.value, SceneError) and names(e, str(root))
+
+
+# ----------------------------------------------------------------------------------------------
+# the shared real captures
+
+
+def shared_set(name: str) -> Path:
+    path = RGBD / name
+    if not path.is_dir():
+        pytest.skip(f"shared test data not found at {path} (set GESVLA_SHARED to the shared folder)")
+    return path
+
+
+def check_real(scene: Scene, size: tuple[int, int], holes: tuple[float, float]) -> None:
+    assert (scene.width, scene.height) == size and scene.rgb.dtype == np.uint8
+    assert scene.depth.shape == (size[1], size[0]) and scene.depth.dtype == np.float32
+    valid = scene.depth[scene.depth > 0]
+    assert 0.3 < float(np.median(valid)) < 1.5, scene.scene_id
+    assert holes[0] <= float(np.mean(scene.depth == 0)) <= holes[1], scene.scene_id
+    assert scene.depth_metric
+
+
+def test_uoc_demo_pairs_with_realsense_json():
+    refs, warnings = discover(shared_set("uoc_demo"))
+    assert warnings == [] and [r.scene_id for r in refs] == [f"uoc_demo/{i:06d}" for i in range(9)]
+    for ref in refs:
+        scene = load_scene(ref)
+        assert scene.intrinsics == Intrinsics(612.937, 613.173, 322.549, 248.158, 640, 480)
+        check_real(scene, (640, 480), holes=(0.015, 0.11))
+
+
+def test_cleargrasp_exr_metres_and_masks():
+    root = shared_set("cleargrasp_d435")
+    refs, warnings = discover(root)
+    numbers = ("000000080", "000000123", "000000130", "000000153")
+    assert warnings == [] and [r.scene_id for r in refs] == [
+        f"cleargrasp_d435/{n}-{kind}-img" for n in numbers for kind in ("opaque", "transparent")]
+    for ref in refs:
+        assert ref.extra["mask"] == str(root.resolve() / f"{ref.scene_id.split('/')[1][:9]}-mask.png")
+        scene = load_scene(ref)
+        assert scene.intrinsics == Intrinsics(921.0, 921.0, 642.0, 359.0, 1280, 720)
+        check_real(scene, (1280, 720), holes=(0.05, 0.5))
+
+
+def test_osd_split_needs_intrinsics_argument():
+    root = shared_set("osd")
+    refs, warnings = discover(root)
+    assert refs == [] and len(warnings) == 5 and all("--intrinsics" in w for w in warnings)
+    kinect_v1 = {"fx": 525.0, "fy": 525.0, "cx": 319.5, "cy": 239.5}
+    refs, warnings = discover(root, intrinsics=kinect_v1)
+    assert warnings == [] and [r.scene_id for r in refs] == [
+        f"osd/image_color/{stem}" for stem in ("learn6", "test42", "test50", "test63", "test64")]
+    for ref in refs:
+        scene = load_scene(ref)
+        assert scene.intrinsics == Intrinsics(525.0, 525.0, 319.5, 239.5, 640, 480)
+        check_real(scene, (640, 480), holes=(0.2, 0.3))
