@@ -32,7 +32,6 @@ import numpy as np
 import yaml
 
 from dataengine.errors import SceneError, UserError
-from dataengine.exr import read_exr
 from schemas.scene import Candidate, Intrinsics, Scene, default_role
 
 log = logging.getLogger("gesdata")
@@ -393,16 +392,23 @@ def _read_depth(path: Path, depth_scale: float | None) -> tuple[np.ndarray, bool
 
 
 def _read_exr_depth(path: Path) -> np.ndarray:
-    """Channel 0 of an EXR: OpenCV's decoder when the installed build has one, else ours."""
-    if cv2.haveImageReader(str(path)):
-        img = _imread(path, cv2.IMREAD_ANYDEPTH | cv2.IMREAD_ANYCOLOR)
-    else:
-        try:
-            img = read_exr(path)
-        except (OSError, ValueError) as e:
-            raise SceneError(f"{_show(path)}: {e}; save depth as .npy (metres) or 16-bit PNG "
-                             "(millimetres) instead") from None
-    return img[..., 0] if img.ndim == 3 else img
+    """Z (or Y) of an OpenEXR file, else R, else its first channel, via the OpenEXR library.
+
+    OpenCV's pip wheels ship without an EXR codec, so the Academy's own bindings read it.
+    """
+    import OpenEXR
+    try:
+        with OpenEXR.File(str(path)) as f:
+            channels = {name: ch.pixels for name, ch in f.channels().items()}
+    except Exception as e:  # the bindings raise plain RuntimeError/Exception for bad files
+        raise SceneError(f"{_show(path)}: cannot read as OpenEXR ({str(e).splitlines()[0] if str(e) else type(e).__name__})") from None
+    for name in ("Z", "Y", "R"):
+        if name in channels:
+            return channels[name]
+    if "RGB" in channels or "RGBA" in channels:  # the bindings group R, G, B into one channel
+        return channels.get("RGB", channels.get("RGBA"))[..., 0]
+    first = channels[sorted(channels)[0]]
+    return first[..., 0] if first.ndim == 3 else first
 
 
 def _load_npy(path: Path) -> np.ndarray:

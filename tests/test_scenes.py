@@ -9,8 +9,6 @@ import json
 import logging
 import os
 import pickle
-import struct
-import zlib
 from pathlib import Path
 
 import cv2
@@ -92,46 +90,13 @@ def names(error: pytest.ExceptionInfo, shown: str) -> bool:
 
 
 def write_exr(path: Path, channels: dict[str, np.ndarray], compression: str, dtype) -> Path:
-    """A single-part scanline OpenEXR file, per openexr.com "OpenEXR File Layout".
-
-    ZIP(S) chunks are byte-interleaved, delta-coded and deflated; a chunk that would not shrink
-    is stored raw, as OpenEXR itself does. PIZ chunks are left raw: only the header is read.
-    """
-    code, lines = {"NONE": (0, 1), "ZIPS": (2, 1), "ZIP": (3, 16), "PIZ": (4, 32)}[compression]
-    pixel_type = {np.float16: 1, np.float32: 2}[dtype]
-    order = sorted(channels)
-    h, w = channels[order[0]].shape
-
-    def attr(name, kind, value):
-        return name.encode() + b"\0" + kind.encode() + b"\0" + struct.pack("<i", len(value)) + value
-
-    chlist = b"".join(n.encode() + b"\0" + struct.pack("<iB3xii", pixel_type, 0, 1, 1)
-                      for n in order) + b"\0"
-    window = struct.pack("<4i", 0, 0, w - 1, h - 1)
-    header = (struct.pack("<ii", 20000630, 2) + attr("channels", "chlist", chlist)
-              + attr("compression", "compression", bytes([code]))
-              + attr("dataWindow", "box2i", window) + attr("displayWindow", "box2i", window)
-              + attr("lineOrder", "lineOrder", b"\0")
-              + attr("pixelAspectRatio", "float", struct.pack("<f", 1))
-              + attr("screenWindowCenter", "v2f", struct.pack("<2f", 0, 0))
-              + attr("screenWindowWidth", "float", struct.pack("<f", 1)) + b"\0")
-    chunks = []
-    for y in range(0, h, lines):
-        raw = b"".join(channels[n][row].astype(np.dtype(dtype).newbyteorder("<")).tobytes()
-                       for row in range(y, min(y + lines, h)) for n in order)
-        data = raw
-        if compression in ("ZIP", "ZIPS"):
-            b = np.frombuffer(raw, np.uint8)
-            t = np.concatenate([b[0::2], b[1::2]]).astype(np.int64)
-            t[1:] = (np.diff(t) + 128) % 256
-            packed = zlib.compress(t.astype(np.uint8).tobytes())
-            data = packed if len(packed) < len(raw) else raw
-        chunks.append(struct.pack("<ii", y, len(data)) + data)
-    offsets, pos = [], len(header) + 8 * len(chunks)
-    for chunk in chunks:
-        offsets.append(pos)
-        pos += len(chunk)
-    path.write_bytes(header + struct.pack(f"<{len(offsets)}Q", *offsets) + b"".join(chunks))
+    """An OpenEXR file written by the OpenEXR library itself."""
+    import OpenEXR
+    code = {"NONE": OpenEXR.NO_COMPRESSION, "ZIPS": OpenEXR.ZIPS_COMPRESSION, "ZIP": OpenEXR.ZIP_COMPRESSION,
+            "PIZ": OpenEXR.PIZ_COMPRESSION}[compression]
+    header = {"compression": code, "type": OpenEXR.scanlineimage}
+    with OpenEXR.File(header, {n: np.ascontiguousarray(c.astype(dtype)) for n, c in channels.items()}) as f:
+        f.write(str(path))
     return path
 
 
@@ -345,9 +310,9 @@ def test_float_tiff_depth_is_metres(tmp_path):
     assert np.all(only_scene(tmp_path).depth == 0.625)
 
 
-@pytest.mark.parametrize("compression", ["NONE", "ZIPS", "ZIP"])
+@pytest.mark.parametrize("compression", ["NONE", "ZIPS", "ZIP", "PIZ"])
 @pytest.mark.parametrize("dtype", [np.float16, np.float32])
-def test_exr_depth_is_channel_0_in_metres(tmp_path, compression, dtype):
+def test_exr_depth_is_red_or_first_channel_in_metres(tmp_path, compression, dtype):
     h = 20  # two ZIP chunks of 16 lines, the second part-filled
     rng = np.random.default_rng(0)
     depth = np.linspace(0.3, 1.2, h * W).reshape(h, W)
@@ -355,7 +320,7 @@ def test_exr_depth_is_channel_0_in_metres(tmp_path, compression, dtype):
     depth[2, 3] = np.nan
     write_image(tmp_path / "color.png", rgb_image(h, W))
     write_json(tmp_path / "intrinsics.json", K)
-    write_exr(tmp_path / "depth.exr", {"B": depth, "G": depth + 5, "R": depth + 9}, compression, dtype)
+    write_exr(tmp_path / "depth.exr", {"R": depth, "G": depth + 5, "B": depth + 9}, compression, dtype)
     scene = only_scene(tmp_path)
     expected = depth.astype(dtype).astype(np.float32)
     expected[2, 3] = 0
@@ -375,10 +340,10 @@ def test_exr_written_by_opencv_is_read(tmp_path):
     assert np.allclose(only_scene(tmp_path).depth, 0.9)
 
 
-def test_unsupported_exr_is_a_scene_error_naming_the_file(tmp_path):
+def test_corrupt_exr_is_a_scene_error_naming_the_file(tmp_path):
     generic_scene(tmp_path, depth_name="depth.png")
     (tmp_path / "depth.png").unlink()
-    write_exr(tmp_path / "depth.exr", {"Z": np.ones((H, W))}, "PIZ", np.float32)
+    (tmp_path / "depth.exr").write_bytes(b"v/1\x01" + b"\0" * 64)
     (ref,), _ = discover(tmp_path)
     with pytest.raises(SceneError) as e:
         load_scene(ref)
