@@ -1,0 +1,510 @@
+"""The articulated hand: a MuJoCo body tree (forearm, wrist, palm, five fingers of three joints).
+
+One MJCF model holds a right and a left hand (mirror images); the inactive one is hidden by geom
+group. Shape (size, finger lengths and widths) and appearance (skin, sleeve) change per sample by
+editing the compiled model's arrays, so a worker compiles once and keeps one render context.
+
+Hand frame (right hand): origin at the wrist, +x toward the fingers, +y toward the thumb, +z out of
+the back of the hand (palm faces -z). The left hand is the right one mirrored in y.
+
+The 21 landmarks are sites in MediaPipe order (`schemas.landmarks`), so their 3D positions are
+exact and their pixels follow from the camera intrinsics.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import mujoco
+import numpy as np
+
+from schemas import landmarks as LM
+
+SIDES = ("right", "left")
+FINGERS = ("index", "middle", "ring", "pinky")
+
+# --- Nominal geometry of an average adult right hand (metres, hand frame) -------------------------
+# Knuckle (MCP) positions; the fingers splay slightly (yaw about +z, radians).
+MCP_POS = {
+    "index": (0.092, 0.026, 0.000),
+    "middle": (0.095, 0.006, 0.000),
+    "ring": (0.089, -0.013, 0.000),
+    "pinky": (0.080, -0.030, -0.002),
+}
+FINGER_YAW = {"index": 0.06, "middle": 0.0, "ring": -0.06, "pinky": -0.13}
+# Proximal, middle, distal phalanx lengths and capsule radii.
+PHALANX_LEN = {
+    "index": (0.043, 0.025, 0.022),
+    "middle": (0.047, 0.029, 0.023),
+    "ring": (0.044, 0.028, 0.022),
+    "pinky": (0.035, 0.020, 0.020),
+    "thumb": (0.045, 0.033, 0.028),  # metacarpal, proximal, distal
+}
+PHALANX_RADIUS = {
+    "index": (0.0095, 0.0085, 0.0078),
+    "middle": (0.0098, 0.0088, 0.0080),
+    "ring": (0.0092, 0.0082, 0.0075),
+    "pinky": (0.0082, 0.0074, 0.0068),
+    "thumb": (0.0130, 0.0108, 0.0097),
+}
+THUMB_BASE = (0.024, 0.018, -0.010)
+THUMB_DIR = (0.78, 0.56, -0.28)      # thumb metacarpal axis at rest
+THUMB_NAIL = (-0.2, 0.70, 0.70)      # roughly where the thumbnail faces
+# Thumb CMC axes in the hand frame: flexion sweeps the thumb across the palm (about the palm
+# normal), abduction lifts it out of the palm plane.
+THUMB_CMC_AXES = ((0.0, 0.0, -1.0), (-0.55, 0.83, 0.0))
+FOREARM_LEN = 0.30
+
+# Joint order inside a finger: MCP flexion, MCP abduction, PIP flexion, DIP flexion.
+FINGER_JOINTS = ("mcp_flex", "mcp_abd", "pip", "dip")
+THUMB_JOINTS = ("cmc_flex", "cmc_abd", "mcp", "ip")
+
+
+@dataclass(frozen=True)
+class HandShape:
+    """Shape variation: overall size, per-finger length and width factors."""
+
+    scale: float = 1.0
+    finger_length: tuple[float, float, float, float, float] = (1.0, 1.0, 1.0, 1.0, 1.0)  # thumb..pinky
+    finger_width: float = 1.0
+    palm_width: float = 1.0
+    forearm_width: float = 1.0
+
+
+@dataclass(frozen=True)
+class HandAppearance:
+    skin_rgb: tuple[float, float, float] = (0.80, 0.62, 0.50)
+    sleeve_rgb: tuple[float, float, float] | None = (0.2, 0.3, 0.5)
+    sleeve_start: float = 0.12   # metres behind the wrist where the sleeve begins
+    specular: float = 0.15
+    shininess: float = 0.25
+
+
+@dataclass(frozen=True)
+class HandPose:
+    """Joint angles (radians). Positive flexion curls toward the palm."""
+
+    fingers: dict = field(default_factory=lambda: {
+        "thumb": (0.6, -0.1, 0.5, 0.5),
+        "index": (0.0, 0.0, 0.05, 0.05),
+        "middle": (1.45, 0.0, 1.6, 0.8),
+        "ring": (1.5, 0.0, 1.6, 0.8),
+        "pinky": (1.5, 0.0, 1.5, 0.8),
+    })
+    wrist_flex: float = 0.2   # positive raises the forearm relative to a downward-pointing hand
+    wrist_dev: float = 0.0
+
+
+# --- MJCF construction -------------------------------------------------------------------------
+
+_MIRROR = np.diag([1.0, -1.0, 1.0])
+
+
+def _fmt(v) -> str:
+    return " ".join(f"{float(x):.6g}" for x in v)
+
+
+def _quat_from_matrix(R: np.ndarray) -> np.ndarray:
+    q = np.zeros(4)
+    mujoco.mju_mat2Quat(q, np.ascontiguousarray(R, dtype=np.float64).reshape(9))
+    return q
+
+
+def _rot_z(a: float) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
+
+
+def _thumb_frame() -> np.ndarray:
+    x = np.array(THUMB_DIR) / np.linalg.norm(THUMB_DIR)
+    z = np.array(THUMB_NAIL) - np.dot(THUMB_NAIL, x) * x
+    z /= np.linalg.norm(z)
+    y = np.cross(z, x)
+    return np.stack([x, y, z], axis=1)
+
+
+class _Builder:
+    """Writes the MJCF for one side; the left side is the right mirrored in y."""
+
+    def __init__(self, side: str):
+        self.side = side
+        self.M = np.eye(3) if side == "right" else _MIRROR
+        self.group = 1 if side == "right" else 2
+        self.lines: list[str] = []
+
+    def pos(self, p) -> str:
+        return _fmt(self.M @ np.asarray(p, dtype=float))
+
+    def quat(self, R) -> str:
+        return _fmt(_quat_from_matrix(self.M @ R @ self.M))
+
+    def axis(self, a) -> str:
+        # Mirroring reverses the sense of rotation; flipping the axis keeps angle semantics.
+        a = np.asarray(a, dtype=float)
+        return _fmt(a if self.side == "right" else -(self.M @ a))
+
+    def geom(self, name, kind, mat, **attrs) -> str:
+        extra = " ".join(f'{k}="{v}"' for k, v in attrs.items())
+        return (f'<geom name="{self.side}_{name}" type="{kind}" material="{self.side}_{mat}" '
+                f'group="{self.group}" {extra}/>')
+
+    def capsule(self, name, a, b, r, mat="skin"):
+        return self.geom(name, "capsule", mat, fromto=f"{self.pos(a)} {self.pos(b)}", size=f"{r:.6g}")
+
+    def site(self, i, p=(0, 0, 0)):
+        return f'<site name="{self.side}_lm{i}" pos="{self.pos(p)}" size="0.002" group="5"/>'
+
+    def finger(self, name: str, base_pos, R_base, joint_axes, lm_ids) -> list[str]:
+        lens, radii = PHALANX_LEN[name], PHALANX_RADIUS[name]
+        j = THUMB_JOINTS if name == "thumb" else FINGER_JOINTS
+        out = [f'<body name="{self.side}_{name}_0" pos="{self.pos(base_pos)}" quat="{self.quat(R_base)}">',
+               f'<joint name="{self.side}_{name}_{j[0]}" axis="{self.axis(joint_axes[0])}"/>',
+               f'<joint name="{self.side}_{name}_{j[1]}" axis="{self.axis(joint_axes[1])}"/>',
+               self.site(lm_ids[0]),
+               self.capsule(f"{name}_0", (0, 0, 0), (lens[0], 0, 0), radii[0]),
+               f'<body name="{self.side}_{name}_1" pos="{self.pos((lens[0], 0, 0))}">',
+               f'<joint name="{self.side}_{name}_{j[2]}" axis="{self.axis((0, 1, 0))}"/>',
+               self.site(lm_ids[1]),
+               self.capsule(f"{name}_1", (0, 0, 0), (lens[1], 0, 0), radii[1]),
+               f'<body name="{self.side}_{name}_2" pos="{self.pos((lens[1], 0, 0))}">',
+               f'<joint name="{self.side}_{name}_{j[3]}" axis="{self.axis((0, 1, 0))}"/>',
+               self.site(lm_ids[2]),
+               self.capsule(f"{name}_2", (0, 0, 0), (lens[2] - radii[2], 0, 0), radii[2]),
+               # MediaPipe's tip landmark sits at the end of the finger, just inside the skin.
+               self.site(lm_ids[3], (lens[2] - 0.35 * radii[2], 0, 0)),
+               "</body></body></body>"]
+        return out
+
+    def build(self) -> str:
+        b = self
+        L = [f'<body name="{b.side}_hand" pos="0 0 -10">', f'<freejoint name="{b.side}_root"/>', b.site(0)]
+        # Palm: metacarpal capsules from the wrist to each knuckle, a flat filler and the thenar pad.
+        for f in FINGERS:
+            mcp = np.array(MCP_POS[f])
+            start = np.array([0.018, mcp[1] * 0.55, -0.002])
+            r = PHALANX_RADIUS[f][0] * 1.28
+            L.append(b.capsule(f"palm_{f}", start, mcp - np.array([0.004, 0, 0]), r))
+        L.append(b.geom("palm_fill", "ellipsoid", "skin", pos=b.pos((0.052, -0.002, -0.002)),
+                        size="0.046 0.034 0.0115"))
+        L.append(b.geom("wrist", "ellipsoid", "skin", pos=b.pos((0.004, 0.0, -0.002)),
+                        size="0.022 0.030 0.0175"))
+        R_thenar = _rot_z(0.55)
+        L.append(b.geom("thenar", "ellipsoid", "skin", pos=b.pos((0.040, 0.020, -0.009)),
+                        quat=b.quat(R_thenar), size="0.030 0.014 0.012"))
+        # Fingers.
+        for f in FINGERS:
+            R = _rot_z(FINGER_YAW[f])
+            L += b.finger(f, MCP_POS[f], R, ((0, 1, 0), (0, 0, 1)), LM.FINGERS[f])
+        R_thumb = _thumb_frame()
+        L += b.finger("thumb", THUMB_BASE, R_thumb, tuple(R_thumb.T @ np.array(a) for a in THUMB_CMC_AXES),
+                      LM.FINGERS["thumb"])
+        # Forearm and sleeve, hinged at the wrist.
+        L += [f'<body name="{b.side}_forearm" pos="0 0 0">',
+              f'<joint name="{b.side}_wrist_flex" axis="{b.axis((0, 1, 0))}"/>',
+              f'<joint name="{b.side}_wrist_dev" axis="{b.axis((0, 0, 1))}"/>',
+              b.capsule("forearm_0", (-0.012, 0, -0.001), (-0.13, 0, -0.001), 0.0245),
+              b.capsule("forearm_1", (-0.13, 0, -0.001), (-FOREARM_LEN, 0, -0.001), 0.0295),
+              b.geom("sleeve", "cylinder", "sleeve", pos=b.pos((-0.21, 0, 0)),
+                     quat=b.quat(np.array([[0, 0, 1], [0, 1, 0], [-1, 0, 0.0]])),
+                     size="0.04 0.09"),
+              "</body>", "</body>"]
+        return "\n".join(L)
+
+
+def hand_mjcf() -> str:
+    """MJCF with both hands and a camera at the origin whose frame is the OpenCV camera frame.
+
+    World coordinates are therefore camera coordinates: a target back-projected from the scene's
+    depth is directly a hand-model position.
+    """
+    bodies = "\n".join(_Builder(side).build() for side in SIDES)
+    mats = "\n".join(
+        f'<material name="{s}_skin" rgba="0.8 0.62 0.5 1" specular="0.15" shininess="0.25"/>'
+        f'<material name="{s}_sleeve" rgba="0.2 0.3 0.5 1" specular="0.05" shininess="0.1"/>'
+        for s in SIDES)
+    return f"""<mujoco model="gesture_hand">
+  <compiler angle="radian" autolimits="true"/>
+  <option gravity="0 0 0"/>
+  <statistic extent="1" center="0 0 1"/>
+  <visual>
+    <global offwidth="64" offheight="64"/>
+    <quality offsamples="0" shadowsize="0" numslices="16" numstacks="10"/>
+    <map znear="0.02" zfar="20"/>
+    <headlight ambient="0.35 0.35 0.35" diffuse="0.45 0.45 0.45" specular="0.05 0.05 0.05"/>
+  </visual>
+  <asset>{mats}</asset>
+  <worldbody>
+    <light name="key" pos="0 -1 0" dir="0.3 1 0.6" directional="true" diffuse="0.5 0.5 0.5"
+           specular="0.1 0.1 0.1" castshadow="false"/>
+    <camera name="cam" pos="0 0 0" quat="0 1 0 0" sensorsize="1 1" resolution="64 64"
+            focalpixel="64 64" principalpixel="0 0"/>
+{bodies}
+  </worldbody>
+</mujoco>"""
+
+
+# --- Runtime model: shape, appearance, pose -----------------------------------------------------
+
+class HandModel:
+    """A compiled two-hand model plus the bookkeeping to reshape, recolour and pose one hand."""
+
+    def __init__(self):
+        self.model = mujoco.MjModel.from_xml_string(hand_mjcf())
+        self.data = mujoco.MjData(self.model)
+        m = self.model
+        self._nominal = {
+            "body_pos": m.body_pos.copy(),
+            "geom_pos": m.geom_pos.copy(),
+            "geom_size": m.geom_size.copy(),
+            "site_pos": m.site_pos.copy(),
+        }
+        self.side = "right"
+        self.shape = HandShape()
+        self.appearance = HandAppearance()
+        self._ids = {}
+        for side in SIDES:
+            ids = {
+                "root_qpos": m.jnt_qposadr[m.joint(f"{side}_root").id],
+                "sites": np.array([m.site(f"{side}_lm{i}").id for i in range(LM.COUNT)]),
+                "geoms": np.array([g for g in range(m.ngeom) if m.geom(g).name.startswith(side + "_")]),
+                "hand_body": m.body(f"{side}_hand").id,
+                "skin_mat": m.material(f"{side}_skin").id,
+                "sleeve_mat": m.material(f"{side}_sleeve").id,
+                "sleeve_geom": m.geom(f"{side}_sleeve").id,
+                "joints": {},
+            }
+            for f in ("thumb",) + FINGERS:
+                names = THUMB_JOINTS if f == "thumb" else FINGER_JOINTS
+                ids["joints"][f] = [m.jnt_qposadr[m.joint(f"{side}_{f}_{n}").id] for n in names]
+            ids["wrist"] = [m.jnt_qposadr[m.joint(f"{side}_wrist_{n}").id] for n in ("flex", "dev")]
+            self._ids[side] = ids
+        self.camera_id = m.camera("cam").id
+        self._part_cache: dict = {}
+        self._local = np.zeros((LM.COUNT, 3))
+        self.set_hand("right", HandShape(), HandAppearance())
+
+    @property
+    def geom_group(self) -> int:
+        return 1 if self.side == "right" else 2
+
+    @property
+    def geoms(self) -> np.ndarray:
+        return self._ids[self.side]["geoms"]
+
+    def _parts(self, side: str) -> dict:
+        """Which finger or palm part each geom, body and site of one side belongs to."""
+        m = self.model
+        pre = side + "_"
+        geoms = [(g, m.geom(g).name[len(pre):]) for g in range(m.ngeom) if m.geom(g).name.startswith(pre)]
+        bodies = [(b, m.body(b).name[len(pre):]) for b in range(m.nbody) if m.body(b).name.startswith(pre)]
+        sites = [(i, m.body(m.site_bodyid[i]).name[len(pre):]) for i in self._ids[side]["sites"]]
+        return {"geoms": geoms, "bodies": bodies, "sites": sites}
+
+    def set_hand(self, side: str, shape: HandShape, appearance: HandAppearance) -> None:
+        """Choose the active hand and apply shape and appearance to the compiled model."""
+        if side not in SIDES:
+            raise ValueError(f"hand side must be one of {SIDES}, got {side!r}")
+        m, nom, ids = self.model, self._nominal, self._ids[side]
+        self.side, self.shape, self.appearance = side, shape, appearance
+        m.body_pos[:] = nom["body_pos"]
+        m.geom_pos[:] = nom["geom_pos"]
+        m.geom_size[:] = nom["geom_size"]
+        m.site_pos[:] = nom["site_pos"]
+        lengths = dict(zip(("thumb",) + FINGERS, shape.finger_length))
+        if side not in self._part_cache:
+            self._part_cache[side] = self._parts(side)
+        parts = self._part_cache[side]
+        for g, part in parts["geoms"]:
+            finger = part.split("_")[0]
+            if part.startswith("forearm") or part == "sleeve":
+                m.geom_size[g, 0] *= shape.forearm_width
+            elif finger in lengths:  # a phalanx: thicker or thinner, longer or shorter
+                m.geom_size[g, 0] *= shape.finger_width
+                m.geom_size[g, 1] *= lengths[finger]
+                m.geom_pos[g] *= lengths[finger]
+            else:  # palm, wrist, thenar
+                m.geom_pos[g, 1] *= shape.palm_width
+                if m.geom_type[g] == mujoco.mjtGeom.mjGEOM_ELLIPSOID:
+                    m.geom_size[g, 1] *= shape.palm_width
+                else:
+                    m.geom_size[g, 0] *= shape.finger_width
+        for b, part in parts["bodies"]:
+            finger = part.split("_")[0]
+            if finger in lengths and part[-1] in "12":
+                m.body_pos[b] *= lengths[finger]
+            if finger in FINGERS and part.endswith("_0"):
+                m.body_pos[b, 1] *= shape.palm_width
+        for i, body in parts["sites"]:
+            finger = body.split("_")[0]
+            if finger in lengths:
+                m.site_pos[i] *= lengths[finger]
+        # Uniform size: every length of this side (the root's position is set per frame).
+        s = shape.scale
+        for b, _ in parts["bodies"]:
+            if b != ids["hand_body"]:
+                m.body_pos[b] *= s
+        m.geom_pos[ids["geoms"]] *= s
+        m.geom_size[ids["geoms"]] *= s
+        m.site_pos[ids["sites"]] *= s
+        # Appearance.
+        m.mat_rgba[ids["skin_mat"], :3] = appearance.skin_rgb
+        m.mat_specular[ids["skin_mat"]] = appearance.specular
+        m.mat_shininess[ids["skin_mat"]] = appearance.shininess
+        sleeve = ids["sleeve_geom"]
+        if appearance.sleeve_rgb is None:
+            m.geom_group[sleeve] = 4  # never rendered
+        else:
+            m.geom_group[sleeve] = self.geom_group
+            m.mat_rgba[ids["sleeve_mat"], :3] = appearance.sleeve_rgb
+            # The sleeve covers the forearm from sleeve_start to the forearm's end.
+            # It runs past the forearm's rounded end so no skin shows beyond the cuff.
+            start, end = appearance.sleeve_start * s, (FOREARM_LEN + 0.04) * s
+            half = max(end - start, 0.01) / 2
+            m.geom_size[sleeve, 1] = half
+            m.geom_pos[sleeve] = self._mirror((-(start + half), 0.0, 0.0))
+        # Park the other hand far behind the camera.
+        other = self._ids["left" if side == "right" else "right"]
+        self.data.qpos[other["root_qpos"]: other["root_qpos"] + 7] = [0, 0, -10, 1, 0, 0, 0]
+
+    def _mirror(self, p) -> np.ndarray:
+        p = np.asarray(p, dtype=float)
+        return p if self.side == "right" else _MIRROR @ p
+
+    def set_joints(self, pose: HandPose) -> None:
+        ids = self._ids[self.side]
+        q = self.data.qpos
+        for f, adr in ids["joints"].items():
+            q[adr] = pose.fingers[f]
+        q[ids["wrist"]] = (pose.wrist_flex, pose.wrist_dev)
+
+    def set_root(self, R: np.ndarray, t: np.ndarray) -> None:
+        """Place the hand frame at rotation R, translation t (camera frame) and update kinematics."""
+        adr = self._ids[self.side]["root_qpos"]
+        self.data.qpos[adr: adr + 3] = t
+        self.data.qpos[adr + 3: adr + 7] = _quat_from_matrix(R)
+        mujoco.mj_kinematics(self.model, self.data)
+        mujoco.mj_camlight(self.model, self.data)  # camera and light poses are not in kinematics
+
+    def landmarks(self) -> np.ndarray:
+        """The 21 landmarks (MediaPipe order) in the camera frame, shape (21, 3)."""
+        return self.data.site_xpos[self._ids[self.side]["sites"]].copy()
+
+    def local_landmarks(self, pose: HandPose) -> np.ndarray:
+        """Landmarks in the hand frame for a joint pose (root at the identity)."""
+        self.set_joints(pose)
+        self.set_root(np.eye(3), np.zeros(3))
+        return self.landmarks()
+
+    def bounding_spheres(self) -> tuple[np.ndarray, np.ndarray]:
+        """Centres (camera frame) and radii of spheres that together enclose every drawn geom.
+
+        Capsules and cylinders are covered by a sphere at each end of their axis (their image
+        lies within the two end spheres' images); other geoms by one sphere.
+        """
+        m, d = self.model, self.data
+        g = self.geoms
+        g = g[m.geom_group[g] == self.geom_group]
+        size, kind = m.geom_size[g], m.geom_type[g]
+        pos, axis = d.geom_xpos[g], d.geom_xmat[g].reshape(-1, 3, 3)[:, :, 2]
+        long = (kind == mujoco.mjtGeom.mjGEOM_CAPSULE) | (kind == mujoco.mjtGeom.mjGEOM_CYLINDER)
+        half = np.where(long, size[:, 1], 0.0)[:, None]
+        radius = np.where(long, size[:, 0], size.max(axis=1))
+        centres = np.concatenate([pos + half * axis, pos - half * axis])
+        return centres, np.concatenate([radius, radius])
+
+    def set_pose(self, pose: HandPose) -> None:
+        """Set the joint angles; the finger's shape in the hand frame is cached for `place`."""
+        self._local = self.local_landmarks(pose)
+
+    def place(self, tip: np.ndarray, direction: np.ndarray, roll: float, up: np.ndarray) -> None:
+        """Put the index fingertip at `tip`, the index ray (MCP -> tip) along `direction`.
+
+        The back of the hand faces `up` as far as the ray allows, then turns by `roll` (radians)
+        about the ray; positive turns the thumb up, for either hand.
+        """
+        local = self._local
+        R = aim_rotation(local[LM.INDEX_TIP] - local[LM.INDEX_MCP], direction, up,
+                         roll if self.side == "right" else -roll)
+        self.set_root(R, np.asarray(tip, dtype=float) - R @ local[LM.INDEX_TIP])
+
+    def point(self, pose: HandPose, target: np.ndarray, direction: np.ndarray, distance: float,
+              roll: float, up: np.ndarray) -> None:
+        """Pose the hand so its index ray passes through `target`, the tip `distance` short of it."""
+        self.set_pose(pose)
+        d = np.asarray(direction, dtype=float) / np.linalg.norm(direction)
+        self.place(np.asarray(target, dtype=float) - distance * d, d, roll, up)
+
+
+def aim_rotation(ray_local: np.ndarray, direction: np.ndarray, up: np.ndarray, roll: float) -> np.ndarray:
+    """Rotation taking the hand-frame ray to `direction`, hand +z toward `up`, then rolled."""
+    u = ray_local / np.linalg.norm(ray_local)
+    d = np.asarray(direction, dtype=float)
+    d = d / np.linalg.norm(d)
+
+    def frame(axis, hint):
+        z = hint - np.dot(hint, axis) * axis
+        if np.linalg.norm(z) < 1e-6:  # pointing straight along `up`: any perpendicular will do
+            z = np.cross(axis, [1.0, 0, 0]) if abs(axis[0]) < 0.9 else np.cross(axis, [0, 1.0, 0])
+        z /= np.linalg.norm(z)
+        return np.stack([axis, np.cross(z, axis), z], axis=1)
+
+    R0 = frame(d, np.asarray(up, dtype=float)) @ frame(u, np.array([0, 0, 1.0])).T
+    c, s = np.cos(roll), np.sin(roll)
+    K = np.array([[0, -d[2], d[1]], [d[2], 0, -d[0]], [-d[1], d[0], 0]])
+    return (np.eye(3) + s * K + (1 - c) * K @ K) @ R0
+
+
+# --- Variation ---------------------------------------------------------------------------------
+
+# Skin tones spanning the human range (linear-ish RGB in [0, 1]), from very light to very dark;
+# a sample interpolates between two neighbours so the whole range is covered, not just these.
+SKIN_TONES = np.array([
+    (0.96, 0.80, 0.69), (0.92, 0.74, 0.62), (0.87, 0.67, 0.53), (0.80, 0.58, 0.45),
+    (0.72, 0.51, 0.38), (0.62, 0.42, 0.30), (0.52, 0.34, 0.24), (0.42, 0.27, 0.19),
+    (0.33, 0.21, 0.15), (0.25, 0.16, 0.11),
+])
+SLEEVE_COLOURS = np.array([
+    (0.10, 0.10, 0.12), (0.85, 0.85, 0.85), (0.15, 0.22, 0.45), (0.45, 0.08, 0.10),
+    (0.20, 0.35, 0.20), (0.55, 0.55, 0.58), (0.75, 0.60, 0.35), (0.30, 0.18, 0.40),
+    (0.90, 0.45, 0.15), (0.20, 0.45, 0.65),
+])
+
+FIXED_HAND = (HandShape(), HandAppearance(), HandPose())
+
+
+def sample_hand(rng: np.random.Generator, cfg) -> tuple[str, HandShape, HandAppearance, HandPose]:
+    """Side, shape, appearance and pointing pose for one sample (`cfg` is a `HandConfig`).
+
+    With cfg.augment False every sample gets the same right hand (the --no-hand-aug ablation).
+    """
+    if not cfg.augment:
+        shape, appearance, pose = FIXED_HAND
+        return "right", shape, appearance, pose
+    side = "right" if rng.random() < cfg.right_fraction else "left"
+    u = rng.uniform
+    shape = HandShape(scale=u(*cfg.scale),
+                      finger_length=tuple(float(x) for x in u(*cfg.finger_length, size=5)),
+                      finger_width=u(*cfg.finger_width), palm_width=u(*cfg.palm_width),
+                      forearm_width=u(0.9, 1.15))
+    t = u(0, len(SKIN_TONES) - 1)
+    i = int(t)
+    tone = SKIN_TONES[i] + (t - i) * (SKIN_TONES[min(i + 1, len(SKIN_TONES) - 1)] - SKIN_TONES[i])
+    tone = np.clip(tone * u(0.93, 1.07, size=3), 0, 1)
+    sleeve = None
+    if rng.random() < cfg.sleeve_probability:
+        sleeve = tuple(float(c) for c in np.clip(SLEEVE_COLOURS[rng.integers(len(SLEEVE_COLOURS))]
+                                                 * u(0.8, 1.2, size=3), 0, 1))
+    appearance = HandAppearance(skin_rgb=tuple(float(c) for c in tone), sleeve_rgb=sleeve,
+                                sleeve_start=u(0.06, 0.2), specular=u(0.05, 0.3), shininess=u(0.1, 0.5))
+    curl = u(0.85, 1.1)
+    fingers = {
+        "index": (u(-0.08, 0.15), u(-0.08, 0.08), u(0.0, 0.2), u(0.0, 0.15)),
+        "middle": (u(1.2, 1.6) * curl, u(-0.05, 0.05), u(1.4, 1.8) * curl, u(0.6, 1.0)),
+        "ring": (u(1.25, 1.65) * curl, u(-0.08, 0.02), u(1.4, 1.8) * curl, u(0.6, 1.0)),
+        "pinky": (u(1.3, 1.7) * curl, u(-0.15, 0.0), u(1.3, 1.7) * curl, u(0.6, 1.0)),
+    }
+    if rng.random() < 0.75:  # thumb tucked against the middle finger
+        fingers["thumb"] = (u(0.45, 0.8), u(-0.15, 0.05), u(0.35, 0.7), u(0.3, 0.7))
+    else:                    # thumb out, as in a "finger gun"
+        fingers["thumb"] = (u(-0.35, 0.0), u(-0.1, 0.1), u(0.0, 0.25), u(0.0, 0.25))
+    pose = HandPose(fingers=fingers, wrist_flex=u(0.0, 0.45), wrist_dev=u(-0.15, 0.15))
+    return side, shape, appearance, pose

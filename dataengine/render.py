@@ -1,0 +1,167 @@
+"""Offscreen MuJoCo rendering of the hand, only where the hand is, at the scene's own intrinsics.
+
+A sub-window (x0, y0, w, h) of the real camera is itself a pinhole camera with the same focal
+lengths and the principal point shifted by (x0, y0), so rendering a region gives exactly the
+pixels a full-frame render would have there, at a fraction of the cost. Colour and depth come from
+one `mjr_render` + `mjr_readPixels` into an offscreen buffer of the region's size.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from dataengine.geometry import project
+from schemas.scene import Intrinsics
+
+# Buffers grow in steps so a moving hand does not reallocate the framebuffer every frame.
+_BUFFER_STEP = 64
+
+
+@dataclass(frozen=True)
+class Region:
+    """A pixel window of the full image: columns x0..x0+w, rows y0..y0+h."""
+
+    x0: int
+    y0: int
+    w: int
+    h: int
+
+    @property
+    def slices(self) -> tuple[slice, slice]:
+        return slice(self.y0, self.y0 + self.h), slice(self.x0, self.x0 + self.w)
+
+    def union(self, other: "Region | None") -> "Region":
+        if other is None:
+            return self
+        x0, y0 = min(self.x0, other.x0), min(self.y0, other.y0)
+        x1 = max(self.x0 + self.w, other.x0 + other.w)
+        y1 = max(self.y0 + self.h, other.y0 + other.h)
+        return Region(x0, y0, x1 - x0, y1 - y0)
+
+
+def region_camera(K: Intrinsics, region: Region) -> Intrinsics:
+    """The pinhole camera of a sub-window: same focal lengths, principal point moved."""
+    return Intrinsics(K.fx, K.fy, K.cx - region.x0, K.cy - region.y0, region.w, region.h)
+
+
+def hand_region(centres: np.ndarray, radii: np.ndarray, K: Intrinsics, margin: int = 4,
+                align: int = 2) -> Region | None:
+    """The image window that contains every bounding sphere, or None when none is in view.
+
+    Each sphere projects inside the square of half-size f·r/(z - r) around its centre's pixel
+    (conservative for spheres off the axis too, since we clip to the image anyway). Corners are
+    aligned to `align` pixels so 4:2:0 chroma planes can be updated in place.
+    """
+    z = centres[:, 2]
+    front = z - radii > 1e-3
+    if not np.any(front):
+        return None
+    c, r, z = centres[front], radii[front], z[front]
+    uv = project(c, K)
+    half_u = K.fx * r / (z - r)
+    half_v = K.fy * r / (z - r)
+    x0 = np.floor(np.min(uv[:, 0] - half_u)) - margin
+    x1 = np.ceil(np.max(uv[:, 0] + half_u)) + margin
+    y0 = np.floor(np.min(uv[:, 1] - half_v)) - margin
+    y1 = np.ceil(np.max(uv[:, 1] + half_v)) + margin
+    x0, y0 = max(0, int(x0)), max(0, int(y0))
+    x1, y1 = min(K.width, int(x1)), min(K.height, int(y1))
+    x0 -= x0 % align
+    y0 -= y0 % align
+    x1 = min(K.width, x1 + (-x1) % align)
+    y1 = min(K.height, y1 + (-y1) % align)
+    if x1 - x0 < align or y1 - y0 < align:
+        return None
+    return Region(x0, y0, x1 - x0, y1 - y0)
+
+
+class RegionRenderer:
+    """Renders one camera of a MuJoCo model into arbitrary windows of a virtual image.
+
+    The model's camera `camera` is reconfigured per render so that it is the sub-window of the
+    full camera K. World coordinates must be the OpenCV camera frame (see `hand.hand_mjcf`).
+    """
+
+    def __init__(self, model: mujoco.MjModel, camera: int = 0, max_geom: int = 400):
+        self.model = model
+        self.camera = camera
+        self._gl = mujoco.GLContext(_BUFFER_STEP, _BUFFER_STEP)
+        self._gl.make_current()
+        model.vis.global_.offwidth = _BUFFER_STEP
+        model.vis.global_.offheight = _BUFFER_STEP
+        self._ctx = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_50)
+        mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self._ctx)
+        self._ctx.readDepthMap = mujoco.mjtDepthMap.mjDEPTH_ZEROFAR
+        self._buffer = (_BUFFER_STEP, _BUFFER_STEP)
+        self._scene = mujoco.MjvScene(model, maxgeom=max_geom)
+        self.option = mujoco.MjvOption()
+        self._cam = mujoco.MjvCamera()
+        self._cam.type = mujoco.mjtCamera.mjCAMERA_FIXED
+        self._cam.fixedcamid = camera
+        self._perturb = mujoco.MjvPerturb()
+        extent = model.stat.extent
+        self._znear = np.float64(np.float32(model.vis.map.znear * extent))
+        self._zfar = np.float64(np.float32(model.vis.map.zfar * extent))
+
+    def set_geom_groups(self, groups: tuple[int, ...]) -> None:
+        """Only geoms in these groups are drawn."""
+        self.option.geomgroup[:] = 0
+        for g in groups:
+            self.option.geomgroup[g] = 1
+
+    def _ensure_buffer(self, w: int, h: int) -> None:
+        bw, bh = self._buffer
+        if w <= bw and h <= bh:
+            return
+        bw = max(bw, -(-w // _BUFFER_STEP) * _BUFFER_STEP)
+        bh = max(bh, -(-h // _BUFFER_STEP) * _BUFFER_STEP)
+        self._gl.make_current()
+        mujoco.mjr_resizeOffscreen(bw, bh, self._ctx)
+        mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self._ctx)
+        self._buffer = (bw, bh)
+
+    def _set_camera(self, K: Intrinsics) -> None:
+        # With the sensor size equal to the resolution in pixels, MuJoCo's focal and principal
+        # "lengths" are pixels. Its principal offset is measured from the sensor centre in
+        # OpenGL's pixel-edge convention and opposite in sign to OpenCV's (cx, cy) (tested).
+        m, c = self.model, self.camera
+        m.cam_resolution[c] = (K.width, K.height)
+        m.cam_sensorsize[c] = (K.width, K.height)
+        m.cam_intrinsic[c] = (K.fx, K.fy, K.width / 2 - (K.cx + 0.5), K.height / 2 - (K.cy + 0.5))
+
+    def render(self, data: mujoco.MjData, K: Intrinsics, region: Region | None = None
+               ) -> tuple[np.ndarray, np.ndarray]:
+        """RGB (h×w×3 uint8) and metric depth (h×w float32, 0 where nothing was drawn)."""
+        region = region or Region(0, 0, K.width, K.height)
+        self._gl.make_current()
+        self._ensure_buffer(region.w, region.h)
+        self._set_camera(region_camera(K, region))
+        mujoco.mjv_updateScene(self.model, data, self.option, self._perturb, self._cam,
+                               mujoco.mjtCatBit.mjCAT_ALL, self._scene)
+        rect = mujoco.MjrRect(0, 0, region.w, region.h)
+        mujoco.mjr_render(rect, self._scene, self._ctx)
+        rgb = np.empty((region.h, region.w, 3), dtype=np.uint8)
+        zbuf = np.empty((region.h, region.w), dtype=np.float32)
+        mujoco.mjr_readPixels(rgb, zbuf, rect, self._ctx)
+        return rgb[::-1], self._metric_depth(zbuf[::-1])
+
+    def _metric_depth(self, zbuf: np.ndarray) -> np.ndarray:
+        """Reverse-Z depth buffer values to distance along the optical axis (0 = background)."""
+        n, f = self._znear, self._zfar
+        c = -(f + n) / (f - n)
+        d = -(2.0 * f * n) / (f - n)
+        c, d = -0.5 * c - 0.5, -0.5 * d
+        z = zbuf.astype(np.float64)
+        with np.errstate(divide="ignore"):
+            depth = d / (z + c)
+        depth[zbuf <= 0] = 0  # cleared to "far" in reverse-Z
+        return depth.astype(np.float32)
+
+    def close(self) -> None:
+        if self._ctx is not None:
+            self._gl.make_current()
+            self._ctx.free()
+            self._ctx = None
+            self._gl.free()

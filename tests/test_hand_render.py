@@ -1,0 +1,153 @@
+"""The hand model, region rendering and compositing."""
+import numpy as np
+import pytest
+
+import dataengine  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
+from dataengine.composite import composite
+from dataengine.config import HandConfig
+from dataengine.geometry import angle_between, project
+from dataengine.hand import HandAppearance, HandModel, HandPose, HandShape, sample_hand
+from dataengine.render import Region, RegionRenderer, hand_region
+from schemas import landmarks as LM
+from schemas.scene import Intrinsics
+
+K = Intrinsics(900.0, 905.0, 650.3, 340.7, 1280, 720)
+UP = np.array([0.0, -0.8, -0.6])
+TARGET = np.array([0.05, 0.1, 0.8])
+DIRECTION = np.array([-0.6, 0.5, 0.3]) / np.linalg.norm([-0.6, 0.5, 0.3])
+
+
+@pytest.fixture(scope="module")
+def rig():
+    hand = HandModel()
+    renderer = RegionRenderer(hand.model, hand.camera_id)
+    yield hand, renderer
+    renderer.close()
+
+
+def pose_hand(hand, renderer, side="right", shape=HandShape(), pose=HandPose(), roll=0.3):
+    hand.set_hand(side, shape, HandAppearance())
+    renderer.set_geom_groups((hand.geom_group,))
+    hand.point(pose, TARGET, DIRECTION, 0.12, roll, UP)
+
+
+@pytest.mark.parametrize("side", ["right", "left"])
+def test_region_render_matches_the_same_pixels_of_a_full_frame(rig, side):
+    hand, renderer = rig
+    pose_hand(hand, renderer, side)
+    full_rgb, full_depth = renderer.render(hand.data, K)
+    region = hand_region(*hand.bounding_spheres(), K)
+    rgb, depth = renderer.render(hand.data, K, region)
+    ys, xs = region.slices
+    assert (full_depth > 0).sum() > 2000
+    assert np.abs(rgb.astype(int) - full_rgb[ys, xs]).max() <= 1
+    assert np.abs(depth - full_depth[ys, xs]).max() < 1e-4
+    # The region holds every hand pixel of the full frame.
+    outside = full_depth.copy()
+    outside[ys, xs] = 0
+    assert not outside.any()
+
+
+def test_region_with_odd_offset_also_matches(rig):
+    hand, renderer = rig
+    pose_hand(hand, renderer)
+    full_rgb, _ = renderer.render(hand.data, K)
+    region = Region(777, 3, 301, 219)
+    rgb, _ = renderer.render(hand.data, K, region)
+    assert np.abs(rgb.astype(int) - full_rgb[region.slices]).max() <= 1
+
+
+def test_landmark_pixels_lie_on_the_rendered_hand(rig):
+    hand, renderer = rig
+    rng = np.random.default_rng(0)
+    for _ in range(6):
+        side, shape, appearance, pose = sample_hand(rng, HandConfig())
+        hand.set_hand(side, shape, appearance)
+        renderer.set_geom_groups((hand.geom_group,))
+        hand.point(pose, TARGET, DIRECTION, 0.12, rng.uniform(-0.4, 1.0), UP)
+        _, depth = renderer.render(hand.data, K)
+        uv = np.round(project(hand.landmarks(), K)).astype(int)
+        on_hand = depth[uv[:, 1], uv[:, 0]] > 0
+        assert on_hand.all(), f"landmarks off the hand: {[LM.NAMES[i] for i in np.nonzero(~on_hand)[0]]}"
+
+
+def test_rendered_depth_is_metric(rig):
+    hand, renderer = rig
+    pose_hand(hand, renderer)
+    _, depth = renderer.render(hand.data, K)
+    tip = hand.landmarks()[LM.INDEX_TIP]
+    u, v = np.round(project(tip, K)).astype(int)
+    # The tip landmark sits just inside the fingertip: the surface there is within a finger radius.
+    assert abs(depth[v, u] - tip[2]) < 0.012
+
+
+@pytest.mark.parametrize("side", ["right", "left"])
+def test_index_ray_passes_through_the_target(rig, side):
+    hand, renderer = rig
+    pose_hand(hand, renderer, side)
+    lm = hand.landmarks()
+    assert angle_between(lm[LM.INDEX_TIP] - lm[LM.INDEX_MCP], TARGET - lm[LM.INDEX_MCP]) < 1e-6
+    assert np.linalg.norm(TARGET - lm[LM.INDEX_TIP]) == pytest.approx(0.12)
+
+
+def test_left_hand_is_the_mirror_of_the_right(rig):
+    hand, _ = rig
+    hand.set_hand("right", HandShape(), HandAppearance())
+    right = hand.local_landmarks(HandPose())
+    hand.set_hand("left", HandShape(), HandAppearance())
+    left = hand.local_landmarks(HandPose())
+    assert np.allclose(left, right * [1, -1, 1], atol=1e-9)
+    assert right[LM.FINGERS["thumb"][0], 1] > 0  # thumb on +y for the right hand
+
+
+def test_shape_scale_scales_the_landmarks(rig):
+    hand, _ = rig
+    hand.set_hand("right", HandShape(), HandAppearance())
+    base = hand.local_landmarks(HandPose())
+    hand.set_hand("right", HandShape(scale=1.1), HandAppearance())
+    assert np.allclose(hand.local_landmarks(HandPose()), base * 1.1, atol=1e-9)
+    hand.set_hand("right", HandShape(finger_length=(1, 1.2, 1, 1, 1)), HandAppearance())
+    longer = hand.local_landmarks(HandPose())
+    index = LM.FINGERS["index"]
+    assert np.linalg.norm(longer[index[3]] - longer[index[0]]) == pytest.approx(
+        1.2 * np.linalg.norm(base[index[3]] - base[index[0]]), rel=1e-6)
+
+
+def test_hand_behind_an_object_is_hidden():
+    h, w = 40, 60
+    background = np.full((h, w, 3), 100, np.uint8)
+    scene_depth = np.full((h, w), 1.0, np.float32)
+    scene_depth[:, :30] = 0.5                     # an object at 0.5 m on the left half
+    scene_depth[0:5, :] = 0                       # a hole: counts as far
+    hand_rgb = np.full((h, w, 3), 220, np.uint8)
+    hand_depth = np.zeros((h, w), np.float32)
+    hand_depth[10:30, 10:50] = 0.7                # a hand at 0.7 m across both halves
+    hand_depth[0:5, 10:50] = 0.7
+    out, mask = composite(background, scene_depth, hand_rgb, hand_depth, feather=False)
+    assert not mask[10:30, 10:30].any() and (out[10:30, 10:30] == 100).all()    # behind the object
+    assert mask[10:30, 30:50].all() and (out[10:30, 30:50] == 220).all()        # in front of the table
+    assert mask[0:5, 10:50].all()                                               # over the hole
+    assert (out[35:, :] == 100).all()                                           # no hand, no change
+
+
+def test_feathered_edges_blend_only_hand_colour():
+    background = np.zeros((20, 20, 3), np.uint8)
+    hand_rgb = np.full((20, 20, 3), 200, np.uint8)
+    hand_depth = np.zeros((20, 20), np.float32)
+    hand_depth[5:15, 5:15] = 0.5
+    out, mask = composite(background, np.zeros((20, 20), np.float32), hand_rgb, hand_depth, feather=True)
+    assert (out[~mask] == 0).all()                     # nothing bleeds outside the hand
+    assert (out[8:12, 8:12] == 200).all()              # the inside is the hand's colour
+    edge = out[5, 8:12, 0]
+    assert ((edge > 0) & (edge < 200)).all()           # the edge is a blend, not a step
+
+
+def test_sampled_hands_cover_left_and_right_and_skin_range():
+    rng = np.random.default_rng(0)
+    hands = [sample_hand(rng, HandConfig()) for _ in range(300)]
+    right = sum(1 for h in hands if h[0] == "right") / len(hands)
+    assert 0.6 < right < 0.8
+    lum = [np.mean(h[2].skin_rgb) for h in hands]
+    assert min(lum) < 0.3 and max(lum) > 0.75
+    fixed = [sample_hand(rng, HandConfig(augment=False)) for _ in range(5)]
+    assert all(f == fixed[0] for f in fixed)
