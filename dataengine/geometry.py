@@ -106,3 +106,21 @@ def angle_between(a: np.ndarray, b: np.ndarray) -> float:
     """Angle in degrees between two vectors."""
     c = float(np.dot(a, b) / (np.linalg.norm(a) * np.linalg.norm(b)))
     return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
+
+
+def estimate_table_plane(depth: np.ndarray, K: Intrinsics, rng: np.random.Generator | None = None
+                         ) -> tuple[np.ndarray, float]:
+    """The dominant plane of a tabletop view (RANSAC on the back-projected depth).
+
+    The inlier threshold is relative to the scene's median depth (0.8 %), so it works for depth in
+    metres and for relative (non-metric) units alike. Returns (unit normal toward the camera, d).
+    """
+    pts, _ = backproject_depth(depth, K, stride=max(1, min(depth.shape) // 120))
+    if len(pts) < 50:
+        raise ValueError("too few valid depth pixels to find the table plane")
+    rng = rng or np.random.default_rng(0)
+    if len(pts) > 20000:
+        pts = pts[rng.choice(len(pts), 20000, replace=False)]
+    threshold = 0.008 * float(np.median(pts[:, 2]))
+    n, d, _ = fit_plane_ransac(pts, threshold, iters=300, rng=rng)
+    return n, d

@@ -1,0 +1,164 @@
+"""Generation settings: frozen dataclasses with defaults, overridable from a YAML/JSON file.
+
+The config hash recorded in every label is the SHA-256 of the canonical JSON of the whole config,
+so two datasets were made the same way exactly when their hashes agree.
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import yaml
+
+from dataengine.errors import UserError
+
+TASKS = ("grab", "grab_and_move", "grab_sequence", "point")
+
+
+@dataclass(frozen=True)
+class TargetConfig:
+    jitter: float = 0.25            # box-centre jitter, uniform within ±jitter × box size
+    depth_window: int = 2           # robust depth: median over a (2r+1)² window
+    depth_retries: int = 20         # resample the jitter this often when the pixel has no depth
+    sequence_objects: tuple[int, int] = (2, 3)   # grab_sequence: objects before the place
+    point_targets: tuple[int, int] = (1, 3)
+
+
+@dataclass(frozen=True)
+class MotionConfig:
+    """Pointing motion (paper: approach p_h = p_t - d(tau + k Delta), parabolic transfer)."""
+
+    fps: int = 30
+    tau: tuple[float, float] = (0.08, 0.22)            # fingertip-to-target distance at the pause (m)
+    approach_length: tuple[float, float] = (0.12, 0.30)  # k Delta at the first frame (m)
+    approach_speed: tuple[float, float] = (0.35, 0.70)   # mean speed (m/s)
+    transfer_speed: tuple[float, float] = (0.30, 0.60)
+    duration_limits: tuple[float, float] = (0.35, 1.2)   # any single movement (s)
+    pause: tuple[float, float] = (0.35, 0.80)             # s
+    lift: bool = True                                     # parabolic lift during transfer
+    lift_height: tuple[float, float] = (0.03, 0.10)      # h_max (m)
+    # Where the person is: horizontal azimuth of the pointing origin around the targets, measured
+    # in the table plane from the image's right (0°) toward the camera (90°), left (180°) and the
+    # far side (270°). The camera's own side is left out: an arm from there fills the view.
+    person_azimuth_deg: tuple[tuple[float, float], ...] = ((-70.0, 30.0), (150.0, 290.0))
+    origin_distance: tuple[float, float] = (0.40, 0.75)  # horizontal, from the first target (m)
+    origin_height: tuple[float, float] = (0.25, 0.50)    # above the table (m)
+    roll_deg: tuple[float, float] = (-25.0, 60.0)        # wrist roll about the finger, + thumb up
+    table_clearance: float = 0.012                        # hand must stay this far above the table
+    min_camera_distance: float = 0.25   # every part of the hand and forearm (m)
+    retries: int = 25
+
+
+@dataclass(frozen=True)
+class HandConfig:
+    right_fraction: float = 0.7
+    scale: tuple[float, float] = (0.85, 1.12)
+    finger_length: tuple[float, float] = (0.92, 1.08)
+    finger_width: tuple[float, float] = (0.88, 1.15)
+    palm_width: tuple[float, float] = (0.92, 1.08)
+    sleeve_probability: float = 0.75
+    augment: bool = True        # False: one fixed hand appearance and shape (--no-hand-aug)
+
+
+@dataclass(frozen=True)
+class RenderConfig:
+    video_codec: str = "h264"
+    crf: int = 23               # x264 constant rate factor (lower = better, bigger)
+    preset: str = "ultrafast"
+    keyframe_jpeg_quality: int = 90
+    feather: bool = True        # anti-aliased hand edges
+    occlusion_margin: float = 0.005   # hand hidden where the scene is this much nearer (m)
+
+
+@dataclass(frozen=True)
+class ShardConfig:
+    max_bytes: int = 256 * 1024 * 1024   # rotate shards at about this size
+    val_fraction: float = 0.1            # of scenes, chosen by a stable hash of the scene id
+
+
+@dataclass(frozen=True)
+class GenConfig:
+    tasks: tuple[str, ...] = TASKS
+    task_weights: tuple[float, ...] = (1.0, 2.0, 1.0, 1.0)
+    sim_scenes: int = 300                # built-in scenes when no --scenes folder is given
+    samples_per_scene_block: int = 8     # consecutive samples share a scene (worker cache)
+    target: TargetConfig = field(default_factory=TargetConfig)
+    motion: MotionConfig = field(default_factory=MotionConfig)
+    hand: HandConfig = field(default_factory=HandConfig)
+    render: RenderConfig = field(default_factory=RenderConfig)
+    shard: ShardConfig = field(default_factory=ShardConfig)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    def hash(self) -> str:
+        blob = json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":"))
+        return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+    def task_weight(self, task: str) -> float:
+        return self.task_weights[TASKS.index(task)] if task in TASKS else 0.0
+
+
+def _merge(obj, overrides: dict, where: str):
+    """A copy of dataclass `obj` with `overrides` applied, recursing into nested sections."""
+    if not isinstance(overrides, dict):
+        raise UserError(f"{where}: expected a mapping, got {type(overrides).__name__}")
+    fields = {f.name: f for f in dataclasses.fields(obj)}
+    changes = {}
+    for key, value in overrides.items():
+        if key not in fields:
+            raise UserError(f"{where}: unknown setting {key!r} (known: {', '.join(sorted(fields))})")
+        current = getattr(obj, key)
+        if dataclasses.is_dataclass(current):
+            changes[key] = _merge(current, value, f"{where}.{key}")
+        elif isinstance(current, tuple):
+            if not isinstance(value, (list, tuple)):
+                raise UserError(f"{where}.{key}: expected a list, got {value!r}")
+            changes[key] = tuple(tuple(v) if isinstance(v, list) else v for v in value)
+        elif isinstance(current, bool):
+            if not isinstance(value, bool):
+                raise UserError(f"{where}.{key}: expected true or false, got {value!r}")
+            changes[key] = value
+        elif isinstance(current, (int, float)):
+            if not isinstance(value, (int, float)) or isinstance(value, bool):
+                raise UserError(f"{where}.{key}: expected a number, got {value!r}")
+            changes[key] = type(current)(value)
+        else:
+            changes[key] = value
+    return dataclasses.replace(obj, **changes)
+
+
+def load_config(path: str | Path | None = None, **overrides) -> GenConfig:
+    """Defaults, then the file's settings (YAML or JSON), then keyword overrides."""
+    cfg = GenConfig()
+    if path is not None:
+        p = Path(path)
+        try:
+            data = yaml.safe_load(p.read_text()) or {}
+        except OSError as e:
+            raise UserError(f"{p}: cannot read config ({e.strerror})") from None
+        except yaml.YAMLError as e:
+            raise UserError(f"{p}: not valid YAML ({str(e).splitlines()[0]})") from None
+        cfg = _merge(cfg, data, str(p))
+    cfg = _merge(cfg, {k: v for k, v in overrides.items() if v is not None}, "options")
+    validate(cfg)
+    return cfg
+
+
+def validate(cfg: GenConfig) -> None:
+    bad = [t for t in cfg.tasks if t not in TASKS]
+    if bad:
+        raise UserError(f"unknown task(s) {', '.join(bad)}; choose from {', '.join(TASKS)}")
+    if not cfg.tasks:
+        raise UserError("no tasks selected")
+    if len(cfg.task_weights) != len(TASKS):
+        raise UserError(f"task_weights needs {len(TASKS)} numbers, one per task in {TASKS}")
+    if not 0 <= cfg.target.jitter < 0.5:
+        raise UserError(f"target.jitter must be in [0, 0.5), got {cfg.target.jitter}")
+    if not 0 <= cfg.shard.val_fraction < 1:
+        raise UserError(f"shard.val_fraction must be in [0, 1), got {cfg.shard.val_fraction}")
+    if cfg.motion.fps <= 0:
+        raise UserError(f"motion.fps must be positive, got {cfg.motion.fps}")

@@ -1,0 +1,78 @@
+import numpy as np
+import pytest
+
+from dataengine.config import MotionConfig
+from dataengine.trajectory import approach_trajectory, min_jerk, plan_gesture, transfer_trajectory
+
+
+def test_approach_follows_the_pointing_ray_and_stops_tau_short():
+    target = np.array([0.1, 0.2, 0.8])
+    d = np.array([0.3, 0.5, 0.4])
+    d_unit = d / np.linalg.norm(d)
+    tips = approach_trajectory(target, d, tau=0.1, length=0.3, n=20)
+    # p_h = p_t - d (tau + k Delta): every position lies on the ray behind the target...
+    back = target - tips
+    dist = np.linalg.norm(back, axis=1)
+    assert np.allclose(back / dist[:, None], d_unit)
+    # ...from tau + length down to exactly tau, monotonically.
+    assert dist[0] == pytest.approx(0.4)
+    assert dist[-1] == pytest.approx(0.1)
+    assert np.all(np.diff(dist) <= 1e-12)
+
+
+def test_transfer_lift_is_the_papers_parabola():
+    tip0, tip1 = np.array([0.0, 0.0, 1.0]), np.array([0.2, 0.0, 1.0])
+    up = np.array([0.0, -1.0, 0.0])
+    d0, d1 = np.array([1.0, 0, 0]), np.array([0, 0, 1.0])
+    n = 40
+    p, dirs, alpha = transfer_trajectory(tip0, d0, tip1, d1, h_max=0.07, n_up=up, n=n)
+    p_h = (1 - alpha)[:, None] * tip0 + alpha[:, None] * tip1
+    lift = (p - p_h) @ up
+    assert np.allclose(lift, 0.07 * (1 - (2 * alpha - 1) ** 2))
+    assert np.allclose(p - p_h, lift[:, None] * up)           # the lift is along n_up only
+    assert np.allclose(p[-1], tip1) and alpha[-1] == 1.0        # ends on the next pause position
+    assert np.allclose(np.linalg.norm(dirs, axis=1), 1.0)
+    assert np.allclose(dirs[-1], d1)
+
+
+def test_min_jerk_starts_and_stops_at_rest():
+    t = np.linspace(0, 1, 1001)
+    s = min_jerk(t)
+    v = np.gradient(s, t)
+    assert s[0] == 0 and s[-1] == 1 and np.all(np.diff(s) >= 0)
+    assert abs(v[0]) < 1e-3 and abs(v[-1]) < 1e-3 and v.max() == pytest.approx(1.875, rel=1e-3)
+
+
+def test_plan_pauses_at_each_target_with_the_ray_through_it():
+    rng = np.random.default_rng(0)
+    targets = np.array([[0.0, 0.1, 0.8], [0.2, 0.12, 0.9], [-0.1, 0.05, 0.7]])
+    origin = np.array([0.5, -0.3, 0.6])
+    up = np.array([0.0, -0.77, -0.64])
+    cfg = MotionConfig()
+    plan = plan_gesture(targets, origin, up, rng, cfg)
+    assert len(plan.pauses) == 3
+    for (a, b), target, tau in zip(plan.pauses, targets, plan.taus):
+        lo, hi = cfg.pause
+        assert round(lo * cfg.fps) <= b - a <= round(hi * cfg.fps)
+        assert np.all(plan.tips[a:b] == plan.tips[a]) and not plan.moving[a + 1:b].any()
+        to_target = target - plan.tips[a]
+        assert np.linalg.norm(to_target) == pytest.approx(tau)
+        assert np.allclose(to_target / tau, plan.directions[a])
+        # The direction is the person's sight line from the origin through the target.
+        sight = (target - origin) / np.linalg.norm(target - origin)
+        assert np.allclose(plan.directions[a], sight)
+    assert plan.pauses[0][0] > 0 and plan.moving[1:plan.pauses[0][0]].all()
+    assert plan.keyframes == [(a + b - 1) // 2 for a, b in plan.pauses]
+
+
+def test_no_lift_makes_a_straight_transfer():
+    rng = np.random.default_rng(3)
+    targets = np.array([[0.0, 0.1, 0.8], [0.25, 0.1, 0.8]])
+    cfg = MotionConfig(lift=False)
+    plan = plan_gesture(targets, np.array([0.1, -0.4, 0.5]), np.array([0.0, -1.0, 0.0]), rng, cfg)
+    (a0, b0), (a1, _) = plan.pauses
+    seg = plan.tips[b0 - 1:a1 + 1]
+    start, end = seg[0], seg[-1]
+    rel = seg - start
+    line = (end - start) / np.linalg.norm(end - start)
+    assert np.allclose(rel - np.outer(rel @ line, line), 0, atol=1e-12)
