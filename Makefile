@@ -29,7 +29,7 @@ test: install
 
 demo: install
 	$(BIN)/gesdata generate --n $(DEMO_N) --out $(DEMO_DIR)/data --workers $(WORKERS) --seed 0
-	$(BIN)/gesdata inspect $(DEMO_DIR)/data --sheet $(DEMO_DIR)/sheet.png --video $(DEMO_DIR)/sample0.mp4
+	$(BIN)/gesdata inspect $(DEMO_DIR)/data --check --sheet $(DEMO_DIR)/sheet.png --video $(DEMO_DIR)/sample0.mp4
 	@echo "demo: dataset in $(DEMO_DIR)/data (open the .mcap files in Foxglove), contact sheet $(DEMO_DIR)/sheet.png, video $(DEMO_DIR)/sample0.mp4"
 
 bench: install

@@ -1,7 +1,7 @@
 """Command-line shells over the Python API: `gesdata` (data engine) and `gestrain` (trainer).
 
-Each command parses flags, calls one API function and turns user errors into one clear line and
-a non-zero exit; the work itself lives in dataengine/, sim/ and trainer/.
+Each command parses flags, calls one API function, and turns a user's mistake (`UserError`) into
+one line on stderr and exit code 2; the work itself lives in dataengine/, sim/ and trainer/.
 """
 from __future__ import annotations
 
@@ -10,14 +10,155 @@ import os
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
 
+import functools
+import json
+import logging
+import sys
+from pathlib import Path
+from typing import List, Optional
+
 import typer
 
 gesdata = typer.Typer(
-    help="Gesture data engine: RGB-D table scenes -> pointing-gesture videos in MCAP shards.",
+    help="Gesture data engine: RGB-D table scenes -> pointing-gesture videos in MCAP shards.\n\n"
+         "Typical use: `gesdata generate --n 16000 --out ./data` (built-in MuJoCo scenes) or "
+         "`gesdata generate --scenes ./rgbd --n 16000 --out ./data` (your captures), then "
+         "`gesdata inspect ./data --check --sheet sheet.png`.",
     no_args_is_help=True, pretty_exceptions_enable=False, add_completion=False)
 gestrain = typer.Typer(
     help="GesVLA trainer: stage 1 intent model (VLM_int), stage 2 policy, evaluation.",
     no_args_is_help=True, pretty_exceptions_enable=False, add_completion=False)
+
+
+class _LineFormatter(logging.Formatter):
+    def format(self, record):
+        return f"{record.levelname.lower()}: {record.getMessage()}"
+
+
+def _setup_logging(verbose: bool = False) -> None:
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(_LineFormatter())
+    root = logging.getLogger("gesdata")
+    root.handlers[:] = [handler]
+    root.setLevel(logging.DEBUG if verbose else logging.INFO)
+    root.propagate = False
+
+
+def _user_errors(fn):
+    """Report UserError as one line and exit 2; everything else is a bug and keeps its traceback."""
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        from dataengine.errors import UserError
+        _setup_logging()
+        try:
+            return fn(*args, **kwargs)
+        except UserError as e:
+            typer.echo(f"error: {e}", err=True)
+            raise typer.Exit(2)
+    return wrapper
+
+
+def _parse_intrinsics(text: str | None):
+    if text is None:
+        return None
+    from dataengine.errors import UserError
+    try:
+        fx, fy, cx, cy = (float(x) for x in text.split(","))
+    except ValueError:
+        raise UserError(f"--intrinsics expects fx,fy,cx,cy (four numbers), got {text!r}") from None
+    return {"fx": fx, "fy": fy, "cx": cx, "cy": cy}
+
+
+# --- gesdata -----------------------------------------------------------------------------------
+
+@gesdata.command()
+@_user_errors
+def generate(
+    n: int = typer.Option(..., "--n", help="Number of samples to have in OUT when done."),
+    out: Path = typer.Option(..., "--out", help="Dataset folder (shards + manifest.json). Re-running resumes."),
+    scenes: Optional[Path] = typer.Option(None, "--scenes", help="Folder of RGB-D scenes (one per sub-folder or "
+                                          "file pair; see README 'Scene folders'). Default: built-in MuJoCo tabletops."),
+    workers: int = typer.Option(os.cpu_count() or 1, "--workers", help="Parallel worker processes."),
+    seed: int = typer.Option(0, "--seed", help="Dataset seed: same seed, scenes and config give the same samples "
+                             "whatever the worker count."),
+    tasks: Optional[List[str]] = typer.Option(None, "--tasks", help="Restrict to these tasks (repeatable): grab, "
+                                              "grab_and_move, grab_sequence, point."),
+    config: Optional[Path] = typer.Option(None, "--config", help="YAML/JSON file overriding generation settings "
+                                          "(see dataengine/config.py for every setting)."),
+    intrinsics: Optional[str] = typer.Option(None, "--intrinsics", help="fx,fy,cx,cy for scenes that ship none."),
+    depth_scale: Optional[float] = typer.Option(None, "--depth-scale", help="Metres per depth unit for integer "
+                                                "depth (default 0.001 for 16-bit; 8-bit depth needs one)."),
+    sim_scenes: Optional[int] = typer.Option(None, "--sim-scenes", help="How many built-in scenes to use "
+                                             "(default 300)."),
+    no_jitter: bool = typer.Option(False, "--no-jitter", help="Point at exact box centres (ablation)."),
+    no_hand_aug: bool = typer.Option(False, "--no-hand-aug", help="One fixed hand shape and appearance (ablation)."),
+    quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
+):
+    """Make (or continue) a dataset of pointing-gesture samples in MCAP shards."""
+    from dataengine.config import load_config
+    from dataengine.generate import generate as run
+    overrides = {"tasks": tuple(tasks) if tasks else None, "sim_scenes": sim_scenes}
+    if no_jitter:
+        overrides["target"] = {"jitter": 0.0}
+    if no_hand_aug:
+        overrides["hand"] = {"augment": False}
+    cfg = load_config(config, **overrides)
+    report = run(n, out, scenes=scenes, workers=workers, seed=seed, config=cfg, progress=not quiet,
+                 intrinsics=_parse_intrinsics(intrinsics), depth_scale=depth_scale)
+    typer.echo(f"{report['samples']} samples in {report['shards']} shard(s) in {report['out']} "
+               f"({report['mb_per_sample']:.2f} MB/sample); made {report['made_now']} now in "
+               f"{report['seconds']:.0f} s ({report['samples_per_s']:.2f} samples/s, "
+               f"{report['rendered_frames_per_s']:.0f} rendered frames/s)")
+    if report["failures"]:
+        reasons = ", ".join(f"{k} ({v})" for k, v in sorted(report["failure_reasons"].items(), key=lambda kv: -kv[1])[:3])
+        typer.echo(f"{report['failures']} sample indices gave no sample and were skipped: {reasons}")
+    if report["depth_resamples"]:
+        typer.echo(f"target depth was missing {report['depth_resamples']} time(s); the jitter was redrawn")
+
+
+@gesdata.command()
+@_user_errors
+def inspect(
+    path: Path = typer.Argument(..., help="A dataset folder or one .mcap shard."),
+    check: bool = typer.Option(False, "--check", help="Decode everything and check labels against frames; "
+                               "exit 1 on any problem."),
+    sheet: Optional[Path] = typer.Option(None, "--sheet", help="Write a contact sheet PNG of keyframes with "
+                                         "landmarks and targets drawn."),
+    video: Optional[Path] = typer.Option(None, "--video", help="Write one sample as an MP4 with overlays."),
+    sample: int = typer.Option(0, "--sample", help="Which sample --video shows (position in the dataset)."),
+    max_samples: int = typer.Option(12, "--max-samples", help="How many samples the contact sheet shows."),
+    as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON."),
+):
+    """Summarise a dataset; optionally check it, draw a contact sheet, or render a video."""
+    from dataengine import inspect as I
+    summary = I.summarize(path)
+    typer.echo(json.dumps(summary, indent=1) if as_json else I.format_summary(summary))
+    if sheet is not None:
+        typer.echo(f"contact sheet: {I.contact_sheet(path, sheet, max_samples=max_samples)}")
+    if video is not None:
+        typer.echo(f"video of sample {sample}: {I.write_video(path, video, sample)}")
+    if check:
+        problems = I.check(path)
+        for p in problems:
+            typer.echo(f"problem: {p}", err=True)
+        if problems:
+            typer.echo(f"check failed: {len(problems)} problem(s)", err=True)
+            raise typer.Exit(1)
+        typer.echo(f"check passed: {summary['samples']} samples decoded and consistent")
+
+
+@gesdata.command()
+@_user_errors
+def scenes(
+    n: int = typer.Option(..., "--n", help="How many built-in scenes to write."),
+    out: Path = typer.Option(..., "--out", help="Folder to write them to, one generic-layout folder each."),
+    seed: int = typer.Option(0, "--seed", help="Seed of the first scene; scene j uses seed + j."),
+    quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
+):
+    """Write built-in MuJoCo tabletop scenes as RGB-D folders (colour, depth, intrinsics, boxes)."""
+    from sim.tabletop import export_scenes
+    paths = export_scenes(n, out, seed=seed, progress=not quiet)
+    typer.echo(f"wrote {len(paths)} scenes to {out}")
 
 
 def gesdata_main() -> None:

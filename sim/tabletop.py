@@ -497,3 +497,30 @@ def make_scene(seed: int, config: TabletopConfig = TabletopConfig()) -> Scene:
     }
     return Scene(scene_id=f"sim-{seed:05d}", rgb=views.rgb, depth=views.depth, intrinsics=K,
                  candidates=candidates, depth_metric=True, source=f"sim:{seed}", meta=meta)
+
+
+def export_scenes(n: int, out: str | Path, seed: int = 0, config: TabletopConfig = TabletopConfig(),
+                  progress: bool = True) -> list[Path]:
+    """Write scenes seed .. seed+n-1 in the generic folder layout, so they also go through the
+    real-folder path (`gesdata generate --scenes OUT`)."""
+    from dataengine.errors import UserError
+    from dataengine.scenes import write_scene
+    if n <= 0:
+        raise UserError(f"--n must be positive, got {n}")
+    out = Path(out)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise UserError(f"{out}: cannot create ({e.strerror})") from None
+    from dataengine.progress import progress_bar
+    paths = []
+    with progress_bar("scenes", progress) as bar:
+        task = bar.add_task("writing scenes", total=n)
+        for j in range(n):
+            scene = make_scene(seed + j, config)
+            try:
+                paths.append(write_scene(scene, out / scene.scene_id))
+            except OSError as e:
+                raise UserError(f"{out / scene.scene_id}: cannot write ({e.strerror})") from None
+            bar.advance(task)
+    return paths

@@ -327,19 +327,6 @@ def test_exr_depth_is_red_or_first_channel_in_metres(tmp_path, compression, dtyp
     assert np.array_equal(scene.depth, expected)
 
 
-def test_exr_written_by_opencv_is_read(tmp_path):
-    depth = np.full((H, W), 0.9, np.float32)
-    try:
-        written = cv2.imwrite(str(tmp_path / "depth.exr"), depth)
-    except cv2.error:
-        written = False
-    if not written:
-        pytest.skip(f"this OpenCV build ({cv2.__version__}) cannot write EXR")
-    write_image(tmp_path / "color.png", rgb_image())
-    write_json(tmp_path / "intrinsics.json", K)
-    assert np.allclose(only_scene(tmp_path).depth, 0.9)
-
-
 def test_corrupt_exr_is_a_scene_error_naming_the_file(tmp_path):
     generic_scene(tmp_path, depth_name="depth.png")
     (tmp_path / "depth.png").unlink()

@@ -1,0 +1,132 @@
+"""`make bench`: the data engine's speed, size and memory figures, measured in one run.
+
+    python -m dataengine.bench [--n 240] [--workers 2] [--memory-samples 600]
+
+Prints samples/s and rendered frames/s for two-target samples (grab_and_move) at 1280x720 on the
+built-in scenes, the engine's time per rendered frame against a bare hand-region render (one
+`mjr_render` + `mjr_readPixels` of the same mean region size) measured in the same process, disk
+size per sample, the projected time for 16,000 samples, and a worker's resident memory over a run
+of samples. These are figures, never assertions: the machines are shared and noisy.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def _rss_mb() -> float:
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+def bare_region_render_ms(width: int, height: int, repeats: int = 200) -> float:
+    """One region render of the hand (colour + depth in one pass) at a given window size."""
+    from dataengine.hand import HandAppearance, HandModel, HandPose, HandShape
+    from dataengine.render import Region, RegionRenderer
+    from schemas.scene import Intrinsics
+    hand = HandModel()
+    renderer = RegionRenderer(hand.model, hand.camera_id)
+    hand.set_hand("right", HandShape(), HandAppearance())
+    renderer.set_geom_groups((hand.geom_group,))
+    K = Intrinsics(920.0, 920.0, 639.5, 359.5, 1280, 720)
+    target = np.array([0.0, 0.05, 0.75])
+    d = np.array([-0.6, 0.5, 0.35])
+    hand.point(HandPose(), target, d / np.linalg.norm(d), 0.12, 0.2, np.array([0.0, -0.8, -0.6]))
+    from dataengine.render import hand_region
+    r = hand_region(*hand.bounding_spheres(), K)
+    cx, cy = r.x0 + r.w // 2, r.y0 + r.h // 2
+    w, h = min(width, 1280), min(height, 720)
+    x0 = int(np.clip(cx - w // 2, 0, 1280 - w)) & ~1
+    y0 = int(np.clip(cy - h // 2, 0, 720 - h)) & ~1
+    region = Region(x0, y0, w, h)
+    for _ in range(10):
+        renderer.render(hand.data, K, region)
+    t = time.perf_counter()
+    for _ in range(repeats):
+        renderer.render(hand.data, K, region)
+    ms = (time.perf_counter() - t) / repeats * 1000
+    renderer.close()
+    return ms
+
+
+def memory_run(samples: int, every: int) -> list[tuple[int, float]]:
+    """One engine making `samples` samples in turn over the built-in scenes; RSS every `every`."""
+    from dataengine.config import load_config
+    from dataengine.generate import SimSceneRef, load_source
+    from dataengine.worker import Engine, SampleFailure, sample_seed
+    cfg = load_config(None, tasks=("grab_and_move",))
+    engine = Engine(cfg)
+    scenes = [load_source(SimSceneRef(j)) for j in range(4)]
+    trace = [(0, _rss_mb())]
+    for i in range(samples):
+        try:
+            engine.make_sample(scenes[(i // 8) % len(scenes)], i, sample_seed(0, i))
+        except SampleFailure:
+            pass
+        if (i + 1) % every == 0:
+            trace.append((i + 1, _rss_mb()))
+    engine.close()
+    return trace
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--n", type=int, default=240, help="samples in the throughput run")
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--out", default="bench-out")
+    ap.add_argument("--memory-samples", type=int, default=600, help="samples in the memory run (0 = skip)")
+    args = ap.parse_args(argv)
+
+    import dataengine  # noqa: F401  (EGL before mujoco)
+    from dataengine.config import load_config
+    from dataengine.generate import generate
+
+    out = Path(args.out)
+    shutil.rmtree(out, ignore_errors=True)
+    cfg = load_config(None, tasks=("grab_and_move",))
+    t = time.perf_counter()
+    report = generate(args.n, out, workers=args.workers, seed=0, config=cfg, progress=sys.stderr.isatty())
+    wall = time.perf_counter() - t
+    region = report["mean_region_pixels"]
+    side = int(np.sqrt(region))
+    bare = bare_region_render_ms(side, side)
+    engine_ms = report["engine_ms_per_rendered_frame"]
+    per_sample = wall / args.n
+    figures = {
+        "samples": args.n, "workers": args.workers, "wall_s": round(wall, 1),
+        "samples_per_s": round(args.n / wall, 2),
+        "rendered_frames_per_s": round(report["rendered_frames"] / wall, 1),
+        "frames_per_sample": round(report["frames"] / args.n, 1),
+        "rendered_frames_per_sample": round(report["rendered_frames"] / args.n, 1),
+        "mean_region_px": int(region),
+        "engine_ms_per_rendered_frame": round(engine_ms, 2),
+        "hand_render_ms_in_engine": round(report["render_ms_per_rendered_frame"], 2),
+        "bare_region_render_ms": round(bare, 2),
+        "ratio_engine_to_bare_render": round(engine_ms / bare, 2),
+        "mb_per_sample": round(report["mb_per_sample"], 3),
+        "projected_minutes_for_16000": round(16000 * per_sample / 60, 1),
+    }
+    if args.memory_samples:
+        every = max(1, args.memory_samples // 6)
+        trace = memory_run(args.memory_samples, every)
+        figures["worker_rss_mb"] = [[i, round(m, 1)] for i, m in trace]
+        later = [m for i, m in trace if i >= args.memory_samples // 3]
+        figures["worker_rss_growth_mb_after_first_third"] = round(max(later) - min(later), 1) if later else None
+    print(json.dumps(figures, indent=1))
+    print(f"\n{figures['samples_per_s']} samples/s, {figures['rendered_frames_per_s']} rendered frames/s with "
+          f"{args.workers} workers; engine {engine_ms:.1f} ms per rendered frame vs {bare:.1f} ms bare region "
+          f"render (ratio {figures['ratio_engine_to_bare_render']}); {figures['mb_per_sample']} MB/sample; "
+          f"16,000 samples would take {figures['projected_minutes_for_16000']} min")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

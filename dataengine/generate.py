@@ -1,0 +1,384 @@
+"""Dataset generation: scenes -> parallel workers -> shards and a manifest, resumable.
+
+Sample `i` is made from scene `perm[(i // B) % S]` with seed `sample_seed(seed, i)` (B consecutive
+samples share a scene so each worker's scene cache hits), so a dataset depends only on the scenes,
+the config and the seed, never on the number of workers. Samples are written in index order;
+shards rotate by size, one stream per split. The manifest is rewritten atomically whenever a
+shard closes, so a killed run resumes from what is on disk: unfinished shards are removed and
+their samples made again, and no sample is written twice.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import multiprocessing as mp
+import os
+import time
+from collections import deque
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from dataengine.config import GenConfig
+from dataengine.errors import SceneError, UserError
+from dataengine.progress import progress_bar
+from dataengine.shards import ShardReader, ShardWriter
+from schemas import shard as S
+
+log = logging.getLogger("gesdata")
+
+
+# --- scene sources -----------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class SimSceneRef:
+    """A built-in MuJoCo tabletop, made on demand from its seed."""
+
+    seed: int
+
+    @property
+    def scene_id(self) -> str:
+        return f"sim-{self.seed:05d}"
+
+
+def load_source(ref):
+    """The Scene behind a reference (a real folder's SceneRef or a SimSceneRef)."""
+    if isinstance(ref, SimSceneRef):
+        from sim.tabletop import make_scene
+        return make_scene(ref.seed)
+    from dataengine.scenes import load_scene
+    return load_scene(ref)
+
+
+def scene_sources(scenes: str | Path | None, cfg: GenConfig, intrinsics=None, depth_scale=None,
+                  validate: bool = True) -> list:
+    """The usable scenes: built-in ones, or those of a folder that load and have candidates.
+
+    Each unusable scene is reported with one warning line; none usable is an error.
+    """
+    if scenes is None:
+        return [SimSceneRef(j) for j in range(cfg.sim_scenes)]
+    from dataengine.scenes import discover, load_scene
+    from dataengine.targets import feasible_tasks
+    refs, warnings = discover(scenes, intrinsics=intrinsics, depth_scale=depth_scale)
+    for w in warnings:
+        log.warning(w)
+    usable, skipped = [], len(warnings)
+    for ref in refs:
+        if validate:
+            try:
+                scene = load_scene(ref)
+            except SceneError as e:
+                log.warning(f"skipping scene {ref.scene_id}: {e}")
+                skipped += 1
+                continue
+            if not scene.candidates:
+                log.warning(f"skipping scene {ref.scene_id}: no candidate objects (add boxes.json, "
+                            "or run `gesdata detect`)")
+                skipped += 1
+                continue
+            if not feasible_tasks(scene, cfg.tasks, cfg.target):
+                log.warning(f"skipping scene {ref.scene_id}: its candidates fit none of the tasks "
+                            f"{', '.join(cfg.tasks)}")
+                skipped += 1
+                continue
+        usable.append(ref)
+    if skipped:
+        log.warning(f"{skipped} scene(s) skipped, {len(usable)} usable")
+    if not usable:
+        raise UserError(f"{scenes}: no usable scene (see the warnings above)")
+    return usable
+
+
+def split_of(scene_id: str, val_fraction: float) -> str:
+    """Stable by scene id: adding scenes never moves an existing one between splits."""
+    h = int(hashlib.sha1(scene_id.encode()).hexdigest()[:8], 16) / 0xFFFFFFFF
+    return "val" if h < val_fraction else "train"
+
+
+# --- workers -----------------------------------------------------------------------------------
+
+_ENGINE = None
+_SOURCES: list = []
+_SCENE: dict = {}   # the scene of the block in hand (blocks arrive scene by scene)
+
+
+def _init_worker(cfg: GenConfig, sources: list) -> None:
+    global _ENGINE, _SOURCES
+    # Mesa's software rasteriser would start a thread per core in every worker process.
+    os.environ.setdefault("LP_NUM_THREADS", "1")
+    from dataengine.worker import Engine
+    if _ENGINE is None or _ENGINE.cfg != cfg:
+        if _ENGINE is not None:
+            _ENGINE.close()  # one GL context at a time: never let an old one be freed under a new one
+        _ENGINE = Engine(cfg)
+    _SOURCES = sources
+    _SCENE.clear()
+    _ENGINE.forget_scenes()
+
+
+def _load_cached(ref):
+    if _SCENE.get("ref") != ref:
+        _SCENE.clear()
+        _SCENE.update(ref=ref, scene=load_source(ref))
+    return _SCENE["scene"]
+
+
+def _work(job: tuple[int, list[int], int, list[str]]):
+    """Make the samples of one block (all from the same scene)."""
+    from dataengine.worker import SampleFailure
+    scene_pos, indices, seed, splits = job
+    ref = _SOURCES[scene_pos]
+    out = []
+    try:
+        scene = _load_cached(ref)
+    except SceneError as e:
+        return [(i, f"scene {ref.scene_id}: {e}") for i in indices]
+    from dataengine.worker import sample_seed
+    for i, split in zip(indices, splits):
+        try:
+            out.append((i, _ENGINE.make_sample(scene, i, sample_seed(seed, i), split)))
+        except SampleFailure as e:
+            out.append((i, str(e)))
+    return out
+
+
+# --- the run -----------------------------------------------------------------------------------
+
+def _write_json_atomic(path: Path, data: dict) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(data, indent=1))
+    os.replace(tmp, path)
+
+
+def _sources_hash(sources: list) -> str:
+    return hashlib.sha256("\n".join(r.scene_id for r in sources).encode()).hexdigest()[:16]
+
+
+class _Run:
+    """Bookkeeping of one output folder: manifest, open shards, resume state."""
+
+    def __init__(self, out: Path, cfg: GenConfig, seed: int, sources: list, scenes_arg):
+        self.out, self.cfg, self.seed, self.sources = out, cfg, seed, sources
+        self.manifest_path = out / S.MANIFEST
+        self.writers: dict[str, ShardWriter] = {}
+        self.open_first: dict[str, int] = {}
+        self.identity = {"config_hash": cfg.hash(), "seed": seed, "scenes_hash": _sources_hash(sources),
+                         "scenes": str(scenes_arg) if scenes_arg is not None else "builtin:sim",
+                         "format": S.FORMAT, "version": S.VERSION}
+        if self.manifest_path.exists():
+            self.manifest = self._resume()
+        else:
+            self.manifest = {**self.identity, "config": cfg.to_dict(), "shards": [], "resume_from": 0,
+                             "failures": 0, "failure_reasons": {}, "complete": False,
+                             "splits": {}, "scene_ids": [r.scene_id for r in sources]}
+        self.done = {i for sh in self.manifest["shards"] for i in sh["samples"]}
+        self.count = {sp: sum(1 for sh in self.manifest["shards"] if sh["split"] == sp) for sp in ("train", "val")}
+
+    def _resume(self) -> dict:
+        try:
+            m = json.loads(self.manifest_path.read_text())
+        except (OSError, json.JSONDecodeError) as e:
+            raise UserError(f"{self.manifest_path}: unreadable manifest ({e}); use a new --out") from None
+        for key in ("config_hash", "seed", "scenes_hash", "version"):
+            if m.get(key) != self.identity[key]:
+                raise UserError(f"{self.out}: holds a dataset made with a different {key.replace('_', ' ')} "
+                                f"({m.get(key)} there, {self.identity[key]} now); use a new --out to start another")
+        listed = {sh["file"] for sh in m["shards"]}
+        for p in sorted(self.out.glob("*.mcap.partial")):
+            log.warning(f"removing unfinished shard {p.name} (its samples will be made again)")
+            p.unlink()
+        for p in sorted(self.out.glob("*.mcap")):
+            if p.name not in listed:
+                log.warning(f"removing shard {p.name}: not in the manifest (the run stopped while closing it)")
+                p.unlink()
+        kept = []
+        for sh in m["shards"]:
+            p = self.out / sh["file"]
+            ok = p.exists() and p.stat().st_size == sh["bytes"]
+            if ok:
+                try:
+                    ShardReader(p).close()
+                except UserError:
+                    ok = False
+            if ok:
+                kept.append(sh)
+            else:
+                log.warning(f"shard {sh['file']} is missing or damaged; its {sh['count']} samples will be made again")
+                p.unlink(missing_ok=True)
+                m["resume_from"] = min(m["resume_from"], min(sh["samples"]))
+        m["shards"] = kept
+        m["complete"] = False
+        return m
+
+    def shard_name(self, split: str) -> str:
+        used = {sh["file"] for sh in self.manifest["shards"]}
+        k = 0
+        while f"{split}-{k:05d}.mcap" in used:
+            k += 1
+        return f"{split}-{k:05d}.mcap"
+
+    def write(self, split: str, sample) -> None:
+        w = self.writers.get(split)
+        if w is None:
+            w = self.writers[split] = ShardWriter(self.out / self.shard_name(split), self.cfg.hash())
+            self.open_first[split] = sample.label["sample_index"]
+        w.write(sample)
+        self.done.add(sample.label["sample_index"])
+
+    def maybe_rotate(self, split: str, next_index: int) -> None:
+        w = self.writers.get(split)
+        if w is not None and w.size >= self.cfg.shard.max_bytes:
+            self.close(split, next_index)
+
+    def close(self, split: str, next_index: int) -> None:
+        w = self.writers.pop(split)
+        self.open_first.pop(split)
+        path = w.close()
+        self.manifest["shards"].append({"file": path.name, "split": split, "count": len(w.samples),
+                                        "samples": [i for i, _, _ in w.samples], "bytes": path.stat().st_size})
+        self.save(next_index)
+
+    def save(self, next_index: int) -> None:
+        # Everything before resume_from is on disk in a closed shard, or failed (deterministically).
+        self.manifest["resume_from"] = min([next_index] + list(self.open_first.values()))
+        splits = {}
+        for sh in self.manifest["shards"]:
+            sp = splits.setdefault(sh["split"], {"samples": 0, "shards": 0, "bytes": 0})
+            sp["samples"] += sh["count"]
+            sp["shards"] += 1
+            sp["bytes"] += sh["bytes"]
+        self.manifest["splits"] = splits
+        _write_json_atomic(self.manifest_path, self.manifest)
+
+    def abort(self) -> None:
+        for w in self.writers.values():
+            w.abort()
+        self.writers.clear()
+
+
+def generate(n: int, out: str | Path, scenes: str | Path | None = None, workers: int | None = None,
+             seed: int = 0, config: GenConfig | None = None, progress: bool = True,
+             intrinsics=None, depth_scale=None) -> dict:
+    """Make a dataset of n samples in `out` (or continue one there). Returns a report dict."""
+    cfg = config or GenConfig()
+    if n <= 0:
+        raise UserError(f"--n must be positive, got {n}")
+    workers = workers or os.cpu_count() or 1
+    if workers < 1:
+        raise UserError(f"--workers must be at least 1, got {workers}")
+    out = Path(out)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / ".write-test"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as e:
+        raise UserError(f"{out}: output folder is not writable ({e.strerror})") from None
+
+    sources = scene_sources(scenes, cfg, intrinsics, depth_scale)
+    splits = [split_of(r.scene_id, cfg.shard.val_fraction) if len(sources) > 1 else "train" for r in sources]
+    run = _Run(out, cfg, seed, sources, scenes)
+    written = len(run.done)
+    if written >= n:
+        log.info(f"{out}: already holds {written} samples (asked for {n}); nothing to do")
+        run.manifest["complete"] = True
+        run.save(run.manifest["resume_from"])
+        return _report(run, 0, 0.0, {})
+
+    B = cfg.samples_per_scene_block
+    perm = np.random.default_rng(seed).permutation(len(sources))
+    start = run.manifest["resume_from"]
+
+    def jobs():
+        block = start // B
+        while True:
+            pos = int(perm[block % len(sources)])
+            indices = [i for i in range(block * B, (block + 1) * B) if i >= start]
+            yield pos, indices, seed, [splits[pos]] * len(indices)
+            block += 1
+
+    stats = {"frames": 0, "rendered_frames": 0, "time_hand_render": 0.0, "time_total": 0.0,
+             "depth_resamples": 0, "region_pixels": 0.0, "bytes": 0}
+    made = 0
+    t0 = time.perf_counter()
+    bar = progress_bar("samples", progress)
+    pool = None
+    if workers > 1:
+        pool = ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"),
+                                   initializer=_init_worker, initargs=(cfg, sources))
+    else:
+        _init_worker(cfg, sources)
+    pending: deque = deque()
+    job_iter = jobs()
+    next_index = start
+    try:
+        with bar:
+            task = bar.add_task("generating", total=n, completed=written)
+            while written < n:
+                while len(pending) < max(2, 2 * workers):
+                    job = next(job_iter)
+                    pending.append(pool.submit(_work, job) if pool else job)
+                head = pending.popleft()
+                results = head.result() if pool else _work(head)
+                for index, res in results:
+                    next_index = index + 1
+                    if index in run.done:
+                        continue
+                    if isinstance(res, str):
+                        run.manifest["failures"] += 1
+                        reason = res.split(":", 1)[-1].strip()[:80]
+                        run.manifest["failure_reasons"][reason] = run.manifest["failure_reasons"].get(reason, 0) + 1
+                        continue
+                    split = res.label["split"]
+                    run.write(split, res)
+                    written += 1
+                    made += 1
+                    for k in ("frames", "rendered_frames", "time_hand_render", "time_total", "depth_resamples"):
+                        stats[k] += res.stats.get(k, 0)
+                    stats["region_pixels"] += res.stats.get("mean_region_pixels", 0) * res.stats.get("rendered_frames", 0)
+                    run.maybe_rotate(split, next_index)
+                    elapsed = time.perf_counter() - t0
+                    bar.update(task, completed=written,
+                               description=f"generating ({stats['rendered_frames'] / max(elapsed, 1e-9):.0f} rendered frames/s)")
+                    if written >= n:
+                        break
+            for split in list(run.writers):
+                run.close(split, next_index)
+            run.manifest["complete"] = True
+            run.save(next_index)
+    except KeyboardInterrupt:
+        run.abort()
+        raise UserError(f"interrupted; {written} samples are on disk in {out}. Run the same command again to resume") from None
+    except BaseException:
+        run.abort()
+        raise
+    finally:
+        if pool is not None:
+            for f in pending:
+                f.cancel()
+            pool.shutdown(wait=True, cancel_futures=True)
+    elapsed = time.perf_counter() - t0
+    return _report(run, made, elapsed, stats)
+
+
+def _report(run: _Run, made: int, elapsed: float, stats: dict) -> dict:
+    m = run.manifest
+    total = sum(sh["count"] for sh in m["shards"])
+    size = sum(sh["bytes"] for sh in m["shards"])
+    rendered = stats.get("rendered_frames", 0)
+    return {
+        "out": str(run.out), "samples": total, "made_now": made, "shards": len(m["shards"]),
+        "splits": m["splits"], "bytes": size, "mb_per_sample": size / max(total, 1) / 1e6,
+        "failures": m["failures"], "failure_reasons": m["failure_reasons"],
+        "seconds": elapsed, "samples_per_s": made / elapsed if elapsed else 0.0,
+        "rendered_frames": rendered, "frames": stats.get("frames", 0),
+        "rendered_frames_per_s": rendered / elapsed if elapsed else 0.0,
+        "engine_ms_per_rendered_frame": 1000 * stats.get("time_total", 0) / max(rendered, 1),
+        "render_ms_per_rendered_frame": 1000 * stats.get("time_hand_render", 0) / max(rendered, 1),
+        "mean_region_pixels": stats.get("region_pixels", 0) / max(rendered, 1),
+        "depth_resamples": stats.get("depth_resamples", 0),
+    }

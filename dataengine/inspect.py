@@ -1,0 +1,292 @@
+"""Looking at a dataset: a summary, a full consistency check, contact sheets and videos."""
+from __future__ import annotations
+
+import json
+from collections import Counter
+from pathlib import Path
+
+import cv2
+import jsonschema
+import numpy as np
+
+from dataengine.errors import UserError
+from dataengine.geometry import angle_between, project
+from dataengine.shards import Dataset, Sample, ShardReader, label_schema, read_manifest
+from schemas import landmarks as LM
+from schemas import shard as S
+from schemas.answer import parse_answer
+from schemas.scene import Intrinsics
+
+
+def _open(path: str | Path) -> Dataset:
+    p = Path(path)
+    if not p.exists():
+        raise UserError(f"{p}: no such file or folder")
+    return Dataset(p)
+
+
+def summarize(path: str | Path) -> dict:
+    """Counts and sizes from the manifest (or the shard) and the labels."""
+    ds = _open(path)
+    tasks, splits, frames, scenes = Counter(), Counter(), [], set()
+    try:
+        for i in range(len(ds)):
+            label = ds[i].label
+            tasks[label["task"]] += 1
+            splits[label["split"]] += 1
+            frames.append(label["num_frames"])
+            scenes.add(label["scene_id"])
+    finally:
+        ds.close()
+    size = sum(p.stat().st_size for p in ds.shard_paths)
+    return {"path": str(path), "format": f"{S.FORMAT} v{S.VERSION}", "samples": len(ds),
+            "shards": len(ds.shard_paths), "tasks": dict(tasks), "splits": dict(splits), "scenes": len(scenes),
+            "frames": int(sum(frames)), "mean_frames": float(np.mean(frames)) if frames else 0.0,
+            "bytes": size, "mb_per_sample": size / max(len(ds), 1) / 1e6,
+            "config_hash": (ds.manifest or {}).get("config_hash")}
+
+
+# --- check -------------------------------------------------------------------------------------
+
+def check_sample(sample: Sample) -> list[str]:
+    """Everything a label promises, checked against the frames and the other messages."""
+    problems = []
+    label = sample.label
+    where = f"sample {label.get('sample_index')}"
+    try:
+        jsonschema.validate(label, label_schema())
+    except jsonschema.ValidationError as e:
+        return [f"{where}: label does not match the schema: {e.message} at {'/'.join(map(str, e.path))}"]
+    K = Intrinsics.from_dict(label["intrinsics"])
+    F = label["num_frames"]
+    # Video: every stored frame decodes, at the image size, opening on a keyframe.
+    try:
+        frames = sample.frames()
+    except Exception as e:  # a decoder error of any kind means the stream is broken
+        return problems + [f"{where}: video does not decode ({e})"]
+    if len(frames) != F or any(f.shape != (K.height, K.width, 3) for f in frames):
+        problems.append(f"{where}: video gives {len(frames)} frames of {frames[0].shape if frames else None}, "
+                        f"label says {F} of {K.height}x{K.width}")
+    if [f for f, _ in sample.video] != label["video_frames"] or label["video_frames"][:1] != [0]:
+        problems.append(f"{where}: stored video frames differ from the label's video_frames")
+    depth = sample.depth()
+    if depth.shape != (K.height, K.width):
+        problems.append(f"{where}: depth is {depth.shape}, image is {K.height}x{K.width}")
+    # Pauses and keyframes.
+    pauses = label["pauses"]
+    if len(pauses) != len(label["targets"]) or len(label["keyframes"]) != len(pauses):
+        problems.append(f"{where}: {len(pauses)} pauses, {len(label['keyframes'])} keyframes for "
+                        f"{len(label['targets'])} targets")
+    for (a, b), k in zip(pauses, label["keyframes"]):
+        if not (0 <= a <= k < b <= F):
+            problems.append(f"{where}: keyframe {k} outside its pause [{a}, {b})")
+        elif np.abs(sample.landmarks_cam[a:b] - sample.landmarks_cam[a]).max() > 1e-6:
+            problems.append(f"{where}: the hand moves during the pause [{a}, {b})")
+    if [k for k, _ in sample.keyframes] != label["keyframes"]:
+        problems.append(f"{where}: keyframe images at {[k for k, _ in sample.keyframes]}, label says {label['keyframes']}")
+    else:
+        for (k, _), img in zip(sample.keyframes, sample.keyframe_images()):
+            err = np.abs(img.astype(np.float32) - frames[k].astype(np.float32)).mean() if k < len(frames) else 1e9
+            if err > 6.0:
+                problems.append(f"{where}: keyframe image {k} differs from video frame {k} (mean |diff| {err:.1f})")
+    # Landmarks: pixels are the projections of the 3D points.
+    uv = project(sample.landmarks_cam.astype(np.float64), K)
+    finite = np.isfinite(uv).all(axis=-1)
+    if np.any(np.abs(uv[finite] - sample.landmarks_px[finite]) > 0.05):
+        problems.append(f"{where}: landmark pixels do not match their 3D points")
+    # Targets: pixel in the box, 3D point on the pixel's ray at the scene depth, index ray through it.
+    try:
+        answer = parse_answer(label["answer"])
+    except ValueError as e:
+        problems.append(f"{where}: answer does not parse ({e})")
+        answer = []
+    if len(answer) != len(label["targets"]):
+        problems.append(f"{where}: answer names {len(answer)} targets, label has {len(label['targets'])}")
+    for t, (a, _) in zip(label["targets"], pauses):
+        u, v = t["pixel"]
+        x0, y0, x1, y1 = t["box"]
+        if not (x0 - 0.5 <= u <= x1 + 0.5 and y0 - 0.5 <= v <= y1 + 0.5):
+            problems.append(f"{where}: target {t['order']} pixel {t['pixel']} outside its box {t['box']}")
+        p = np.asarray(t["point"])
+        pu, pv = project(p, K)
+        if abs(pu - u) > 0.05 or abs(pv - v) > 0.05:
+            problems.append(f"{where}: target {t['order']} point does not project to its pixel")
+        z = depth[int(round(v)), int(round(u))]
+        if z > 0 and abs(z - p[2]) > max(0.02 * p[2], 0.005) and label["depth_metric"]:
+            problems.append(f"{where}: target {t['order']} depth {p[2]:.3f} vs scene depth {z:.3f}")
+        lm = sample.landmarks_cam[a].astype(np.float64)
+        err = angle_between(lm[LM.INDEX_TIP] - lm[LM.INDEX_MCP], p - lm[LM.INDEX_MCP])
+        if err > 0.5:
+            problems.append(f"{where}: index ray misses target {t['order']} by {err:.2f} deg at its pause")
+    return problems
+
+
+def check(path: str | Path, progress: bool = False) -> list[str]:
+    """All problems found in a dataset folder or shard; empty means it is sound."""
+    p = Path(path)
+    if not p.exists():
+        raise UserError(f"{p}: no such file or folder")
+    problems = []
+    if p.is_dir():
+        manifest = read_manifest(p)
+        scenes_by_split: dict[str, set] = {}
+        listed = set()
+        for sh in manifest["shards"]:
+            f = p / sh["file"]
+            listed.add(sh["file"])
+            if not f.exists():
+                problems.append(f"{f}: listed in the manifest but missing")
+                continue
+            if f.stat().st_size != sh["bytes"]:
+                problems.append(f"{f}: {f.stat().st_size} bytes, manifest says {sh['bytes']} (truncated?)")
+            problems += _check_shard(f, sh, scenes_by_split)
+        for f in sorted(p.glob("*.mcap*")):
+            if f.name not in listed:
+                problems.append(f"{f}: not in the manifest (unfinished or stray shard)")
+        both = scenes_by_split.get("train", set()) & scenes_by_split.get("val", set())
+        if both:
+            problems.append(f"{p}: scenes in both train and val: {sorted(both)[:5]}")
+    else:
+        problems += _check_shard(p, None, {})
+    return problems
+
+
+def _check_shard(path: Path, entry: dict | None, scenes_by_split: dict) -> list[str]:
+    try:
+        reader = ShardReader(path)
+    except UserError as e:
+        return [str(e)]
+    problems = []
+    with reader:
+        if entry is not None and sorted(reader.sample_indices) != sorted(entry["samples"]):
+            problems.append(f"{path}: holds samples {reader.sample_indices[:5]}..., manifest lists {entry['samples'][:5]}...")
+        for i in reader.sample_indices:
+            try:
+                sample = reader.read_index(i)
+            except UserError as e:
+                problems.append(str(e))
+                continue
+            problems += [f"{path.name}: {msg}" for msg in check_sample(sample)]
+            if entry is not None and sample.label["split"] != entry["split"]:
+                problems.append(f"{path.name}: sample {i} is {sample.label['split']} in a {entry['split']} shard")
+            scenes_by_split.setdefault(sample.label["split"], set()).add(sample.label["scene_id"])
+    return problems
+
+
+# --- pictures ----------------------------------------------------------------------------------
+
+_COLOURS = [(255, 216, 25), (25, 230, 255), (255, 76, 230), (100, 255, 76)]
+
+
+def draw_overlay(img: np.ndarray, label: dict, px: np.ndarray | None, vis: np.ndarray | None,
+                 upto: int | None = None) -> np.ndarray:
+    """Targets (boxes, pointed pixels, order) and the hand skeleton drawn on an RGB image."""
+    out = img.copy()
+    s = max(1, round(out.shape[1] / 640))
+    for t in label["targets"][:upto]:
+        c = _COLOURS[t["order"] % len(_COLOURS)]
+        x0, y0, x1, y1 = map(int, t["box"])
+        cv2.rectangle(out, (x0, y0), (x1, y1), c, s)
+        u, v = map(int, map(round, t["pixel"]))
+        cv2.drawMarker(out, (u, v), c, cv2.MARKER_CROSS, 10 * s, 2 * s)
+        cv2.putText(out, f"{t['order'] + 1} {t['label']}", (x0, max(12, y0 - 4)), cv2.FONT_HERSHEY_SIMPLEX,
+                    0.45 * s, c, s, cv2.LINE_AA)
+    if px is not None:
+        ok = np.isfinite(px).all(axis=1) & (np.abs(px) < 1e5).all(axis=1)
+        for a, b in LM.EDGES:
+            if ok[a] and ok[b]:
+                cv2.line(out, tuple(map(int, px[a])), tuple(map(int, px[b])), (60, 255, 100), s, cv2.LINE_AA)
+        for i in range(LM.COUNT):
+            if ok[i]:
+                colour = (255, 40, 40) if vis is None or vis[i] else (150, 150, 150)
+                cv2.circle(out, tuple(map(int, px[i])), 2 * s, colour, -1, cv2.LINE_AA)
+    return out
+
+
+def _caption(img: np.ndarray, lines: list[str]) -> np.ndarray:
+    out = img.copy()
+    for j, text in enumerate(lines):
+        y = 18 + 18 * j
+        cv2.putText(out, text, (6, y), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 3, cv2.LINE_AA)
+        cv2.putText(out, text, (6, y), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA)
+    return out
+
+
+def contact_sheet(path: str | Path, out: str | Path, max_samples: int = 12, tile_width: int = 480,
+                  columns: int = 4) -> Path:
+    """One tile per keyframe of the first samples, with landmarks and targets drawn."""
+    ds = _open(path)
+    tiles = []
+    try:
+        for i in range(min(max_samples, len(ds))):
+            s = ds[i]
+            for j, ((k, _), img) in enumerate(zip(s.keyframes, s.keyframe_images())):
+                tile = draw_overlay(img, s.label, s.landmarks_px[k], s.visible[k], upto=j + 1)
+                h = round(tile.shape[0] * tile_width / tile.shape[1])
+                tile = cv2.resize(tile, (tile_width, h), interpolation=cv2.INTER_AREA)
+                tiles.append(_caption(tile, [f"#{s.label['sample_index']} {s.label['task']} ({s.label['hand']['side']}) "
+                                             f"pause {j + 1}/{len(s.keyframes)}", s.label["instruction"]]))
+    finally:
+        ds.close()
+    if not tiles:
+        raise UserError(f"{path}: no samples to draw")
+    h = max(t.shape[0] for t in tiles)
+    tiles = [np.pad(t, ((0, h - t.shape[0]), (0, 0), (0, 0))) for t in tiles]
+    while len(tiles) % columns:
+        tiles.append(np.zeros_like(tiles[0]))
+    rows = [np.hstack(tiles[r:r + columns]) for r in range(0, len(tiles), columns)]
+    return _write_png(out, np.vstack(rows))
+
+
+def _write_png(out: str | Path, rgb: np.ndarray) -> Path:
+    out = Path(out)
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        ok = cv2.imwrite(str(out), rgb[:, :, ::-1])
+    except (OSError, cv2.error) as e:
+        raise UserError(f"{out}: cannot write ({e})") from None
+    if not ok:
+        raise UserError(f"{out}: cannot write an image there (is the extension .png?)")
+    return out
+
+
+def write_video(path: str | Path, out: str | Path, index: int = 0, overlay: bool = True) -> Path:
+    """One sample as an MP4 (H.264) at its own frame rate, with landmarks and targets drawn."""
+    import av
+    ds = _open(path)
+    try:
+        s = ds[index]
+    finally:
+        ds.close()
+    frames = s.frames()
+    out = Path(out)
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        container = av.open(str(out), "w")
+    except (OSError, av.error.FFmpegError) as e:
+        raise UserError(f"{out}: cannot write ({e})") from None
+    with container:
+        stream = container.add_stream("libx264", rate=s.label["fps"])
+        stream.width, stream.height = frames[0].shape[1], frames[0].shape[0]
+        stream.pix_fmt = "yuv420p"
+        for k, img in enumerate(frames):
+            if overlay:
+                upto = sum(1 for a, _ in s.label["pauses"] if a <= k)
+                img = draw_overlay(img, s.label, s.landmarks_px[k], s.visible[k], upto=upto)
+                img = _caption(img, [f"{s.label['instruction']}   frame {k}"])
+            for packet in stream.encode(av.VideoFrame.from_ndarray(img, format="rgb24")):
+                container.mux(packet)
+        for packet in stream.encode():
+            container.mux(packet)
+    return out
+
+
+def format_summary(summary: dict) -> str:
+    lines = [f"{summary['path']}: {summary['samples']} samples in {summary['shards']} shard(s), {summary['format']}",
+             f"  splits: {json.dumps(summary['splits'])}   scenes: {summary['scenes']}",
+             f"  tasks: {json.dumps(summary['tasks'])}",
+             f"  frames: {summary['frames']} ({summary['mean_frames']:.1f} per sample at 30 fps)",
+             f"  size: {summary['bytes'] / 1e6:.1f} MB ({summary['mb_per_sample']:.2f} MB per sample)"]
+    if summary.get("config_hash"):
+        lines.append(f"  config hash: {summary['config_hash']}")
+    return "\n".join(lines)

@@ -1,0 +1,400 @@
+"""MCAP shards: writing samples as time ranges on Foxglove schemas, and reading them back by index.
+
+The topic layout and the format version live in `schemas/shard.py`; this module is the only code
+that knows how a `Sample` maps onto MCAP records. Reading uses the file's summary: the sample's
+time range comes from the `gesvla.samples` metadata record and the messages from a time-range
+query over the chunk indexes, so reading sample i never scans the file.
+"""
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass, field
+from functools import lru_cache
+from pathlib import Path
+
+import cv2
+import numpy as np
+from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
+from foxglove_schemas_protobuf.CircleAnnotation_pb2 import CircleAnnotation
+from foxglove_schemas_protobuf.Color_pb2 import Color
+from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+from foxglove_schemas_protobuf.CompressedVideo_pb2 import CompressedVideo
+from foxglove_schemas_protobuf.ImageAnnotations_pb2 import ImageAnnotations
+from foxglove_schemas_protobuf.Point2_pb2 import Point2
+from foxglove_schemas_protobuf.PointsAnnotation_pb2 import PointsAnnotation
+from foxglove_schemas_protobuf.TextAnnotation_pb2 import TextAnnotation
+from mcap.exceptions import McapError
+from mcap.reader import make_reader
+from mcap.writer import CompressionType, Writer
+from mcap_protobuf.schema import build_file_descriptor_set
+
+from dataengine.errors import UserError
+from schemas import landmarks as LM
+from schemas import shard as S
+from schemas.scene import Intrinsics
+
+LANDMARKS_SCHEMA = {
+    "title": "gesvla hand landmarks",
+    "description": "The 21 hand landmarks (MediaPipe order) of one frame: pixels, camera-frame points "
+                   "(metres), and whether each is in the image and not hidden by the scene.",
+    "type": "object",
+    "properties": {
+        "sample": {"type": "integer"}, "frame": {"type": "integer"},
+        "pixels": {"type": "array", "items": {"type": "array", "items": {"type": "number"}}},
+        "points": {"type": "array", "items": {"type": "array", "items": {"type": "number"}}},
+        "visible": {"type": "array", "items": {"type": "boolean"}},
+    },
+}
+
+
+@lru_cache(maxsize=1)
+def label_schema() -> dict:
+    return json.loads((Path(S.__file__).parent / "sample_label.schema.json").read_text())
+
+
+@dataclass
+class Sample:
+    """One sample: what the worker makes and what a reader gives back."""
+
+    label: dict
+    video: list[tuple[int, bytes]]          # (frame index, H.264 packet) for frames that change
+    keyframes: list[tuple[int, bytes]]      # (frame index, JPEG), one per pause
+    depth_png: bytes                        # scene depth, uint16 PNG, DEPTH_UNITS_PER_METRE units/m
+    landmarks_px: np.ndarray                # (F, 21, 2) float32
+    landmarks_cam: np.ndarray               # (F, 21, 3) float32
+    visible: np.ndarray                     # (F, 21) bool
+    stats: dict = field(default_factory=dict)
+
+    @property
+    def intrinsics(self) -> Intrinsics:
+        return Intrinsics.from_dict(self.label["intrinsics"])
+
+    def depth(self) -> np.ndarray:
+        """The scene depth, float32 metres (or the depth's own units), 0 = missing."""
+        raw = cv2.imdecode(np.frombuffer(self.depth_png, np.uint8), cv2.IMREAD_UNCHANGED)
+        return raw.astype(np.float32) / S.DEPTH_UNITS_PER_METRE
+
+    def frames(self) -> list[np.ndarray]:
+        """All `num_frames` RGB frames; a frame that was not stored repeats the previous one."""
+        from dataengine.video import decode_h264
+        decoded = decode_h264([p for _, p in self.video])
+        stored = [f for f, _ in self.video]
+        if len(decoded) != len(stored):
+            raise ValueError(f"video decodes to {len(decoded)} frames, label lists {len(stored)}")
+        out, j = [], -1
+        for k in range(self.label["num_frames"]):
+            while j + 1 < len(stored) and stored[j + 1] <= k:
+                j += 1
+            out.append(decoded[max(j, 0)])
+        return out
+
+    def keyframe_images(self) -> list[np.ndarray]:
+        return [cv2.imdecode(np.frombuffer(b, np.uint8), cv2.IMREAD_COLOR)[:, :, ::-1] for _, b in self.keyframes]
+
+
+# --- writing -----------------------------------------------------------------------------------
+
+def _stamp(msg, t_ns: int):
+    msg.timestamp.seconds, msg.timestamp.nanos = divmod(int(t_ns), 1_000_000_000)
+    return msg
+
+
+def _color(r, g, b, a=1.0) -> Color:
+    return Color(r=r, g=g, b=b, a=a)
+
+
+_TARGET_COLOURS = [(1.0, 0.85, 0.1), (0.1, 0.9, 1.0), (1.0, 0.3, 0.9), (0.4, 1.0, 0.3)]
+
+
+def _annotations(t_ns: int, label: dict, px: np.ndarray, vis: np.ndarray) -> ImageAnnotations:
+    ann = ImageAnnotations()
+    pts = ann.points.add()
+    _stamp(pts, t_ns)
+    pts.type = PointsAnnotation.LINE_LIST
+    pts.thickness = 2
+    pts.outline_color.CopyFrom(_color(0.2, 1.0, 0.4, 0.9))
+    for a, b in LM.EDGES:
+        pts.points.append(Point2(x=float(px[a, 0]), y=float(px[a, 1])))
+        pts.points.append(Point2(x=float(px[b, 0]), y=float(px[b, 1])))
+    dots = ann.points.add()
+    _stamp(dots, t_ns)
+    dots.type = PointsAnnotation.POINTS
+    dots.thickness = 5
+    for i in range(LM.COUNT):
+        dots.points.append(Point2(x=float(px[i, 0]), y=float(px[i, 1])))
+        dots.outline_colors.append(_color(1.0, 0.2, 0.2) if vis[i] else _color(0.5, 0.5, 0.5))
+    for t in label["targets"]:
+        c = _TARGET_COLOURS[t["order"] % len(_TARGET_COLOURS)]
+        circle = ann.circles.add()
+        _stamp(circle, t_ns)
+        circle.position.x, circle.position.y = t["pixel"]
+        circle.diameter = 18
+        circle.thickness = 3
+        circle.outline_color.CopyFrom(_color(*c))
+        box = ann.points.add()
+        _stamp(box, t_ns)
+        box.type = PointsAnnotation.LINE_LOOP
+        box.thickness = 2
+        box.outline_color.CopyFrom(_color(*c, 0.8))
+        x0, y0, x1, y1 = t["box"]
+        for x, y in ((x0, y0), (x1, y0), (x1, y1), (x0, y1)):
+            box.points.append(Point2(x=float(x), y=float(y)))
+        text = ann.texts.add()
+        _stamp(text, t_ns)
+        text.position.x, text.position.y = t["box"][0], t["box"][1] - 4
+        text.text = f"{t['order'] + 1}. {t['verb']} {t['label']}"
+        text.font_size = 16
+        text.text_color.CopyFrom(_color(*c))
+        text.background_color.CopyFrom(_color(0, 0, 0, 0.6))
+    return ann
+
+
+class ShardWriter:
+    """Writes samples one after another on a shard clock; the file appears only when closed.
+
+    Until `close`, data goes to `<name>.partial`; a crash leaves only that, which resume removes.
+    """
+
+    def __init__(self, path: str | Path, config_hash: str):
+        self.path = Path(path)
+        self.partial = self.path.with_name(self.path.name + ".partial")
+        try:
+            self._f = open(self.partial, "wb")
+        except OSError as e:
+            raise UserError(f"{self.partial}: cannot write ({e.strerror})") from None
+        self._w = Writer(self._f, chunk_size=4 * 1024 * 1024, compression=CompressionType.ZSTD)
+        self._w.start(profile=S.PROFILE, library="gesvla-dataengine")
+        self.config_hash = config_hash
+        self.clock = S.FIRST_SAMPLE_NS
+        self.samples: list[tuple[int, int, int]] = []   # (sample index, start_ns, end_ns)
+        ch = {}
+        for topic, cls in ((S.VIDEO, CompressedVideo), (S.KEYFRAMES, CompressedImage), (S.DEPTH, CompressedImage),
+                           (S.CALIBRATION, CameraCalibration), (S.ANNOTATIONS, ImageAnnotations)):
+            sid = self._schema(cls)
+            ch[topic] = self._w.register_channel(topic, "protobuf", sid)
+        lm_schema = self._w.register_schema("gesvla.HandLandmarks", "jsonschema", json.dumps(LANDMARKS_SCHEMA).encode())
+        ch[S.LANDMARKS] = self._w.register_channel(S.LANDMARKS, "json", lm_schema)
+        label_sid = self._w.register_schema("gesvla.SampleLabel", "jsonschema", json.dumps(label_schema()).encode())
+        ch[S.LABEL] = self._w.register_channel(S.LABEL, "json", label_sid)
+        self._ch = ch
+
+    def _schema(self, cls) -> int:
+        return self._w.register_schema(cls.DESCRIPTOR.full_name, "protobuf",
+                                       build_file_descriptor_set(cls).SerializeToString())
+
+    @property
+    def size(self) -> int:
+        return self._f.tell()
+
+    def _add(self, topic: str, t_ns: int, data: bytes) -> None:
+        self._w.add_message(self._ch[topic], log_time=t_ns, data=data, publish_time=t_ns)
+
+    def write(self, sample: Sample) -> None:
+        label = sample.label
+        fps = label["fps"]
+        start = self.clock
+        frame_ns = lambda k: start + round(k * 1e9 / fps)  # noqa: E731
+        end = frame_ns(label["num_frames"] - 1)
+        label["start_ns"], label["end_ns"] = start, end
+        K = Intrinsics.from_dict(label["intrinsics"])
+        self._add(S.LABEL, start, json.dumps(label, separators=(",", ":")).encode())
+        cal = CameraCalibration(frame_id=S.FRAME_ID, width=K.width, height=K.height, distortion_model="plumb_bob",
+                                D=[0.0] * 5, K=K.K.reshape(-1).tolist(), R=np.eye(3).reshape(-1).tolist(),
+                                P=np.hstack([K.K, np.zeros((3, 1))]).reshape(-1).tolist())
+        self._add(S.CALIBRATION, start, _stamp(cal, start).SerializeToString())
+        depth = CompressedImage(frame_id=S.FRAME_ID, format="png", data=sample.depth_png)
+        self._add(S.DEPTH, start, _stamp(depth, start).SerializeToString())
+        stored = dict(sample.video)
+        keyframes = dict(sample.keyframes)
+        for k in range(label["num_frames"]):
+            t = frame_ns(k)
+            if k in stored:
+                msg = CompressedVideo(frame_id=S.FRAME_ID, data=stored[k], format="h264")
+                self._add(S.VIDEO, t, _stamp(msg, t).SerializeToString())
+                ann = _annotations(t, label, sample.landmarks_px[k], sample.visible[k])
+                self._add(S.ANNOTATIONS, t, ann.SerializeToString())
+            if k in keyframes:
+                msg = CompressedImage(frame_id=S.FRAME_ID, format="jpeg", data=keyframes[k])
+                self._add(S.KEYFRAMES, t, _stamp(msg, t).SerializeToString())
+            lm = {"sample": label["sample_index"], "frame": k,
+                  "pixels": np.round(sample.landmarks_px[k].astype(np.float64), 2).tolist(),
+                  "points": np.round(sample.landmarks_cam[k].astype(np.float64), 5).tolist(),
+                  "visible": sample.visible[k].tolist()}
+            self._add(S.LANDMARKS, t, json.dumps(lm, separators=(",", ":")).encode())
+        # A chunk boundary per sample: reading one sample then touches only its own chunks.
+        self._w.flush()
+        self.samples.append((label["sample_index"], start, end))
+        self.clock = end + S.SAMPLE_GAP_NS
+
+    def close(self) -> Path:
+        """Finish the file (summary, indexes, metadata), make it durable, then give it its name."""
+        self._w.add_metadata(S.META_FORMAT, {"format": S.FORMAT, "version": str(S.VERSION),
+                                             "config_hash": self.config_hash})
+        self._w.add_metadata(S.META_SAMPLES, {str(i): f"{a} {b}" for i, a, b in self.samples})
+        self._w.finish()
+        self._f.flush()
+        os.fsync(self._f.fileno())
+        self._f.close()
+        os.replace(self.partial, self.path)
+        return self.path
+
+    def abort(self) -> None:
+        try:
+            self._f.close()
+        finally:
+            self.partial.unlink(missing_ok=True)
+
+
+# --- reading -----------------------------------------------------------------------------------
+
+class ShardReader:
+    """Random access to the samples of one shard through its summary and chunk indexes."""
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        try:
+            self._f = open(self.path, "rb")
+        except OSError as e:
+            raise UserError(f"{self.path}: cannot open ({e.strerror})") from None
+        try:
+            self._r = make_reader(self._f)
+            summary = self._r.get_summary()
+            meta = {m.name: m.metadata for m in self._r.iter_metadata()}
+        except (McapError, ValueError, EOFError, AssertionError, KeyError, OSError) as e:
+            self._f.close()
+            raise UserError(f"{self.path}: not a complete MCAP shard (truncated or corrupt: {e})") from None
+        if summary is None or S.META_FORMAT not in meta or S.META_SAMPLES not in meta:
+            self._f.close()
+            raise UserError(f"{self.path}: not a gesvla shard (no summary or no {S.META_SAMPLES} record; "
+                            "truncated, or written by another tool)")
+        fmt = meta[S.META_FORMAT]
+        if fmt.get("format") != S.FORMAT or fmt.get("version") != str(S.VERSION):
+            self._f.close()
+            raise UserError(f"{self.path}: shard format {fmt.get('format')} v{fmt.get('version')}, "
+                            f"this reader reads {S.FORMAT} v{S.VERSION}")
+        self.config_hash = fmt.get("config_hash", "")
+        self.summary = summary
+        ranges = sorted((int(k), *map(int, v.split())) for k, v in meta[S.META_SAMPLES].items())
+        self.sample_indices = [i for i, _, _ in ranges]
+        self._ranges = {i: (a, b) for i, a, b in ranges}
+
+    def __len__(self) -> int:
+        return len(self.sample_indices)
+
+    def close(self) -> None:
+        self._f.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def read(self, position: int) -> Sample:
+        """The sample at a position in this shard (0 .. len-1)."""
+        if not 0 <= position < len(self):
+            raise IndexError(f"{self.path}: sample {position} out of range (shard holds {len(self)})")
+        return self.read_index(self.sample_indices[position])
+
+    def read_index(self, sample_index: int) -> Sample:
+        """The sample with this global sample index."""
+        start, end = self._ranges[sample_index]
+        label, depth, video, keyframes = None, b"", [], []
+        lms: dict[int, dict] = {}
+        try:
+            for _, channel, msg in self._r.iter_messages(starting_at=start, ending_at=end):
+                topic = channel.topic
+                if topic == S.LABEL:
+                    label = json.loads(msg.data)
+                elif topic == S.DEPTH:
+                    img = CompressedImage()
+                    img.ParseFromString(msg.data)
+                    depth = img.data
+                elif topic in (S.VIDEO, S.KEYFRAMES, S.LANDMARKS):
+                    if topic == S.LANDMARKS:
+                        d = json.loads(msg.data)
+                        lms[d["frame"]] = d
+                    elif topic == S.VIDEO:
+                        v = CompressedVideo()
+                        v.ParseFromString(msg.data)
+                        video.append((msg.log_time, v.data))
+                    else:
+                        img = CompressedImage()
+                        img.ParseFromString(msg.data)
+                        keyframes.append((msg.log_time, img.data))
+        except (McapError, ValueError, EOFError, OSError) as e:
+            raise UserError(f"{self.path}: sample {sample_index} cannot be read ({e})") from None
+        if label is None:
+            raise UserError(f"{self.path}: sample {sample_index} has no label message")
+        fps, t0 = label["fps"], label["start_ns"]
+        to_frame = lambda t: int(round((t - t0) * fps / 1e9))  # noqa: E731
+        F = label["num_frames"]
+        px = np.zeros((F, LM.COUNT, 2), np.float32)
+        cam = np.zeros((F, LM.COUNT, 3), np.float32)
+        vis = np.zeros((F, LM.COUNT), bool)
+        for k in range(F):
+            d = lms.get(k)
+            if d is None:
+                raise UserError(f"{self.path}: sample {sample_index} lacks landmarks for frame {k}")
+            px[k], cam[k], vis[k] = d["pixels"], d["points"], d["visible"]
+        return Sample(label, [(to_frame(t), b) for t, b in video], [(to_frame(t), b) for t, b in keyframes],
+                      depth, px, cam, vis)
+
+
+def read_manifest(root: str | Path) -> dict:
+    path = Path(root) / S.MANIFEST
+    try:
+        return json.loads(path.read_text())
+    except FileNotFoundError:
+        raise UserError(f"{path}: no manifest (not a dataset folder made by `gesdata generate`)") from None
+    except (OSError, json.JSONDecodeError) as e:
+        raise UserError(f"{path}: unreadable manifest ({e})") from None
+
+
+class Dataset:
+    """The samples of a dataset folder (or of one shard), optionally one split, in order."""
+
+    def __init__(self, path: str | Path, split: str | None = None):
+        self.root = Path(path)
+        if self.root.is_file():
+            with ShardReader(self.root) as r:
+                self._entries = [(self.root, i) for i in r.sample_indices]
+            self.manifest = None
+        else:
+            self.manifest = read_manifest(self.root)
+            self._entries = []
+            for sh in self.manifest["shards"]:
+                if split is not None and sh["split"] != split:
+                    continue
+                self._entries += [(self.root / sh["file"], i) for i in sh["samples"]]
+        self._readers: dict[Path, ShardReader] = {}
+
+    def __len__(self) -> int:
+        return len(self._entries)
+
+    def __getitem__(self, i: int) -> Sample:
+        if not -len(self) <= i < len(self):
+            raise IndexError(f"sample {i} out of range ({len(self)} samples)")
+        path, index = self._entries[i]
+        if path not in self._readers:
+            self._readers[path] = ShardReader(path)
+        return self._readers[path].read_index(index)
+
+    @property
+    def shard_paths(self) -> list[Path]:
+        return sorted({p for p, _ in self._entries})
+
+    def close(self) -> None:
+        for r in self._readers.values():
+            r.close()
+        self._readers.clear()
+
+
+def read_sample(path: str | Path, index: int, split: str | None = None) -> Sample:
+    """The index-th sample of a dataset folder or shard file (by MCAP index, not a scan)."""
+    ds = Dataset(path, split)
+    try:
+        return ds[index]
+    finally:
+        ds.close()

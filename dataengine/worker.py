@@ -1,0 +1,304 @@
+"""One generation worker: a pure function of (scene, seed, config) -> sample.
+
+`Engine.make_sample` draws everything from a generator seeded by the sample's own seed, so a sample
+is the same whichever process makes it and in whatever order. The engine only caches what is
+expensive and does not change the result: the compiled hand, the GL context, prepared scenes.
+"""
+from __future__ import annotations
+
+import time
+from collections import OrderedDict
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from dataengine.composite import composite
+from dataengine.config import GenConfig
+from dataengine.geometry import angle_between, estimate_table_plane, project
+from dataengine.hand import HandModel, sample_hand
+from dataengine.render import RegionRenderer, hand_region
+from dataengine.shards import Sample
+from dataengine.targets import TargetError, feasible_tasks, select_targets
+from dataengine.tasks import phrase
+from dataengine.trajectory import GesturePlan, plan_gesture
+from dataengine.video import H264Encoder, I420Frame
+from schemas import gesture as G
+from schemas import landmarks as LM
+from schemas import shard as S
+from schemas.answer import format_answer
+from schemas.scene import Scene
+
+
+class SampleFailure(Exception):
+    """This index gives no sample (the scene cannot host the gesture); generation moves on."""
+
+
+@dataclass
+class PreparedScene:
+    scene: Scene
+    up: np.ndarray            # table normal, camera frame, toward the camera
+    plane_d: float
+    depth_png: bytes
+    brightness: float
+    candidates: list[dict]
+
+
+def sample_seed(dataset_seed: int, index: int) -> int:
+    """A sample's own seed: independent streams per index (NumPy SeedSequence spawning)."""
+    return int(np.random.SeedSequence([dataset_seed, index]).generate_state(1, np.uint32)[0])
+
+
+def encode_depth_png(depth: np.ndarray) -> bytes:
+    mm = np.clip(np.round(depth * S.DEPTH_UNITS_PER_METRE), 0, 65535).astype(np.uint16)
+    ok, buf = cv2.imencode(".png", mm, [cv2.IMWRITE_PNG_COMPRESSION, 3])
+    assert ok
+    return buf.tobytes()
+
+
+class Engine:
+    """Per-process state for making samples: the hand model, its renderer, a scene cache."""
+
+    def __init__(self, cfg: GenConfig, cache_size: int = 4):
+        self.cfg = cfg
+        self.hand = HandModel()
+        self.renderer = RegionRenderer(self.hand.model, self.hand.camera_id)
+        self._scenes: OrderedDict[str, PreparedScene] = OrderedDict()
+        self._cache_size = cache_size
+
+    def close(self) -> None:
+        self.renderer.close()
+        self._scenes.clear()
+
+    def forget_scenes(self) -> None:
+        self._scenes.clear()
+
+    def prepare(self, scene: Scene) -> PreparedScene:
+        key = (scene.scene_id, scene.source)
+        if key in self._scenes:
+            self._scenes.move_to_end(key)
+            return self._scenes[key]
+        plane = scene.meta.get("table_plane")
+        if plane is not None:
+            up, d = np.asarray(plane["normal"], dtype=float), float(plane["offset"])
+        else:
+            try:
+                up, d = estimate_table_plane(scene.depth, scene.intrinsics)
+            except ValueError as e:
+                raise SampleFailure(f"scene {scene.scene_id}: {e}") from None
+        prep = PreparedScene(scene, up / np.linalg.norm(up), d, encode_depth_png(scene.depth),
+                             float(scene.rgb.mean() / 255.0), [c.to_dict() for c in scene.candidates])
+        self._scenes[key] = prep
+        while len(self._scenes) > self._cache_size:
+            self._scenes.popitem(last=False)
+        return prep
+
+    # --- the sample --------------------------------------------------------------------------
+
+    def make_sample(self, scene: Scene, index: int, seed: int, split: str = "train") -> Sample:
+        t_start = time.perf_counter()
+        cfg = self.cfg
+        prep = self.prepare(scene)
+        rng = np.random.default_rng(seed)
+        tasks = feasible_tasks(scene, cfg.tasks, cfg.target)
+        if not tasks:
+            raise SampleFailure(f"scene {scene.scene_id}: no task fits its candidates")
+        weights = np.array([cfg.task_weight(t) for t in tasks], dtype=float)
+        if weights.sum() <= 0:
+            weights[:] = 1
+        side, shape, appearance, pose = sample_hand(rng, cfg.hand)
+        self.hand.set_hand(side, shape, appearance)
+        self.hand.set_pose(pose)
+        self.renderer.set_geom_groups((self.hand.geom_group,))
+        self._set_lighting(prep, rng)
+
+        failures = {"targets": 0, "placement": 0}
+        for _ in range(cfg.motion.retries):
+            task = tasks[int(rng.choice(len(tasks), p=weights / weights.sum()))]
+            try:
+                targets = select_targets(scene, task, rng, cfg.target)
+            except TargetError:
+                failures["targets"] += 1
+                continue
+            points = np.array([t.point for t in targets])
+            plan = self._plan(prep, points, rng)
+            if plan is not None:
+                break
+            failures["placement"] += 1
+        else:
+            raise SampleFailure(f"scene {scene.scene_id}: no valid gesture after {cfg.motion.retries} tries "
+                                f"({failures['targets']} target, {failures['placement']} placement failures)")
+
+        instruction = phrase(task, len(targets), rng)
+        data = self._render_video(prep, plan)
+
+        K = scene.intrinsics
+        errors = []
+        for (a, _), t in zip(plan.pauses, targets):
+            lm = data.landmarks_cam[a]
+            errors.append(round(angle_between(lm[LM.INDEX_TIP] - lm[LM.INDEX_MCP], t.point - lm[LM.INDEX_MCP]), 6))
+        kf = plan.keyframes
+        features = [G.gesture_vector(data.landmarks_px[k], data.landmarks_cam[k][:, 2], K.width, K.height)
+                    for k in kf]
+        data.label = {
+            "format": S.FORMAT, "version": S.VERSION,
+            "sample_index": index, "split": split,
+            "scene_id": scene.scene_id, "scene_source": scene.source,
+            "seed": int(seed), "config_hash": cfg.hash(),
+            "task": task, "instruction": instruction,
+            "answer": format_answer([t.answer() for t in targets]),
+            "targets": [t.to_dict() for t in targets],
+            "candidates": prep.candidates,
+            "fps": cfg.motion.fps, "num_frames": plan.num_frames,
+            "start_ns": 0, "end_ns": 0,  # set when the sample is put on a shard's clock
+            "video_frames": [f for f, _ in data.video],
+            "pauses": [list(p) for p in plan.pauses],
+            "keyframes": kf,
+            "hand": {"side": side, "shape": _rounded(shape.__dict__), "appearance": _rounded(appearance.__dict__),
+                     "pose": {"fingers": {k: [round(float(x), 4) for x in v] for k, v in pose.fingers.items()},
+                              "wrist_flex": round(pose.wrist_flex, 4), "wrist_dev": round(pose.wrist_dev, 4)}},
+            "pointing": {"origin": [round(float(x), 5) for x in plan.origin], "tau": [round(t, 5) for t in plan.taus],
+                         "angular_error_deg": errors},
+            "image": {"width": K.width, "height": K.height},
+            "intrinsics": K.to_dict(),
+            "depth_metric": bool(scene.depth_metric),
+            "gesture": {"source": "gt", "keypoints": list(G.KEYPOINT_NAMES),
+                        "features": [[round(float(x), 6) for x in f] for f in features]},
+            "stats": {"depth_resamples": int(sum(t.depth_resamples for t in targets)),
+                      "target_failures": failures["targets"], "placement_failures": failures["placement"]},
+        }
+        data.stats.update(data.label["stats"])
+        data.stats["time_total"] = time.perf_counter() - t_start
+        return data
+
+    def _set_lighting(self, prep: PreparedScene, rng: np.random.Generator) -> None:
+        """Hand lighting from above the table, scaled to the scene's overall brightness."""
+        m = self.hand.model
+        b = np.clip(prep.brightness / 0.45, 0.6, 1.5)
+        m.vis.headlight.ambient[:] = rng.uniform(0.25, 0.4) * b
+        m.vis.headlight.diffuse[:] = rng.uniform(0.3, 0.5) * b
+        down = -prep.up + rng.normal(0, 0.35, 3) + np.array([0, 0, rng.uniform(0.0, 0.6)])
+        m.light_dir[0] = down / np.linalg.norm(down)
+        m.light_diffuse[0] = rng.uniform(0.3, 0.6) * b
+
+    def _plan(self, prep: PreparedScene, points: np.ndarray, rng: np.random.Generator) -> GesturePlan | None:
+        """A gesture whose pause poses are physically plausible and in view, or None."""
+        cfg = self.cfg.motion
+        scene, up = prep.scene, prep.up
+        K = scene.intrinsics
+        # Axes in the table plane: toward the image's right, and toward the camera.
+        right = np.array([1.0, 0, 0]) - up[0] * up
+        right /= np.linalg.norm(right)
+        first = points[0] - (up @ points[0] + prep.plane_d) * up  # first target dropped onto the table
+        toward_cam = -first - (up @ -first) * up
+        toward_cam -= (toward_cam @ right) * right
+        toward_cam /= np.linalg.norm(toward_cam)
+        ranges = cfg.person_azimuth_deg
+        lo, hi = ranges[int(rng.integers(len(ranges)))]
+        phi = np.radians(rng.uniform(lo, hi))
+        side = np.cos(phi) * right + np.sin(phi) * toward_cam
+        origin = first + side * rng.uniform(*cfg.origin_distance) + up * rng.uniform(*cfg.origin_height)
+        plan = plan_gesture(points, origin, up, rng, cfg)
+        for a, _ in plan.pauses:
+            if not self._pose_ok(prep, plan.tips[a], plan.directions[a], plan.rolls[a]):
+                return None
+        return plan
+
+    def _pose_ok(self, prep: PreparedScene, tip, direction, roll) -> bool:
+        cfg = self.cfg.motion
+        self.hand.place(tip, direction, roll, prep.up)
+        lm = self.hand.landmarks()
+        if np.any(lm[:, 2] < cfg.min_camera_distance):
+            return False
+        centres, radii = self.hand.bounding_spheres()
+        if np.any(centres[:, 2] - radii < cfg.min_camera_distance):
+            return False
+        if np.any(centres @ prep.up + prep.plane_d - radii < cfg.table_clearance * 0.5):
+            return False
+        # The pointing finger and the wrist must be in the picture, the finger mostly unoccluded.
+        K = prep.scene.intrinsics
+        key = [LM.WRIST, *LM.FINGERS["index"]]
+        uv = project(lm[key], K)
+        margin = 4
+        if not np.all((uv[:, 0] > margin) & (uv[:, 0] < K.width - margin)
+                      & (uv[:, 1] > margin) & (uv[:, 1] < K.height - margin)):
+            return False
+        return bool(np.count_nonzero(self._landmarks_visible(prep, lm[key[1:]], uv[1:])) >= 3)
+
+    def _landmarks_visible(self, prep: PreparedScene, lm: np.ndarray, uv: np.ndarray) -> np.ndarray:
+        K = prep.scene.intrinsics
+        finite = np.all(np.isfinite(uv), axis=1)
+        uv = np.where(finite[:, None], uv, -1.0)
+        vis = finite & (uv[:, 0] >= 0) & (uv[:, 0] <= K.width - 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= K.height - 1)
+        iu = np.clip(np.round(uv[:, 0]).astype(int), 0, K.width - 1)
+        iv = np.clip(np.round(uv[:, 1]).astype(int), 0, K.height - 1)
+        z = prep.scene.depth[iv, iu]
+        vis &= ~((z > 0) & (z < lm[:, 2] - self.cfg.render.occlusion_margin - 0.01))
+        return vis
+
+    def _render_video(self, prep: PreparedScene, plan: GesturePlan) -> Sample:
+        cfg = self.cfg
+        scene = prep.scene
+        K = scene.intrinsics
+        bg = scene.rgb
+        frame = I420Frame(bg)
+        enc = H264Encoder(K.width, K.height, cfg.motion.fps, cfg.render.crf, cfg.render.preset)
+        F = plan.num_frames
+        lm_px = np.zeros((F, LM.COUNT, 2), np.float32)
+        lm_cam = np.zeros((F, LM.COUNT, 3), np.float32)
+        visible = np.zeros((F, LM.COUNT), bool)
+        video, keyframes = [], []
+        keyset = set(plan.keyframes)
+        prev_region, last_window = None, None
+        t_render = 0.0
+        rendered = 0
+        region_pixels = 0
+        for k in range(F):
+            if k == 0 or plan.moving[k]:
+                self.hand.place(plan.tips[k], plan.directions[k], plan.rolls[k], prep.up)
+                lm = self.hand.landmarks()
+                uv = project(lm, K)
+                centres, radii = self.hand.bounding_spheres()
+                region = hand_region(centres, radii, K)
+                if prev_region is not None:
+                    frame.reset(prev_region.x0, prev_region.y0, prev_region.w, prev_region.h)
+                last_window = None
+                if region is not None:
+                    t0 = time.perf_counter()
+                    rgb, depth = self.renderer.render(self.hand.data, K, region)
+                    t_render += time.perf_counter() - t0
+                    rendered += 1
+                    region_pixels += region.w * region.h
+                    ys, xs = region.slices
+                    window, _ = composite(bg[ys, xs], scene.depth[ys, xs], rgb, depth,
+                                          cfg.render.occlusion_margin, cfg.render.feather)
+                    frame.paste(region.x0, region.y0, window)
+                    last_window = (region, window)
+                prev_region = region
+                video += enc.encode(frame.buf, k)
+                vis = self._landmarks_visible(prep, lm, uv)
+            lm_px[k], lm_cam[k], visible[k] = uv, lm, vis
+            if k in keyset:
+                full = bg.copy()
+                if last_window is not None:
+                    region, window = last_window
+                    full[region.slices] = window
+                ok, jpg = cv2.imencode(".jpg", full[:, :, ::-1],
+                                       [cv2.IMWRITE_JPEG_QUALITY, cfg.render.keyframe_jpeg_quality])
+                keyframes.append((k, jpg.tobytes()))
+        video += enc.flush()
+        stats = {"frames": F, "rendered_frames": rendered, "time_hand_render": t_render,
+                 "mean_region_pixels": region_pixels / max(rendered, 1)}
+        return Sample({}, video, keyframes, prep.depth_png, lm_px, lm_cam, visible, stats)
+
+
+def _rounded(d: dict) -> dict:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, float):
+            out[k] = round(v, 4)
+        elif isinstance(v, tuple):
+            out[k] = [round(float(x), 4) for x in v]
+        else:
+            out[k] = v
+    return out

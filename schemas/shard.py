@@ -1,0 +1,40 @@
+"""The shard format: MCAP files whose samples are time ranges, on Foxglove well-known schemas.
+
+A sample occupies [start, end] on the shard's clock; every message of the sample lies inside it,
+so a sample is read back by a time-range query that MCAP's chunk indexes answer without a scan.
+The shard's `gesvla.samples` metadata record maps sample indices to their time ranges.
+
+Topics (all in the "camera" frame):
+  /camera/video        foxglove.CompressedVideo  H.264 Annex B, one frame per message; a frame is
+                                                 written only when the image changes (pause frames
+                                                 repeat the last one), each sample opens on an IDR
+  /camera/keyframes    foxglove.CompressedImage  JPEG of the frame at each pause (the image the hand
+                                                 holds still over a target), at the keyframe's time
+  /camera/depth        foxglove.CompressedImage  the scene depth, 16-bit PNG in millimetres (or in
+                                                 the depth's own units x 1000 when not metric)
+  /camera/calibration  foxglove.CameraCalibration
+  /hand/landmarks      JSON, one per frame: the 21 landmarks in pixels and in the camera frame
+  /annotations         foxglove.ImageAnnotations  landmarks, skeleton and targets over the video
+  /sample/label        JSON, one per sample (schemas/sample_label.schema.json)
+"""
+
+FORMAT = "gesvla-shard"
+VERSION = 1
+PROFILE = "gesvla"
+
+VIDEO = "/camera/video"
+KEYFRAMES = "/camera/keyframes"
+DEPTH = "/camera/depth"
+CALIBRATION = "/camera/calibration"
+LANDMARKS = "/hand/landmarks"
+ANNOTATIONS = "/annotations"
+LABEL = "/sample/label"
+
+FRAME_ID = "camera"
+META_FORMAT = "gesvla.format"     # metadata record: format, version, config hash
+META_SAMPLES = "gesvla.samples"   # metadata record: sample index -> "start_ns end_ns"
+SAMPLE_GAP_NS = 500_000_000       # clock gap between consecutive samples
+FIRST_SAMPLE_NS = 1_000_000_000
+
+DEPTH_UNITS_PER_METRE = 1000.0    # uint16 depth PNG: millimetres
+MANIFEST = "manifest.json"

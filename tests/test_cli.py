@@ -1,0 +1,150 @@
+"""The CLI on bad input: one clear line naming the file and the problem, a non-zero exit, no
+traceback, and nothing half-written that looks valid."""
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from cli import gesdata
+from dataengine.scenes import write_scene
+from synthetic import table_scene
+from test_generate import make_scenes
+
+runner = CliRunner()
+
+
+def run(*args):
+    result = runner.invoke(gesdata, [str(a) for a in args])
+    return result
+
+
+def one_error_line(result) -> str:
+    assert "Traceback" not in result.output and "Traceback" not in (result.stderr or "")
+    errors = [l for l in result.stderr.splitlines() if l.startswith("error:")]
+    assert len(errors) == 1, result.stderr
+    return errors[0]
+
+
+def good_scene(folder: Path, name="good") -> Path:
+    write_scene(table_scene(320, 180, scene_id=name), folder / name)
+    return folder / name
+
+
+def generate_args(scenes, out, n=1):
+    return ["generate", "--scenes", scenes, "--out", out, "--n", n, "--workers", 1, "--quiet"]
+
+
+def test_help_explains_every_command():
+    for cmd in ([], ["generate"], ["inspect"], ["scenes"]):
+        result = run(*cmd, "--help")
+        assert result.exit_code == 0 and "Usage" in result.output
+    assert "--scenes" in run("generate", "--help").output
+
+
+@pytest.mark.parametrize("n", [0, -3])
+def test_n_must_be_positive(tmp_path, n):
+    good_scene(tmp_path / "rgbd")
+    result = run(*generate_args(tmp_path / "rgbd", tmp_path / "out", n))
+    assert result.exit_code == 2 and "--n must be positive" in one_error_line(result)
+
+
+def test_unwritable_output_is_named(tmp_path):
+    good_scene(tmp_path / "rgbd")
+    blocker = tmp_path / "file"
+    blocker.write_text("not a folder")
+    result = run(*generate_args(tmp_path / "rgbd", blocker / "out"))
+    assert result.exit_code == 2 and str(blocker / "out") in one_error_line(result)
+
+
+def test_missing_scenes_folder_is_named(tmp_path):
+    result = run(*generate_args(tmp_path / "nope", tmp_path / "out"))
+    assert result.exit_code == 2 and "nope" in one_error_line(result)
+
+
+def _only_bad_scene(tmp_path, spoil) -> tuple:
+    folder = good_scene(tmp_path / "rgbd")
+    spoil(folder)
+    result = run(*generate_args(tmp_path / "rgbd", tmp_path / "out"))
+    return result, folder
+
+
+@pytest.mark.parametrize("case, spoil, expected", [
+    ("unreadable image", lambda f: (f / "color.png").write_bytes(b"\x89PNG garbage"), "color.png"),
+    ("depth size differs", lambda f: cv2.imwrite(str(f / "depth.png"), np.full((90, 160), 700, np.uint16)), "depth"),
+    ("all-zero depth", lambda f: cv2.imwrite(str(f / "depth.png"), np.zeros((180, 320), np.uint16)), "depth.png"),
+    ("NaN intrinsics", lambda f: (f / "intrinsics.json").write_text(
+        json.dumps({**json.loads((f / "intrinsics.json").read_text()), "fx": float("nan")})), "intrinsics"),
+    ("no objects", lambda f: (f / "boxes.json").unlink(), "no candidate objects"),
+])
+def test_a_bad_only_scene_is_reported_and_fails(tmp_path, case, spoil, expected):
+    result, folder = _only_bad_scene(tmp_path, spoil)
+    assert result.exit_code == 2
+    warnings = [l for l in result.stderr.splitlines() if l.startswith("warning:")]
+    assert any(expected in w for w in warnings), result.stderr
+    assert "no usable scene" in one_error_line(result)
+    assert not list((tmp_path / "out").glob("*.mcap*"))   # nothing half-written
+
+
+def test_missing_intrinsics_skips_the_scene_with_advice(tmp_path):
+    result, _ = _only_bad_scene(tmp_path, lambda f: (f / "intrinsics.json").unlink())
+    assert result.exit_code == 2 and "--intrinsics" in result.stderr
+
+
+def test_bad_scene_among_good_ones_is_skipped_with_a_count(tmp_path):
+    scenes = make_scenes(tmp_path / "rgbd", n=2)
+    (scenes / "scene1" / "color.png").write_bytes(b"broken")
+    result = run(*generate_args(scenes, tmp_path / "out", n=2))
+    assert result.exit_code == 0, result.output + result.stderr
+    assert "scene1" in result.stderr and "1 scene(s) skipped, 1 usable" in result.stderr
+    assert "2 samples" in result.output
+
+
+def test_inspect_on_a_truncated_shard_is_one_line(tmp_path):
+    scenes = make_scenes(tmp_path / "rgbd", n=1)
+    assert run(*generate_args(scenes, tmp_path / "out", n=2)).exit_code == 0
+    shard = next((tmp_path / "out").glob("*.mcap"))
+    data = shard.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: len(data) * 2 // 3])
+    result = run("inspect", cut)
+    assert result.exit_code == 2 and "cut.mcap" in one_error_line(result) and "truncated" in result.stderr
+
+
+def test_inspect_check_exits_non_zero_on_a_damaged_dataset(tmp_path):
+    scenes = make_scenes(tmp_path / "rgbd", n=1)
+    out = tmp_path / "out"
+    assert run(*generate_args(scenes, out, n=2)).exit_code == 0
+    assert run("inspect", out, "--check").exit_code == 0
+    shard = next(out.glob("*.mcap"))
+    shard.write_bytes(shard.read_bytes()[:-100])
+    result = run("inspect", out, "--check")
+    assert result.exit_code != 0 and shard.name in (result.stderr + result.output)
+
+
+def test_inspect_writes_sheet_and_video(tmp_path):
+    scenes = make_scenes(tmp_path / "rgbd", n=1)
+    out = tmp_path / "out"
+    assert run(*generate_args(scenes, out, n=2)).exit_code == 0
+    result = run("inspect", out, "--sheet", tmp_path / "sheet.png", "--video", tmp_path / "v.mp4")
+    assert result.exit_code == 0, result.stderr
+    sheet = cv2.imread(str(tmp_path / "sheet.png"))
+    assert sheet is not None and sheet.shape[0] > 100
+    import av
+    with av.open(str(tmp_path / "v.mp4")) as c:
+        frames = sum(1 for _ in c.decode(video=0))
+    import dataengine
+    assert frames == dataengine.read_sample(out, 0).label["num_frames"]
+
+
+def test_bad_config_file_is_named(tmp_path):
+    good_scene(tmp_path / "rgbd")
+    cfg = tmp_path / "gen.yaml"
+    cfg.write_text("motion:\n  tau: fast\n")
+    result = run(*generate_args(tmp_path / "rgbd", tmp_path / "out"), "--config", cfg)
+    assert result.exit_code == 2 and "gen.yaml" in one_error_line(result) and "tau" in result.stderr
+    cfg.write_text("nonsense_key: 1\n")
+    result = run(*generate_args(tmp_path / "rgbd", tmp_path / "out"), "--config", cfg)
+    assert result.exit_code == 2 and "nonsense_key" in one_error_line(result)

@@ -1,0 +1,198 @@
+"""End-to-end generation on small synthetic scene folders: shards, manifest, determinism, resume."""
+import hashlib
+import io
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import dataengine
+from dataengine.config import GenConfig, ShardConfig, load_config
+from dataengine.generate import generate, split_of
+from dataengine.inspect import check
+from dataengine.scenes import write_scene
+from dataengine.shards import Dataset, ShardReader
+from schemas.scene import OBJECT, PLACE
+from synthetic import table_scene
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def make_scenes(folder: Path, n: int = 3, width: int = 480, height: int = 270) -> Path:
+    layouts = [
+        [("red block", OBJECT, (0.35, 0.6), (0.08, 0.12), 0.04), ("blue block", OBJECT, (0.62, 0.62), (0.08, 0.12), 0.04),
+         ("green plate", PLACE, (0.5, 0.38), (0.18, 0.12), 0.01)],
+        [("yellow block", OBJECT, (0.3, 0.5), (0.08, 0.12), 0.04), ("red block", OBJECT, (0.7, 0.55), (0.08, 0.12), 0.04),
+         ("blue block", OBJECT, (0.5, 0.65), (0.08, 0.12), 0.04), ("green plate", PLACE, (0.45, 0.35), (0.18, 0.12), 0.01)],
+    ]
+    for j in range(n):
+        scene = table_scene(width, height, tilt_deg=48 + 4 * j, objects=layouts[j % 2], seed=j, scene_id=f"s{j}")
+        write_scene(scene, folder / f"scene{j}")
+    return folder
+
+
+def small_config(**shard) -> GenConfig:
+    return load_config(None, samples_per_scene_block=2, shard=shard or {"val_fraction": 0.34})
+
+
+def shard_digests(out: Path) -> dict:
+    return {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(out.glob("*.mcap"))}
+
+
+@pytest.fixture(scope="module")
+def scenes(tmp_path_factory):
+    return make_scenes(tmp_path_factory.mktemp("rgbd"))
+
+
+@pytest.fixture(scope="module")
+def dataset(scenes, tmp_path_factory):
+    out = tmp_path_factory.mktemp("data")
+    report = generate(8, out, scenes=scenes, workers=1, seed=3, config=small_config(), progress=False)
+    return out, report
+
+
+def test_generate_writes_a_dataset_that_checks_clean(dataset):
+    out, report = dataset
+    assert report["samples"] == 8 and report["made_now"] == 8
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["complete"] and sum(sh["count"] for sh in manifest["shards"]) == 8
+    assert check(out) == []
+
+
+def test_split_is_by_scene(dataset):
+    out, _ = dataset
+    by_split = {"train": set(), "val": set()}
+    for split in by_split:
+        ds = Dataset(out, split=split)
+        for i in range(len(ds)):
+            label = ds[i].label
+            assert label["split"] == split
+            by_split[split].add(label["scene_id"])
+        ds.close()
+    assert by_split["train"] and not (by_split["train"] & by_split["val"])
+    for split, ids in by_split.items():
+        assert all(split_of(s, 0.34) == split for s in ids)
+
+
+def test_read_by_index_matches_and_reads_only_its_chunks(dataset, monkeypatch):
+    out, _ = dataset
+    shard = sorted(out.glob("train-*.mcap"))[0]
+    reader = ShardReader(shard)
+    n = len(reader)
+    last = reader.read(n - 1)
+    assert last.label["sample_index"] == reader.sample_indices[-1]
+    reader.close()
+
+    read_bytes = []
+
+    class Counting(io.FileIO):
+        def readinto(self, b):
+            k = super().readinto(b)
+            read_bytes.append(k or 0)
+            return k
+
+    import dataengine.shards as shards_module
+    monkeypatch.setattr(shards_module, "open", lambda p, mode="rb": io.BufferedReader(Counting(p, "r")), raising=False)
+    reader = ShardReader(shard)
+    summary_bytes = sum(read_bytes)
+    again = reader.read(n - 1)
+    sample_bytes = sum(read_bytes) - summary_bytes
+    reader.close()
+    assert again.label == last.label
+    size = shard.stat().st_size
+    # One sample's chunks (plus read-ahead), never the file: with >= 3 samples that is well under it.
+    assert n >= 3 and sample_bytes < size / n * 1.6 + 256 * 1024 and sample_bytes < 0.8 * size
+
+
+def test_sample_content_is_consistent_on_read_back(dataset):
+    out, _ = dataset
+    s = dataengine.read_sample(out, 0)
+    frames = s.frames()
+    assert len(frames) == s.label["num_frames"]
+    kf = s.keyframe_images()
+    assert len(kf) == len(s.label["pauses"])
+    assert s.depth().shape == frames[0].shape[:2]
+    assert np.isfinite(s.landmarks_cam).all()
+
+
+def test_same_seed_same_samples_whatever_the_worker_count(scenes, dataset, tmp_path):
+    out1, _ = dataset
+    out2 = tmp_path / "w2"
+    generate(8, out2, scenes=scenes, workers=2, seed=3, config=small_config(), progress=False)
+    assert shard_digests(out2) == shard_digests(out1)
+    other = tmp_path / "seed4"
+    generate(2, other, scenes=scenes, workers=1, seed=4, config=small_config(), progress=False)
+    assert dataengine.read_sample(other, 0).label["answer"] != dataengine.read_sample(out1, 0).label["answer"] or \
+        dataengine.read_sample(other, 0).label["seed"] != dataengine.read_sample(out1, 0).label["seed"]
+
+
+def test_rerun_continues_to_n_without_duplicates(scenes, tmp_path):
+    out = tmp_path / "grow"
+    cfg = small_config()
+    generate(3, out, scenes=scenes, workers=1, seed=3, config=cfg, progress=False)
+    report = generate(8, out, scenes=scenes, workers=1, seed=3, config=cfg, progress=False)
+    assert report["samples"] == 8 and report["made_now"] == 5
+    ds = Dataset(out)
+    indices = [ds[i].label["sample_index"] for i in range(len(ds))]
+    assert len(indices) == len(set(indices)) == 8
+    ds.close()
+    assert check(out) == []
+
+
+def test_rerun_with_other_settings_is_refused(scenes, dataset):
+    out, _ = dataset
+    from dataengine.errors import UserError
+    with pytest.raises(UserError, match="different seed"):
+        generate(8, out, scenes=scenes, workers=1, seed=99, config=small_config(), progress=False)
+
+
+def test_resume_after_a_killed_run_gives_the_clean_result(scenes, tmp_path):
+    n = 10
+    shard = {"val_fraction": 0.34, "max_bytes": 200_000}  # several small shards: some close before the kill
+    clean = tmp_path / "clean"
+    generate(n, clean, scenes=scenes, workers=1, seed=5, config=small_config(**shard), progress=False)
+    killed = tmp_path / "killed"
+    code = (f"import sys; sys.path.insert(0, {str(ROOT)!r}); sys.path.insert(0, {str(ROOT / 'tests')!r})\n"
+            "from test_generate import small_config\nfrom dataengine.generate import generate\n"
+            f"generate({n}, {str(killed)!r}, scenes={str(scenes)!r}, workers=1, seed=5, "
+            f"config=small_config(**{shard!r}), progress=False)\n")
+    proc = subprocess.Popen([sys.executable, "-c", code], env={**os.environ, "PYTHONPATH": str(ROOT)})
+    deadline = time.time() + 120
+    while time.time() < deadline and proc.poll() is None:
+        m = killed / "manifest.json"
+        if m.exists() and json.loads(m.read_text())["shards"] and list(killed.glob("*.partial")):
+            break
+        time.sleep(0.05)
+    assert proc.poll() is None, "the run finished before it could be killed"
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert list(killed.glob("*.partial"))   # it died with a shard half-written
+    report = generate(n, killed, scenes=scenes, workers=1, seed=5, config=small_config(**shard), progress=False)
+    assert report["samples"] == n
+    assert not list(killed.glob("*.partial"))
+    assert shard_digests(killed) == shard_digests(clean)
+    assert check(killed) == []
+
+
+def test_check_finds_a_truncated_shard(dataset, tmp_path):
+    out, _ = dataset
+    shard = sorted(out.glob("*.mcap"))[0]
+    broken = tmp_path / shard.name
+    data = shard.read_bytes()
+    broken.write_bytes(data[: len(data) // 2])
+    problems = check(broken)
+    assert len(problems) == 1 and "truncated" in problems[0] and str(broken) in problems[0]
+
+
+def test_builtin_sim_scenes_generate(tmp_path):
+    report = generate(2, tmp_path / "sim", workers=1, seed=0, config=load_config(None, sim_scenes=2), progress=False)
+    assert report["samples"] == 2
+    s = dataengine.read_sample(tmp_path / "sim", 0)
+    assert s.label["scene_id"].startswith("sim-") and s.label["image"] == {"width": 1280, "height": 720}
+    assert check(tmp_path / "sim") == []
