@@ -92,6 +92,8 @@ def generate(
                                              "(default 300)."),
     no_jitter: bool = typer.Option(False, "--no-jitter", help="Point at exact box centres (ablation)."),
     no_hand_aug: bool = typer.Option(False, "--no-hand-aug", help="One fixed hand shape and appearance (ablation)."),
+    video: bool = typer.Option(True, "--video/--no-video", help="--no-video stores only the keyframe images "
+                               "(several times faster; enough for stage-1 training on ground-truth pauses)."),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
 ):
     """Make (or continue) a dataset of pointing-gesture samples in MCAP shards."""
@@ -102,6 +104,8 @@ def generate(
         overrides["target"] = {"jitter": 0.0}
     if no_hand_aug:
         overrides["hand"] = {"augment": False}
+    if not video:
+        overrides["render"] = {"video": False}
     cfg = load_config(config, **overrides)
     report = run(n, out, scenes=scenes, workers=workers, seed=seed, config=cfg, progress=not quiet,
                  intrinsics=_parse_intrinsics(intrinsics), depth_scale=depth_scale)

@@ -65,6 +65,7 @@ class HandConfig:
 
 @dataclass(frozen=True)
 class RenderConfig:
+    video: bool = True          # False: keyframe images only (fast datasets for stage-1 training)
     video_codec: str = "h264"
     crf: int = 23               # x264 constant rate factor (lower = better, bigger)
     preset: str = "ultrafast"

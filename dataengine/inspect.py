@@ -60,15 +60,17 @@ def check_sample(sample: Sample) -> list[str]:
     K = Intrinsics.from_dict(label["intrinsics"])
     F = label["num_frames"]
     # Video: every stored frame decodes, at the image size, opening on a keyframe.
-    try:
-        frames = sample.frames()
-    except Exception as e:  # a decoder error of any kind means the stream is broken
-        return problems + [f"{where}: video does not decode ({e})"]
-    if len(frames) != F or any(f.shape != (K.height, K.width, 3) for f in frames):
-        problems.append(f"{where}: video gives {len(frames)} frames of {frames[0].shape if frames else None}, "
-                        f"label says {F} of {K.height}x{K.width}")
-    if [f for f, _ in sample.video] != label["video_frames"] or label["video_frames"][:1] != [0]:
-        problems.append(f"{where}: stored video frames differ from the label's video_frames")
+    frames = None
+    if sample.video or label["video_frames"]:
+        try:
+            frames = sample.frames()
+        except Exception as e:  # a decoder error of any kind means the stream is broken
+            return problems + [f"{where}: video does not decode ({e})"]
+        if len(frames) != F or any(f.shape != (K.height, K.width, 3) for f in frames):
+            problems.append(f"{where}: video gives {len(frames)} frames of {frames[0].shape if frames else None}, "
+                            f"label says {F} of {K.height}x{K.width}")
+        if [f for f, _ in sample.video] != label["video_frames"] or label["video_frames"][:1] != [0]:
+            problems.append(f"{where}: stored video frames differ from the label's video_frames")
     depth = sample.depth()
     if depth.shape != (K.height, K.width):
         problems.append(f"{where}: depth is {depth.shape}, image is {K.height}x{K.width}")
@@ -86,9 +88,12 @@ def check_sample(sample: Sample) -> list[str]:
         problems.append(f"{where}: keyframe images at {[k for k, _ in sample.keyframes]}, label says {label['keyframes']}")
     else:
         for (k, _), img in zip(sample.keyframes, sample.keyframe_images()):
-            err = np.abs(img.astype(np.float32) - frames[k].astype(np.float32)).mean() if k < len(frames) else 1e9
-            if err > 6.0:
-                problems.append(f"{where}: keyframe image {k} differs from video frame {k} (mean |diff| {err:.1f})")
+            if img.shape != (K.height, K.width, 3):
+                problems.append(f"{where}: keyframe image {k} is {img.shape}, image is {K.height}x{K.width}")
+            elif frames is not None:
+                err = np.abs(img.astype(np.float32) - frames[k].astype(np.float32)).mean() if k < len(frames) else 1e9
+                if err > 6.0:
+                    problems.append(f"{where}: keyframe image {k} differs from video frame {k} (mean |diff| {err:.1f})")
     # Landmarks: pixels are the projections of the 3D points.
     uv = project(sample.landmarks_cam.astype(np.float64), K)
     finite = np.isfinite(uv).all(axis=-1)

@@ -78,6 +78,9 @@ class Sample:
     def frames(self) -> list[np.ndarray]:
         """All `num_frames` RGB frames; a frame that was not stored repeats the previous one."""
         from dataengine.video import decode_h264
+        if not self.video:
+            raise UserError(f"sample {self.label.get('sample_index')} has no video (made with --no-video); "
+                            "use keyframe_images()")
         decoded = decode_h264([p for _, p in self.video])
         stored = [f for f, _ in self.video]
         if len(decoded) != len(stored):
@@ -353,7 +356,7 @@ def read_manifest(root: str | Path) -> dict:
 
 
 class Dataset:
-    """The samples of a dataset folder (or of one shard), optionally one split, in order."""
+    """The samples of a dataset folder (or of one shard), optionally one split, by sample index."""
 
     def __init__(self, path: str | Path, split: str | None = None):
         self.root = Path(path)
@@ -368,6 +371,7 @@ class Dataset:
                 if split is not None and sh["split"] != split:
                     continue
                 self._entries += [(self.root / sh["file"], i) for i in sh["samples"]]
+            self._entries.sort(key=lambda e: e[1])  # dataset order is sample-index order
         self._readers: dict[Path, ShardReader] = {}
 
     def __len__(self) -> int:

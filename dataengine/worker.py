@@ -241,8 +241,8 @@ class Engine:
         scene = prep.scene
         K = scene.intrinsics
         bg = scene.rgb
-        frame = I420Frame(bg)
-        enc = H264Encoder(K.width, K.height, cfg.motion.fps, cfg.render.crf, cfg.render.preset)
+        frame = I420Frame(bg) if cfg.render.video else None
+        enc = H264Encoder(K.width, K.height, cfg.motion.fps, cfg.render.crf, cfg.render.preset) if frame else None
         F = plan.num_frames
         lm_px = np.zeros((F, LM.COUNT, 2), np.float32)
         lm_cam = np.zeros((F, LM.COUNT, 3), np.float32)
@@ -253,14 +253,18 @@ class Engine:
         t_render = 0.0
         rendered = 0
         region_pixels = 0
+        with_video = cfg.render.video
         for k in range(F):
-            if k == 0 or plan.moving[k]:
+            moving = k == 0 or bool(plan.moving[k])
+            if moving:
                 self.hand.place(plan.tips[k], plan.directions[k], plan.rolls[k], prep.up)
                 lm = self.hand.landmarks()
                 uv = project(lm, K)
-                centres, radii = self.hand.bounding_spheres()
-                region = hand_region(centres, radii, K)
-                if prev_region is not None:
+                vis = self._landmarks_visible(prep, lm, uv)
+            # Without video only the keyframes are rendered (the hand rests there: same pose).
+            if (moving and with_video) or (not with_video and k in keyset):
+                region = hand_region(*self.hand.bounding_spheres(), K)
+                if prev_region is not None and with_video:
                     frame.reset(prev_region.x0, prev_region.y0, prev_region.w, prev_region.h)
                 last_window = None
                 if region is not None:
@@ -272,11 +276,12 @@ class Engine:
                     ys, xs = region.slices
                     window, _ = composite(bg[ys, xs], scene.depth[ys, xs], rgb, depth,
                                           cfg.render.occlusion_margin, cfg.render.feather)
-                    frame.paste(region.x0, region.y0, window)
+                    if with_video:
+                        frame.paste(region.x0, region.y0, window)
                     last_window = (region, window)
                 prev_region = region
-                video += enc.encode(frame.buf, k)
-                vis = self._landmarks_visible(prep, lm, uv)
+                if with_video:
+                    video += enc.encode(frame.buf, k)
             lm_px[k], lm_cam[k], visible[k] = uv, lm, vis
             if k in keyset:
                 full = bg.copy()
@@ -286,7 +291,8 @@ class Engine:
                 ok, jpg = cv2.imencode(".jpg", full[:, :, ::-1],
                                        [cv2.IMWRITE_JPEG_QUALITY, cfg.render.keyframe_jpeg_quality])
                 keyframes.append((k, jpg.tobytes()))
-        video += enc.flush()
+        if enc is not None:
+            video += enc.flush()
         stats = {"frames": F, "rendered_frames": rendered, "time_hand_render": t_render,
                  "mean_region_pixels": region_pixels / max(rendered, 1)}
         return Sample({}, video, keyframes, prep.depth_png, lm_px, lm_cam, visible, stats)

@@ -196,3 +196,18 @@ def test_builtin_sim_scenes_generate(tmp_path):
     s = dataengine.read_sample(tmp_path / "sim", 0)
     assert s.label["scene_id"].startswith("sim-") and s.label["image"] == {"width": 1280, "height": 720}
     assert check(tmp_path / "sim") == []
+
+
+def test_no_video_mode_stores_keyframes_that_match_the_video(scenes, dataset, tmp_path):
+    out, _ = dataset
+    cfg = load_config(None, samples_per_scene_block=2, shard={"val_fraction": 0.34}, render={"video": False})
+    lite = tmp_path / "lite"
+    generate(4, lite, scenes=scenes, workers=1, seed=3, config=cfg, progress=False)
+    assert check(lite) == []
+    for i in range(4):
+        a, b = dataengine.read_sample(lite, i), dataengine.read_sample(out, i)
+        assert a.label["answer"] == b.label["answer"] and a.label["pauses"] == b.label["pauses"]
+        assert not a.video and a.label["video_frames"] == []
+        assert np.array_equal(a.landmarks_px, b.landmarks_px)
+        for x, y in zip(a.keyframe_images(), b.keyframe_images()):
+            assert np.abs(x.astype(int) - y.astype(int)).mean() < 0.5
