@@ -27,16 +27,20 @@ def i420_planes(buf: np.ndarray, h: int, w: int) -> tuple[np.ndarray, np.ndarray
 class I420Frame:
     """A full I420 frame over a fixed background that takes window updates in place.
 
-    Only the hand's window changes from frame to frame, so converting just that window to I420
-    costs a fraction of converting the whole frame. Windows start at even pixels (4:2:0 chroma).
+    Only the hand's window changes from frame to frame, so converting just that window costs a
+    fraction of converting the whole frame. The planes are the encoder's own input frame, so
+    nothing is copied per frame either (x264 copies its input while encoding, so reuse is safe).
+    Windows start at even pixels (4:2:0 chroma).
     """
 
     def __init__(self, background_rgb: np.ndarray):
         self.h, self.w = background_rgb.shape[:2]
-        self.background = rgb_to_i420(background_rgb)
-        self.buf = self.background.copy()
-        self._bg = i420_planes(self.background, self.h, self.w)
-        self._dst = i420_planes(self.buf, self.h, self.w)
+        self._bg = i420_planes(rgb_to_i420(background_rgb), self.h, self.w)
+        self.av_frame = av.VideoFrame(self.w, self.h, "yuv420p")
+        self._dst = tuple(
+            np.frombuffer(p, np.uint8).reshape(p.height, p.line_size)[:, : p.width] for p in self.av_frame.planes)
+        for dst, src in zip(self._dst, self._bg):
+            dst[:] = src
 
     def reset(self, x0: int, y0: int, w: int, h: int) -> None:
         """Restore a window to the background."""
@@ -50,23 +54,28 @@ class I420Frame:
         for scale, (dst, src) in zip((1, 2, 2), zip(self._dst, i420_planes(rgb_to_i420(rgb), h, w))):
             dst[y0 // scale:(y0 + h) // scale, x0 // scale:(x0 + w) // scale] = src
 
+    def rgb(self) -> np.ndarray:
+        """The current frame as RGB (for checks and pictures, not the hot path)."""
+        y, u, v = self._dst
+        return cv2.cvtColor(np.concatenate([y.reshape(-1), u.reshape(-1), v.reshape(-1)]).reshape(-1, self.w),
+                            cv2.COLOR_YUV2RGB_I420)
+
 
 class H264Encoder:
     """One encoder per video: the first packet is an IDR frame with SPS/PPS (Annex B)."""
 
-    def __init__(self, width: int, height: int, fps: int, crf: int = 23, preset: str = "ultrafast"):
+    def __init__(self, width: int, height: int, fps: int, qp: int = 21, preset: str = "ultrafast"):
         cc = av.CodecContext.create("libx264", "w")
         cc.width, cc.height = width, height
         cc.pix_fmt = "yuv420p"
         cc.time_base = fractions.Fraction(1, fps)
         # zerolatency: one packet out per frame in; keyint beyond any sample: only the first is IDR.
-        cc.options = {"preset": preset, "crf": str(crf), "tune": "zerolatency",
+        cc.options = {"preset": preset, "qp": str(qp), "tune": "zerolatency",
                       "x264-params": "keyint=100000:min-keyint=100000:scenecut=0"}
         cc.thread_count = 1  # workers are processes; threads would only contend
         self._cc = cc
 
-    def encode(self, i420: np.ndarray, pts: int) -> list[tuple[int, bytes]]:
-        frame = av.VideoFrame.from_ndarray(i420, format="yuv420p")
+    def encode(self, frame: av.VideoFrame, pts: int) -> list[tuple[int, bytes]]:
         frame.pts = pts
         return [(int(p.pts), bytes(p)) for p in self._cc.encode(frame)]
 

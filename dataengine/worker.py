@@ -242,7 +242,7 @@ class Engine:
         K = scene.intrinsics
         bg = scene.rgb
         frame = I420Frame(bg) if cfg.render.video else None
-        enc = H264Encoder(K.width, K.height, cfg.motion.fps, cfg.render.crf, cfg.render.preset) if frame else None
+        enc = H264Encoder(K.width, K.height, cfg.motion.fps, cfg.render.qp, cfg.render.preset) if frame else None
         F = plan.num_frames
         lm_px = np.zeros((F, LM.COUNT, 2), np.float32)
         lm_cam = np.zeros((F, LM.COUNT, 3), np.float32)
@@ -281,7 +281,7 @@ class Engine:
                     last_window = (region, window)
                 prev_region = region
                 if with_video:
-                    video += enc.encode(frame.buf, k)
+                    video += enc.encode(frame.av_frame, k)
             lm_px[k], lm_cam[k], visible[k] = uv, lm, vis
             if k in keyset:
                 full = bg.copy()

@@ -151,3 +151,17 @@ def test_sampled_hands_cover_left_and_right_and_skin_range():
     assert min(lum) < 0.3 and max(lum) > 0.75
     fixed = [sample_hand(rng, HandConfig(augment=False)) for _ in range(5)]
     assert all(f == fixed[0] for f in fixed)
+
+
+def test_window_updates_of_the_video_frame_equal_a_full_conversion():
+    from dataengine.video import I420Frame
+    rng = np.random.default_rng(0)
+    bg = rng.integers(0, 255, (72, 100, 3), dtype=np.uint8)
+    frame = I420Frame(bg)
+    patch = rng.integers(0, 255, (20, 30, 3), dtype=np.uint8)
+    frame.paste(40, 10, patch)
+    full = bg.copy()
+    full[10:30, 40:70] = patch
+    assert np.abs(frame.rgb().astype(int) - I420Frame(full).rgb().astype(int)).max() == 0
+    frame.reset(40, 10, 30, 20)
+    assert np.array_equal(frame.rgb(), I420Frame(bg).rgb())
