@@ -35,7 +35,7 @@ def bare_region_render_ms(width: int, height: int, repeats: int = 200) -> float:
     hand = HandModel()
     renderer = RegionRenderer(hand.model, hand.camera_id)
     hand.set_hand("right", HandShape(), HandAppearance())
-    renderer.set_geom_groups((hand.geom_group,))
+    renderer.set_groups(*hand.render_groups)
     K = Intrinsics(920.0, 920.0, 639.5, 359.5, 1280, 720)
     target = np.array([0.0, 0.05, 0.75])
     d = np.array([-0.6, 0.5, 0.35])

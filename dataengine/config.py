@@ -54,6 +54,7 @@ class MotionConfig:
 
 @dataclass(frozen=True)
 class HandConfig:
+    surface: str = "skin"       # "skin": smooth skinned mesh; "capsules": the bare primitives
     right_fraction: float = 0.7
     scale: tuple[float, float] = (0.85, 1.12)
     finger_length: tuple[float, float] = (0.92, 1.08)
@@ -163,5 +164,7 @@ def validate(cfg: GenConfig) -> None:
         raise UserError(f"target.jitter must be in [0, 0.5), got {cfg.target.jitter}")
     if not 0 <= cfg.shard.val_fraction < 1:
         raise UserError(f"shard.val_fraction must be in [0, 1), got {cfg.shard.val_fraction}")
+    if cfg.hand.surface not in ("skin", "capsules"):
+        raise UserError(f"hand.surface must be skin or capsules, got {cfg.hand.surface!r}")
     if cfg.motion.fps <= 0:
         raise UserError(f"motion.fps must be positive, got {cfg.motion.fps}")

@@ -12,6 +12,7 @@ exact and their pixels follow from the camera intrinsics.
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 
 import mujoco
@@ -128,8 +129,7 @@ class _Builder:
     def __init__(self, side: str):
         self.side = side
         self.M = np.eye(3) if side == "right" else _MIRROR
-        self.group = 1 if side == "right" else 2
-        self.lines: list[str] = []
+        self.group = primitive_group(side)
 
     def pos(self, p) -> str:
         return _fmt(self.M @ np.asarray(p, dtype=float))
@@ -142,10 +142,10 @@ class _Builder:
         a = np.asarray(a, dtype=float)
         return _fmt(a if self.side == "right" else -(self.M @ a))
 
-    def geom(self, name, kind, mat, **attrs) -> str:
+    def geom(self, name, kind, mat, group=None, **attrs) -> str:
         extra = " ".join(f'{k}="{v}"' for k, v in attrs.items())
         return (f'<geom name="{self.side}_{name}" type="{kind}" material="{self.side}_{mat}" '
-                f'group="{self.group}" {extra}/>')
+                f'group="{self.group if group is None else group}" {extra}/>')
 
     def capsule(self, name, a, b, r, mat="skin"):
         return self.geom(name, "capsule", mat, fromto=f"{self.pos(a)} {self.pos(b)}", size=f"{r:.6g}")
@@ -203,20 +203,35 @@ class _Builder:
               f'<joint name="{b.side}_wrist_dev" axis="{b.axis((0, 0, 1))}"/>',
               b.capsule("forearm_0", (-0.012, 0, -0.001), (-0.13, 0, -0.001), 0.0245),
               b.capsule("forearm_1", (-0.13, 0, -0.001), (-FOREARM_LEN, 0, -0.001), 0.0295),
-              b.geom("sleeve", "cylinder", "sleeve", pos=b.pos((-0.21, 0, 0)),
+              b.geom("sleeve", "cylinder", "sleeve", group=surface_group(b.side), pos=b.pos((-0.21, 0, 0)),
                      quat=b.quat(np.array([[0, 0, 1], [0, 1, 0], [-1, 0, 0.0]])),
                      size="0.04 0.09"),
               "</body>", "</body>"]
         return "\n".join(L)
 
 
-def hand_mjcf() -> str:
+# Render groups. The smooth skin and the sleeve of a side share a group (1 right, 2 left); the
+# primitives the skin is built from (and that bound the hand for region rendering) sit in 3 / 4;
+# group 5 is never drawn.
+HIDDEN_GROUP = 5
+
+
+def surface_group(side: str) -> int:
+    return 1 if side == "right" else 2
+
+
+def primitive_group(side: str) -> int:
+    return 3 if side == "right" else 4
+
+
+def hand_mjcf(skins: dict[str, str] | None = None) -> str:
     """MJCF with both hands and a camera at the origin whose frame is the OpenCV camera frame.
 
     World coordinates are therefore camera coordinates: a target back-projected from the scene's
-    depth is directly a hand-model position.
+    depth is directly a hand-model position. `skins` holds a <skin> element per side.
     """
     bodies = "\n".join(_Builder(side).build() for side in SIDES)
+    deformable = f"<deformable>{''.join(skins.values())}</deformable>" if skins else ""
     mats = "\n".join(
         f'<material name="{s}_skin" rgba="0.8 0.62 0.5 1" specular="0.15" shininess="0.25"/>'
         f'<material name="{s}_sleeve" rgba="0.2 0.3 0.5 1" specular="0.05" shininess="0.1"/>'
@@ -239,16 +254,50 @@ def hand_mjcf() -> str:
             focalpixel="64 64" principalpixel="0 0"/>
 {bodies}
   </worldbody>
+  {deformable}
 </mujoco>"""
 
 
 # --- Runtime model: shape, appearance, pose -----------------------------------------------------
 
-class HandModel:
-    """A compiled two-hand model plus the bookkeeping to reshape, recolour and pose one hand."""
+SURFACES = ("skin", "capsules")
 
-    def __init__(self):
-        self.model = mujoco.MjModel.from_xml_string(hand_mjcf())
+
+@functools.lru_cache(maxsize=1)
+def _skins_xml() -> dict[str, str]:
+    """The smooth skin of both hands, built once per process from the primitives at the bind pose."""
+    from dataengine.hand_mesh import build_skin, mirror_skin, skin_xml
+    m = mujoco.MjModel.from_xml_string(hand_mjcf())
+    d = mujoco.MjData(m)
+    right = [g for g in range(m.ngeom) if m.geom(g).name.startswith("right_") and m.geom(g).name != "right_sleeve"]
+    adr = m.jnt_qposadr[m.joint("right_root").id]
+    d.qpos[adr:adr + 7] = [0, 0, 0, 1, 0, 0, 0]
+    pose = HandPose()
+    for f, names in [("thumb", THUMB_JOINTS)] + [(f, FINGER_JOINTS) for f in FINGERS]:
+        for n, q in zip(names, pose.fingers[f]):
+            d.qpos[m.jnt_qposadr[m.joint(f"right_{f}_{n}").id]] = q
+    d.qpos[m.jnt_qposadr[m.joint("right_wrist_flex").id]] = pose.wrist_flex
+    mujoco.mj_kinematics(m, d)
+    skin = build_skin(m, d, np.array(right))
+    names = {b: m.body(b).name for b in range(m.nbody)}
+    to_left = {b: m.body("left_" + names[b][len("right_"):]).id for b in skin.bones}
+    left = mirror_skin(skin, to_left)
+    return {side: skin_xml(sk, f"{side}_skin", f"{side}_skin", surface_group(side), names)
+            for side, sk in (("right", skin), ("left", left))}
+
+
+class HandModel:
+    """A compiled two-hand model plus the bookkeeping to reshape, recolour and pose one hand.
+
+    surface "skin" draws the smooth skinned mesh (what MediaPipe recognises as a hand);
+    "capsules" draws the primitives themselves (the ablation, and for debugging).
+    """
+
+    def __init__(self, surface: str = "skin"):
+        if surface not in SURFACES:
+            raise ValueError(f"hand surface must be one of {SURFACES}, got {surface!r}")
+        self.surface = surface
+        self.model = mujoco.MjModel.from_xml_string(hand_mjcf(_skins_xml() if surface == "skin" else None))
         self.data = mujoco.MjData(self.model)
         m = self.model
         self._nominal = {
@@ -278,13 +327,24 @@ class HandModel:
             ids["wrist"] = [m.jnt_qposadr[m.joint(f"{side}_wrist_{n}").id] for n in ("flex", "dev")]
             self._ids[side] = ids
         self.camera_id = m.camera("cam").id
+        self._skin = {}
+        for k in range(m.nskin):
+            side = m.skin(k).name.split("_")[0]
+            v0, nv = m.skin_vertadr[k], m.skin_vertnum[k]
+            b0, nb = m.skin_boneadr[k], m.skin_bonenum[k]
+            self._skin[side] = {"id": k, "verts": slice(v0, v0 + nv), "bones": slice(b0, b0 + nb),
+                                "vert0": m.skin_vert[v0:v0 + nv].copy(),
+                                "bind0": m.skin_bonebindpos[b0:b0 + nb].copy()}
         self._part_cache: dict = {}
         self._local = np.zeros((LM.COUNT, 3))
         self.set_hand("right", HandShape(), HandAppearance())
 
     @property
-    def geom_group(self) -> int:
-        return 1 if self.side == "right" else 2
+    def render_groups(self) -> tuple[tuple[int, ...], tuple[int, ...]]:
+        """(geom groups, skin groups) to draw for the active hand."""
+        if self.surface == "skin":
+            return (surface_group(self.side),), (surface_group(self.side),)
+        return (surface_group(self.side), primitive_group(self.side)), ()
 
     @property
     def geoms(self) -> np.ndarray:
@@ -345,15 +405,20 @@ class HandModel:
         m.geom_pos[ids["geoms"]] *= s
         m.geom_size[ids["geoms"]] *= s
         m.site_pos[ids["sites"]] *= s
+        sk = self._skin.get(side)
+        if sk is not None:  # the skin scales with the bones; width is an offset along its normals
+            m.skin_vert[sk["verts"]] = sk["vert0"] * s
+            m.skin_bonebindpos[sk["bones"]] = sk["bind0"] * s
+            m.skin_inflate[sk["id"]] = (shape.finger_width - 1.0) * 0.008 * s
         # Appearance.
         m.mat_rgba[ids["skin_mat"], :3] = appearance.skin_rgb
         m.mat_specular[ids["skin_mat"]] = appearance.specular
         m.mat_shininess[ids["skin_mat"]] = appearance.shininess
         sleeve = ids["sleeve_geom"]
         if appearance.sleeve_rgb is None:
-            m.geom_group[sleeve] = 4  # never rendered
+            m.geom_group[sleeve] = HIDDEN_GROUP
         else:
-            m.geom_group[sleeve] = self.geom_group
+            m.geom_group[sleeve] = surface_group(side)
             m.mat_rgba[ids["sleeve_mat"], :3] = appearance.sleeve_rgb
             # The sleeve covers the forearm from sleeve_start to the forearm's end.
             # It runs past the forearm's rounded end so no skin shows beyond the cuff.
@@ -402,12 +467,13 @@ class HandModel:
         """
         m, d = self.model, self.data
         g = self.geoms
-        g = g[m.geom_group[g] == self.geom_group]
+        g = g[m.geom_group[g] != HIDDEN_GROUP]
         size, kind = m.geom_size[g], m.geom_type[g]
         pos, axis = d.geom_xpos[g], d.geom_xmat[g].reshape(-1, 3, 3)[:, :, 2]
         long = (kind == mujoco.mjtGeom.mjGEOM_CAPSULE) | (kind == mujoco.mjtGeom.mjGEOM_CYLINDER)
         half = np.where(long, size[:, 1], 0.0)[:, None]
-        radius = np.where(long, size[:, 0], size.max(axis=1))
+        # The skin bulges a little past its primitives (smooth union, inflation).
+        radius = np.where(long, size[:, 0], size.max(axis=1)) + (0.004 if self.surface == "skin" else 0.0)
         centres = np.concatenate([pos + half * axis, pos - half * axis])
         return centres, np.concatenate([radius, radius])
 

@@ -105,11 +105,14 @@ class RegionRenderer:
         self._znear = np.float64(np.float32(model.vis.map.znear * extent))
         self._zfar = np.float64(np.float32(model.vis.map.zfar * extent))
 
-    def set_geom_groups(self, groups: tuple[int, ...]) -> None:
-        """Only geoms in these groups are drawn."""
+    def set_groups(self, geom_groups: tuple[int, ...], skin_groups: tuple[int, ...] = ()) -> None:
+        """Only geoms and skins in these groups are drawn."""
         self.option.geomgroup[:] = 0
-        for g in groups:
+        self.option.skingroup[:] = 0
+        for g in geom_groups:
             self.option.geomgroup[g] = 1
+        for g in skin_groups:
+            self.option.skingroup[g] = 1
 
     def _ensure_buffer(self, w: int, h: int) -> None:
         bw, bh = self._buffer

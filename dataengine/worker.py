@@ -61,7 +61,7 @@ class Engine:
 
     def __init__(self, cfg: GenConfig, cache_size: int = 4):
         self.cfg = cfg
-        self.hand = HandModel()
+        self.hand = HandModel(cfg.hand.surface)
         self.renderer = RegionRenderer(self.hand.model, self.hand.camera_id)
         self._scenes: OrderedDict[str, PreparedScene] = OrderedDict()
         self._cache_size = cache_size
@@ -109,7 +109,7 @@ class Engine:
         side, shape, appearance, pose = sample_hand(rng, cfg.hand)
         self.hand.set_hand(side, shape, appearance)
         self.hand.set_pose(pose)
-        self.renderer.set_geom_groups((self.hand.geom_group,))
+        self.renderer.set_groups(*self.hand.render_groups)
         self._set_lighting(prep, rng)
 
         failures = {"targets": 0, "placement": 0}

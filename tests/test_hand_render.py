@@ -17,17 +17,17 @@ TARGET = np.array([0.05, 0.1, 0.8])
 DIRECTION = np.array([-0.6, 0.5, 0.3]) / np.linalg.norm([-0.6, 0.5, 0.3])
 
 
-@pytest.fixture(scope="module")
-def rig():
-    hand = HandModel()
+@pytest.fixture(scope="module", params=["skin", "capsules"])
+def rig(request):
+    hand = HandModel(request.param)
     renderer = RegionRenderer(hand.model, hand.camera_id)
     yield hand, renderer
     renderer.close()
 
 
 def pose_hand(hand, renderer, side="right", shape=HandShape(), pose=HandPose(), roll=0.3):
-    hand.set_hand(side, shape, HandAppearance())
-    renderer.set_geom_groups((hand.geom_group,))
+    hand.set_hand(side, shape, HandAppearance(sleeve_rgb=None))
+    renderer.set_groups(*hand.render_groups)
     hand.point(pose, TARGET, DIRECTION, 0.12, roll, UP)
 
 
@@ -63,7 +63,7 @@ def test_landmark_pixels_lie_on_the_rendered_hand(rig):
     for _ in range(6):
         side, shape, appearance, pose = sample_hand(rng, HandConfig())
         hand.set_hand(side, shape, appearance)
-        renderer.set_geom_groups((hand.geom_group,))
+        renderer.set_groups(*hand.render_groups)
         hand.point(pose, TARGET, DIRECTION, 0.12, rng.uniform(-0.4, 1.0), UP)
         _, depth = renderer.render(hand.data, K)
         uv = np.round(project(hand.landmarks(), K)).astype(int)
@@ -88,6 +88,26 @@ def test_index_ray_passes_through_the_target(rig, side):
     lm = hand.landmarks()
     assert angle_between(lm[LM.INDEX_TIP] - lm[LM.INDEX_MCP], TARGET - lm[LM.INDEX_MCP]) < 1e-6
     assert np.linalg.norm(TARGET - lm[LM.INDEX_TIP]) == pytest.approx(0.12)
+
+
+def test_skin_is_drawn_instead_of_the_capsules():
+    hand = HandModel("skin")
+    renderer = RegionRenderer(hand.model, hand.camera_id)
+    try:
+        pose_hand(hand, renderer)
+        _, skin_depth = renderer.render(hand.data, K)
+        renderer.set_groups((1, 3), ())   # the primitives instead
+        _, caps_depth = renderer.render(hand.data, K)
+        renderer.set_groups((1,), ())     # neither
+        _, none_depth = renderer.render(hand.data, K)
+    finally:
+        renderer.close()
+    assert not none_depth.any()
+    both = (skin_depth > 0) & (caps_depth > 0)
+    # The skin wraps the primitives: nearly the same silhouette, and (but for decimation and
+    # blend-skinning error of a millimetre or two) never behind their surface.
+    assert both.sum() > 0.9 * (caps_depth > 0).sum()
+    assert np.mean(skin_depth[both] <= caps_depth[both] + 0.002) > 0.98
 
 
 def test_left_hand_is_the_mirror_of_the_right(rig):

@@ -1,0 +1,153 @@
+"""A smooth skinned surface for the articulated hand, built from its own primitives.
+
+MediaPipe does not see a hand made of capsules, but does see a smooth skinned mesh: the surface
+shape matters most. So the hand's capsules and ellipsoids are blended into one implicit surface
+(a smooth union of their signed distance fields, which rounds knuckles and webs the fingers like
+skin), meshed by marching cubes (scikit-image) at the pointing pose, and bound to the same bodies
+as a MuJoCo skin: MuJoCo then moves the surface with the joints (linear blend skinning) and the
+landmark sites stay exactly where they were.
+
+The bind pose is the default pointing pose, so a sample's pose is a small deviation from it and
+blend skinning stays faithful; each vertex follows the body of its nearest primitive, blended only
+with that body's parent or child near a joint, so neighbouring fingers never pull on each other.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+# Smooth-union radius: how much the primitives melt into each other (metres).
+BLEND = 0.0045
+# Weight falloff with extra distance to a neighbouring bone's primitive (metres).
+WEIGHT_FALLOFF = 0.003
+VOXEL = 0.0022
+
+
+@dataclass
+class Skin:
+    """A mesh in the hand frame at the bind pose, and per-bone vertex weights."""
+
+    vertices: np.ndarray        # (V, 3) float64, hand frame
+    faces: np.ndarray           # (T, 3) int32, outward (counter-clockwise seen from outside)
+    bones: list[int]            # body ids
+    bind_pos: np.ndarray        # (B, 3) bone positions at the bind pose (hand frame)
+    bind_quat: np.ndarray       # (B, 4)
+    weights: list[tuple[np.ndarray, np.ndarray]]   # per bone: (vertex ids, weights)
+
+
+def _capsule_sdf(p: np.ndarray, a: np.ndarray, b: np.ndarray, r: float) -> np.ndarray:
+    ab = b - a
+    t = np.clip(((p - a) @ ab) / max(ab @ ab, 1e-12), 0.0, 1.0)
+    return np.linalg.norm(p - (a + t[:, None] * ab), axis=1) - r
+
+
+def _ellipsoid_sdf(p: np.ndarray, c: np.ndarray, R: np.ndarray, axes: np.ndarray) -> np.ndarray:
+    q = (p - c) @ R  # into the ellipsoid's frame
+    k0 = np.linalg.norm(q / axes, axis=1)
+    k1 = np.linalg.norm(q / (axes * axes), axis=1)
+    return np.where(k1 > 0, k0 * (k0 - 1.0) / np.maximum(k1, 1e-12), -axes.min())
+
+
+def _smooth_min(a: np.ndarray, b: np.ndarray, k: float) -> np.ndarray:
+    """Polynomial smooth minimum: the union of two surfaces with a fillet of radius ~k."""
+    h = np.clip(0.5 + 0.5 * (b - a) / k, 0.0, 1.0)
+    return b + (a - b) * h - k * h * (1.0 - h)
+
+
+def primitive_sdfs(model: mujoco.MjModel, data: mujoco.MjData, geoms: np.ndarray):
+    """One signed-distance function per geom, at the data's current pose, and its body id."""
+    out = []
+    for g in geoms:
+        kind = model.geom_type[g]
+        c = data.geom_xpos[g].copy()
+        R = data.geom_xmat[g].reshape(3, 3).copy()
+        size = model.geom_size[g].copy()
+        if kind == mujoco.mjtGeom.mjGEOM_CAPSULE:
+            a, b = c - R[:, 2] * size[1], c + R[:, 2] * size[1]
+            fn = (lambda p, a=a, b=b, r=size[0]: _capsule_sdf(p, a, b, r))
+            lo, hi = np.minimum(a, b) - size[0], np.maximum(a, b) + size[0]
+        elif kind == mujoco.mjtGeom.mjGEOM_ELLIPSOID:
+            fn = (lambda p, c=c, R=R, ax=size: _ellipsoid_sdf(p, c, R, ax))
+            lo, hi = c - size.max(), c + size.max()
+        else:
+            continue
+        out.append((fn, int(model.geom_bodyid[g]), lo, hi))
+    return out
+
+
+def build_skin(model: mujoco.MjModel, data: mujoco.MjData, geoms: np.ndarray, voxel: float = VOXEL,
+               target_reduction: float = 0.8) -> Skin:
+    """Mesh the smooth union of the geoms at the current pose and weight it to their bodies."""
+    from skimage.measure import marching_cubes
+
+    prims = primitive_sdfs(model, data, geoms)
+    lo = np.min([p[2] for p in prims], axis=0) - 3 * voxel - BLEND
+    hi = np.max([p[3] for p in prims], axis=0) + 3 * voxel + BLEND
+    axes = [np.arange(lo[i], hi[i] + voxel, voxel) for i in range(3)]
+    grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+    field = np.full(len(grid), 1.0)   # "far outside" until a primitive is near
+    for fn, _, plo, phi in prims:
+        near = np.all((grid >= plo - 2 * BLEND) & (grid <= phi + 2 * BLEND), axis=1)
+        field[near] = _smooth_min(field[near], fn(grid[near]), BLEND)
+    field = field.reshape(len(axes[0]), len(axes[1]), len(axes[2]))
+    verts, faces, _, _ = marching_cubes(field, level=0.0, spacing=(voxel,) * 3)
+    # Quadric decimation keeps the shape with a fifth of the triangles (render cost is per triangle).
+    import fast_simplification
+    verts, faces = fast_simplification.simplify(verts.astype(np.float32), faces.astype(np.int32), target_reduction)
+    verts = verts.astype(np.float64) + lo
+    faces = faces.astype(np.int32)
+    # Outward orientation: the signed volume of a closed outward mesh is positive.
+    v0, v1, v2 = verts[faces[:, 0]], verts[faces[:, 1]], verts[faces[:, 2]]
+    if np.einsum("ij,ij->i", v0, np.cross(v1, v2)).sum() < 0:
+        faces = faces[:, ::-1].copy()
+
+    # Weights: nearest primitive's body, blended with its parent/child bodies near joints.
+    bodies = sorted({b for _, b, _, _ in prims})
+    dist = np.full((len(verts), len(bodies)), np.inf)
+    for fn, b, _, _ in prims:
+        j = bodies.index(b)
+        dist[:, j] = np.minimum(dist[:, j], fn(verts))
+    nearest = np.argmin(dist, axis=1)
+    parent = {b: int(model.body_parentid[b]) for b in bodies}
+    w = np.zeros_like(dist)
+    for j, b in enumerate(bodies):
+        chain = [k for k, c in enumerate(bodies) if c == b or parent.get(c) == b or parent[b] == c]
+        rows = nearest == j
+        if not rows.any():
+            continue
+        dmin = dist[rows, j][:, None]
+        w[np.ix_(rows, chain)] = np.exp(-(dist[np.ix_(rows, chain)] - dmin) / WEIGHT_FALLOFF)
+    w[w < 0.03] = 0
+    w /= w.sum(axis=1, keepdims=True)
+    weights = []
+    for j in range(len(bodies)):
+        ids = np.nonzero(w[:, j])[0]
+        weights.append((ids.astype(np.int32), w[ids, j].astype(np.float32)))
+    return Skin(verts, faces, bodies, data.xpos[bodies].copy(), data.xquat[bodies].copy(), weights)
+
+
+def mirror_skin(skin: Skin, bone_map: dict[int, int]) -> Skin:
+    """The same skin for the mirrored hand (y -> -y), bound to the mirrored bodies."""
+    M = np.diag([1.0, -1.0, 1.0])
+    quats = []
+    for q in skin.bind_quat:
+        R = np.zeros(9)
+        mujoco.mju_quat2Mat(R, q)
+        qm = np.zeros(4)
+        mujoco.mju_mat2Quat(qm, (M @ R.reshape(3, 3) @ M).reshape(9))
+        quats.append(qm)
+    return Skin(skin.vertices * [1, -1, 1], skin.faces[:, ::-1].copy(), [bone_map[b] for b in skin.bones],
+                skin.bind_pos * [1, -1, 1], np.array(quats), skin.weights)
+
+
+def skin_xml(skin: Skin, name: str, material: str, group: int, body_names: dict[int, str]) -> str:
+    """The <skin> element for an MJCF <deformable> block."""
+    f = lambda a: " ".join(f"{x:.6g}" for x in np.asarray(a).reshape(-1))  # noqa: E731
+    bones = "\n".join(
+        f'<bone body="{body_names[b]}" bindpos="{f(p)}" bindquat="{f(q)}" vertid="{" ".join(map(str, ids))}" '
+        f'vertweight="{f(wt)}"/>'
+        for b, p, q, (ids, wt) in zip(skin.bones, skin.bind_pos, skin.bind_quat, skin.weights) if len(ids))
+    return (f'<skin name="{name}" material="{material}" group="{group}" vertex="{f(skin.vertices)}" '
+            f'face="{" ".join(map(str, skin.faces.reshape(-1)))}">\n{bones}\n</skin>')
