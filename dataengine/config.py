@@ -42,8 +42,9 @@ class MotionConfig:
     lift_height: tuple[float, float] = (0.03, 0.10)      # h_max (m)
     # Where the person is: horizontal azimuth of the pointing origin around the targets, measured
     # in the table plane from the image's right (0°) toward the camera (90°), left (180°) and the
-    # far side (270°). The camera's own side is left out: an arm from there fills the view.
-    person_azimuth_deg: tuple[tuple[float, float], ...] = ((-70.0, 30.0), (150.0, 290.0))
+    # far side (270°). People stand beside the table, seen from the side by the camera (the
+    # paper's right-side view); the camera's own side is left out: an arm from there fills the view.
+    person_azimuth_deg: tuple[tuple[float, float], ...] = ((-50.0, 35.0), (145.0, 230.0))
     origin_distance: tuple[float, float] = (0.40, 0.75)  # horizontal, from the first target (m)
     origin_height: tuple[float, float] = (0.25, 0.50)    # above the table (m)
     roll_deg: tuple[float, float] = (-25.0, 60.0)        # wrist roll about the finger, + thumb up
