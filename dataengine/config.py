@@ -76,6 +76,12 @@ class RenderConfig:
     keyframe_jpeg_quality: int = 90
     feather: bool = True        # anti-aliased hand edges
     occlusion_margin: float = 0.005   # hand hidden where the scene is this much nearer (m)
+    # Matching the camera (dataengine.composite.Look): optical blur (px), sensor noise estimated
+    # from the scene, motion blur over this fraction of the frame time, contact shadow opacity.
+    camera_blur: tuple[float, float] = (0.3, 0.8)
+    match_noise: bool = True
+    shutter: tuple[float, float] = (0.3, 0.7)
+    shadow: tuple[float, float] = (0.15, 0.45)
 
 
 @dataclass(frozen=True)

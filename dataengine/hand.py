@@ -269,7 +269,12 @@ def _skins_xml() -> dict[str, str]:
     from dataengine.hand_mesh import build_skin, mirror_skin, skin_xml
     m = mujoco.MjModel.from_xml_string(hand_mjcf())
     d = mujoco.MjData(m)
-    right = [g for g in range(m.ngeom) if m.geom(g).name.startswith("right_") and m.geom(g).name != "right_sleeve"]
+    parts: dict[str, list[int]] = {}
+    for g in range(m.ngeom):
+        name = m.geom(g).name
+        if name.startswith("right_") and name != "right_sleeve":
+            part = name[len("right_"):].split("_")[0]
+            parts.setdefault(part if part in ("thumb",) + FINGERS else "palm", []).append(g)
     adr = m.jnt_qposadr[m.joint("right_root").id]
     d.qpos[adr:adr + 7] = [0, 0, 0, 1, 0, 0, 0]
     pose = HandPose()
@@ -278,7 +283,7 @@ def _skins_xml() -> dict[str, str]:
             d.qpos[m.jnt_qposadr[m.joint(f"right_{f}_{n}").id]] = q
     d.qpos[m.jnt_qposadr[m.joint("right_wrist_flex").id]] = pose.wrist_flex
     mujoco.mj_kinematics(m, d)
-    skin = build_skin(m, d, np.array(right))
+    skin = build_skin(m, d, [np.array(g) for g in parts.values()])
     names = {b: m.body(b).name for b in range(m.nbody)}
     to_left = {b: m.body("left_" + names[b][len("right_"):]).id for b in skin.bones}
     left = mirror_skin(skin, to_left)

@@ -8,8 +8,10 @@ as a MuJoCo skin: MuJoCo then moves the surface with the joints (linear blend sk
 landmark sites stay exactly where they were.
 
 The bind pose is the default pointing pose, so a sample's pose is a small deviation from it and
-blend skinning stays faithful; each vertex follows the body of its nearest primitive, blended only
-with that body's parent or child near a joint, so neighbouring fingers never pull on each other.
+blend skinning stays faithful. Each finger is meshed on its own and the palm (with wrist and
+forearm) on its own: curled fingers touch each other and the thumb rests on the middle finger, and
+one fused surface would tear into webs when a sample moves them apart. Each vertex follows the body
+of its nearest primitive, blended with that body's parent or child near a joint.
 """
 from __future__ import annotations
 
@@ -77,9 +79,63 @@ def primitive_sdfs(model: mujoco.MjModel, data: mujoco.MjData, geoms: np.ndarray
     return out
 
 
-def build_skin(model: mujoco.MjModel, data: mujoco.MjData, geoms: np.ndarray, voxel: float = VOXEL,
+def build_skin(model: mujoco.MjModel, data: mujoco.MjData, parts: list[np.ndarray], voxel: float = VOXEL,
                target_reduction: float = 0.8) -> Skin:
-    """Mesh the smooth union of the geoms at the current pose and weight it to their bodies."""
+    """One closed surface per part (a list of geom ids), at the current pose, weighted to the bodies."""
+    meshes = [_mesh_part(model, data, geoms, voxel, target_reduction) for geoms in parts]
+    offsets = np.cumsum([0] + [len(v) for v, _, _ in meshes])
+    verts = np.concatenate([v for v, _, _ in meshes])
+    faces = np.concatenate([f + o for (_, f, _), o in zip(meshes, offsets)])
+    bodies = sorted({b for _, _, prims in meshes for _, b, _, _ in prims})
+    parent = {b: int(model.body_parentid[b]) for b in bodies}
+    w = np.zeros((len(verts), len(bodies)))
+    for (v, _, prims), o in zip(meshes, offsets):
+        # Distance from each vertex to each body's primitives in its own part (plus the palm
+        # for a finger's base, through the parent link).
+        dist = np.full((len(v), len(bodies)), np.inf)
+        for fn, b, _, _ in prims:
+            j = bodies.index(b)
+            dist[:, j] = np.minimum(dist[:, j], fn(v))
+        nearest = np.argmin(dist, axis=1)
+        rows_all = np.arange(o, o + len(v))
+        for j, b in enumerate(bodies):
+            rows = nearest == j
+            if not rows.any():
+                continue
+            chain = [k for k, c in enumerate(bodies) if c == b or parent.get(c) == b or parent[b] == c]
+            d_chain = dist[np.ix_(rows, chain)]
+            d_chain = np.where(np.isinf(d_chain), _parent_distance(model, data, prims, chain, bodies, v[rows]),
+                               d_chain)
+            w[np.ix_(rows_all[rows], chain)] = np.exp(-(d_chain - dist[rows, j][:, None]) / WEIGHT_FALLOFF)
+    w[w < 0.03] = 0
+    w /= w.sum(axis=1, keepdims=True)
+    weights = []
+    for j in range(len(bodies)):
+        ids = np.nonzero(w[:, j])[0]
+        weights.append((ids.astype(np.int32), w[ids, j].astype(np.float32)))
+    return Skin(verts, faces, bodies, data.xpos[bodies].copy(), data.xquat[bodies].copy(), weights)
+
+
+def _parent_distance(model, data, prims, chain, bodies, v) -> np.ndarray:
+    """Distance to chain bodies that have no primitive in this part: from their body origin.
+
+    A finger's base blends with the palm body; the palm's primitives are in another part, so the
+    distance to the palm is taken to the knuckle (the finger body's origin) instead.
+    """
+    out = np.full((len(v), len(chain)), np.inf)
+    present = {b for _, b, _, _ in prims}
+    for k, j in enumerate(chain):
+        b = bodies[j]
+        if b in present:
+            continue
+        child = [c for c in present if int(model.body_parentid[c]) == b]
+        if child:  # the joint where this part hangs from body b
+            out[:, k] = np.linalg.norm(v - data.xpos[child[0]], axis=1) + 0.004
+    return out
+
+
+def _mesh_part(model, data, geoms, voxel, target_reduction):
+    """Marching cubes over the smooth union of one part's primitives, decimated."""
     from skimage.measure import marching_cubes
 
     prims = primitive_sdfs(model, data, geoms)
@@ -102,30 +158,7 @@ def build_skin(model: mujoco.MjModel, data: mujoco.MjData, geoms: np.ndarray, vo
     v0, v1, v2 = verts[faces[:, 0]], verts[faces[:, 1]], verts[faces[:, 2]]
     if np.einsum("ij,ij->i", v0, np.cross(v1, v2)).sum() < 0:
         faces = faces[:, ::-1].copy()
-
-    # Weights: nearest primitive's body, blended with its parent/child bodies near joints.
-    bodies = sorted({b for _, b, _, _ in prims})
-    dist = np.full((len(verts), len(bodies)), np.inf)
-    for fn, b, _, _ in prims:
-        j = bodies.index(b)
-        dist[:, j] = np.minimum(dist[:, j], fn(verts))
-    nearest = np.argmin(dist, axis=1)
-    parent = {b: int(model.body_parentid[b]) for b in bodies}
-    w = np.zeros_like(dist)
-    for j, b in enumerate(bodies):
-        chain = [k for k, c in enumerate(bodies) if c == b or parent.get(c) == b or parent[b] == c]
-        rows = nearest == j
-        if not rows.any():
-            continue
-        dmin = dist[rows, j][:, None]
-        w[np.ix_(rows, chain)] = np.exp(-(dist[np.ix_(rows, chain)] - dmin) / WEIGHT_FALLOFF)
-    w[w < 0.03] = 0
-    w /= w.sum(axis=1, keepdims=True)
-    weights = []
-    for j in range(len(bodies)):
-        ids = np.nonzero(w[:, j])[0]
-        weights.append((ids.astype(np.int32), w[ids, j].astype(np.float32)))
-    return Skin(verts, faces, bodies, data.xpos[bodies].copy(), data.xquat[bodies].copy(), weights)
+    return verts, faces, prims
 
 
 def mirror_skin(skin: Skin, bone_map: dict[int, int]) -> Skin:

@@ -6,6 +6,7 @@ expensive and does not change the result: the compiled hand, the GL context, pre
 """
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections import OrderedDict
 from dataclasses import dataclass
@@ -13,11 +14,12 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from dataengine.composite import composite
+from dataengine.composite import Look, composite, scene_noise_sigma, shadow_window
+from dataengine.geometry import backproject_depth
 from dataengine.config import GenConfig
 from dataengine.geometry import angle_between, estimate_table_plane, project
 from dataengine.hand import HandModel, sample_hand
-from dataengine.render import RegionRenderer, hand_region
+from dataengine.render import Region, RegionRenderer, hand_region
 from dataengine.shards import Sample
 from dataengine.targets import TargetError, feasible_tasks, select_targets
 from dataengine.tasks import phrase
@@ -27,7 +29,7 @@ from schemas import gesture as G
 from schemas import landmarks as LM
 from schemas import shard as S
 from schemas.answer import format_answer
-from schemas.scene import Scene
+from schemas.scene import Intrinsics, Scene
 
 
 class SampleFailure(Exception):
@@ -42,6 +44,8 @@ class PreparedScene:
     depth_png: bytes
     brightness: float
     candidates: list[dict]
+    noise_sigma: float        # the camera's sensor noise, estimated from the image
+    on_table: np.ndarray      # H×W bool: pixels that see the table plane (for shadows)
 
 
 def sample_seed(dataset_seed: int, index: int) -> int:
@@ -86,8 +90,13 @@ class Engine:
                 up, d = estimate_table_plane(scene.depth, scene.intrinsics)
             except ValueError as e:
                 raise SampleFailure(f"scene {scene.scene_id}: {e}") from None
-        prep = PreparedScene(scene, up / np.linalg.norm(up), d, encode_depth_png(scene.depth),
-                             float(scene.rgb.mean() / 255.0), [c.to_dict() for c in scene.candidates])
+        up = up / np.linalg.norm(up)
+        scene = _even_sized(scene)
+        pts, vu = backproject_depth(scene.depth, scene.intrinsics)
+        on_table = np.zeros(scene.depth.shape, bool)
+        on_table[vu[:, 0], vu[:, 1]] = np.abs(pts @ up + d) < 0.012 * max(1.0, d)
+        prep = PreparedScene(scene, up, d, encode_depth_png(scene.depth), float(scene.rgb.mean() / 255.0),
+                             [c.to_dict() for c in scene.candidates], scene_noise_sigma(scene.rgb), on_table)
         self._scenes[key] = prep
         while len(self._scenes) > self._cache_size:
             self._scenes.popitem(last=False)
@@ -99,6 +108,7 @@ class Engine:
         t_start = time.perf_counter()
         cfg = self.cfg
         prep = self.prepare(scene)
+        scene = prep.scene
         rng = np.random.default_rng(seed)
         tasks = feasible_tasks(scene, cfg.tasks, cfg.target)
         if not tasks:
@@ -110,7 +120,9 @@ class Engine:
         self.hand.set_hand(side, shape, appearance)
         self.hand.set_pose(pose)
         self.renderer.set_groups(*self.hand.render_groups)
-        self._set_lighting(prep, rng)
+        rc = cfg.render
+        look = Look(blur_sigma=rng.uniform(*rc.camera_blur), noise_sigma=prep.noise_sigma if rc.match_noise else 0.0,
+                    shutter=rng.uniform(*rc.shutter), shadow=rng.uniform(*rc.shadow))
 
         failures = {"targets": 0, "placement": 0}
         for _ in range(cfg.motion.retries):
@@ -130,7 +142,8 @@ class Engine:
                                 f"({failures['targets']} target, {failures['placement']} placement failures)")
 
         instruction = phrase(task, len(targets), rng)
-        data = self._render_video(prep, plan)
+        self._set_lighting(prep, rng, targets[0].pixel)
+        data = self._render_video(prep, plan, look, rng)
 
         K = scene.intrinsics
         errors = []
@@ -171,15 +184,24 @@ class Engine:
         data.stats["time_total"] = time.perf_counter() - t_start
         return data
 
-    def _set_lighting(self, prep: PreparedScene, rng: np.random.Generator) -> None:
-        """Hand lighting from above the table, scaled to the scene's overall brightness."""
+    def _set_lighting(self, prep: PreparedScene, rng: np.random.Generator, around: tuple[float, float]) -> None:
+        """Hand lighting from above the table, its brightness and colour taken from the scene
+        around where the hand will point (the light that falls there falls on the hand too)."""
         m = self.hand.model
-        b = np.clip(prep.brightness / 0.45, 0.6, 1.5)
-        m.vis.headlight.ambient[:] = rng.uniform(0.25, 0.4) * b
-        m.vis.headlight.diffuse[:] = rng.uniform(0.3, 0.5) * b
+        H, W = prep.scene.depth.shape
+        u, v = int(around[0]), int(around[1])
+        r = max(H, W) // 8
+        patch = prep.scene.rgb[max(0, v - r): v + r, max(0, u - r): u + r].reshape(-1, 3).astype(np.float64)
+        mean = patch.mean(axis=0) / 255.0 if len(patch) else np.full(3, prep.brightness)
+        # Mostly white light with a little of the surroundings' colour (bounce light).
+        tint = 1.0 + 0.3 * (np.clip(mean / max(mean.mean(), 1e-3), 0.7, 1.3) - 1.0)
+        tint /= tint.max()
+        b = float(np.clip(mean.mean() / 0.45, 0.55, 1.5)) * rng.uniform(0.85, 1.15)
+        m.vis.headlight.ambient[:] = rng.uniform(0.25, 0.4) * b * tint
+        m.vis.headlight.diffuse[:] = rng.uniform(0.3, 0.5) * b * tint
         down = -prep.up + rng.normal(0, 0.35, 3) + np.array([0, 0, rng.uniform(0.0, 0.6)])
         m.light_dir[0] = down / np.linalg.norm(down)
-        m.light_diffuse[0] = rng.uniform(0.3, 0.6) * b
+        m.light_diffuse[0] = rng.uniform(0.3, 0.6) * b * tint
 
     def _plan(self, prep: PreparedScene, points: np.ndarray, rng: np.random.Generator) -> GesturePlan | None:
         """A gesture whose pause poses are physically plausible and in view, or None."""
@@ -236,7 +258,22 @@ class Engine:
         vis &= ~((z > 0) & (z < lm[:, 2] - self.cfg.render.occlusion_margin - 0.01))
         return vis
 
-    def _render_video(self, prep: PreparedScene, plan: GesturePlan) -> Sample:
+    def _shadow(self, prep: PreparedScene, look: Look):
+        """The hand's soft contact shadow on the table for the current pose (or None)."""
+        if look.shadow <= 0:
+            return None
+        K = prep.scene.intrinsics
+        c, r = self.hand.bounding_spheres()
+        height = c @ prep.up + prep.plane_d - r
+        feet = c - (c @ prep.up + prep.plane_d)[:, None] * prep.up
+        ok = feet[:, 2] > 0.05
+        if not ok.any():
+            return None
+        px = project(feet[ok], K)
+        return shadow_window(px, K.fx * r[ok] / feet[ok, 2], height[ok], prep.on_table, look.shadow,
+                             prep.on_table.shape)
+
+    def _render_video(self, prep: PreparedScene, plan: GesturePlan, look: Look, rng: np.random.Generator) -> Sample:
         cfg = self.cfg
         scene = prep.scene
         K = scene.intrinsics
@@ -254,16 +291,21 @@ class Engine:
         rendered = 0
         region_pixels = 0
         with_video = cfg.render.video
+        uv = None
         for k in range(F):
             moving = k == 0 or bool(plan.moving[k])
             if moving:
+                prev_uv = uv
                 self.hand.place(plan.tips[k], plan.directions[k], plan.rolls[k], prep.up)
                 lm = self.hand.landmarks()
                 uv = project(lm, K)
                 vis = self._landmarks_visible(prep, lm, uv)
+                step = uv[LM.INDEX_TIP] - prev_uv[LM.INDEX_TIP] if prev_uv is not None else np.zeros(2)
+                motion = tuple(np.nan_to_num(step, posinf=0.0, neginf=0.0))
             # Without video only the keyframes are rendered (the hand rests there: same pose).
             if (moving and with_video) or (not with_video and k in keyset):
-                region = hand_region(*self.hand.bounding_spheres(), K)
+                blur_px = 4 + int(np.ceil(look.shutter * np.hypot(*motion) / 2 + 2 * look.blur_sigma))
+                region = hand_region(*self.hand.bounding_spheres(), K, margin=blur_px)
                 if prev_region is not None and with_video:
                     frame.reset(prev_region.x0, prev_region.y0, prev_region.w, prev_region.h)
                 last_window = None
@@ -273,12 +315,29 @@ class Engine:
                     t_render += time.perf_counter() - t0
                     rendered += 1
                     region_pixels += region.w * region.h
-                    ys, xs = region.slices
-                    window, _ = composite(bg[ys, xs], scene.depth[ys, xs], rgb, depth,
-                                          cfg.render.occlusion_margin, cfg.render.feather)
+                    shadow = self._shadow(prep, look)
+                    window_region = region if shadow is None else region.union(_even_region(shadow[0]))
+                    ys, xs = window_region.slices
+                    back = bg[ys, xs]
+                    if shadow is not None:
+                        (sy, sx), shade = shadow
+                        back = back.copy()
+                        oy, ox = sy.start - window_region.y0, sx.start - window_region.x0
+                        sub = back[oy:oy + shade.shape[0], ox:ox + shade.shape[1]]
+                        sub[:] = (sub * shade[..., None]).astype(np.uint8)
+                    if window_region != region:  # the render sits inside a larger window
+                        hand_rgb = np.zeros((window_region.h, window_region.w, 3), np.uint8)
+                        hand_depth = np.zeros((window_region.h, window_region.w), np.float32)
+                        oy, ox = region.y0 - window_region.y0, region.x0 - window_region.x0
+                        hand_rgb[oy:oy + region.h, ox:ox + region.w] = rgb
+                        hand_depth[oy:oy + region.h, ox:ox + region.w] = depth
+                        rgb, depth = hand_rgb, hand_depth
+                    window, _ = composite(back, scene.depth[ys, xs], rgb, depth, cfg.render.occlusion_margin,
+                                          cfg.render.feather, look, motion, rng)
                     if with_video:
-                        frame.paste(region.x0, region.y0, window)
-                    last_window = (region, window)
+                        frame.paste(window_region.x0, window_region.y0, window)
+                    last_window = (window_region, window)
+                    region = window_region
                 prev_region = region
                 if with_video:
                     video += enc.encode(frame.av_frame, k)
@@ -296,6 +355,27 @@ class Engine:
         stats = {"frames": F, "rendered_frames": rendered, "time_hand_render": t_render,
                  "mean_region_pixels": region_pixels / max(rendered, 1)}
         return Sample({}, video, keyframes, prep.depth_png, lm_px, lm_cam, visible, stats)
+
+
+def _even_sized(scene: Scene) -> Scene:
+    """H.264 needs even frame sizes: an odd last row or column is dropped (cx, cy unchanged)."""
+    H, W = scene.depth.shape
+    h, w = H - H % 2, W - W % 2
+    if (h, w) == (H, W):
+        return scene
+        K = scene.intrinsics
+    return dataclasses.replace(scene, rgb=scene.rgb[:h, :w], depth=scene.depth[:h, :w],
+                               intrinsics=Intrinsics(K.fx, K.fy, K.cx, K.cy, w, h),
+                               candidates=[dataclasses.replace(c, mask=None if c.mask is None else c.mask[:h, :w])
+                                           for c in scene.candidates])
+
+
+def _even_region(win: tuple[slice, slice]):
+    """A Region for a (rows, cols) window, grown to even corners (4:2:0 chroma alignment)."""
+    ys, xs = win
+    x0, y0 = xs.start - xs.start % 2, ys.start - ys.start % 2
+    x1, y1 = xs.stop + xs.stop % 2, ys.stop + ys.stop % 2
+    return Region(x0, y0, x1 - x0, y1 - y0)
 
 
 def _rounded(d: dict) -> dict:

@@ -185,3 +185,50 @@ def test_window_updates_of_the_video_frame_equal_a_full_conversion():
     assert np.abs(frame.rgb().astype(int) - I420Frame(full).rgb().astype(int)).max() == 0
     frame.reset(40, 10, 30, 20)
     assert np.array_equal(frame.rgb(), I420Frame(bg).rgb())
+
+
+def test_scene_noise_estimate_recovers_added_noise():
+    from dataengine.composite import scene_noise_sigma
+    rng = np.random.default_rng(0)
+    base = np.tile(np.linspace(40, 200, 200, dtype=np.float32), (150, 1))
+    for sigma in (0.0, 3.0, 6.0):
+        img = np.clip(base[..., None] + rng.normal(0, sigma, (150, 200, 3)), 0, 255).astype(np.uint8)
+        est = scene_noise_sigma(img)
+        assert abs(est - sigma) < 0.35 * sigma + 0.6
+
+
+def test_motion_blur_streaks_along_the_motion_only():
+    from dataengine.composite import Look
+    h, w = 60, 80
+    background = np.zeros((h, w, 3), np.uint8)
+    hand_rgb = np.full((h, w, 3), 200, np.uint8)
+    hand_depth = np.zeros((h, w), np.float32)
+    hand_depth[25:35, 35:45] = 0.5
+    far = np.zeros((h, w), np.float32)
+    look = Look(shutter=1.0)
+    out, _ = composite(background, far, hand_rgb, hand_depth, look=look, motion=(16.0, 0.0))
+    lit = out[..., 0] > 20
+    rows, cols = np.nonzero(lit)
+    assert cols.max() - cols.min() > 10 + 8            # streaked along x...
+    assert rows.max() - rows.min() <= 10 + 2           # ...not along y
+    still, _ = composite(background, far, hand_rgb, hand_depth, look=look, motion=(0.0, 0.0))
+    still_cols = np.nonzero(still[..., 0] > 20)[1]
+    assert still_cols.max() - still_cols.min() <= 10
+
+
+def test_contact_shadow_darkens_only_the_table_and_fades_with_height():
+    from dataengine.composite import shadow_window
+    on_table = np.ones((100, 100), bool)
+    on_table[:, 60:] = False                            # an object's side, not table
+    pts = np.array([[50.0, 50.0]])
+    low = shadow_window(pts, np.array([8.0]), np.array([0.01]), on_table, 0.5, (100, 100))
+    high = shadow_window(pts, np.array([8.0]), np.array([0.12]), on_table, 0.5, (100, 100))
+    assert shadow_window(pts, np.array([8.0]), np.array([0.3]), on_table, 0.5, (100, 100)) is None
+    (ys, xs), shade = low
+    full = np.ones((100, 100))
+    full[ys, xs] = shade
+    assert full[50, 50] < 0.85 and np.all(full[:, 60:] == 1.0)
+    (ys2, xs2), shade2 = high
+    full2 = np.ones((100, 100))
+    full2[ys2, xs2] = shade2
+    assert full2[50, 50] > full[50, 50]
