@@ -25,6 +25,7 @@ class TargetConfig:
     depth_retries: int = 20         # resample the jitter this often when the pixel has no depth
     sequence_objects: tuple[int, int] = (2, 3)   # grab_sequence: objects before the place
     point_targets: tuple[int, int] = (1, 3)
+    table_spots: bool = True        # a free spot on the table is the place when a scene has none
 
 
 @dataclass(frozen=True)

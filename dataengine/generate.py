@@ -80,7 +80,7 @@ def scene_sources(scenes: str | Path | None, cfg: GenConfig, intrinsics=None, de
                             "or run `gesdata detect`)")
                 skipped += 1
                 continue
-            if not feasible_tasks(scene, cfg.tasks, cfg.target):
+            if not feasible_tasks(scene, cfg.tasks, cfg.target, table_places=cfg.target.table_spots):
                 log.warning(f"skipping scene {ref.scene_id}: its candidates fit none of the tasks "
                             f"{', '.join(cfg.tasks)}")
                 skipped += 1

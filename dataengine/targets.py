@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from dataengine.geometry import backproject, robust_depth
+from dataengine.geometry import backproject, project, robust_depth
 from dataengine.tasks import VERB, task_roles
 from schemas.answer import AnswerTarget
 from schemas.scene import OBJECT, PLACE, Candidate, Scene
@@ -71,8 +71,48 @@ def ground_target(scene: Scene, cand: Candidate, rng: np.random.Generator, cfg
     raise TargetError(f"no valid depth on {cand.label!r} after {cfg.depth_retries} tries")
 
 
-def select_targets(scene: Scene, task: str, rng: np.random.Generator, cfg) -> list[Target]:
-    """The targets of one task, in pointing order (objects without repetition, then a place)."""
+TABLE_SPOT = "table spot"
+
+
+def table_spot(scene: Scene, table: np.ndarray, up: np.ndarray, rng: np.random.Generator,
+               size: float = 0.08) -> Candidate | None:
+    """A free place on the table near the objects, as a candidate whose box is the image of a
+    `size` x `size` metre square on the table: "put it there" needs no plate to point at."""
+    H, W = table.shape
+    free = table.copy()
+    boxes = np.array([c.box for c in scene.candidates]) if scene.candidates else np.zeros((0, 4))
+    for x0, y0, x1, y1 in boxes:
+        free[max(0, int(y0) - 15): int(y1) + 15, max(0, int(x0) - 15): int(x1) + 15] = False
+    if len(boxes):  # near the objects: within their joint extent, grown by a third
+        x0, y0 = boxes[:, 0].min(), boxes[:, 1].min()
+        x1, y1 = boxes[:, 2].max(), boxes[:, 3].max()
+        gx, gy = (x1 - x0) / 3, (y1 - y0) / 3
+        near = np.zeros_like(free)
+        near[max(0, int(y0 - gy)): int(y1 + gy), max(0, int(x0 - gx)): int(x1 + gx)] = True
+        free &= near
+    vs, us = np.nonzero(free[::4, ::4])
+    if not len(vs):
+        return None
+    j = int(rng.integers(len(vs)))
+    u, v = float(us[j] * 4), float(vs[j] * 4)
+    p = backproject(u, v, float(scene.depth[int(v), int(u)]), scene.intrinsics)
+    e1 = np.cross(up, [0.0, 0.0, 1.0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(up, e1)
+    corners = np.array([p + a * e1 + b * e2 for a in (-size / 2, size / 2) for b in (-size / 2, size / 2)])
+    uv = project(corners, scene.intrinsics)
+    box = (max(0.0, uv[:, 0].min()), max(0.0, uv[:, 1].min()), min(W, uv[:, 0].max()), min(H, uv[:, 1].max()))
+    mask = np.zeros((H, W), bool)
+    mask[int(box[1]):int(np.ceil(box[3])), int(box[0]):int(np.ceil(box[2]))] = True
+    return Candidate(TABLE_SPOT, box, PLACE, 1.0, mask & table)
+
+
+def select_targets(scene: Scene, task: str, rng: np.random.Generator, cfg, spot=None) -> list[Target]:
+    """The targets of one task, in pointing order (objects without repetition, then a place).
+
+    `spot` makes a free table place (see `table_spot`) when the scene has no place candidate;
+    it is appended to scene.candidates for the sample so that it has an index like the others.
+    """
     roles = task_roles(task, rng, cfg.sequence_objects, cfg.point_targets)
     pools = {OBJECT: [i for i, c in enumerate(scene.candidates) if c.role == OBJECT],
              PLACE: [i for i, c in enumerate(scene.candidates) if c.role == PLACE],
@@ -80,6 +120,11 @@ def select_targets(scene: Scene, task: str, rng: np.random.Generator, cfg) -> li
     chosen: list[int] = []
     for role in roles:
         pool = [i for i in pools[role] if i not in chosen]
+        if not pool and role == PLACE and spot is not None:
+            cand = spot(rng)
+            if cand is not None:
+                scene.candidates.append(cand)
+                pool = [len(scene.candidates) - 1]
         if not pool:
             raise TargetError(f"task {task} needs another {role} candidate, scene has too few")
         chosen.append(pool[int(rng.integers(len(pool)))])
@@ -92,9 +137,10 @@ def select_targets(scene: Scene, task: str, rng: np.random.Generator, cfg) -> li
     return targets
 
 
-def feasible_tasks(scene: Scene, tasks, cfg) -> list[str]:
-    """Tasks this scene's candidates can supply (e.g. no place -> no grab_and_move)."""
-    n_obj, n_place = len(scene.objects()), len(scene.places())
+def feasible_tasks(scene: Scene, tasks, cfg, table_places: bool = False) -> list[str]:
+    """Tasks this scene's candidates can supply (e.g. no place -> no grab_and_move, unless free
+    table spots may serve as places)."""
+    n_obj, n_place = len(scene.objects()), len(scene.places()) + (1 if table_places else 0)
     ok = []
     for t in tasks:
         need_obj = {"grab": 1, "grab_and_move": 1, "grab_sequence": cfg.sequence_objects[0], "point": 0}[t]

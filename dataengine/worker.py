@@ -21,7 +21,7 @@ from dataengine.geometry import angle_between, estimate_table_plane, project
 from dataengine.hand import HandModel, sample_hand
 from dataengine.render import Region, RegionRenderer, hand_region
 from dataengine.shards import Sample
-from dataengine.targets import TargetError, feasible_tasks, select_targets
+from dataengine.targets import TargetError, feasible_tasks, select_targets, table_spot
 from dataengine.tasks import phrase
 from dataengine.trajectory import GesturePlan, plan_gesture
 from dataengine.video import H264Encoder, I420Frame
@@ -43,7 +43,6 @@ class PreparedScene:
     plane_d: float
     depth_png: bytes
     brightness: float
-    candidates: list[dict]
     noise_sigma: float        # the camera's sensor noise, estimated from the image
     on_table: np.ndarray      # H×W bool: pixels that see the table plane (for shadows)
 
@@ -96,7 +95,7 @@ class Engine:
         on_table = np.zeros(scene.depth.shape, bool)
         on_table[vu[:, 0], vu[:, 1]] = np.abs(pts @ up + d) < 0.012 * max(1.0, d)
         prep = PreparedScene(scene, up, d, encode_depth_png(scene.depth), float(scene.rgb.mean() / 255.0),
-                             [c.to_dict() for c in scene.candidates], scene_noise_sigma(scene.rgb), on_table)
+                             scene_noise_sigma(scene.rgb), on_table)
         self._scenes[key] = prep
         while len(self._scenes) > self._cache_size:
             self._scenes.popitem(last=False)
@@ -108,9 +107,11 @@ class Engine:
         t_start = time.perf_counter()
         cfg = self.cfg
         prep = self.prepare(scene)
-        scene = prep.scene
+        # The sample's own candidate list: a table spot made for it must not leak into the cache.
+        scene = dataclasses.replace(prep.scene, candidates=list(prep.scene.candidates))
         rng = np.random.default_rng(seed)
-        tasks = feasible_tasks(scene, cfg.tasks, cfg.target)
+        spots = cfg.target.table_spots and not scene.places() and prep.on_table.any()
+        tasks = feasible_tasks(scene, cfg.tasks, cfg.target, table_places=spots)
         if not tasks:
             raise SampleFailure(f"scene {scene.scene_id}: no task fits its candidates")
         weights = np.array([cfg.task_weight(t) for t in tasks], dtype=float)
@@ -128,7 +129,8 @@ class Engine:
         for _ in range(cfg.motion.retries):
             task = tasks[int(rng.choice(len(tasks), p=weights / weights.sum()))]
             try:
-                targets = select_targets(scene, task, rng, cfg.target)
+                targets = select_targets(scene, task, rng, cfg.target, spot=(
+                    (lambda r: table_spot(scene, prep.on_table, prep.up, r)) if spots else None))
             except TargetError:
                 failures["targets"] += 1
                 continue
@@ -161,7 +163,7 @@ class Engine:
             "task": task, "instruction": instruction,
             "answer": format_answer([t.answer() for t in targets]),
             "targets": [t.to_dict() for t in targets],
-            "candidates": prep.candidates,
+            "candidates": [c.to_dict() for c in scene.candidates],
             "fps": cfg.motion.fps, "num_frames": plan.num_frames,
             "start_ns": 0, "end_ns": 0,  # set when the sample is put on a shard's clock
             "video_frames": [f for f, _ in data.video],

@@ -211,3 +211,21 @@ def test_no_video_mode_stores_keyframes_that_match_the_video(scenes, dataset, tm
         assert np.array_equal(a.landmarks_px, b.landmarks_px)
         for x, y in zip(a.keyframe_images(), b.keyframe_images()):
             assert np.abs(x.astype(int) - y.astype(int)).mean() < 0.5
+
+
+def test_a_scene_without_places_gets_table_spots_as_places(tmp_path):
+    objects = [("red block", OBJECT, (0.35, 0.6), (0.08, 0.12), 0.04), ("blue block", OBJECT, (0.62, 0.62), (0.08, 0.12), 0.04)]
+    write_scene(table_scene(480, 270, objects=objects, scene_id="noplace"), tmp_path / "rgbd" / "noplace")
+    cfg = load_config(None, tasks=("grab_and_move",), samples_per_scene_block=2)
+    generate(3, tmp_path / "out", scenes=tmp_path / "rgbd", workers=1, seed=1, config=cfg, progress=False)
+    for i in range(3):
+        label = dataengine.read_sample(tmp_path / "out", i).label
+        place = label["targets"][-1]
+        assert place["label"] == "table spot" and place["role"] == "place"
+        assert label["candidates"][place["candidate"]]["label"] == "table spot"
+        assert sum(c["label"] == "table spot" for c in label["candidates"]) == 1   # no leak between samples
+        for c in label["candidates"][:2]:  # the spot is clear of the objects
+            x0, y0, x1, y1 = c["box"]
+            u, v = place["pixel"]
+            assert not (x0 <= u <= x1 and y0 <= v <= y1)
+    assert check(tmp_path / "out") == []
