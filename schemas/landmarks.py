@@ -1,4 +1,6 @@
 """Hand landmarks in MediaPipe order (21 points), shared by the hand model and keypoint code."""
+import numpy as np
+
 
 NAMES = (
     "wrist",
@@ -30,3 +32,34 @@ EDGES = (
     (9, 13), (13, 14), (14, 15), (15, 16),
     (13, 17), (0, 17), (17, 18), (18, 19), (19, 20),
 )
+
+# The WebXR Hand Input joints (the XRHandJoint enum, in its order): the names a rigged glTF hand
+# uses (`--hand-asset`). WebXR has 25, one more per long finger than MediaPipe: the metacarpal
+# base near the wrist, which MediaPipe does not mark.
+WEBXR_JOINTS = (
+    "wrist",
+    "thumb-metacarpal", "thumb-phalanx-proximal", "thumb-phalanx-distal", "thumb-tip",
+    *(f"{f}-finger-{j}" for f in ("index", "middle", "ring", "pinky")
+      for j in ("metacarpal", "phalanx-proximal", "phalanx-intermediate", "phalanx-distal", "tip")),
+)
+# The WebXR joint at each of our 21 landmarks. A WebXR joint sits at the base of its bone, so the
+# proximal phalanx joint is the knuckle (MCP), the thumb's metacarpal joint its CMC.
+WEBXR_NAMES = (
+    "wrist",
+    "thumb-metacarpal", "thumb-phalanx-proximal", "thumb-phalanx-distal", "thumb-tip",
+    *(f"{f}-finger-{j}" for f in ("index", "middle", "ring", "pinky")
+      for j in ("phalanx-proximal", "phalanx-intermediate", "phalanx-distal", "tip")),
+)
+
+
+def hand_size(pixels: np.ndarray) -> np.ndarray:
+    """A hand's size in pixels: the longer side of its landmarks' bounding box, (..., N, 2) -> (...).
+
+    Speeds (keyframe selection), noise (gt+noise) and detector errors (realism) are measured in
+    it. A box side never collapses as a bone's length does when that finger points at the camera.
+    NaN landmarks are ignored; a hand with none gives NaN.
+    """
+    p = np.asarray(pixels, dtype=np.float64)
+    ok = np.isfinite(p).all(axis=-1, keepdims=True)
+    side = np.max(np.max(np.where(ok, p, -np.inf), axis=-2) - np.min(np.where(ok, p, np.inf), axis=-2), axis=-1)
+    return np.where(ok.any(axis=(-2, -1)), side, np.nan)

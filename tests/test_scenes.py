@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 import pickle
 from pathlib import Path
 
@@ -19,9 +18,8 @@ import yaml
 from dataengine.errors import SceneError, UserError
 from dataengine.scenes import discover, load_scene, read_candidates, write_candidates, write_scene
 from schemas.scene import PLACE, ROLES, Candidate, Intrinsics, Scene
+from shared_data import shared_path
 
-SHARED = Path(os.environ.get("GESVLA_SHARED", Path(__file__).resolve().parents[2] / "shared"))
-RGBD = SHARED / "data" / "rgbd"
 
 W, H = 8, 6
 K = {"fx": 100.0, "fy": 101.0, "cx": 3.5, "cy": 2.5}
@@ -598,10 +596,7 @@ def test_root_that_is_not_a_scene_folder_is_a_user_error(tmp_path):
 
 
 def shared_set(name: str) -> Path:
-    path = RGBD / name
-    if not path.is_dir():
-        pytest.skip(f"shared test data not found at {path} (set GESVLA_SHARED to the shared folder)")
-    return path
+    return shared_path("rgbd", name)
 
 
 def check_real(scene: Scene, size: tuple[int, int], holes: tuple[float, float]) -> None:
