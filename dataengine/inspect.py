@@ -18,7 +18,7 @@ from schemas.answer import parse_answer
 from schemas.scene import Intrinsics
 
 
-def _open(path: str | Path) -> Dataset:
+def open_dataset(path: str | Path) -> Dataset:
     p = Path(path)
     if not p.exists():
         raise UserError(f"{p}: no such file or folder")
@@ -27,7 +27,7 @@ def _open(path: str | Path) -> Dataset:
 
 def summarize(path: str | Path) -> dict:
     """Counts and sizes from the manifest (or the shard) and the labels."""
-    ds = _open(path)
+    ds = open_dataset(path)
     tasks, splits, frames, scenes = Counter(), Counter(), [], set()
     try:
         for i in range(len(ds)):
@@ -179,8 +179,11 @@ _COLOURS = [(255, 216, 25), (25, 230, 255), (255, 76, 230), (100, 255, 76)]
 
 
 def draw_overlay(img: np.ndarray, label: dict, px: np.ndarray | None, vis: np.ndarray | None,
-                 upto: int | None = None) -> np.ndarray:
-    """Targets (boxes, pointed pixels, order) and the hand skeleton drawn on an RGB image."""
+                 upto: int | None = None, colour: tuple[int, int, int] | None = None) -> np.ndarray:
+    """Targets (boxes, pointed pixels, order) and the hand skeleton drawn on an RGB image.
+
+    `colour` draws the whole skeleton in one colour, to tell a second skeleton from the first.
+    """
     out = img.copy()
     s = max(1, round(out.shape[1] / 640))
     for t in label["targets"][:upto]:
@@ -195,15 +198,15 @@ def draw_overlay(img: np.ndarray, label: dict, px: np.ndarray | None, vis: np.nd
         ok = np.isfinite(px).all(axis=1) & (np.abs(px) < 1e5).all(axis=1)
         for a, b in LM.EDGES:
             if ok[a] and ok[b]:
-                cv2.line(out, tuple(map(int, px[a])), tuple(map(int, px[b])), (60, 255, 100), s, cv2.LINE_AA)
+                cv2.line(out, tuple(map(int, px[a])), tuple(map(int, px[b])), colour or (60, 255, 100), s, cv2.LINE_AA)
         for i in range(LM.COUNT):
             if ok[i]:
-                colour = (255, 40, 40) if vis is None or vis[i] else (150, 150, 150)
-                cv2.circle(out, tuple(map(int, px[i])), 2 * s, colour, -1, cv2.LINE_AA)
+                dot = colour or ((255, 40, 40) if vis is None or vis[i] else (150, 150, 150))
+                cv2.circle(out, tuple(map(int, px[i])), 2 * s, dot, -1, cv2.LINE_AA)
     return out
 
 
-def _caption(img: np.ndarray, lines: list[str]) -> np.ndarray:
+def caption(img: np.ndarray, lines: list[str]) -> np.ndarray:
     out = img.copy()
     for j, text in enumerate(lines):
         y = 18 + 18 * j
@@ -215,7 +218,7 @@ def _caption(img: np.ndarray, lines: list[str]) -> np.ndarray:
 def contact_sheet(path: str | Path, out: str | Path, max_samples: int = 12, tile_width: int = 480,
                   columns: int = 4) -> Path:
     """One tile per keyframe of the first samples, with landmarks and targets drawn."""
-    ds = _open(path)
+    ds = open_dataset(path)
     tiles = []
     try:
         for i in range(min(max_samples, len(ds))):
@@ -224,12 +227,17 @@ def contact_sheet(path: str | Path, out: str | Path, max_samples: int = 12, tile
                 tile = draw_overlay(img, s.label, s.landmarks_px[k], s.visible[k], upto=j + 1)
                 h = round(tile.shape[0] * tile_width / tile.shape[1])
                 tile = cv2.resize(tile, (tile_width, h), interpolation=cv2.INTER_AREA)
-                tiles.append(_caption(tile, [f"#{s.label['sample_index']} {s.label['task']} ({s.label['hand']['side']}) "
+                tiles.append(caption(tile, [f"#{s.label['sample_index']} {s.label['task']} ({s.label['hand']['side']}) "
                                              f"pause {j + 1}/{len(s.keyframes)}", s.label["instruction"]]))
     finally:
         ds.close()
     if not tiles:
         raise UserError(f"{path}: no samples to draw")
+    return write_grid(out, tiles, columns)
+
+
+def write_grid(out: str | Path, tiles: list[np.ndarray], columns: int) -> Path:
+    """RGB tiles of one width in rows of `columns`, written as a PNG."""
     h = max(t.shape[0] for t in tiles)
     tiles = [np.pad(t, ((0, h - t.shape[0]), (0, 0), (0, 0))) for t in tiles]
     while len(tiles) % columns:
@@ -253,7 +261,7 @@ def _write_png(out: str | Path, rgb: np.ndarray) -> Path:
 def write_video(path: str | Path, out: str | Path, index: int = 0, overlay: bool = True) -> Path:
     """One sample as an MP4 (H.264) at its own frame rate, with landmarks and targets drawn."""
     import av
-    ds = _open(path)
+    ds = open_dataset(path)
     try:
         s = ds[index]
     finally:
@@ -273,7 +281,7 @@ def write_video(path: str | Path, out: str | Path, index: int = 0, overlay: bool
             if overlay:
                 upto = sum(1 for a, _ in s.label["pauses"] if a <= k)
                 img = draw_overlay(img, s.label, s.landmarks_px[k], s.visible[k], upto=upto)
-                img = _caption(img, [f"{s.label['instruction']}   frame {k}"])
+                img = caption(img, [f"{s.label['instruction']}   frame {k}"])
             for packet in stream.encode(av.VideoFrame.from_ndarray(img, format="rgb24")):
                 container.mux(packet)
         for packet in stream.encode():
