@@ -161,6 +161,64 @@ def scenes(
     typer.echo(f"wrote {len(paths)} scenes to {out}")
 
 
+# --- hand pose: keypoints, keyframes, realism, hand assets ------------------------------------
+
+@gesdata.command()
+@_user_errors
+def keypoints(
+    source: Path = typer.Argument(..., help="A video file, a folder of a video's frames (sorted by name), or an image."),
+    out: Path = typer.Option(..., "--out", help="Where to write the keypoints (JSON)."),
+    static: Optional[bool] = typer.Option(None, "--static/--video", help="Detect on every frame on its own, or track "
+                                          "across frames. Default: track for videos and folders, static for an image."),
+):
+    """Hand keypoints with MediaPipe (optional extra `handpose`): 21 landmarks per frame, handedness, score."""
+    from dataengine.keypoints import keypoints_from_path
+    track = keypoints_from_path(source, static=static)
+    track.save(out)
+    typer.echo(f"{out}: {int(track.detected.sum())} of {len(track)} frame(s) with a hand "
+               f"({track.width}x{track.height}, {track.fps:g} fps)")
+
+
+@gesdata.command()
+@_user_errors
+def keyframes(
+    source: Optional[Path] = typer.Argument(None, help="Keypoints from `gesdata keypoints` (.json), or a video or "
+                                            "frame folder to run MediaPipe on."),
+    evaluate: Optional[Path] = typer.Option(None, "--eval", help="Score against the ground-truth pauses of this "
+                                            "dataset instead."),
+    keypoint_source: str = typer.Option("gt", "--keypoints", help="With --eval: gt (exact landmarks) or mediapipe "
+                                        "(MediaPipe on the decoded videos)."),
+    max_keyframes: Optional[int] = typer.Option(None, "--max", help="At most this many keyframes (the number of "
+                                                "targets). With --eval: the sample's targets."),
+    max_samples: Optional[int] = typer.Option(None, "--max-samples", help="With --eval: only the first N samples."),
+    as_json: bool = typer.Option(False, "--json", help="Print the result as JSON (with --eval: every sample)."),
+):
+    """Keyframes where the hand pauses (the paper's S), or their accuracy on a dataset with --eval."""
+    from dataengine import keyframes as KF
+    from dataengine.errors import UserError
+    if evaluate is not None:
+        report = KF.evaluate_keyframes(evaluate, keypoint_source, max_samples)
+        sm = report["summary"]
+        if as_json:
+            typer.echo(json.dumps(report, indent=1))
+            return
+        fails = ", ".join(f"{k} {v}" for k, v in sm["failures"].items()) or "none"
+        timing = f", MediaPipe {sm['mediapipe_ms_per_frame']} ms/frame" if sm["mediapipe_ms_per_frame"] else ""
+        typer.echo(f"{evaluate}: {100 * sm['fully_correct']:.1f} % of {sm['samples']} samples fully correct with "
+                   f"{keypoint_source} keypoints (failures: {fails}; hand found on "
+                   f"{100 * sm['detected_frames']:.1f} % of frames{timing})")
+        return
+    if source is None:
+        raise UserError("give keypoints (.json) or a video to select keyframes from, or --eval DATASET")
+    from dataengine.keypoints import KeypointTrack, keypoints_from_path
+    track = KeypointTrack.load(source) if source.suffix.lower() == ".json" else keypoints_from_path(source)
+    frames = KF.select_keyframes(track, max_keyframes)
+    if not frames:
+        raise UserError(f"{source}: the hand never pauses (no keyframe in {len(track)} frame(s))")
+    typer.echo(json.dumps({"keyframes": frames, "pauses": KF.find_pauses(track)}) if as_json
+               else f"{source}: keyframes {frames} (at {track.fps:g} fps)")
+
+
 def gesdata_main() -> None:
     gesdata()
 

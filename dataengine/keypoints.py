@@ -1,0 +1,283 @@
+"""Hand pose from video, the paper's Pose(·): MediaPipe's hand landmarker, offline.
+
+MediaPipe is the optional `[handpose]` extra (README) and is imported only when a function here
+runs it. We use the legacy `mp.solutions.hands` graph because the 0.10.21 wheels ship its models
+inside (the Tasks API needs a separately downloaded .task file, and runs must be offline). Video
+mode tracks the hand from frame to frame (the palm detector runs only when the track is lost);
+static mode runs the detector on every image.
+
+MediaPipe and MuJoCo's EGL renderer share a process: the CPU graph opens no GL context (the wheel
+only links its own copy of libEGL), and rendering, detecting and rendering again in one process
+gives the same pixels in either import order (tests/test_keypoints.py checks it).
+
+Handedness: MediaPipe labels a hand as if the image were mirrored (a selfie camera). Our cameras do
+not mirror, so a `KeypointTrack` holds the person's actual hand: MediaPipe's label swapped, unless
+the frames are mirrored.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import os
+import sys
+from collections.abc import Iterable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+from functools import lru_cache
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from dataengine.errors import UserError
+from schemas import landmarks as LM
+
+log = logging.getLogger("gesdata")
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
+INSTALL_HINT = ("MediaPipe (the [handpose] extra) is not installed: run `make handpose`, or see the "
+                "README section 'Installing the [handpose] extra'")
+
+
+class HandNotFound(UserError):
+    """MediaPipe found no hand where one was needed. Inside `generate`: skip the sample, count it."""
+
+
+@dataclass
+class KeypointTrack:
+    """21 hand landmarks per frame (MediaPipe order), from MediaPipe or from a sample's exact hand.
+
+    Frames without a hand have detected False and NaN landmarks, so frame indices always count
+    the video's frames.
+    """
+
+    pixels: np.ndarray       # (F, 21, 2) float32, OpenCV pixels (u, v)
+    rel_z: np.ndarray        # (F, 21) float32, MediaPipe's relative depth (wrist 0, image-width units); NaN for gt
+    detected: np.ndarray     # (F,) bool
+    handedness: np.ndarray   # (F,) "right" | "left" | "" : the person's hand
+    score: np.ndarray        # (F,) float32, MediaPipe's handedness confidence (1 for gt, 0 without a hand)
+    width: int
+    height: int
+    fps: float
+    method: str              # "mediapipe" | "gt"
+    origin: str = ""         # the file or sample it came from
+
+    def __len__(self) -> int:
+        return len(self.detected)
+
+    @classmethod
+    def from_sample(cls, sample) -> KeypointTrack:
+        """The exact landmarks of a generated sample, every frame (hidden ones too: they are known)."""
+        F = sample.label["num_frames"]
+        K = sample.intrinsics
+        return cls(sample.landmarks_px.astype(np.float32), np.full((F, LM.COUNT), np.nan, np.float32),
+                   np.ones(F, bool), np.full(F, sample.label["hand"]["side"]), np.ones(F, np.float32),
+                   K.width, K.height, float(sample.label["fps"]), "gt", f"sample {sample.label['sample_index']}")
+
+    def to_dict(self) -> dict:
+        def rows(a, nd):
+            return [np.round(a[k].astype(np.float64), nd).tolist() if self.detected[k] else None for k in range(len(self))]
+        return {"format": "gesvla-keypoints", "version": 1, "method": self.method, "origin": self.origin,
+                "width": self.width, "height": self.height, "fps": self.fps, "frames": len(self),
+                "landmarks": list(LM.NAMES), "detected": self.detected.tolist(),
+                "handedness": self.handedness.tolist(), "score": np.round(self.score.astype(np.float64), 4).tolist(),
+                "pixels": rows(self.pixels, 2), "rel_z": rows(self.rel_z, 5)}
+
+    def save(self, path: str | Path) -> Path:
+        path = Path(path)
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            path.write_text(json.dumps(self.to_dict(), separators=(",", ":")))
+        except OSError as e:
+            raise UserError(f"{path}: cannot write ({e.strerror})") from None
+        return path
+
+    @classmethod
+    def load(cls, path: str | Path) -> KeypointTrack:
+        path = Path(path)
+        try:
+            d = json.loads(path.read_text())
+            F = d["frames"]
+            px = np.full((F, LM.COUNT, 2), np.nan, np.float32)
+            z = np.full((F, LM.COUNT), np.nan, np.float32)
+            for k in range(F):
+                if d["pixels"][k] is not None:
+                    px[k] = d["pixels"][k]
+                if d["rel_z"][k] is not None:
+                    z[k] = d["rel_z"][k]
+            return cls(px, z, np.array(d["detected"], bool), np.array(d["handedness"]),
+                       np.array(d["score"], np.float32), int(d["width"]), int(d["height"]), float(d["fps"]),
+                       d["method"], d.get("origin", str(path)))
+        except OSError as e:
+            raise UserError(f"{path}: cannot read ({e.strerror})") from None
+        except (ValueError, KeyError, TypeError, IndexError) as e:
+            raise UserError(f"{path}: not a keypoints file written by `gesdata keypoints` ({e!r})") from None
+
+
+# --- MediaPipe ---------------------------------------------------------------------------------
+
+@contextmanager
+def _quiet_native_stderr():
+    """Silence what MediaPipe's C++ side writes to fd 2 (TFLite and absl notices on every graph
+    start) so a command prints its one line; no environment variable turns them off."""
+    sys.stderr.flush()
+    saved = os.dup(2)
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, 2)
+        yield
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+        os.close(devnull)
+
+
+def _solutions():
+    try:
+        from mediapipe.python.solutions import hands
+    except ImportError:
+        raise UserError(INSTALL_HINT) from None
+    return hands
+
+
+def mediapipe_available() -> bool:
+    try:
+        _solutions()
+    except UserError:
+        return False
+    return True
+
+
+@lru_cache(maxsize=4)
+def _hands(static: bool, model_complexity: int, min_detection: float, min_tracking: float):
+    """One MediaPipe graph per setting and process: building one costs ~0.3 s, `reset` a few ms.
+
+    One hand: a pointing gesture is made with one, and a second would only add false detections.
+    """
+    hands = _solutions()
+    with _quiet_native_stderr():
+        return hands.Hands(static_image_mode=static, max_num_hands=1, model_complexity=model_complexity,
+                           min_detection_confidence=min_detection, min_tracking_confidence=min_tracking)
+
+
+_SWAP = {"Left": "right", "Right": "left"}
+_SAME = {"Left": "left", "Right": "right"}
+
+
+def extract_keypoints(frames: Iterable[np.ndarray | None], *, static: bool = False, fps: float = 30.0,
+                      mirrored: bool = False, model_complexity: int = 1, min_detection: float = 0.5,
+                      min_tracking: float = 0.5, origin: str = "") -> KeypointTrack:
+    """MediaPipe's 21 landmarks on each RGB frame (uint8, H x W x 3).
+
+    Frames are consumed one at a time, so a long video never sits in memory. `None` stands for a
+    frame that could not be decoded: it keeps its index and counts as no hand. Video mode
+    (`static=False`) tracks the hand across frames; static mode treats each frame on its own.
+    """
+    hands = _hands(static, model_complexity, min_detection, min_tracking)
+    if not static:
+        with _quiet_native_stderr():
+            hands.reset()  # a new video: no track carried over from the last one (restarts the graph)
+    names = _SAME if mirrored else _SWAP
+    px, z, det, side, score = [], [], [], [], []
+    width = height = None
+    for k, img in enumerate(frames):
+        if img is not None:
+            if width is None:
+                height, width = img.shape[:2]
+            if img.ndim != 3 or img.shape[2] != 3 or img.shape[:2] != (height, width):
+                raise UserError(f"{origin or 'frames'}: frame {k} is {img.shape}, expected {height}x{width}x3 "
+                                "(frames of one video share one size; run images of other sizes on their own)")
+            with _quiet_native_stderr():
+                result = hands.process(np.ascontiguousarray(img, dtype=np.uint8))
+        if img is None or not result.multi_hand_landmarks:
+            px.append(np.full((LM.COUNT, 2), np.nan))
+            z.append(np.full(LM.COUNT, np.nan))
+            det.append(False)
+            side.append("")
+            score.append(0.0)
+            continue
+        lm = result.multi_hand_landmarks[0].landmark
+        cls = result.multi_handedness[0].classification[0]
+        px.append([(p.x * width, p.y * height) for p in lm])
+        z.append([p.z for p in lm])
+        det.append(True)
+        side.append(names.get(cls.label, ""))
+        score.append(cls.score)
+    if width is None:
+        raise UserError(f"{origin or 'frames'}: no frame could be read")
+    return KeypointTrack(np.array(px, np.float32), np.array(z, np.float32), np.array(det, bool),
+                         np.array(side, dtype="<U5"), np.array(score, np.float32), width, height, float(fps),
+                         "mediapipe", origin)
+
+
+# --- reading videos and frame folders ----------------------------------------------------------
+
+def read_frames(path: str | Path) -> tuple[Iterator[np.ndarray | None], float, bool]:
+    """RGB frames of a video file, an image folder (sorted by name) or one image.
+
+    Returns (frames, fps, is_video): a folder is a video's frames at 30 fps unless told otherwise;
+    a single image is not a video. A frame that does not decode is yielded as None, so the rest of
+    the video still counts; a file that cannot be opened at all is a `UserError`.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise UserError(f"{path}: no such file or folder")
+    if path.is_dir():
+        files = sorted(p for p in path.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+        if not files:
+            raise UserError(f"{path}: no images ({', '.join(IMAGE_SUFFIXES)}) in this folder")
+        return _images(files), 30.0, True
+    if path.suffix.lower() in IMAGE_SUFFIXES:
+        if cv2.imread(str(path)) is None:
+            raise UserError(f"{path}: not a readable image")
+        return _images([path]), 30.0, False
+    return _video(path)
+
+
+def _images(files: list[Path]) -> Iterator[np.ndarray | None]:
+    for f in files:
+        img = cv2.imread(str(f), cv2.IMREAD_COLOR)
+        if img is None:
+            log.warning(f"{f}: not a readable image; counted as a frame without a hand")
+            yield None
+        else:
+            yield img[:, :, ::-1]
+
+
+def _video(path: Path) -> tuple[Iterator[np.ndarray | None], float, bool]:
+    import av
+    try:
+        container = av.open(str(path))
+        stream = container.streams.video[0]
+    except (av.error.FFmpegError, IndexError, UnicodeDecodeError) as e:
+        raise UserError(f"{path}: cannot decode as a video ({e})") from None
+    fps = float(stream.average_rate or stream.guessed_rate or 30)
+
+    def frames():
+        bad = 0
+        with container:
+            for packet in container.demux(stream):
+                try:
+                    decoded = packet.decode()
+                except av.error.FFmpegError:
+                    bad += 1
+                    yield None  # a damaged packet: about one frame lost, the timeline kept
+                    continue
+                for f in decoded:
+                    yield f.to_ndarray(format="rgb24")
+        if bad:
+            log.warning(f"{path}: {bad} damaged packet(s); their frames count as frames without a hand")
+    return frames(), fps, True
+
+
+def keypoints_from_path(path: str | Path, static: bool | None = None, **options) -> KeypointTrack:
+    """`extract_keypoints` on a video, a frame folder or an image; a file without any hand is an error.
+
+    Video mode for videos and frame folders, static for a single image, unless `static` says.
+    """
+    frames, fps, is_video = read_frames(path)
+    track = extract_keypoints(frames, static=not is_video if static is None else static, fps=fps,
+                              origin=str(path), **options)
+    if not track.detected.any():
+        raise HandNotFound(f"{path}: MediaPipe finds no hand in any of its {len(track)} frame(s)")
+    return track

@@ -1,0 +1,155 @@
+"""Keyframe selection S(·): one keyframe per pause of the hand, in order, from keypoints alone.
+
+Synthetic tracks: a hand of 21 landmarks moves between image positions on minimum-jerk
+profiles (as the engine's gestures do) and holds still at each for a known number of frames.
+"""
+import json
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from cli import gesdata
+from dataengine.keyframes import evaluate_keyframes, find_pauses, score_keyframes, select_keyframes
+from dataengine.keypoints import KeypointTrack
+from dataengine.trajectory import min_jerk
+from schemas import landmarks as LM
+from test_cli import one_error_line
+
+FPS = 30
+HAND = np.array([[0, 0], [25, -15], [45, -30], [60, -45], [75, -55],            # wrist, thumb
+                 [40, -80], [45, -115], [48, -135], [50, -155],                  # index, pointing
+                 [20, -85], [22, -95], [25, -90], [27, -80],                     # curled fingers
+                 [0, -85], [2, -95], [5, -90], [7, -80],
+                 [-18, -78], [-16, -88], [-13, -84], [-11, -76]], float)          # size 155 px
+
+
+def gesture_track(stops, pauses, moves, scale=1.0):
+    """A hand moving from `stops[0] - (200, 0)` through each stop, holding still `pauses[i]` frames.
+
+    Returns (track, true pauses as [start, end) frame ranges).
+    """
+    pos, truth = [], []
+    here = np.asarray(stops[0], float) - (200, 0)
+    for stop, hold, move in zip(stops, pauses, moves):
+        stop = np.asarray(stop, float)
+        s = min_jerk(np.arange(1, move + 1) / move)
+        pos += list(here + s[:, None] * (stop - here))
+        truth.append((len(pos) - 1, len(pos) - 1 + hold))   # the arrival frame is the first at rest
+        pos += [stop] * (hold - 1)
+        here = stop
+    pos = np.array(pos)
+    px = (pos[:, None, :] + HAND[None]) * scale
+    F = len(px)
+    track = KeypointTrack(px.astype(np.float32), np.zeros((F, LM.COUNT), np.float32), np.ones(F, bool),
+                          np.full(F, "right"), np.ones(F, np.float32), int(1280 * scale), int(720 * scale), FPS, "gt")
+    return track, truth
+
+
+def in_order(keyframes, truth) -> bool:
+    return len(keyframes) == len(truth) and all(a <= k < b for k, (a, b) in zip(keyframes, truth))
+
+
+THREE = dict(stops=[(400, 500), (700, 420), (950, 520)], pauses=[14, 12, 18], moves=[20, 16, 18])
+
+
+def test_one_keyframe_per_pause_in_order():
+    track, truth = gesture_track(**THREE)
+    keyframes = select_keyframes(track, 3)
+    assert in_order(keyframes, truth)
+    # Past the slow tails of stopping and starting: well inside each pause.
+    assert all(a + 3 <= k < b - 3 for k, (a, b) in zip(keyframes, truth))
+
+
+def test_jittery_keypoints_and_a_glitch_still_give_one_keyframe_per_pause():
+    track, truth = gesture_track(**THREE)
+    rng = np.random.default_rng(0)
+    track.pixels += rng.normal(0, 0.02 * 155, track.pixels.shape).astype(np.float32)   # 2 % of the hand
+    a, b = truth[1]
+    track.pixels[(a + b) // 2] += 50    # one frame where the detector jumps a third of a hand
+    assert in_order(select_keyframes(track, 3), truth)
+
+
+def test_missed_detections_inside_a_pause_and_in_motion_are_bridged():
+    track, truth = gesture_track(**THREE)
+    a, b = truth[0]
+    mid = (a + b - 1) // 2
+    for k in (mid, mid + 1, truth[1][0] - 5):       # two at the pause's middle, one while moving
+        track.detected[k] = False
+        track.pixels[k] = np.nan
+    keyframes = select_keyframes(track, 3)
+    assert in_order(keyframes, truth)
+    assert all(track.detected[k] for k in keyframes)   # the keyframe is a frame with a hand
+    assert all(a + 3 <= k < b - 3 for k, (a, b) in zip(keyframes, truth))   # not half a split pause
+
+
+def test_a_pause_the_detector_never_saw_is_not_invented():
+    track, truth = gesture_track(**THREE)
+    a, b = truth[1]
+    track.detected[a - 4:b + 4] = False              # longer than max_gap_s: unknown, not still
+    track.pixels[a - 4:b + 4] = np.nan
+    assert in_order(select_keyframes(track, 3), [truth[0], truth[2]])
+
+
+def test_a_hand_that_never_pauses_gives_no_keyframe():
+    t = np.arange(90) / FPS
+    centre = np.stack([640 + 250 * np.cos(2 * t), 360 + 150 * np.sin(2 * t)], axis=1)   # ~2 hand sizes / s
+    px = centre[:, None, :] + HAND[None]
+    track = KeypointTrack(px.astype(np.float32), np.zeros((90, 21), np.float32), np.ones(90, bool),
+                          np.full(90, "left"), np.ones(90, np.float32), 1280, 720, FPS, "gt")
+    assert select_keyframes(track, 3) == []
+
+
+def test_more_pauses_than_asked_keeps_the_longest_in_time_order():
+    track, truth = gesture_track(stops=[(400, 500), (700, 420), (950, 520)], pauses=[10, 25, 15], moves=[20, 16, 18])
+    keyframes = select_keyframes(track, 2)
+    assert in_order(keyframes, truth[1:])
+
+
+def test_thresholds_are_in_hand_sizes_so_resolution_does_not_matter():
+    small, truth = gesture_track(**THREE, scale=0.5)
+    large, _ = gesture_track(**THREE, scale=2.0)
+    assert select_keyframes(small, 3) == select_keyframes(large, 3)
+    assert in_order(select_keyframes(small, 3), truth)
+
+
+def test_stops_shorter_than_min_pause_are_not_pauses():
+    track, truth = gesture_track(stops=[(400, 500), (700, 420)], pauses=[3, 15], moves=[20, 16])
+    assert len(find_pauses(track)) == 1 and in_order(select_keyframes(track), truth[1:])
+
+
+@pytest.mark.parametrize("keyframes, expected", [
+    ([5, 20], "ok"), ([5], "too few"), ([5, 20, 30], "too many"), ([20, 5], "outside its pause"), ([5, 12], "outside its pause"),
+])
+def test_score_needs_each_keyframe_in_its_own_targets_pause(keyframes, expected):
+    assert score_keyframes(keyframes, [[0, 10], [15, 25]]) == expected
+
+
+def test_exact_landmarks_of_generated_samples_give_their_labelled_pauses(small_dataset):
+    report = evaluate_keyframes(small_dataset, "gt")
+    assert report["summary"]["samples"] == 6
+    assert report["summary"]["fully_correct"] == 1.0, report["samples"]
+
+
+runner = CliRunner()
+
+
+def test_keyframes_eval_command_reports_the_accuracy(small_dataset):
+    result = runner.invoke(gesdata, ["keyframes", "--eval", str(small_dataset), "--keypoints", "gt"])
+    assert result.exit_code == 0, result.output
+    assert "100.0 % of 6 samples fully correct with gt keypoints" in result.output
+    bad = runner.invoke(gesdata, ["keyframes", "--eval", str(small_dataset), "--keypoints", "openpose"])
+    assert bad.exit_code == 2 and "--keypoints must be one of gt, mediapipe" in one_error_line(bad)
+
+
+def test_keyframes_of_a_keypoints_file_and_a_hand_that_never_pauses(tmp_path):
+    track, truth = gesture_track(**THREE)
+    track.save(tmp_path / "kp.json")
+    result = runner.invoke(gesdata, ["keyframes", str(tmp_path / "kp.json"), "--json"])
+    assert result.exit_code == 0 and in_order(json.loads(result.output)["keyframes"], truth)
+    track.pixels += np.arange(len(track))[:, None, None] * 8.0    # always drifting: never still
+    track.save(tmp_path / "drift.json")
+    result = runner.invoke(gesdata, ["keyframes", str(tmp_path / "drift.json")])
+    assert result.exit_code == 2
+    assert one_error_line(result) == (f"error: {tmp_path / 'drift.json'}: the hand never pauses "
+                                      f"(no keyframe in {len(track)} frame(s))")

@@ -1,0 +1,161 @@
+"""Hand keypoints from images and videos with MediaPipe (the optional [handpose] extra).
+
+Tests that run MediaPipe skip with the reason when it is not installed; the photos are the shared
+ones (skipped when absent). Bad input gives one line naming the file and a non-zero exit.
+"""
+import sys
+
+import av
+import cv2
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from cli import gesdata
+from dataengine.errors import UserError
+from dataengine.keypoints import KeypointTrack, extract_keypoints, keypoints_from_path
+from schemas import landmarks as LM
+from shared_data import needs_mediapipe, shared_path
+from test_cli import one_error_line
+
+runner = CliRunner()
+
+
+@pytest.fixture(scope="module")
+def photos():
+    needs_mediapipe()
+    return sorted(shared_path("hands", "photos").glob("*.jpg"))
+
+
+def rgb(path):
+    return cv2.imread(str(path))[:, :, ::-1].copy()
+
+
+def write_video(path, frames, fps=30):
+    with av.open(str(path), "w") as c:
+        s = c.add_stream("libx264", rate=fps)
+        s.height, s.width = frames[0].shape[:2]
+        s.pix_fmt = "yuv420p"
+        for f in frames:
+            for p in s.encode(av.VideoFrame.from_ndarray(f, format="rgb24")):
+                c.mux(p)
+        for p in s.encode():
+            c.mux(p)
+    return path
+
+
+def test_mediapipe_finds_the_hands_on_the_shared_photos(photos):
+    found = 0
+    for p in photos:
+        img = rgb(p)
+        track = extract_keypoints([img], static=True)
+        if not track.detected[0]:
+            continue
+        found += 1
+        h, w = img.shape[:2]
+        px = track.pixels[0]
+        assert px.shape == (LM.COUNT, 2) and np.isfinite(px).all()
+        assert np.all((px > -0.1 * w) & (px < 1.1 * np.array([w, h])))
+        assert track.handedness[0] in ("left", "right") and 0.5 < track.score[0] <= 1
+        assert abs(track.rel_z[0, LM.WRIST]) < 1e-3     # MediaPipe's depth is relative to the wrist
+        assert LM.hand_size(px) > 20             # not collapsed to a point
+    assert found >= 10, f"MediaPipe found hands on {found} of {len(photos)} photos (11 expected)"
+
+
+def test_handedness_is_the_persons_hand_on_unmirrored_images(photos):
+    img = rgb(photos[0])
+    plain = extract_keypoints([img], static=True)
+    flipped = extract_keypoints([img[:, ::-1].copy()], static=True)
+    selfie = extract_keypoints([img], static=True, mirrored=True)
+    assert plain.detected[0] and flipped.detected[0]
+    assert plain.handedness[0] != flipped.handedness[0]       # a mirror image shows the other hand
+    assert plain.handedness[0] != selfie.handedness[0]        # MediaPipe's own label is the selfie one
+
+
+def test_video_mode_tracks_the_hand_through_a_video(photos, tmp_path):
+    img = rgb(photos[0])
+    h, w = img.shape[:2]
+    h, w = h - h % 2, w - w % 2
+    frames = [np.ascontiguousarray(np.roll(img, 3 * k, axis=1)[:h, :w]) for k in range(8)]   # 3 px a frame
+    track = keypoints_from_path(write_video(tmp_path / "hand.mp4", frames, fps=25))
+    assert len(track) == 8 and track.detected.all() and track.fps == 25 and (track.width, track.height) == (w, h)
+    shift = np.median(np.diff(track.pixels[:, :, 0], axis=0))
+    assert abs(shift - 3) < 1.0
+
+
+def test_keypoints_file_round_trips(photos, tmp_path):
+    frames = [rgb(photos[0]), np.zeros_like(rgb(photos[0]))]
+    track = extract_keypoints(frames, static=True, origin="two frames")
+    back = KeypointTrack.load(track.save(tmp_path / "kp.json"))
+    assert back.detected.tolist() == [True, False]
+    np.testing.assert_allclose(back.pixels[0], track.pixels[0], atol=0.01)
+    assert np.isnan(back.pixels[1]).all() and back.handedness.tolist() == track.handedness.tolist()
+    assert (back.width, back.height, back.fps, back.method) == (track.width, track.height, track.fps, "mediapipe")
+
+
+def test_keypoints_command_writes_the_track(photos, tmp_path):
+    result = runner.invoke(gesdata, ["keypoints", str(photos[0]), "--out", str(tmp_path / "kp.json")])
+    assert result.exit_code == 0, result.stderr
+    assert "1 of 1 frame(s) with a hand" in result.output
+    assert KeypointTrack.load(tmp_path / "kp.json").detected.tolist() == [True]
+
+
+def test_an_undecodable_video_is_one_line(tmp_path):
+    bad = tmp_path / "broken.mp4"
+    bad.write_bytes(b"\x00\x00\x01 this is not a video" * 50)
+    result = runner.invoke(gesdata, ["keypoints", str(bad), "--out", str(tmp_path / "kp.json")])
+    assert result.exit_code == 2 and str(bad) in one_error_line(result) and "cannot decode" in result.stderr
+    assert not (tmp_path / "kp.json").exists()
+
+
+def test_a_video_without_a_hand_is_one_line(tmp_path):
+    needs_mediapipe()
+    video = write_video(tmp_path / "table.mp4", [np.full((120, 160, 3), 90, np.uint8)] * 5)
+    result = runner.invoke(gesdata, ["keypoints", str(video), "--out", str(tmp_path / "kp.json")])
+    line = one_error_line(result)
+    assert result.exit_code == 2 and str(video) in line and "finds no hand in any of its 5 frame(s)" in line
+
+
+def test_an_unreadable_frame_keeps_its_place_in_the_video(photos, tmp_path):
+    img = rgb(photos[0])
+    for k in range(3):
+        cv2.imwrite(str(tmp_path / f"frame{k}.png"), img[:, :, ::-1])
+    (tmp_path / "frame1.png").write_bytes(b"not a png")
+    track = keypoints_from_path(tmp_path)
+    assert track.detected.tolist() == [True, False, True]
+
+
+def test_frames_of_different_sizes_are_refused():
+    needs_mediapipe()
+    frames = [np.zeros((60, 80, 3), np.uint8), np.zeros((40, 80, 3), np.uint8)]
+    with pytest.raises(UserError, match="mixed: frame 1 is"):
+        extract_keypoints(frames, origin="mixed")
+
+
+def test_without_mediapipe_the_command_says_how_to_install_it(tmp_path, monkeypatch):
+    from dataengine import keypoints
+    keypoints._hands.cache_clear()
+    monkeypatch.setitem(sys.modules, "mediapipe.python.solutions", None)   # as if the extra were not installed
+    cv2.imwrite(str(tmp_path / "a.png"), np.zeros((20, 20, 3), np.uint8))
+    result = runner.invoke(gesdata, ["keypoints", str(tmp_path / "a.png"), "--out", str(tmp_path / "kp.json")])
+    assert result.exit_code == 2 and "make handpose" in one_error_line(result)
+    keypoints._hands.cache_clear()
+
+
+def test_mediapipe_and_mujoco_share_a_process():
+    """Render, detect, render again: MuJoCo's EGL frames do not change once MediaPipe has run."""
+    needs_mediapipe()
+    from dataengine.config import GenConfig
+    from dataengine.worker import Engine
+    from synthetic import table_scene
+    scene = table_scene(480, 270)
+    engine = Engine(GenConfig())
+    try:
+        before = engine.make_sample(scene, 0, 11)
+        extract_keypoints(before.keyframe_images(), static=True)
+        extract_keypoints(before.frames()[:10])
+        after = engine.make_sample(scene, 0, 11)
+    finally:
+        engine.close()
+    assert [b for _, b in after.keyframes] == [b for _, b in before.keyframes]
+    assert [p for _, p in after.video] == [p for _, p in before.video]
