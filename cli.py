@@ -219,6 +219,29 @@ def keyframes(
                else f"{source}: keyframes {frames} (at {track.fps:g} fps)")
 
 
+@gesdata.command()
+@_user_errors
+def realism(
+    path: Path = typer.Argument(..., help="A dataset folder or one .mcap shard."),
+    max_samples: Optional[int] = typer.Option(None, "--max-samples", help="Only the first N samples."),
+    sheet: Optional[Path] = typer.Option(None, "--sheet", help="Write a contact sheet PNG of the worst keyframes "
+                                         "(exact skeleton green, MediaPipe magenta)."),
+    worst: int = typer.Option(12, "--worst", help="How many keyframes the sheet shows."),
+    as_json: bool = typer.Option(False, "--json", help="Print the report as JSON (summary and every keyframe)."),
+):
+    """How real the rendered hand looks to MediaPipe: detection, landmark error, handedness."""
+    from dataengine import realism as R
+    report = R.realism_score(path, max_samples)
+    if as_json:
+        rows = [{k: v for k, v in r.items() if k != "mediapipe"} for r in report["keyframes"]]
+        typer.echo(json.dumps({"summary": report["summary"], "keyframes": rows}, indent=1))
+    else:
+        typer.echo(R.format_report(report["summary"]))
+    if sheet is not None:
+        out = R.worst_sheet(path, report, sheet, count=worst)
+        typer.echo(f"worst keyframes: {out}", err=as_json)
+
+
 def gesdata_main() -> None:
     gesdata()
 

@@ -1,0 +1,139 @@
+"""How real the rendered hand looks to a hand-pose model: MediaPipe on the rendered keyframes.
+
+The intent model is trained on MediaPipe's keypoints of rendered hands and used on MediaPipe's
+keypoints of real ones, so a rendered hand is real enough when MediaPipe finds it and puts the
+landmarks where the engine knows they are. Per keyframe: detected or not, the mean landmark error
+in pixels and in hand sizes (`landmarks.hand_size` of the exact landmarks) over the landmarks
+that lie in the image, and whether the handedness agrees. The issue's goals: detection >= 90 %,
+median error <= 8 px at 1280 x 720 (errors at other sizes are scaled by the image diagonal).
+"""
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from dataengine.inspect import caption, draw_overlay, open_dataset, write_grid
+from dataengine.keypoints import extract_keypoints
+from schemas import gesture as G
+from schemas import landmarks as LM
+
+GOALS = {"detection_rate": 0.90, "median_error_px_at_1280x720": 8.0}
+_MEDIAPIPE_COLOUR = (255, 60, 255)
+
+
+def realism_score(path: str | Path, max_samples: int | None = None) -> dict:
+    """MediaPipe against the exact landmarks on every keyframe of the first `max_samples` samples.
+
+    Returns {"summary": {...}, "keyframes": [one record per keyframe]}; a record's "mediapipe" holds
+    MediaPipe's 21 pixels (for the worst-case sheet) and is not meant for JSON.
+    """
+    ds = open_dataset(path)
+    records, t_mp, size = [], 0.0, None
+    try:
+        n = len(ds) if max_samples is None else min(max_samples, len(ds))
+        for i in range(n):
+            s = ds[i]
+            side = s.label["hand"]["side"]
+            kfs = [k for k, _ in s.keyframes]
+            t0 = time.perf_counter()
+            track = extract_keypoints(s.keyframe_images(), static=True, origin=f"sample {s.label['sample_index']}")
+            t_mp += time.perf_counter() - t0
+            size = (track.width, track.height)
+            for j, k in enumerate(kfs):
+                records.append(_record(i, s.label["sample_index"], k, side, s.landmarks_px[k], track, j))
+    finally:
+        ds.close()
+    return {"summary": _summary(records, size, t_mp, path), "keyframes": records}
+
+
+def _record(position: int, index: int, k: int, side: str, gt: np.ndarray, track, j: int) -> dict:
+    rec = {"position": position, "sample": index, "frame": k, "side": side, "detected": bool(track.detected[j]),
+           "hand_size_px": round(float(LM.hand_size(gt)), 2)}
+    if not rec["detected"]:
+        return rec
+    mp = track.pixels[j]
+    inside = (gt[:, 0] >= 0) & (gt[:, 0] < track.width) & (gt[:, 1] >= 0) & (gt[:, 1] < track.height)
+    err = np.linalg.norm(mp - gt, axis=1)
+    rec.update(error_px=round(float(err[inside].mean()), 3) if inside.any() else None,
+               gesture_error_px=round(float(err[list(G.KEYPOINTS)].mean()), 3),
+               handedness=str(track.handedness[j]), handedness_score=round(float(track.score[j]), 4),
+               handedness_ok=bool(track.handedness[j] == side), mediapipe=mp)
+    rec["error_frac"] = None if rec["error_px"] is None else round(rec["error_px"] / rec["hand_size_px"], 4)
+    return rec
+
+
+def _summary(records: list[dict], size, t_mp: float, path) -> dict:
+    hits = [r for r in records if r["detected"]]
+    err = np.array([r["error_px"] for r in hits if r["error_px"] is not None])
+    frac = np.array([r["error_frac"] for r in hits if r["error_frac"] is not None])
+    gerr = np.array([r["gesture_error_px"] for r in hits])
+    scale = float(np.hypot(1280, 720) / np.hypot(*size)) if size else 1.0
+
+    def med(a):
+        return round(float(np.median(a)), 3) if a.size else None
+
+    out = {"path": str(path), "samples": len({r["position"] for r in records}), "keyframes": len(records),
+           "image": f"{size[0]}x{size[1]}" if size else None,
+           "detection_rate": round(len(hits) / len(records), 4) if records else None,
+           "median_error_px": med(err), "p90_error_px": round(float(np.percentile(err, 90)), 3) if err.size else None,
+           "median_error_px_at_1280x720": None if not err.size else round(med(err) * scale, 3),
+           "median_error_frac": med(frac), "median_gesture_error_px": med(gerr),
+           "handedness_agreement": round(np.mean([r["handedness_ok"] for r in hits]), 4) if hits else None,
+           "mediapipe_ms_per_frame": round(1000 * t_mp / max(len(records), 1), 1),
+           "goals": GOALS}
+    out["meets_goals"] = all(out[k] is not None and (out[k] >= v if k == "detection_rate" else out[k] <= v)
+                             for k, v in GOALS.items())
+    return out
+
+
+def worst_sheet(path: str | Path, report: dict, out: str | Path, count: int = 12, tile: int = 320,
+                columns: int = 4) -> Path:
+    """The `count` worst keyframes (misses first, then by error in hand sizes), cropped to the hand:
+    the exact skeleton in green, MediaPipe's in magenta."""
+    ranked = sorted(report["keyframes"], key=lambda r: (r["detected"], -(r.get("error_frac") or 0.0)))[:count]
+    ds = open_dataset(path)
+    tiles = []
+    try:
+        for r in ranked:
+            s = ds[r["position"]]
+            img = dict(zip([k for k, _ in s.keyframes], s.keyframe_images()))[r["frame"]]
+            gt = s.landmarks_px[r["frame"]]
+            pic = draw_overlay(img, s.label, gt, s.visible[r["frame"]])
+            if r["detected"]:
+                pic = draw_overlay(pic, {"targets": []}, r["mediapipe"], None, colour=_MEDIAPIPE_COLOUR)
+            text = (f"err {r['error_px']:.1f} px ({r['error_frac']:.2f} hand)" if r.get("error_px") is not None
+                    else "detected, hand outside the image" if r["detected"] else "MediaPipe: no hand")
+            tiles.append(caption(_crop(pic, gt, tile), [f"#{r['sample']} frame {r['frame']} {r['side']}", text]))
+    finally:
+        ds.close()
+    return write_grid(out, tiles, columns)
+
+
+def _crop(img: np.ndarray, gt: np.ndarray, tile: int) -> np.ndarray:
+    """A square around the exact hand (1.6 x its size), resized to tile x tile."""
+    h, w = img.shape[:2]
+    centre = (np.clip(gt.min(0), 0, [w, h]) + np.clip(gt.max(0), 0, [w, h])) / 2
+    half = int(max(0.8 * float(LM.hand_size(gt)), 48))
+    x0, y0 = int(centre[0]) - half, int(centre[1]) - half
+    padded = cv2.copyMakeBorder(img, half, half, half, half, cv2.BORDER_CONSTANT)
+    crop = padded[y0 + half:y0 + 3 * half, x0 + half:x0 + 3 * half]
+    return cv2.resize(crop, (tile, tile), interpolation=cv2.INTER_AREA)
+
+
+def format_report(summary: dict) -> str:
+    def pct(x):
+        return "n/a" if x is None else f"{100 * x:.1f} %"
+
+    lines = [f"{summary['path']}: {summary['keyframes']} keyframes of {summary['samples']} samples ({summary['image']})",
+             f"  detection: {pct(summary['detection_rate'])} (goal >= {100 * GOALS['detection_rate']:.0f} %)",
+             f"  landmark error: median {summary['median_error_px']} px, p90 {summary['p90_error_px']} px, "
+             f"median {summary['median_error_frac']} hand sizes; at 1280x720 {summary['median_error_px_at_1280x720']} px "
+             f"(goal <= {GOALS['median_error_px_at_1280x720']:g})",
+             f"  gesture keypoints (wrist, index MCP/PIP/tip): median {summary['median_gesture_error_px']} px",
+             f"  handedness agreement: {pct(summary['handedness_agreement'])} of detected",
+             f"  MediaPipe: {summary['mediapipe_ms_per_frame']} ms per keyframe",
+             f"  goals {'met' if summary['meets_goals'] else 'not met'}"]
+    return "\n".join(lines)

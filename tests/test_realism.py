@@ -1,0 +1,66 @@
+"""The realism score: MediaPipe's landmarks on rendered keyframes against the engine's exact ones."""
+import json
+
+import cv2
+import numpy as np
+from typer.testing import CliRunner
+
+from cli import gesdata
+from dataengine.keypoints import KeypointTrack
+from dataengine.realism import _record, _summary
+from schemas import landmarks as LM
+from shared_data import needs_mediapipe
+
+GT = np.stack([np.linspace(100, 300, 21), np.linspace(200, 250, 21)], axis=1)   # a hand 200 px wide
+
+
+def detections(pixels, sides) -> KeypointTrack:
+    n = len(pixels)
+    found = np.array([p is not None for p in pixels])
+    px = np.array([np.full((21, 2), np.nan) if p is None else p for p in pixels], np.float32)
+    return KeypointTrack(px, np.zeros((n, 21), np.float32), found, np.array(sides), found.astype(np.float32),
+                         1280, 720, 30.0, "mediapipe")
+
+
+def test_errors_are_pixels_and_hand_sizes_against_the_exact_landmarks():
+    track = detections([GT + (3.0, 4.0), None, GT + (6.0, 8.0)], ["right", "", "left"])
+    records = [_record(0, 10, 5 + j, "right", GT, track, j) for j in range(3)]
+    assert records[0]["error_px"] == 5.0 and records[0]["error_frac"] == 5.0 / 200
+    assert records[0]["handedness_ok"] and not records[2]["handedness_ok"]
+    assert not records[1]["detected"] and "error_px" not in records[1]
+    summary = _summary(records, (1280, 720), 0.3, "data")
+    assert summary["detection_rate"] == round(2 / 3, 4)
+    assert summary["median_error_px"] == 7.5 and summary["median_error_px_at_1280x720"] == 7.5
+    assert summary["handedness_agreement"] == 0.5
+    assert not summary["meets_goals"]                 # 67 % detected is under the 90 % goal
+
+
+def test_landmarks_outside_the_image_do_not_count():
+    gt = GT.copy()
+    gt[LM.INDEX_TIP] = (1300.0, 240.0)               # the fingertip left the picture
+    mp = gt.copy()
+    mp[LM.INDEX_TIP] = (1270.0, 240.0)               # MediaPipe clamps it inside: not an error we score
+    rec = _record(0, 0, 0, "right", gt, detections([mp], ["right"]), 0)
+    assert rec["error_px"] == 0.0 and rec["gesture_error_px"] > 0
+
+
+def test_errors_at_another_resolution_are_scaled_to_1280x720():
+    track = detections([GT + (3.0, 4.0)], ["right"])
+    summary = _summary([_record(0, 0, 0, "right", GT, track, 0)], (640, 360), 0.1, "data")
+    assert summary["median_error_px"] == 5.0 and summary["median_error_px_at_1280x720"] == 10.0
+
+
+runner = CliRunner()
+
+
+def test_realism_command_scores_every_keyframe_and_draws_the_worst(small_dataset, tmp_path):
+    needs_mediapipe()
+    sheet = tmp_path / "worst.png"
+    result = runner.invoke(gesdata, ["realism", str(small_dataset), "--json", "--sheet", str(sheet), "--worst", "4"])
+    assert result.exit_code == 0, result.stderr
+    report = json.loads(result.stdout)
+    keyframes = report["keyframes"]
+    assert report["summary"]["keyframes"] == len(keyframes) >= 6 and report["summary"]["samples"] == 6
+    assert all(set(r) >= {"sample", "frame", "detected", "hand_size_px"} for r in keyframes)
+    img = cv2.imread(str(sheet))
+    assert img is not None and img.shape[1] == 4 * 320
