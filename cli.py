@@ -242,6 +242,14 @@ def realism(
         typer.echo(f"worst keyframes: {out}", err=as_json)
 
 
+@gesdata.command("hand-asset")
+@_user_errors
+def hand_asset(path: Path = typer.Argument(..., help="A rigged glTF hand (.glb or .gltf), joints named as in WebXR.")):
+    """Check a rigged glTF hand for `--hand-asset`: its WebXR joints, skin and bind pose."""
+    from dataengine.hand_asset import describe, load_hand_asset
+    typer.echo(describe(load_hand_asset(path)))
+
+
 def gesdata_main() -> None:
     gesdata()
 

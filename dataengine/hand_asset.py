@@ -1,0 +1,184 @@
+"""A rigged glTF hand (`--hand-asset hand.glb`): mesh, skin weights and joint bind poses.
+
+The asset's skin must have the 25 joints of the WebXR Hand Input spec by name
+(`schemas.landmarks.WEBXR_JOINTS`); our 21 landmarks are those joints' positions
+(`landmarks.WEBXR_NAMES`), so a posed asset gives exact landmarks as the built-in hand does.
+
+trimesh (a dependency) reads glTF meshes but drops skins (JOINTS_0, WEIGHTS_0,
+inverseBindMatrices) and pygltflib is not one, so the skin is read here from the glTF's own
+accessors: typed arrays in the binary buffer, a few lines of NumPy. The mesh keeps the file's
+vertex order (the skin weights index it).
+
+Everything is in the asset's frame: glTF units are metres, +Y up. WebXR joint frames: -Z runs
+along the bone toward the fingertip, +Y out of the back of the hand.
+"""
+from __future__ import annotations
+
+import base64
+import json
+import struct
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import trimesh
+
+from dataengine.errors import UserError
+from schemas import landmarks as LM
+
+_GLB_MAGIC = b"glTF"
+_COMPONENTS = {5120: np.int8, 5121: np.uint8, 5122: np.int16, 5123: np.uint16, 5125: np.uint32, 5126: np.float32}
+_WIDTH = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4, "MAT4": 16}
+_TRIANGLES = 4
+
+# The kinematic parent of each WebXR joint: each finger is a chain from the wrist. Files need not
+# encode it (the WebXR generic hand has every joint as a sibling under one armature node).
+PARENTS = tuple(-1 if j == 0 else 0 if j in (1, 5, 10, 15, 20) else j - 1 for j in range(len(LM.WEBXR_JOINTS)))
+
+
+@dataclass
+class HandAsset:
+    path: Path
+    mesh: trimesh.Trimesh        # bind pose, the file's vertex order
+    weights: np.ndarray          # (V, 25) float32 skin weights, columns in WEBXR_JOINTS order, rows sum to 1
+    bind: np.ndarray             # (25, 4, 4) joint-to-asset transforms at bind time (inverse bind matrices inverted)
+    rest: np.ndarray             # (25, 4, 4) joint-to-asset transforms as the file's node tree places them
+
+    @property
+    def joint_names(self) -> tuple[str, ...]:
+        return LM.WEBXR_JOINTS
+
+    @property
+    def landmarks(self) -> np.ndarray:
+        """Our 21 landmarks (MediaPipe order) in the bind pose, (21, 3) metres."""
+        return self.bind[[LM.WEBXR_JOINTS.index(n) for n in LM.WEBXR_NAMES], :3, 3].copy()
+
+
+def load_hand_asset(path: str | Path) -> HandAsset:
+    """Read a .glb or .gltf hand; any problem is one `UserError` naming the file."""
+    path = Path(path)
+    gltf, buffers = _read_gltf(path)
+    try:
+        return _hand(path, gltf, buffers)
+    except (KeyError, IndexError, TypeError, ValueError) as e:
+        raise UserError(f"{path}: cannot read this glTF ({e!r})") from None
+
+
+def _read_gltf(path: Path) -> tuple[dict, list[bytes]]:
+    try:
+        data = path.read_bytes()
+    except OSError as e:
+        raise UserError(f"{path}: cannot read ({e.strerror})") from None
+    try:
+        if data[:4] == _GLB_MAGIC:
+            (json_len,) = struct.unpack_from("<I", data, 12)
+            gltf = json.loads(data[20:20 + json_len])
+            chunks, off = [], 20 + json_len
+            while off + 8 <= len(data):
+                length, kind = struct.unpack_from("<I4s", data, off)
+                if kind == b"BIN\x00":
+                    chunks.append(data[off + 8:off + 8 + length])
+                off += 8 + length
+        else:
+            gltf, chunks = json.loads(data), []
+    except (struct.error, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise UserError(f"{path}: not a glTF file ({e})") from None
+    buffers = []
+    for i, buf in enumerate(gltf.get("buffers", [])):
+        uri = buf.get("uri")
+        if uri is None:
+            buffers.append(chunks[0] if chunks else b"")
+        elif uri.startswith("data:"):
+            buffers.append(base64.b64decode(uri.split(",", 1)[1]))
+        else:
+            try:
+                buffers.append((path.parent / uri).read_bytes())
+            except OSError as e:
+                raise UserError(f"{path}: buffer {i} ({uri}) cannot be read ({e.strerror})") from None
+    return gltf, buffers
+
+
+def _accessor(gltf: dict, buffers: list[bytes], index: int) -> np.ndarray:
+    """One accessor as an (count, width) array (normalised integers scaled to [0, 1])."""
+    acc = gltf["accessors"][index]
+    if "sparse" in acc or "bufferView" not in acc:
+        raise ValueError(f"accessor {index} is sparse or has no buffer view, which this reader does not support")
+    dtype = np.dtype(_COMPONENTS[acc["componentType"]])
+    width, count = _WIDTH[acc["type"]], acc["count"]
+    view = gltf["bufferViews"][acc["bufferView"]]
+    buf = buffers[view["buffer"]]
+    start = view.get("byteOffset", 0) + acc.get("byteOffset", 0)
+    stride = view.get("byteStride", dtype.itemsize * width)
+    rows = np.ndarray((count, width), dtype, buffer=buf, offset=start, strides=(stride, dtype.itemsize))
+    out = rows.astype(np.float64)
+    if acc.get("normalized") and dtype.kind in "ui":
+        out /= np.iinfo(dtype).max
+    return out
+
+
+def _hand(path: Path, gltf: dict, buffers: list[bytes]) -> HandAsset:
+    skins = gltf.get("skins", [])
+    if not skins:
+        raise UserError(f"{path}: no skin; a rigged hand has one whose joints are the 25 WebXR hand joints")
+    skin = skins[0]
+    names = [gltf["nodes"][j].get("name", "") for j in skin["joints"]]
+    missing = [n for n in LM.WEBXR_JOINTS if n not in names]
+    if missing:
+        raise UserError(f"{path}: the skin lacks WebXR hand joint(s) {', '.join(missing)} "
+                        f"(it has {len(names)} joints; names must follow the WebXR Hand Input spec)")
+    column = np.array([LM.WEBXR_JOINTS.index(n) if n in LM.WEBXR_JOINTS else -1 for n in names])
+    if "inverseBindMatrices" in skin:
+        ibm = _accessor(gltf, buffers, skin["inverseBindMatrices"]).reshape(-1, 4, 4).transpose(0, 2, 1)
+    else:  # glTF: absent means identity
+        ibm = np.tile(np.eye(4), (len(names), 1, 1))
+    bind = np.zeros((len(LM.WEBXR_JOINTS), 4, 4))
+    for j, c in enumerate(column):
+        if c >= 0:
+            bind[c] = np.linalg.inv(ibm[j])
+    mesh_index = next((n["mesh"] for n in gltf["nodes"] if n.get("skin") == 0 and "mesh" in n), None)
+    if mesh_index is None:
+        raise UserError(f"{path}: no mesh node uses the skin")
+    vertices, faces, weights = [], [], []
+    for prim in gltf["meshes"][mesh_index]["primitives"]:
+        if prim.get("mode", _TRIANGLES) != _TRIANGLES:
+            continue
+        attrs = prim["attributes"]
+        if "JOINTS_0" not in attrs or "WEIGHTS_0" not in attrs:
+            raise UserError(f"{path}: mesh {mesh_index} has no skin weights (JOINTS_0, WEIGHTS_0)")
+        pos = _accessor(gltf, buffers, attrs["POSITION"])
+        idx = (_accessor(gltf, buffers, prim["indices"]).reshape(-1, 3).astype(np.int64) if "indices" in prim
+               else np.arange(len(pos)).reshape(-1, 3))
+        w = np.zeros((len(pos), len(LM.WEBXR_JOINTS)))
+        for n in (0, 1):  # up to eight influences per vertex
+            if f"JOINTS_{n}" in attrs:
+                joints = _accessor(gltf, buffers, attrs[f"JOINTS_{n}"]).astype(np.int64)
+                vw = _accessor(gltf, buffers, attrs[f"WEIGHTS_{n}"])
+                cols = column[joints]
+                for slot in range(joints.shape[1]):
+                    keep = cols[:, slot] >= 0
+                    np.add.at(w, (np.flatnonzero(keep), cols[keep, slot]), vw[keep, slot])
+        faces.append(idx + sum(len(v) for v in vertices))
+        vertices.append(pos)
+        weights.append(w)
+    if not vertices:
+        raise UserError(f"{path}: the skinned mesh has no triangles")
+    w = np.concatenate(weights)
+    total = w.sum(axis=1, keepdims=True)
+    if np.any(total <= 0):
+        raise UserError(f"{path}: {int(np.sum(total <= 0))} vertices carry no weight on any WebXR joint")
+    mesh = trimesh.Trimesh(np.concatenate(vertices), np.concatenate(faces), process=False)
+    graph = trimesh.load(path, force="scene", process=False).graph
+    rest = np.array([graph[n][0] for n in LM.WEBXR_JOINTS])
+    return HandAsset(path, mesh, (w / total).astype(np.float32), bind, rest)
+
+
+def describe(asset: HandAsset) -> str:
+    """A few lines on what was loaded: size, joints, units, the bind-pose hand."""
+    lm = asset.landmarks
+    length = np.linalg.norm(lm[LM.INDEX["middle_tip"]] - lm[LM.WRIST])
+    lo, hi = asset.mesh.bounds
+    return "\n".join([
+        f"{asset.path}: rigged hand, {len(asset.mesh.vertices)} vertices, {len(asset.mesh.faces)} triangles, "
+        f"{len(asset.joint_names)} WebXR joints",
+        f"  wrist to middle fingertip {100 * length:.1f} cm (bind pose); mesh box {np.round(hi - lo, 3).tolist()} m",
+        f"  the file's node pose is the bind pose to {np.abs(asset.rest - asset.bind).max():.1e} (max matrix difference)"])

@@ -1,0 +1,116 @@
+"""A rigged glTF hand with WebXR joints: mesh, skin weights, bind pose, and our 21 landmarks."""
+import json
+import struct
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from cli import gesdata
+from dataengine.errors import UserError
+from dataengine.hand_asset import PARENTS, load_hand_asset
+from schemas import landmarks as LM
+from shared_data import shared_path
+from test_cli import one_error_line
+
+runner = CliRunner()
+
+
+@pytest.fixture(scope="module", params=["right", "left"])
+def asset(request):
+    return load_hand_asset(shared_path("hands", "webxr_generic_hand", f"{request.param}.glb"))
+
+
+def test_landmarks_are_the_joints_of_the_file(asset):
+    """The landmarks (from the skin's bind matrices) are where the file's node tree puts the joints."""
+    lm = asset.landmarks
+    assert lm.shape == (LM.COUNT, 3)
+    for i, name in enumerate(LM.WEBXR_NAMES):
+        np.testing.assert_allclose(lm[i], asset.rest[LM.WEBXR_JOINTS.index(name), :3, 3], atol=1e-6)
+
+
+def test_the_hand_is_a_human_hand_in_metres(asset):
+    lm = asset.landmarks
+    length = np.linalg.norm(lm[LM.INDEX["middle_tip"]] - lm[LM.WRIST])
+    assert 0.15 < length < 0.22
+    for chain in LM.FINGERS.values():     # each finger runs away from the wrist, knuckle to tip
+        reach = np.linalg.norm(lm[list(chain)] - lm[LM.WRIST], axis=1)
+        assert np.all(np.diff(reach) > 0)
+
+
+def test_joint_frames_follow_webxr_minus_z_toward_the_fingertip(asset):
+    for j, parent in enumerate(PARENTS):
+        if parent <= 0:                   # the wrist, and the bones that start at it
+            continue
+        R, p = asset.bind[parent, :3, :3], asset.bind[parent, :3, 3]
+        bone = asset.bind[j, :3, 3] - p
+        assert (R.T @ bone)[2] / np.linalg.norm(bone) < -0.9, LM.WEBXR_JOINTS[j]
+
+
+def test_skin_weights_bind_each_vertex_to_nearby_joints(asset):
+    w = asset.weights
+    assert w.shape == (len(asset.mesh.vertices), 25)
+    np.testing.assert_allclose(w.sum(axis=1), 1.0, atol=1e-5)
+    tips = [LM.WEBXR_JOINTS.index(n) for n in LM.WEBXR_JOINTS if n.endswith("-tip")]
+    carrying = w.max(axis=0) > 0
+    assert not carrying[tips].any() and carrying.sum() == 20      # WebXR tips are end points, not bones
+    # Skin bound mostly to a phalanx lies on that bone, within a finger's radius of the segment from
+    # its joint to the next (the palm's bones start at the wrist and are wider apart: left out).
+    for j in np.flatnonzero(carrying):
+        if PARENTS[j] <= 0:
+            continue
+        verts = asset.mesh.vertices[w[:, j] > 0.8]
+        a, b = asset.bind[j, :3, 3], asset.bind[j + 1, :3, 3]
+        t = np.clip((verts - a) @ (b - a) / ((b - a) @ (b - a)), 0, 1)
+        dist = np.linalg.norm(verts - (a + t[:, None] * (b - a)), axis=1)
+        assert len(verts) > 10 and np.median(dist) < 0.012, LM.WEBXR_JOINTS[j]
+
+
+def glb_with(tmp_path, edit) -> str:
+    """A copy of the right hand with its glTF JSON changed by `edit`."""
+    data = shared_path("hands", "webxr_generic_hand", "right.glb").read_bytes()
+    (n,) = struct.unpack_from("<I", data, 12)
+    gltf = json.loads(data[20:20 + n])
+    edit(gltf)
+    text = json.dumps(gltf).encode()
+    text += b" " * (-len(text) % 4)
+    rest = data[20 + n:]
+    out = struct.pack("<4sII", b"glTF", 2, 20 + len(text) + len(rest)) + struct.pack("<I4s", len(text), b"JSON") + text + rest
+    path = tmp_path / "edited.glb"
+    path.write_bytes(out)
+    return str(path)
+
+
+def rename(*names):
+    def edit(gltf):
+        for node in gltf["nodes"]:
+            if node.get("name") in names:
+                node["name"] = "bone_" + node["name"]
+    return edit
+
+
+def test_missing_joints_are_one_line_naming_the_file_and_the_joints(tmp_path):
+    path = glb_with(tmp_path, rename("index-finger-tip", "thumb-metacarpal"))
+    with pytest.raises(UserError) as e:
+        load_hand_asset(path)
+    assert str(e.value) == (f"{path}: the skin lacks WebXR hand joint(s) thumb-metacarpal, index-finger-tip "
+                            "(it has 25 joints; names must follow the WebXR Hand Input spec)")
+    result = runner.invoke(gesdata, ["hand-asset", path])
+    assert result.exit_code == 2 and one_error_line(result) == f"error: {e.value}"
+
+
+@pytest.mark.parametrize("content, reason", [(b"not a gltf at all", "not a glTF file"),
+                                             (b'{"asset": {"version": "2.0"}}', "no skin")])
+def test_a_file_that_is_no_rigged_hand_is_one_line(tmp_path, content, reason):
+    path = tmp_path / "hand.gltf"
+    path.write_bytes(content)
+    result = runner.invoke(gesdata, ["hand-asset", str(path)])
+    line = one_error_line(result)
+    assert result.exit_code == 2 and str(path) in line and reason in line
+
+
+def test_hand_asset_command_describes_the_hand():
+    path = shared_path("hands", "webxr_generic_hand", "right.glb")
+    result = runner.invoke(gesdata, ["hand-asset", str(path)])
+    assert result.exit_code == 0, result.stderr
+    assert "1360 vertices, 2314 triangles, 25 WebXR joints" in result.output and "17.8 cm" in result.output
