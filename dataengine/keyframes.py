@@ -90,6 +90,8 @@ def _gaussian(x: np.ndarray, ok: np.ndarray, sigma: float) -> np.ndarray:
 def hand_speed(track: KeypointTrack, cfg: KeyframeConfig = KeyframeConfig()) -> np.ndarray:
     """Smoothed speed of the gesture keypoints per frame in hand sizes per second; NaN = unknown."""
     fps = track.fps
+    if len(track) < 2:
+        return np.full(len(track), np.nan)
     pts = track.pixels[:, list(G.KEYPOINTS)].astype(np.float64)
     size = LM.hand_size(track.pixels)
     ok = track.detected & np.isfinite(pts).all(axis=(1, 2)) & (size > 0)
@@ -100,8 +102,6 @@ def hand_speed(track: KeypointTrack, cfg: KeyframeConfig = KeyframeConfig()) -> 
     pts = _running_median(np.where(filled[:, None, None], pts, np.nan), window)
     size = _running_median(np.where(filled, size, np.nan), window)
     pts = _gaussian(pts, filled, cfg.smooth_s * fps)
-    if len(pts) < 2:
-        return np.full(len(pts), np.nan)
     v = np.gradient(pts, axis=0)                      # pixels per frame; NaN next to unknown frames
     return np.linalg.norm(v, axis=2).mean(axis=1) * fps / size
 

@@ -7,8 +7,9 @@ mode tracks the hand from frame to frame (the palm detector runs only when the t
 static mode runs the detector on every image.
 
 MediaPipe and MuJoCo's EGL renderer share a process: the CPU graph opens no GL context (the wheel
-only links its own copy of libEGL), and rendering, detecting and rendering again in one process
-gives the same pixels in either import order (tests/test_keypoints.py checks it).
+only links its own copy of libEGL). Rendering, detecting and rendering again in one process gives
+the same frames (tests/test_keypoints.py); importing MediaPipe before or after MuJoCo makes no
+difference (tried both, with a second renderer opened after MediaPipe ran).
 
 Handedness: MediaPipe labels a hand as if the image were mirrored (a selfie camera). Our cameras do
 not mirror, so a `KeypointTrack` holds the person's actual hand: MediaPipe's label swapped, unless
@@ -34,6 +35,7 @@ from schemas import landmarks as LM
 
 log = logging.getLogger("gesdata")
 
+FILE_FORMAT = "gesvla-keypoints"   # what `gesdata keypoints` writes
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
 INSTALL_HINT = ("MediaPipe (the [handpose] extra) is not installed: run `make handpose`, or see the "
                 "README section 'Installing the [handpose] extra'")
@@ -75,9 +77,10 @@ class KeypointTrack:
                    K.width, K.height, float(sample.label["fps"]), "gt", f"sample {sample.label['sample_index']}")
 
     def to_dict(self) -> dict:
-        def rows(a, nd):
-            return [np.round(a[k].astype(np.float64), nd).tolist() if self.detected[k] else None for k in range(len(self))]
-        return {"format": "gesvla-keypoints", "version": 1, "method": self.method, "origin": self.origin,
+        def rows(a, nd):  # None where unknown (no hand; relative depth of exact landmarks)
+            return [np.round(a[k].astype(np.float64), nd).tolist() if self.detected[k] and np.isfinite(a[k]).all()
+                    else None for k in range(len(self))]
+        return {"format": FILE_FORMAT, "version": 1, "method": self.method, "origin": self.origin,
                 "width": self.width, "height": self.height, "fps": self.fps, "frames": len(self),
                 "landmarks": list(LM.NAMES), "detected": self.detected.tolist(),
                 "handedness": self.handedness.tolist(), "score": np.round(self.score.astype(np.float64), 4).tolist(),
@@ -97,6 +100,8 @@ class KeypointTrack:
         path = Path(path)
         try:
             d = json.loads(path.read_text())
+            if d.get("format") != FILE_FORMAT:
+                raise ValueError(f"format is {d.get('format')!r}, not {FILE_FORMAT!r}")
             F = d["frames"]
             px = np.full((F, LM.COUNT, 2), np.nan, np.float32)
             z = np.full((F, LM.COUNT), np.nan, np.float32)
@@ -110,8 +115,8 @@ class KeypointTrack:
                        d["method"], d.get("origin", str(path)))
         except OSError as e:
             raise UserError(f"{path}: cannot read ({e.strerror})") from None
-        except (ValueError, KeyError, TypeError, IndexError) as e:
-            raise UserError(f"{path}: not a keypoints file written by `gesdata keypoints` ({e!r})") from None
+        except (ValueError, KeyError, TypeError, IndexError, AttributeError) as e:
+            raise UserError(f"{path}: not a keypoints file written by `gesdata keypoints` ({e})") from None
 
 
 # --- MediaPipe ---------------------------------------------------------------------------------

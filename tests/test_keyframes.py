@@ -153,3 +153,11 @@ def test_keyframes_of_a_keypoints_file_and_a_hand_that_never_pauses(tmp_path):
     assert result.exit_code == 2
     assert one_error_line(result) == (f"error: {tmp_path / 'drift.json'}: the hand never pauses "
                                       f"(no keyframe in {len(track)} frame(s))")
+
+
+@pytest.mark.parametrize("content", ['[1, 2]', '{"format": "gesvla-keypoints", "frames": 3}', "not json"])
+def test_a_file_that_is_no_keypoints_file_is_one_line(tmp_path, content):
+    path = tmp_path / "kp.json"
+    path.write_text(content)
+    result = runner.invoke(gesdata, ["keyframes", str(path)])
+    assert result.exit_code == 2 and f"{path}: not a keypoints file" in one_error_line(result)
