@@ -89,11 +89,19 @@ def _summary(records: list[dict], size, t_mp: float, path) -> dict:
     return out
 
 
+def worst_keyframes(records: list[dict], count: int) -> list[dict]:
+    """Half misses with the largest hands (the plainest failures), half detections with the largest
+    errors in hand sizes; one kind fills up for the other when it runs short."""
+    misses = sorted((r for r in records if not r["detected"]), key=lambda r: -r["hand_size_px"])
+    wrong = sorted((r for r in records if r["detected"]), key=lambda r: -(r.get("error_frac") or 0.0))
+    n_miss = min(max(count // 2, count - len(wrong)), len(misses))
+    return misses[:n_miss] + wrong[:count - n_miss]
+
+
 def worst_sheet(path: str | Path, report: dict, out: str | Path, count: int = 12, tile: int = 320,
                 columns: int = 4) -> Path:
-    """The `count` worst keyframes (misses first, then by error in hand sizes), cropped to the hand:
-    the exact skeleton in green, MediaPipe's in magenta."""
-    ranked = sorted(report["keyframes"], key=lambda r: (r["detected"], -(r.get("error_frac") or 0.0)))[:count]
+    """`worst_keyframes` cropped to the hand: the exact skeleton in green, MediaPipe's in magenta."""
+    ranked = worst_keyframes(report["keyframes"], count)
     ds = open_dataset(path)
     tiles = []
     try:

@@ -7,7 +7,7 @@ from typer.testing import CliRunner
 
 from cli import gesdata
 from dataengine.keypoints import KeypointTrack
-from dataengine.realism import _record, _summary
+from dataengine.realism import _record, _summary, worst_keyframes
 from schemas import landmarks as LM
 from shared_data import needs_mediapipe
 
@@ -48,6 +48,14 @@ def test_errors_at_another_resolution_are_scaled_to_1280x720():
     track = detections([GT + (3.0, 4.0)], ["right"])
     summary = _summary([_record(0, 0, 0, "right", GT, track, 0)], (640, 360), 0.1, "data")
     assert summary["median_error_px"] == 5.0 and summary["median_error_px_at_1280x720"] == 10.0
+
+
+def test_the_worst_are_half_the_largest_misses_and_half_the_largest_errors():
+    misses = [{"detected": False, "hand_size_px": s} for s in (50, 300, 120)]
+    hits = [{"detected": True, "hand_size_px": 100, "error_frac": e} for e in (0.1, 0.5, 0.02, 0.3)]
+    worst = worst_keyframes(misses + hits, 4)
+    assert [r.get("error_frac", r["hand_size_px"]) for r in worst] == [300, 120, 0.5, 0.3]
+    assert [r["hand_size_px"] for r in worst_keyframes(misses + hits[:1], 4)] == [300, 120, 50, 100]
 
 
 runner = CliRunner()
