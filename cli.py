@@ -92,6 +92,9 @@ def generate(
                                              "(default 300)."),
     no_jitter: bool = typer.Option(False, "--no-jitter", help="Point at exact box centres (ablation)."),
     no_hand_aug: bool = typer.Option(False, "--no-hand-aug", help="One fixed hand shape and appearance (ablation)."),
+    keypoints: str = typer.Option("gt", "--keypoints", help="Source of the label's gesture vectors: gt (exact "
+                                  "landmarks), gt+noise, or mediapipe (MediaPipe on the rendered keyframes; needs "
+                                  "the [handpose] extra; samples where it misses the hand are skipped and counted)."),
     video: bool = typer.Option(True, "--video/--no-video", help="--no-video stores only the keyframe images "
                                "(several times faster; enough for stage-1 training on ground-truth pauses)."),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
@@ -99,7 +102,7 @@ def generate(
     """Make (or continue) a dataset of pointing-gesture samples in MCAP shards."""
     from dataengine.config import load_config
     from dataengine.generate import generate as run
-    overrides = {"tasks": tuple(tasks) if tasks else None, "sim_scenes": sim_scenes}
+    overrides = {"tasks": tuple(tasks) if tasks else None, "sim_scenes": sim_scenes, "keypoints": keypoints}
     if no_jitter:
         overrides["target"] = {"jitter": 0.0}
     if no_hand_aug:

@@ -94,6 +94,9 @@ class ShardConfig:
 @dataclass(frozen=True)
 class GenConfig:
     tasks: tuple[str, ...] = TASKS
+    # Where the label's 12-vectors come from (schemas/gesture.py): exact landmarks, landmarks with
+    # detector-like noise, or MediaPipe run on the rendered keyframes (the paper's training data).
+    keypoints: str = "gt"
     task_weights: tuple[float, ...] = (1.0, 2.0, 1.0, 1.0)
     sim_scenes: int = 300                # built-in scenes when no --scenes folder is given
     samples_per_scene_block: int = 16    # consecutive samples share a scene (worker cache)
@@ -172,6 +175,9 @@ def validate(cfg: GenConfig) -> None:
         raise UserError(f"target.jitter must be in [0, 0.5), got {cfg.target.jitter}")
     if not 0 <= cfg.shard.val_fraction < 1:
         raise UserError(f"shard.val_fraction must be in [0, 1), got {cfg.shard.val_fraction}")
+    from schemas.gesture import SOURCES
+    if cfg.keypoints not in SOURCES:
+        raise UserError(f"--keypoints must be one of {', '.join(SOURCES)}, got {cfg.keypoints!r}")
     if cfg.hand.surface not in ("skin", "capsules"):
         raise UserError(f"hand.surface must be skin or capsules, got {cfg.hand.surface!r}")
     if cfg.motion.fps <= 0:

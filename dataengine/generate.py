@@ -14,6 +14,7 @@ import json
 import logging
 import multiprocessing as mp
 import os
+import re
 import time
 from collections import deque
 from concurrent.futures import ProcessPoolExecutor
@@ -330,7 +331,8 @@ def generate(n: int, out: str | Path, scenes: str | Path | None = None, workers:
                         continue
                     if isinstance(res, str):
                         run.manifest["failures"] += 1
-                        reason = res.split(":", 1)[-1].strip()[:80]
+                        # Counted by kind: numbers (frames, counts) would make every reason unique.
+                        reason = re.sub(r"\[[^\]]*\]|\d+", "#", res.split(":", 1)[-1].strip())[:80]
                         run.manifest["failure_reasons"][reason] = run.manifest["failure_reasons"].get(reason, 0) + 1
                         continue
                     split = res.label["split"]

@@ -38,7 +38,7 @@ PHALANX_LEN = {
     "middle": (0.047, 0.029, 0.023),
     "ring": (0.044, 0.028, 0.022),
     "pinky": (0.035, 0.020, 0.020),
-    "thumb": (0.045, 0.033, 0.028),  # metacarpal, proximal, distal
+    "thumb": (0.040, 0.033, 0.028),  # metacarpal, proximal, distal
 }
 PHALANX_RADIUS = {
     "index": (0.0095, 0.0085, 0.0078),
@@ -47,13 +47,14 @@ PHALANX_RADIUS = {
     "pinky": (0.0082, 0.0074, 0.0068),
     "thumb": (0.0130, 0.0108, 0.0097),
 }
-THUMB_BASE = (0.024, 0.018, -0.010)
+THUMB_BASE = (0.038, 0.019, -0.010)  # the CMC joint, about halfway up the palm
 THUMB_DIR = (0.78, 0.56, -0.28)      # thumb metacarpal axis at rest
 THUMB_NAIL = (-0.2, 0.70, 0.70)      # roughly where the thumbnail faces
 # Thumb CMC axes in the hand frame: flexion sweeps the thumb across the palm (about the palm
 # normal), abduction lifts it out of the palm plane.
 THUMB_CMC_AXES = ((0.0, 0.0, -1.0), (-0.55, 0.83, 0.0))
 FOREARM_LEN = 0.30
+WRIST_LANDMARK = (0.016, 0.0, 0.0)
 
 # Joint order inside a finger: MCP flexion, MCP abduction, PIP flexion, DIP flexion.
 FINGER_JOINTS = ("mcp_flex", "mcp_abd", "pip", "dip")
@@ -87,9 +88,9 @@ class HandPose:
     fingers: dict = field(default_factory=lambda: {
         "thumb": (0.6, -0.1, 0.5, 0.5),
         "index": (0.0, 0.0, 0.05, 0.05),
-        "middle": (1.45, 0.0, 1.6, 0.8),
-        "ring": (1.5, 0.0, 1.6, 0.8),
-        "pinky": (1.5, 0.0, 1.5, 0.8),
+        "middle": (1.25, 0.0, 1.45, 0.6),
+        "ring": (1.3, 0.0, 1.45, 0.6),
+        "pinky": (1.3, 0.0, 1.35, 0.6),
     })
     wrist_flex: float = 0.2   # positive raises the forearm relative to a downward-pointing hand
     wrist_dev: float = 0.0
@@ -171,12 +172,19 @@ class _Builder:
                self.capsule(f"{name}_2", (0, 0, 0), (lens[2] - radii[2], 0, 0), radii[2]),
                # MediaPipe's tip landmark sits at the end of the finger, just inside the skin.
                self.site(lm_ids[3], (lens[2] - 0.35 * radii[2], 0, 0)),
+               # The nail: a strong cue for where a finger points, drawn over the skin.
+               self.geom(f"{name}_nail", "ellipsoid", "nail", group=surface_group(self.side),
+                         pos=self.pos((lens[2] - 1.45 * radii[2], 0, 0.82 * radii[2])),
+                         size=f"{0.95 * radii[2]:.6g} {0.68 * radii[2]:.6g} {0.22 * radii[2]:.6g}",
+                         quat=self.quat(np.array([[np.cos(0.12), 0, np.sin(0.12)], [0, 1, 0],
+                                                  [-np.sin(0.12), 0, np.cos(0.12)]]))),
                "</body></body></body>"]
         return out
 
     def build(self) -> str:
         b = self
-        L = [f'<body name="{b.side}_hand" pos="0 0 -10">', f'<freejoint name="{b.side}_root"/>', b.site(0)]
+        # MediaPipe puts the wrist landmark at the heel of the palm, distal of the joint centre.
+        L = [f'<body name="{b.side}_hand" pos="0 0 -10">', f'<freejoint name="{b.side}_root"/>', b.site(0, WRIST_LANDMARK)]
         # Palm: metacarpal capsules from the wrist to each knuckle, a flat filler and the thenar pad.
         for f in FINGERS:
             mcp = np.array(MCP_POS[f])
@@ -235,6 +243,7 @@ def hand_mjcf(skins: dict[str, str] | None = None) -> str:
     mats = "\n".join(
         f'<material name="{s}_skin" rgba="0.8 0.62 0.5 1" specular="0.15" shininess="0.25"/>'
         f'<material name="{s}_sleeve" rgba="0.2 0.3 0.5 1" specular="0.05" shininess="0.1"/>'
+        f'<material name="{s}_nail" rgba="0.9 0.75 0.7 1" specular="0.45" shininess="0.7"/>'
         for s in SIDES)
     return f"""<mujoco model="gesture_hand">
   <compiler angle="radian" autolimits="true"/>
@@ -272,7 +281,7 @@ def _skins_xml() -> dict[str, str]:
     parts: dict[str, list[int]] = {}
     for g in range(m.ngeom):
         name = m.geom(g).name
-        if name.startswith("right_") and name != "right_sleeve":
+        if name.startswith("right_") and name != "right_sleeve" and not name.endswith("_nail"):
             part = name[len("right_"):].split("_")[0]
             parts.setdefault(part if part in ("thumb",) + FINGERS else "palm", []).append(g)
     adr = m.jnt_qposadr[m.joint("right_root").id]
@@ -323,6 +332,7 @@ class HandModel:
                 "hand_body": m.body(f"{side}_hand").id,
                 "skin_mat": m.material(f"{side}_skin").id,
                 "sleeve_mat": m.material(f"{side}_sleeve").id,
+                "nail_mat": m.material(f"{side}_nail").id,
                 "sleeve_geom": m.geom(f"{side}_sleeve").id,
                 "joints": {},
             }
@@ -417,6 +427,8 @@ class HandModel:
             m.skin_inflate[sk["id"]] = (shape.finger_width - 1.0) * 0.008 * s
         # Appearance.
         m.mat_rgba[ids["skin_mat"], :3] = appearance.skin_rgb
+        # Nails are the skin's colour lifted toward a pale pink, as on any skin tone.
+        m.mat_rgba[ids["nail_mat"], :3] = 0.55 * np.asarray(appearance.skin_rgb) + 0.45 * np.array([0.95, 0.82, 0.8])
         m.mat_specular[ids["skin_mat"]] = appearance.specular
         m.mat_shininess[ids["skin_mat"]] = appearance.shininess
         sleeve = ids["sleeve_geom"]
@@ -569,9 +581,9 @@ def sample_hand(rng: np.random.Generator, cfg) -> tuple[str, HandShape, HandAppe
     curl = u(0.85, 1.1)
     fingers = {
         "index": (u(-0.08, 0.15), u(-0.08, 0.08), u(0.0, 0.2), u(0.0, 0.15)),
-        "middle": (u(1.2, 1.6) * curl, u(-0.05, 0.05), u(1.4, 1.8) * curl, u(0.6, 1.0)),
-        "ring": (u(1.25, 1.65) * curl, u(-0.08, 0.02), u(1.4, 1.8) * curl, u(0.6, 1.0)),
-        "pinky": (u(1.3, 1.7) * curl, u(-0.15, 0.0), u(1.3, 1.7) * curl, u(0.6, 1.0)),
+        "middle": (u(1.0, 1.5) * curl, u(-0.05, 0.05), u(1.2, 1.7) * curl, u(0.4, 0.8)),
+        "ring": (u(1.05, 1.55) * curl, u(-0.08, 0.02), u(1.2, 1.7) * curl, u(0.4, 0.8)),
+        "pinky": (u(1.1, 1.6) * curl, u(-0.15, 0.0), u(1.1, 1.6) * curl, u(0.4, 0.8)),
     }
     if rng.random() < 0.75:  # thumb tucked against the middle finger
         fingers["thumb"] = (u(0.45, 0.8), u(-0.15, 0.05), u(0.35, 0.7), u(0.3, 0.7))

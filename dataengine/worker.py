@@ -15,9 +15,8 @@ import cv2
 import numpy as np
 
 from dataengine.composite import Look, composite, scene_noise_sigma, shadow_window
-from dataengine.geometry import backproject_depth
 from dataengine.config import GenConfig
-from dataengine.geometry import angle_between, estimate_table_plane, project
+from dataengine.geometry import angle_between, backproject_depth, estimate_table_plane, project
 from dataengine.hand import HandModel, sample_hand
 from dataengine.render import Region, RegionRenderer, hand_region
 from dataengine.shards import Sample
@@ -182,9 +181,28 @@ class Engine:
             "stats": {"depth_resamples": int(sum(t.depth_resamples for t in targets)),
                       "target_failures": failures["targets"], "placement_failures": failures["placement"]},
         }
+        if cfg.keypoints != "gt":
+            self._source_features(data, kf, rng)
         data.stats.update(data.label["stats"])
         data.stats["time_total"] = time.perf_counter() - t_start
         return data
+
+    def _source_features(self, data: Sample, keyframes: list[int], rng: np.random.Generator) -> None:
+        """Replace the exact 12-vectors by those of the configured keypoint source (drawn last from
+        the sample's generator, so every other field is the same whichever source is used)."""
+        from dataengine.features import gesture_features
+        from dataengine.keypoints import HandNotFound
+        source = self.cfg.keypoints
+        t0 = time.perf_counter()
+        try:
+            features = gesture_features(data, keyframes, source, rng)
+        except HandNotFound as e:
+            raise SampleFailure(f"{e} (--keypoints {source})") from None
+        data.stats["time_keypoints"] = time.perf_counter() - t0
+        gesture = data.label["gesture"]
+        gesture.update(source=source, features=[[round(float(x), 6) for x in f] for f in features])
+        if source == "gt+noise":
+            gesture["noise"] = dataclasses.asdict(G.NoiseModel())
 
     def _set_lighting(self, prep: PreparedScene, rng: np.random.Generator, around: tuple[float, float]) -> None:
         """Hand lighting from above the table, its brightness and colour taken from the scene

@@ -229,3 +229,17 @@ def test_a_scene_without_places_gets_table_spots_as_places(tmp_path):
             u, v = place["pixel"]
             assert not (x0 <= u <= x1 and y0 <= v <= y1)
     assert check(tmp_path / "out") == []
+
+
+def test_keypoint_source_changes_only_the_gesture_vectors(scenes, dataset, tmp_path):
+    out, _ = dataset
+    cfg = load_config(None, samples_per_scene_block=2, shard={"val_fraction": 0.34}, keypoints="gt+noise")
+    noisy = tmp_path / "noisy"
+    generate(3, noisy, scenes=scenes, workers=1, seed=3, config=cfg, progress=False)
+    for i in range(3):
+        a, b = dataengine.read_sample(noisy, i).label, dataengine.read_sample(out, i).label
+        assert a["gesture"]["source"] == "gt+noise" and b["gesture"]["source"] == "gt"
+        assert a["answer"] == b["answer"] and a["pauses"] == b["pauses"]
+        fa, fb = np.array(a["gesture"]["features"]), np.array(b["gesture"]["features"])
+        assert fa.shape == fb.shape and not np.allclose(fa, fb)
+        assert np.abs(fa - fb).max() < 0.1        # noise, not nonsense
