@@ -96,9 +96,9 @@ def test_skin_is_drawn_instead_of_the_capsules():
     try:
         pose_hand(hand, renderer)
         _, skin_depth = renderer.render(hand.data, K)
-        renderer.set_groups((1, 3), ())   # the primitives instead
+        renderer.set_groups((3,), ())     # the primitives instead
         _, caps_depth = renderer.render(hand.data, K)
-        renderer.set_groups((1,), ())     # neither
+        renderer.set_groups((), ())       # neither
         _, none_depth = renderer.render(hand.data, K)
     finally:
         renderer.close()
