@@ -92,6 +92,8 @@ def generate(
                                              "(default 300)."),
     no_jitter: bool = typer.Option(False, "--no-jitter", help="Point at exact box centres (ablation)."),
     no_hand_aug: bool = typer.Option(False, "--no-hand-aug", help="One fixed hand shape and appearance (ablation)."),
+    hand_asset: Optional[Path] = typer.Option(None, "--hand-asset", help="A rigged glTF hand (.glb/.gltf, joints "
+                                              "named as in the WebXR Hand Input spec) instead of the built-in hand."),
     keypoints: str = typer.Option("gt", "--keypoints", help="Source of the label's gesture vectors: gt (exact "
                                   "landmarks), gt+noise, or mediapipe (MediaPipe on the rendered keyframes; needs "
                                   "the [handpose] extra; samples where it misses the hand are skipped and counted)."),
@@ -105,8 +107,13 @@ def generate(
     overrides = {"tasks": tuple(tasks) if tasks else None, "sim_scenes": sim_scenes, "keypoints": keypoints}
     if no_jitter:
         overrides["target"] = {"jitter": 0.0}
+    hand = {}
     if no_hand_aug:
-        overrides["hand"] = {"augment": False}
+        hand["augment"] = False
+    if hand_asset is not None:
+        hand["asset"] = str(hand_asset.resolve())
+    if hand:
+        overrides["hand"] = hand
     if not video:
         overrides["render"] = {"video": False}
     cfg = load_config(config, **overrides)

@@ -57,6 +57,7 @@ class MotionConfig:
 @dataclass(frozen=True)
 class HandConfig:
     surface: str = "skin"       # "skin": smooth skinned mesh; "capsules": the bare primitives
+    asset: str | None = None    # a rigged glTF hand (WebXR joint names) instead of the built-in one
     right_fraction: float = 0.7
     scale: tuple[float, float] = (0.85, 1.12)
     finger_length: tuple[float, float] = (0.92, 1.08)
@@ -178,6 +179,9 @@ def validate(cfg: GenConfig) -> None:
     from schemas.gesture import SOURCES
     if cfg.keypoints not in SOURCES:
         raise UserError(f"--keypoints must be one of {', '.join(SOURCES)}, got {cfg.keypoints!r}")
+    if cfg.hand.asset is not None:
+        from dataengine.hand_asset import load_hand_asset
+        load_hand_asset(cfg.hand.asset)  # one clear line now, not a failure in every worker
     if cfg.hand.surface not in ("skin", "capsules"):
         raise UserError(f"hand.surface must be skin or capsules, got {cfg.hand.surface!r}")
     if cfg.motion.fps <= 0:

@@ -205,17 +205,98 @@ class _Builder:
         R_thumb = _thumb_frame()
         L += b.finger("thumb", THUMB_BASE, R_thumb, tuple(R_thumb.T @ np.array(a) for a in THUMB_CMC_AXES),
                       LM.FINGERS["thumb"])
-        # Forearm and sleeve, hinged at the wrist.
-        L += [f'<body name="{b.side}_forearm" pos="0 0 0">',
-              f'<joint name="{b.side}_wrist_flex" axis="{b.axis((0, 1, 0))}"/>',
-              f'<joint name="{b.side}_wrist_dev" axis="{b.axis((0, 0, 1))}"/>',
-              b.capsule("forearm_0", (-0.012, 0, -0.001), (-0.13, 0, -0.001), 0.0245),
-              b.capsule("forearm_1", (-0.13, 0, -0.001), (-FOREARM_LEN, 0, -0.001), 0.0295),
-              b.geom("sleeve", "cylinder", "sleeve", group=surface_group(b.side), pos=b.pos((-0.21, 0, 0)),
-                     quat=b.quat(np.array([[0, 0, 1], [0, 1, 0], [-1, 0, 0.0]])),
-                     size="0.04 0.09"),
-              "</body>", "</body>"]
+        L += b.forearm()
+        L.append("</body>")
         return "\n".join(L)
+
+    def forearm(self, group: int | None = None) -> list[str]:
+        """Forearm and sleeve, hinged at the wrist."""
+        b = self
+        return [f'<body name="{b.side}_forearm" pos="0 0 0">',
+                f'<joint name="{b.side}_wrist_flex" axis="{b.axis((0, 1, 0))}"/>',
+                f'<joint name="{b.side}_wrist_dev" axis="{b.axis((0, 0, 1))}"/>',
+                b.geom("forearm_0", "capsule", "skin", group=group,
+                       fromto=f"{b.pos((-0.012, 0, -0.001))} {b.pos((-0.13, 0, -0.001))}", size="0.0245"),
+                b.geom("forearm_1", "capsule", "skin", group=group,
+                       fromto=f"{b.pos((-0.13, 0, -0.001))} {b.pos((-FOREARM_LEN, 0, -0.001))}", size="0.0295"),
+                b.geom("sleeve", "cylinder", "sleeve", group=surface_group(b.side), pos=b.pos((-0.21, 0, 0)),
+                       quat=b.quat(np.array([[0, 0, 1], [0, 1, 0], [-1, 0, 0.0]])),
+                       size="0.04 0.09"),
+                "</body>"]
+
+
+class _AssetBuilder(_Builder):
+    """The MJCF body tree of a rigged glTF hand (`hand_asset.asset_skeleton`), with the built-in
+    hand's names, joints and landmark sites, so `HandModel` drives either the same way."""
+
+    def __init__(self, side: str, skeleton):
+        super().__init__(side)
+        self.skeleton = skeleton
+
+    def build(self) -> str:
+        b, sk = self, self.skeleton
+        frames = {"hand": (np.zeros(3), np.eye(3))}
+        L = [f'<body name="{b.side}_hand" pos="0 0 -10">', f'<freejoint name="{b.side}_root"/>',
+             b.site(0, WRIST_LANDMARK)]
+        children: dict[str, list] = {}
+        for bone in sk.bones:
+            children.setdefault(bone.parent, []).append(bone)
+            frames[bone.body] = (bone.pos, bone.R)
+
+        def emit(bone) -> list[str]:
+            p0, R0 = frames[bone.parent]
+            rel_p, rel_R = R0.T @ (bone.pos - p0), R0.T @ bone.R
+            finger = bone.body.split("_")[0]
+            out = [f'<body name="{b.side}_{bone.body}" pos="{b.pos(rel_p)}" quat="{b.quat(rel_R)}">']
+            for name in bone.joints:
+                if name == "cmc_flex":
+                    axis = bone.R.T @ np.array(THUMB_CMC_AXES[0])
+                elif name == "cmc_abd":
+                    axis = bone.R.T @ np.array(THUMB_CMC_AXES[1])
+                else:
+                    axis = np.array((0, 0, 1.0) if name == "mcp_abd" else (0, 1.0, 0))
+                out.append(f'<joint name="{b.side}_{finger}_{name}" axis="{b.axis(axis)}"/>')
+            if bone.landmark is not None:
+                out.append(b.site(bone.landmark))
+            # Hidden capsules along the bone: they bound the hand for region rendering.
+            radius = 0.013 if bone.body.endswith("_m") or bone.body == "thumb_0" else 0.0095
+            geom = f"palm_{finger}" if bone.body.endswith("_m") else bone.body
+            out.append(b.capsule(geom, (0, 0, 0), (max(bone.length, 0.005), 0, 0), radius))
+            if bone.tip is not None:
+                lm, pos = bone.tip
+                out.append(b.site(lm, bone.R.T @ (pos - bone.pos)))
+            for child in children.get(bone.body, []):
+                out += emit(child)
+            out.append("</body>")
+            return out
+
+        for bone in children["hand"]:
+            L += emit(bone)
+        L += b.forearm(group=surface_group(b.side))  # the asset ends at the wrist; ours goes on
+        L.append("</body>")
+        return "\n".join(L)
+
+    def skin(self, body_ids: dict[str, int] | None = None) -> str:
+        """The asset's own mesh and weights as the <skin> of this side."""
+        from dataengine.hand_mesh import Skin, skin_xml
+        sk = self.skeleton
+        M = self.M
+        frames = {"hand": (np.zeros(3), np.eye(3))} | {bn.body: (bn.pos, bn.R) for bn in sk.bones}
+        joint_body = {0: "hand"} | {bn.joint: bn.body for bn in sk.bones}
+        bones, pos, quat, weights = [], [], [], []
+        for j, body in sorted(joint_body.items()):
+            ids = np.nonzero(sk.weights[:, j] > 1e-4)[0]
+            if not len(ids):
+                continue
+            p, R = frames[body]
+            bones.append(body)
+            pos.append(M @ p)
+            quat.append(_quat_from_matrix(M @ R @ M))
+            weights.append((ids.astype(np.int32), sk.weights[ids, j].astype(np.float32)))
+        faces = sk.faces if self.side == "right" else sk.faces[:, ::-1]
+        skin = Skin(sk.vertices @ M.T, faces, list(range(len(bones))), np.array(pos), np.array(quat), weights)
+        names = {k: f"{self.side}_{body}" for k, body in enumerate(bones)}
+        return skin_xml(skin, f"{self.side}_skin", f"{self.side}_skin", surface_group(self.side), names)
 
 
 # Render groups. The smooth skin and the sleeve of a side share a group (1 right, 2 left); the
@@ -232,13 +313,14 @@ def primitive_group(side: str) -> int:
     return 3 if side == "right" else 4
 
 
-def hand_mjcf(skins: dict[str, str] | None = None) -> str:
+def hand_mjcf(skins: dict[str, str] | None = None, builders: dict | None = None) -> str:
     """MJCF with both hands and a camera at the origin whose frame is the OpenCV camera frame.
 
     World coordinates are therefore camera coordinates: a target back-projected from the scene's
     depth is directly a hand-model position. `skins` holds a <skin> element per side.
     """
-    bodies = "\n".join(_Builder(side).build() for side in SIDES)
+    builders = builders or {side: _Builder(side) for side in SIDES}
+    bodies = "\n".join(builders[side].build() for side in SIDES)
     deformable = f"<deformable>{''.join(skins.values())}</deformable>" if skins else ""
     mats = "\n".join(
         f'<material name="{s}_skin" rgba="0.8 0.62 0.5 1" specular="0.15" shininess="0.25"/>'
@@ -307,11 +389,20 @@ class HandModel:
     "capsules" draws the primitives themselves (the ablation, and for debugging).
     """
 
-    def __init__(self, surface: str = "skin"):
+    def __init__(self, surface: str = "skin", asset: str | None = None):
         if surface not in SURFACES:
             raise ValueError(f"hand surface must be one of {SURFACES}, got {surface!r}")
         self.surface = surface
-        self.model = mujoco.MjModel.from_xml_string(hand_mjcf(_skins_xml() if surface == "skin" else None))
+        self.asset = asset
+        if asset is not None:  # a rigged glTF hand: its own mesh and skeleton (always skinned)
+            from dataengine.hand_asset import asset_skeleton, load_hand_asset
+            skeleton = asset_skeleton(load_hand_asset(asset))
+            builders = {side: _AssetBuilder(side, skeleton) for side in SIDES}
+            self.surface = "skin"
+            xml = hand_mjcf({side: b.skin() for side, b in builders.items()}, builders)
+        else:
+            xml = hand_mjcf(_skins_xml() if surface == "skin" else None)
+        self.model = mujoco.MjModel.from_xml_string(xml)
         self.data = mujoco.MjData(self.model)
         m = self.model
         self._nominal = {

@@ -182,3 +182,82 @@ def describe(asset: HandAsset) -> str:
         f"{len(asset.joint_names)} WebXR joints",
         f"  wrist to middle fingertip {100 * length:.1f} cm (bind pose); mesh box {np.round(hi - lo, 3).tolist()} m",
         f"  the file's node pose is the bind pose to {np.abs(asset.rest - asset.bind).max():.1e} (max matrix difference)"])
+
+
+# --- the asset as an articulated hand in our hand frame ------------------------------------------
+
+# Our body for each WebXR joint (the built-in hand's names), its joints, and its landmark.
+_FINGER_BODIES = {"metacarpal": ("m", (), None), "phalanx-proximal": ("0", ("mcp_flex", "mcp_abd"), 0),
+                  "phalanx-intermediate": ("1", ("pip",), 1), "phalanx-distal": ("2", ("dip",), 2)}
+_THUMB_BODIES = {"metacarpal": ("0", ("cmc_flex", "cmc_abd"), 0), "phalanx-proximal": ("1", ("mcp",), 1),
+                 "phalanx-distal": ("2", ("ip",), 2)}
+
+
+@dataclass
+class AssetBone:
+    body: str                      # our body name without the side, e.g. "index_1"
+    parent: str                    # "hand" for the wrist's children
+    joint: int                     # index into WEBXR_JOINTS
+    pos: np.ndarray                # body origin in the hand frame at the bind pose
+    R: np.ndarray                  # body axes (x along the bone, z out of the back) in the hand frame
+    joints: tuple[str, ...]        # our joint names on this body
+    landmark: int | None           # our landmark at the body origin
+    tip: tuple[int, np.ndarray] | None = None   # (landmark, hand-frame position) of a fingertip
+    length: float = 0.0            # to the next joint along the finger (for bounding capsules)
+
+
+@dataclass
+class AssetSkeleton:
+    """A right hand in our hand frame: x toward the fingers, y toward the thumb, z out of the back."""
+
+    bones: list[AssetBone]
+    vertices: np.ndarray           # (V, 3) bind-pose mesh in the hand frame
+    faces: np.ndarray              # (T, 3), outward
+    weights: np.ndarray            # (V, 25) in WEBXR_JOINTS order
+    wrist_R: np.ndarray            # the wrist joint's body axes in the hand frame (identity)
+
+
+def _body_axes(T: np.ndarray) -> np.ndarray:
+    """WebXR joint frame (−Z along the bone, +Y out of the back) to our body axes."""
+    X, Y, Z = T[:3, 0], T[:3, 1], T[:3, 2]
+    x, z = -Z, Y
+    return np.stack([x, np.cross(z, x), z], axis=1)
+
+
+def asset_skeleton(asset: HandAsset) -> AssetSkeleton:
+    """The asset's joints as our body tree, and its mesh, in our (right) hand frame.
+
+    The hand frame is the wrist joint's; a left-hand asset is mirrored into a right one (the
+    other side is made by mirroring again, as for the built-in hand).
+    """
+    J = LM.WEBXR_JOINTS
+    W = asset.bind[0]
+    to_hand = np.linalg.inv(np.block([[_body_axes(W), W[:3, 3:4]], [np.zeros((1, 3)), np.ones((1, 1))]]))
+    bind = np.einsum("ij,njk->nik", to_hand, asset.bind)
+    verts = asset.mesh.vertices @ to_hand[:3, :3].T + to_hand[:3, 3]
+    faces = np.asarray(asset.mesh.faces, dtype=np.int32)
+    if bind[J.index("thumb-metacarpal"), 1, 3] < 0:  # thumb on -y: a left hand; mirror it
+        M = np.diag([1.0, -1.0, 1.0, 1.0])
+        bind = np.einsum("ij,njk,kl->nil", M, bind, M)
+        verts = verts * [1, -1, 1]
+        faces = faces[:, ::-1].copy()
+    # Outward faces: positive signed volume.
+    v0, v1, v2 = verts[faces[:, 0]], verts[faces[:, 1]], verts[faces[:, 2]]
+    if np.einsum("ij,ij->i", v0, np.cross(v1, v2)).sum() < 0:
+        faces = faces[:, ::-1].copy()
+    bones = []
+    for finger in ("thumb", "index", "middle", "ring", "pinky"):
+        table = _THUMB_BODIES if finger == "thumb" else _FINGER_BODIES
+        prefix = "thumb" if finger == "thumb" else f"{finger}-finger"
+        parent = "hand"
+        segments = list(table.items())
+        for k, (joint_name, (suffix, joints, lm_k)) in enumerate(segments):
+            j = J.index(f"{prefix}-{joint_name}")
+            nxt = J.index(f"{prefix}-{segments[k + 1][0]}") if k + 1 < len(segments) else J.index(f"{prefix}-tip")
+            body = f"{finger}_{suffix}"
+            landmark = LM.FINGERS[finger][lm_k] if lm_k is not None else None
+            tip = (LM.FINGERS[finger][3], bind[nxt, :3, 3].copy()) if k + 1 == len(segments) else None
+            bones.append(AssetBone(body, parent, j, bind[j, :3, 3].copy(), _body_axes(bind[j]), joints, landmark,
+                                   tip, float(np.linalg.norm(bind[nxt, :3, 3] - bind[j, :3, 3]))))
+            parent = body
+    return AssetSkeleton(bones, verts, faces, asset.weights, np.eye(3))

@@ -63,7 +63,7 @@ class Engine:
 
     def __init__(self, cfg: GenConfig, cache_size: int = 4):
         self.cfg = cfg
-        self.hand = HandModel(cfg.hand.surface)
+        self.hand = HandModel(cfg.hand.surface, cfg.hand.asset)
         self.renderer = RegionRenderer(self.hand.model, self.hand.camera_id)
         self._scenes: OrderedDict[str, PreparedScene] = OrderedDict()
         self._cache_size = cache_size

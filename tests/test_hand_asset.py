@@ -114,3 +114,37 @@ def test_hand_asset_command_describes_the_hand():
     result = runner.invoke(gesdata, ["hand-asset", str(path)])
     assert result.exit_code == 0, result.stderr
     assert "1360 vertices, 2314 triangles, 25 WebXR joints" in result.output and "17.8 cm" in result.output
+
+
+def test_the_asset_hand_renders_posed_with_its_landmarks_on_it():
+    import dataengine  # noqa: F401
+    from dataengine.config import HandConfig
+    from dataengine.geometry import angle_between, project
+    from dataengine.hand import HandModel, sample_hand
+    from dataengine.render import RegionRenderer, hand_region
+    from schemas.scene import Intrinsics
+    path = shared_path("hands", "webxr_generic_hand", "right.glb")
+    hand = HandModel(asset=str(path))
+    renderer = RegionRenderer(hand.model, hand.camera_id)
+    K = Intrinsics(900.0, 900.0, 639.5, 359.5, 1280, 720)
+    target, d = np.array([0.05, 0.1, 0.8]), np.array([-0.6, 0.5, 0.3]) / np.linalg.norm([-0.6, 0.5, 0.3])
+    rng = np.random.default_rng(0)
+    try:
+        for side in ("right", "left"):
+            _, shape, appearance, pose = sample_hand(rng, HandConfig())
+            hand.set_hand(side, shape, appearance)
+            renderer.set_groups(*hand.render_groups)
+            hand.point(pose, target, d, 0.12, 0.3, np.array([0.0, -0.8, -0.6]))
+            lm = hand.landmarks()
+            assert angle_between(lm[LM.INDEX_TIP] - lm[LM.INDEX_MCP], target - lm[LM.INDEX_MCP]) < 1e-6
+            full_rgb, depth = renderer.render(hand.data, K)
+            uv = np.round(project(lm, K)).astype(int)
+            assert (depth[uv[:, 1], uv[:, 0]] > 0).mean() >= 20 / 21   # landmarks lie on the drawn hand
+            region = hand_region(*hand.bounding_spheres(), K)
+            outside = depth.copy()
+            outside[region.slices] = 0
+            assert not outside.any()                                    # the region holds all of it
+            thumb_y = hand.local_landmarks(pose)[LM.FINGERS["thumb"][0], 1]
+            assert thumb_y > 0 if side == "right" else thumb_y < 0      # mirrored for the left
+    finally:
+        renderer.close()
