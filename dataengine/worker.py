@@ -152,8 +152,6 @@ class Engine:
             lm = data.landmarks_cam[a]
             errors.append(round(angle_between(lm[LM.INDEX_TIP] - lm[LM.INDEX_MCP], t.point - lm[LM.INDEX_MCP]), 6))
         kf = plan.keyframes
-        features = [G.gesture_vector(data.landmarks_px[k], data.landmarks_cam[k][:, 2], K.width, K.height)
-                    for k in kf]
         data.label = {
             "format": S.FORMAT, "version": S.VERSION,
             "sample_index": index, "split": split,
@@ -176,20 +174,18 @@ class Engine:
             "image": {"width": K.width, "height": K.height},
             "intrinsics": K.to_dict(),
             "depth_metric": bool(scene.depth_metric),
-            "gesture": {"source": "gt", "keypoints": list(G.KEYPOINT_NAMES),
-                        "features": [[round(float(x), 6) for x in f] for f in features]},
+            "gesture": {"source": cfg.keypoints, "keypoints": list(G.KEYPOINT_NAMES), "features": []},
             "stats": {"depth_resamples": int(sum(t.depth_resamples for t in targets)),
                       "target_failures": failures["targets"], "placement_failures": failures["placement"]},
         }
-        if cfg.keypoints != "gt":
-            self._source_features(data, kf, rng)
+        self._gesture_features(data, kf, rng)
         data.stats.update(data.label["stats"])
         data.stats["time_total"] = time.perf_counter() - t_start
         return data
 
-    def _source_features(self, data: Sample, keyframes: list[int], rng: np.random.Generator) -> None:
-        """Replace the exact 12-vectors by those of the configured keypoint source (drawn last from
-        the sample's generator, so every other field is the same whichever source is used)."""
+    def _gesture_features(self, data: Sample, keyframes: list[int], rng: np.random.Generator) -> None:
+        """The label's 12-vectors from the configured keypoint source (drawn last from the sample's
+        generator, so every other field is the same whichever source is used)."""
         from dataengine.features import gesture_features
         from dataengine.keypoints import HandNotFound
         source = self.cfg.keypoints
@@ -200,7 +196,7 @@ class Engine:
             raise SampleFailure(f"{e} (--keypoints {source})") from None
         data.stats["time_keypoints"] = time.perf_counter() - t0
         gesture = data.label["gesture"]
-        gesture.update(source=source, features=[[round(float(x), 6) for x in f] for f in features])
+        gesture["features"] = [[round(float(x), 6) for x in f] for f in features]
         if source == "gt+noise":
             gesture["noise"] = dataclasses.asdict(G.NoiseModel())
 
