@@ -108,12 +108,18 @@ def angle_between(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
 
 
-def estimate_table_plane(depth: np.ndarray, K: Intrinsics, rng: np.random.Generator | None = None
+def estimate_table_plane(depth: np.ndarray, K: Intrinsics, rng: np.random.Generator | None = None,
+                         min_share: float = 0.15, max_tilt_deg: float = 10.0, min_gap: float = 0.15
                          ) -> tuple[np.ndarray, float]:
-    """The dominant plane of a tabletop view (RANSAC on the back-projected depth).
+    """The table plane of a tabletop view (RANSAC on the back-projected depth).
 
     The inlier threshold is relative to the scene's median depth (0.8 %), so it works for depth in
-    metres and for relative (non-metric) units alike. Returns (unit normal toward the camera, d).
+    metres and for relative (non-metric) units alike. The dominant plane is not always the table:
+    around a small table the floor can hold more points. So the table is the highest plane that is
+    parallel to the dominant one (within `max_tilt_deg`), at least `min_gap` x the camera's height
+    above it, and holds at least `min_share` of the points; objects on the table are too small or
+    too low to count (several plates side by side are one plane, a few centimetres up). Returns
+    (unit normal toward the camera, d).
     """
     pts, _ = backproject_depth(depth, K, stride=max(1, min(depth.shape) // 120))
     if len(pts) < 50:
@@ -123,4 +129,11 @@ def estimate_table_plane(depth: np.ndarray, K: Intrinsics, rng: np.random.Genera
         pts = pts[rng.choice(len(pts), 20000, replace=False)]
     threshold = 0.008 * float(np.median(pts[:, 2]))
     n, d, _ = fit_plane_ransac(pts, threshold, iters=300, rng=rng)
+    above = pts[pts @ n + d > min_gap * d]
+    while len(above) >= min_share * len(pts):
+        n2, d2, inliers = fit_plane_ransac(above, threshold, iters=300, rng=rng)
+        if inliers.sum() < min_share * len(pts) or angle_between(n, n2) > max_tilt_deg:
+            break
+        n, d = n2, d2
+        above = above[above @ n + d > min_gap * d]
     return n, d
