@@ -27,6 +27,16 @@ ROLES = (OBJECT, PLACE)
 PLACE_WORDS = ("plate", "bowl", "tray", "bin", "basket", "box", "mat", "dish", "container", "pan")
 
 
+# Colour words a person would use, with the RGB that reads as that word under table lighting:
+# the sim paints its objects with them and the tabletop detector names what it finds with them.
+PALETTE = (
+    ("red", (0.82, 0.1, 0.1)), ("orange", (0.95, 0.48, 0.08)), ("yellow", (0.95, 0.85, 0.1)),
+    ("green", (0.15, 0.62, 0.2)), ("blue", (0.12, 0.3, 0.85)), ("purple", (0.5, 0.2, 0.68)),
+    ("pink", (0.95, 0.5, 0.7)), ("white", (0.93, 0.93, 0.92)), ("black", (0.07, 0.07, 0.08)),
+    ("gray", (0.5, 0.5, 0.52)), ("cyan", (0.1, 0.75, 0.85)), ("brown", (0.45, 0.26, 0.12)),
+)
+
+
 def default_role(label: str) -> str:
     words = label.lower().replace("_", " ").replace("-", " ").split()
     return PLACE if any(w in PLACE_WORDS for w in words) else OBJECT

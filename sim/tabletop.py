@@ -23,7 +23,7 @@ import mujoco
 import numpy as np
 
 from dataengine.geometry import project
-from schemas.scene import OBJECT, PLACE, Candidate, Intrinsics, Scene
+from schemas.scene import OBJECT, PALETTE, PLACE, Candidate, Intrinsics, Scene
 
 SCENE_XML = Path(__file__).parent / "assets" / "tabletop" / "scene.xml"
 
@@ -31,14 +31,6 @@ BLOCK, CUP, PLATE = "block", "cup", "plate"
 KINDS = (BLOCK, CUP, PLATE)
 # Blocks and cups are picked up, plates are where they go (the paper's "put it there").
 KIND_ROLE = {BLOCK: OBJECT, CUP: OBJECT, PLATE: PLACE}
-
-# Colour words a person would use, with the RGB that reads as that word under table lighting.
-PALETTE = (
-    ("red", (0.82, 0.1, 0.1)), ("orange", (0.95, 0.48, 0.08)), ("yellow", (0.95, 0.85, 0.1)),
-    ("green", (0.15, 0.62, 0.2)), ("blue", (0.12, 0.3, 0.85)), ("purple", (0.5, 0.2, 0.68)),
-    ("pink", (0.95, 0.5, 0.7)), ("white", (0.93, 0.93, 0.92)), ("black", (0.07, 0.07, 0.08)),
-    ("gray", (0.5, 0.5, 0.52)), ("cyan", (0.1, 0.75, 0.85)), ("brown", (0.45, 0.26, 0.12)),
-)
 
 # Table top base colours: wood tones and the laminates of lab tables.
 TABLE_TONES = (
