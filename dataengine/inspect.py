@@ -203,7 +203,7 @@ def draw_overlay(img: np.ndarray, label: dict, px: np.ndarray | None, vis: np.nd
     return out
 
 
-def _caption(img: np.ndarray, lines: list[str]) -> np.ndarray:
+def caption(img: np.ndarray, lines: list[str]) -> np.ndarray:
     out = img.copy()
     for j, text in enumerate(lines):
         y = 18 + 18 * j
@@ -224,21 +224,26 @@ def contact_sheet(path: str | Path, out: str | Path, max_samples: int = 12, tile
                 tile = draw_overlay(img, s.label, s.landmarks_px[k], s.visible[k], upto=j + 1)
                 h = round(tile.shape[0] * tile_width / tile.shape[1])
                 tile = cv2.resize(tile, (tile_width, h), interpolation=cv2.INTER_AREA)
-                tiles.append(_caption(tile, [f"#{s.label['sample_index']} {s.label['task']} ({s.label['hand']['side']}) "
+                tiles.append(caption(tile, [f"#{s.label['sample_index']} {s.label['task']} ({s.label['hand']['side']}) "
                                              f"pause {j + 1}/{len(s.keyframes)}", s.label["instruction"]]))
     finally:
         ds.close()
     if not tiles:
         raise UserError(f"{path}: no samples to draw")
+    return write_png(out, tile_grid(tiles, columns))
+
+
+def tile_grid(tiles: list[np.ndarray], columns: int) -> np.ndarray:
+    """Images of one width in rows of `columns`, shorter ones padded below, the last row with black."""
     h = max(t.shape[0] for t in tiles)
     tiles = [np.pad(t, ((0, h - t.shape[0]), (0, 0), (0, 0))) for t in tiles]
     while len(tiles) % columns:
         tiles.append(np.zeros_like(tiles[0]))
     rows = [np.hstack(tiles[r:r + columns]) for r in range(0, len(tiles), columns)]
-    return _write_png(out, np.vstack(rows))
+    return np.vstack(rows)
 
 
-def _write_png(out: str | Path, rgb: np.ndarray) -> Path:
+def write_png(out: str | Path, rgb: np.ndarray) -> Path:
     out = Path(out)
     try:
         out.parent.mkdir(parents=True, exist_ok=True)
@@ -273,7 +278,7 @@ def write_video(path: str | Path, out: str | Path, index: int = 0, overlay: bool
             if overlay:
                 upto = sum(1 for a, _ in s.label["pauses"] if a <= k)
                 img = draw_overlay(img, s.label, s.landmarks_px[k], s.visible[k], upto=upto)
-                img = _caption(img, [f"{s.label['instruction']}   frame {k}"])
+                img = caption(img, [f"{s.label['instruction']}   frame {k}"])
             for packet in stream.encode(av.VideoFrame.from_ndarray(img, format="rgb24")):
                 container.mux(packet)
         for packet in stream.encode():
