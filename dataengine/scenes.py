@@ -55,7 +55,6 @@ INTRINSICS_ALIASES = {
 CAMERA_MATRIX_KEYS = ("K", "k", "camera_matrix")
 MILLIMETRE = 0.001  # depth_scale of integer depth that states none
 BOXES_FILE = "boxes.json"
-SIDECAR_SUFFIX = ".boxes.json"
 
 _DELIMITER = re.compile(r"([-_.])")
 
@@ -141,7 +140,7 @@ class _Discovery:
             if self._one_each(folder, colors, depths):
                 extra = {"meta": str(folder / "meta.json")} if (folder / "meta.json").is_file() else {}
                 self._add(layout, self._scene_id(folder), folder / colors[0], folder / depths[0],
-                          folder / BOXES_FILE, extra)
+                          _sidecar(folder, "", BOXES_FILE), extra)
         return [f for f in files if f not in colors and f not in depths]
 
     def _pairs(self, folder: Path, files: list[str]) -> None:
@@ -160,7 +159,7 @@ class _Discovery:
                 mask = _mask_for(scene_stem, masks)
                 extra = {"mask": str(folder / mask)} if mask else {}
                 self._add("pairs", self._scene_id(folder, scene_stem), folder / colors[0],
-                          folder / depths[0], folder / f"{scene_stem}{SIDECAR_SUFFIX}", extra)
+                          folder / depths[0], _sidecar(folder, scene_stem, BOXES_FILE), extra)
 
     def _split(self, folder: Path, dirs: list[str]) -> set[str]:
         """split: a colour folder and a depth folder side by side, files paired by stem.
@@ -191,7 +190,7 @@ class _Discovery:
                 if self._one_each(folder, color_names, depth_names):
                     # The colour file's path, not the stem alone: pairs side by side share stems.
                     self._add("split", self._scene_id(color_dir, stem), folder / color_names[0],
-                              folder / depth_names[0], color_dir / f"{stem}{SIDECAR_SUFFIX}", {})
+                              folder / depth_names[0], _sidecar(color_dir, stem, BOXES_FILE), {})
         return {name for pair in pairs for name in pair}
 
     def _one_each(self, folder: Path, colors: list[str], depths: list[str]) -> bool:
@@ -199,11 +198,11 @@ class _Discovery:
         if len(colors) == 1 and len(depths) == 1:
             return True
         if not depths:
-            self.warnings.append(f"{_show(folder / colors[0])}: no depth file to pair with; skipped")
+            self.warnings.append(f"{show_path(folder / colors[0])}: no depth file to pair with; skipped")
         elif not colors:
-            self.warnings.append(f"{_show(folder / depths[0])}: no colour file to pair with; skipped")
+            self.warnings.append(f"{show_path(folder / depths[0])}: no colour file to pair with; skipped")
         else:
-            self.warnings.append(f"{_show(folder)}: several files for one scene "
+            self.warnings.append(f"{show_path(folder)}: several files for one scene "
                                  f"({', '.join(colors + depths)}); keep one of each; skipped")
         return False
 
@@ -214,8 +213,8 @@ class _Discovery:
     def _add(self, layout: str, scene_id: str, color: Path, depth: Path, boxes: Path,
              extra: dict) -> None:
         if scene_id in self.refs:
-            self.warnings.append(f"{_show(color)}: scene id {scene_id} is already that of "
-                                 f"{_show(self.refs[scene_id].color)}; skipped")
+            self.warnings.append(f"{show_path(color)}: scene id {scene_id} is already that of "
+                                 f"{show_path(self.refs[scene_id].color)}; skipped")
             return
         intrinsics_file = None
         if self.intrinsics is not None:
@@ -224,13 +223,13 @@ class _Discovery:
             intrinsics_file = self._nearest_intrinsics(color.parent)
             if intrinsics_file is None:
                 self.warnings.append(
-                    f"{_show(color)}: no intrinsics file in its folder or above it up to "
-                    f"{_show(self.root)}; add intrinsics.json (fx, fy, cx, cy) or pass "
+                    f"{show_path(color)}: no intrinsics file in its folder or above it up to "
+                    f"{show_path(self.root)}; add intrinsics.json (fx, fy, cx, cy) or pass "
                     "--intrinsics fx,fy,cx,cy; skipped")
                 return
             camera = self._camera(intrinsics_file)
             if isinstance(camera, SceneError):
-                self.warnings.append(f"{camera}; {_show(color)} skipped")
+                self.warnings.append(f"{camera}; {show_path(color)} skipped")
                 return
             intrinsics, depth_scale, metric = camera
         if self.depth_scale is not None:
@@ -261,9 +260,21 @@ class _Discovery:
         return self._cameras[path]
 
 
+def sidecar(ref: SceneRef, name: str) -> Path:
+    """Where a scene's file called `name` lives, whether or not it exists: beside the colour file,
+    as `name` for a folder that is one scene (generic, episode) and as `<scene stem>.name` beside
+    a colour/depth pair (pairs, split). `sidecar(ref, "boxes.json")` is its candidates file."""
+    stem = ref.scene_id.rsplit("/", 1)[-1] if ref.layout in ("pairs", "split") else ""
+    return _sidecar(Path(ref.color).parent, stem, name)
+
+
+def _sidecar(folder: Path, stem: str, name: str) -> Path:
+    return folder / (f"{stem}.{name}" if stem else name)
+
+
 def _read_camera_file(path: Path) -> tuple[dict, float | None, bool]:
     """An intrinsics file -> (intrinsics dict in our key names, depth_scale or None, depth_metric)."""
-    doc = _read_document(path)
+    doc = read_document(path)
     _validate(doc, "intrinsics_file", path)
     intrinsics = {}
     matrix = next((doc[k] for k in CAMERA_MATRIX_KEYS if k in doc), None)
@@ -323,20 +334,20 @@ def load_scene(ref: SceneRef) -> Scene:
     rgb = _read_color(Path(ref.color))
     height, width = rgb.shape[:2]
     if ref.depth_scale is not None:
-        _check_depth_scale(ref.depth_scale, _show(ref.intrinsics_file) if ref.intrinsics_file
+        _check_depth_scale(ref.depth_scale, show_path(ref.intrinsics_file) if ref.intrinsics_file
                            else "depth_scale argument")
     depth, metric = _read_depth(Path(ref.depth), ref.depth_scale)
     if depth.shape != (height, width):
-        raise SceneError(f"{_show(ref.depth)}: depth is {depth.shape[1]}x{depth.shape[0]} but "
+        raise SceneError(f"{show_path(ref.depth)}: depth is {depth.shape[1]}x{depth.shape[0]} but "
                          f"{Path(ref.color).name} is {width}x{height}")
-    intrinsics = _make_intrinsics(ref.intrinsics, width, height, _show(ref.intrinsics_file)
+    intrinsics = _make_intrinsics(ref.intrinsics, width, height, show_path(ref.intrinsics_file)
                                   if ref.intrinsics_file else "intrinsics argument")
     candidates = []
     if ref.boxes:
         candidates = _fit_candidates(read_candidates(ref.boxes), width, height, Path(ref.boxes))
-    meta = _read_document(Path(ref.extra["meta"])) if "meta" in ref.extra else {}
+    meta = read_document(Path(ref.extra["meta"])) if "meta" in ref.extra else {}
     if not isinstance(meta, dict):
-        raise SceneError(f"{_show(ref.extra['meta'])}: expected a JSON object")
+        raise SceneError(f"{show_path(ref.extra['meta'])}: expected a JSON object")
     if "mask" in ref.extra:
         meta["mask"] = ref.extra["mask"]
     return Scene(scene_id=ref.scene_id, rgb=rgb, depth=depth, intrinsics=intrinsics,
@@ -346,9 +357,9 @@ def load_scene(ref: SceneRef) -> Scene:
 
 def _read_color(path: Path) -> np.ndarray:
     """8-bit colour as RGB H×W×3: gray expanded, alpha dropped."""
-    img = _imread(path, cv2.IMREAD_UNCHANGED)
+    img = read_image(path, cv2.IMREAD_UNCHANGED)
     if img.dtype != np.uint8:
-        raise SceneError(f"{_show(path)}: colour is {img.dtype}, expected 8-bit")
+        raise SceneError(f"{show_path(path)}: colour is {img.dtype}, expected 8-bit")
     if img.ndim == 2 or img.shape[2] == 1:
         return cv2.cvtColor(img, cv2.COLOR_GRAY2RGB)
     return cv2.cvtColor(img, cv2.COLOR_BGRA2RGB if img.shape[2] == 4 else cv2.COLOR_BGR2RGB)
@@ -366,28 +377,28 @@ def _read_depth(path: Path, depth_scale: float | None) -> tuple[np.ndarray, bool
     elif ext == ".exr":
         raw = _read_exr_depth(path)
     else:
-        raw = _imread(path, cv2.IMREAD_UNCHANGED)
+        raw = read_image(path, cv2.IMREAD_UNCHANGED)
     if raw.ndim == 3 and raw.shape[2] == 1:
         raw = raw[..., 0]
     if raw.ndim != 2:
-        raise SceneError(f"{_show(path)}: depth has shape {raw.shape}, expected one channel (H×W)")
+        raise SceneError(f"{show_path(path)}: depth has shape {raw.shape}, expected one channel (H×W)")
     metric = True
     if raw.dtype.kind == "f":
         depth = raw.astype(np.float32)
     elif raw.dtype.kind in "ui":
         if raw.dtype.itemsize == 1:
             if depth_scale is None:
-                raise SceneError(f"{_show(path)}: depth is 8-bit, which has no standard unit; state "
+                raise SceneError(f"{show_path(path)}: depth is 8-bit, which has no standard unit; state "
                                  "depth_scale in the intrinsics file or pass --depth-scale, or save "
                                  "16-bit millimetres")
-            log.warning("%s: depth is 8-bit, treated as relative units, not metric", _show(path))
+            log.warning("%s: depth is 8-bit, treated as relative units, not metric", show_path(path))
             metric = False
         depth = raw.astype(np.float32) * np.float32(depth_scale or MILLIMETRE)
     else:
-        raise SceneError(f"{_show(path)}: depth has unsupported type {raw.dtype}")
+        raise SceneError(f"{show_path(path)}: depth has unsupported type {raw.dtype}")
     depth[~np.isfinite(depth) | (depth < 0)] = 0
     if not depth.any():
-        raise SceneError(f"{_show(path)}: depth has no valid pixel (all zero, negative or not finite)")
+        raise SceneError(f"{show_path(path)}: depth has no valid pixel (all zero, negative or not finite)")
     return depth, metric
 
 
@@ -401,7 +412,7 @@ def _read_exr_depth(path: Path) -> np.ndarray:
         with OpenEXR.File(str(path)) as f:
             channels = {name: ch.pixels for name, ch in f.channels().items()}
     except Exception as e:  # the bindings raise plain RuntimeError/Exception for bad files
-        raise SceneError(f"{_show(path)}: cannot read as OpenEXR ({str(e).splitlines()[0] if str(e) else type(e).__name__})") from None
+        raise SceneError(f"{show_path(path)}: cannot read as OpenEXR ({str(e).splitlines()[0] if str(e) else type(e).__name__})") from None
     for name in ("Z", "Y", "R"):
         if name in channels:
             return channels[name]
@@ -415,18 +426,18 @@ def _load_npy(path: Path) -> np.ndarray:
     try:
         raw = np.load(path, allow_pickle=False)
     except (OSError, ValueError, EOFError) as e:
-        raise SceneError(f"{_show(path)}: cannot read as .npy ({e})") from None
+        raise SceneError(f"{show_path(path)}: cannot read as .npy ({e})") from None
     if not isinstance(raw, np.ndarray):
-        raise SceneError(f"{_show(path)}: holds several arrays (.npz); expected one depth array")
+        raise SceneError(f"{show_path(path)}: holds several arrays (.npz); expected one depth array")
     return raw
 
 
-def _imread(path: Path, flags: int) -> np.ndarray:
+def read_image(path: Path, flags: int) -> np.ndarray:
     """An image as OpenCV decodes it. Colour is not rotated by EXIF: depth never is, and they must align."""
     try:
         data = path.read_bytes()
     except OSError as e:
-        raise SceneError(f"{_show(path)}: cannot read ({e.strerror})") from None
+        raise SceneError(f"{show_path(path)}: cannot read ({e.strerror})") from None
     img = None
     if data:
         try:
@@ -434,7 +445,7 @@ def _imread(path: Path, flags: int) -> np.ndarray:
         except cv2.error:
             img = None
     if img is None or img.size == 0:
-        raise SceneError(f"{_show(path)}: not a readable image (empty, corrupt or an unsupported "
+        raise SceneError(f"{show_path(path)}: not a readable image (empty, corrupt or an unsupported "
                          "format)")
     return img
 
@@ -470,10 +481,10 @@ def _fit_candidates(candidates: list[Candidate], width: int, height: int, boxes:
                     for b, limit in zip(c.box, (width, height, width, height)))
         if box[2] <= box[0] or box[3] <= box[1]:
             log.warning("%s: candidate %d (%s) box %s is empty inside the %dx%d image; dropped",
-                        _show(boxes), i, c.label, list(c.box), width, height)
+                        show_path(boxes), i, c.label, list(c.box), width, height)
             continue
         if c.mask is not None and c.mask.shape != (height, width):
-            raise SceneError(f"{_show(boxes)}: candidate {i} ({c.label}) mask is "
+            raise SceneError(f"{show_path(boxes)}: candidate {i} ({c.label}) mask is "
                              f"{c.mask.shape[1]}x{c.mask.shape[0]} but the image is {width}x{height}")
         kept.append(dataclasses.replace(c, box=box))
     return kept
@@ -486,17 +497,17 @@ def _fit_candidates(candidates: list[Candidate], width: int, height: int, boxes:
 def read_candidates(path) -> list[Candidate]:
     """A candidates file (boxes.json) validated against the schema; masks read as H×W bool."""
     path = Path(path)
-    doc = _read_document(path)
+    doc = read_document(path)
     _validate(doc, "boxes_file", path)
     items = doc if isinstance(doc, list) else doc["candidates"]
     candidates = []
     for i, item in enumerate(items):
         if not all(math.isfinite(b) for b in item["box"]):
-            raise SceneError(f"{_show(path)}: candidate {i} box {item['box']} is not finite")
+            raise SceneError(f"{show_path(path)}: candidate {i} box {item['box']} is not finite")
         mask = None
         if "mask" in item:
             mask_path = path.parent / item["mask"]
-            img = _imread(mask_path, cv2.IMREAD_UNCHANGED)
+            img = read_image(mask_path, cv2.IMREAD_UNCHANGED)
             mask = (img != 0) if img.ndim == 2 else (img != 0).any(axis=2)
         candidates.append(Candidate(label=item["label"], box=tuple(float(b) for b in item["box"]),
                                     role=item.get("role", default_role(item["label"])),
@@ -588,20 +599,20 @@ def _json(doc) -> bytes:
 # files in general
 
 
-def _read_document(path: Path):
+def read_document(path: Path):
     """A JSON or YAML file (by extension) as Python data; SceneError naming the file otherwise."""
     try:
         text = path.read_text(encoding="utf-8")
     except OSError as e:
-        raise SceneError(f"{_show(path)}: cannot read ({e.strerror})") from None
+        raise SceneError(f"{show_path(path)}: cannot read ({e.strerror})") from None
     except UnicodeDecodeError:
-        raise SceneError(f"{_show(path)}: not a text file (expected UTF-8 JSON or YAML)") from None
+        raise SceneError(f"{show_path(path)}: not a text file (expected UTF-8 JSON or YAML)") from None
     is_json = path.suffix.lower() == ".json"
     try:
         return json.loads(text) if is_json else yaml.safe_load(text)
     except (json.JSONDecodeError, yaml.YAMLError) as e:
         problem = " ".join(str(e).split())
-        raise SceneError(f"{_show(path)}: not valid {'JSON' if is_json else 'YAML'}: {problem}") from None
+        raise SceneError(f"{show_path(path)}: not valid {'JSON' if is_json else 'YAML'}: {problem}") from None
 
 
 @lru_cache(maxsize=None)
@@ -618,10 +629,10 @@ def _validate(doc, definition: str, path: Path) -> None:
         # When no alternative fits, the alternatives' own description says what was expected.
         message = error.schema.get("description", error.message) if error.validator == "anyOf" \
             else error.message
-        raise SceneError(f"{_show(path)}: {error.json_path}: {message}")
+        raise SceneError(f"{show_path(path)}: {error.json_path}: {message}")
 
 
-def _show(path) -> str:
+def show_path(path) -> str:
     """A path as the user would type it: relative to the working folder when inside it."""
     p = Path(path)
     try:
