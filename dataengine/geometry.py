@@ -11,15 +11,20 @@ def backproject(u: float, v: float, z: float, K: Intrinsics) -> np.ndarray:
     return np.array([(u - K.cx) * z / K.fx, (v - K.cy) * z / K.fy, z], dtype=np.float64)
 
 
+def backproject_pixels(us: np.ndarray, vs: np.ndarray, z: np.ndarray, K: Intrinsics) -> np.ndarray:
+    """`backproject` for arrays of pixels and depths (any one shape): points of shape (..., 3)."""
+    z = np.asarray(z, dtype=np.float64)
+    return np.stack([(us - K.cx) * z / K.fx, (vs - K.cy) * z / K.fy, z], axis=-1)
+
+
 def backproject_depth(depth: np.ndarray, K: Intrinsics, stride: int = 1) -> tuple[np.ndarray, np.ndarray]:
     """All valid depth pixels (every `stride`-th) as camera-frame points; returns (points, (v, u))."""
     d = depth[::stride, ::stride]
     vs, us = np.nonzero(d > 0)
-    z = d[vs, us].astype(np.float64)
+    z = d[vs, us]
     us = us * stride
     vs = vs * stride
-    pts = np.stack([(us - K.cx) * z / K.fx, (vs - K.cy) * z / K.fy, z], axis=1)
-    return pts, np.stack([vs, us], axis=1)
+    return backproject_pixels(us, vs, z, K), np.stack([vs, us], axis=1)
 
 
 def project(points: np.ndarray, K: Intrinsics) -> np.ndarray:

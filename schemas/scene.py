@@ -91,6 +91,16 @@ class Candidate:
     score: float = 1.0
     mask: np.ndarray | None = field(default=None, repr=False)  # H×W bool, optional
 
+    @classmethod
+    def from_mask(cls, label: str, mask: np.ndarray, role: str = OBJECT, score: float = 1.0
+                  ) -> "Candidate | None":
+        """The candidate whose box is the tight box of a mask (x1/y1 exclusive); None if empty."""
+        ys, xs = np.nonzero(mask)
+        if not len(xs):
+            return None
+        box = (float(xs.min()), float(ys.min()), float(xs.max() + 1), float(ys.max() + 1))
+        return cls(label, box, role, score, np.asarray(mask, bool))
+
     @property
     def center(self) -> tuple[float, float]:
         x0, y0, x1, y1 = self.box
