@@ -275,7 +275,7 @@ def _sidecar(folder: Path, stem: str, name: str) -> Path:
 def _read_camera_file(path: Path) -> tuple[dict, float | None, bool]:
     """An intrinsics file -> (intrinsics dict in our key names, depth_scale or None, depth_metric)."""
     doc = read_document(path)
-    _validate(doc, "intrinsics_file", path)
+    validate(doc, "intrinsics_file", path)
     intrinsics = {}
     matrix = next((doc[k] for k in CAMERA_MATRIX_KEYS if k in doc), None)
     if matrix is not None:
@@ -344,7 +344,7 @@ def load_scene(ref: SceneRef) -> Scene:
                                   if ref.intrinsics_file else "intrinsics argument")
     candidates = []
     if ref.boxes:
-        candidates = _fit_candidates(read_candidates(ref.boxes), width, height, Path(ref.boxes))
+        candidates = fit_candidates(read_candidates(ref.boxes), width, height, Path(ref.boxes))
     meta = read_document(Path(ref.extra["meta"])) if "meta" in ref.extra else {}
     if not isinstance(meta, dict):
         raise SceneError(f"{show_path(ref.extra['meta'])}: expected a JSON object")
@@ -472,7 +472,7 @@ def _check_depth_scale(depth_scale, where: str) -> None:
         raise SceneError(f"{where}: depth_scale must be a positive number, got {depth_scale!r}")
 
 
-def _fit_candidates(candidates: list[Candidate], width: int, height: int, boxes: Path
+def fit_candidates(candidates: list[Candidate], width: int, height: int, boxes: Path
                     ) -> list[Candidate]:
     """Clip boxes to the image; drop, with a warning, those with nothing left inside it."""
     kept = []
@@ -498,7 +498,7 @@ def read_candidates(path) -> list[Candidate]:
     """A candidates file (boxes.json) validated against the schema; masks read as H×W bool."""
     path = Path(path)
     doc = read_document(path)
-    _validate(doc, "boxes_file", path)
+    validate(doc, "boxes_file", path)
     items = doc if isinstance(doc, list) else doc["candidates"]
     candidates = []
     for i, item in enumerate(items):
@@ -532,7 +532,7 @@ def write_candidates(path, candidates: list[Candidate]) -> None:
             _write_atomic(path.parent / item["mask"], _png(c.mask.astype(np.uint8) * 255))
         items.append(item)
     doc = {"version": 1, "candidates": items}
-    _validate(doc, "boxes_file", path)  # what we write, we can read back
+    validate(doc, "boxes_file", path)  # what we write, we can read back
     _write_atomic(path, _json(doc))
 
 
@@ -622,7 +622,7 @@ def _validator(definition: str) -> jsonschema.Draft202012Validator:
                                             "$ref": f"#/$defs/{definition}"})
 
 
-def _validate(doc, definition: str, path: Path) -> None:
+def validate(doc, definition: str, path: Path) -> None:
     """Check doc against one definition of scene_layout.schema.json; SceneError at the first problem."""
     error = jsonschema.exceptions.best_match(_validator(definition).iter_errors(doc))
     if error is not None:
