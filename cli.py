@@ -90,6 +90,8 @@ def generate(
                                                 "depth (default 0.001 for 16-bit; 8-bit depth needs one)."),
     sim_scenes: Optional[int] = typer.Option(None, "--sim-scenes", help="How many built-in scenes to use "
                                              "(default 300)."),
+    detect: str = typer.Option("auto", "--detect", help="auto: scenes without annotations get the candidates "
+                               "the tabletop detector finds (kept in OUT/detected); off: they are skipped."),
     no_jitter: bool = typer.Option(False, "--no-jitter", help="Point at exact box centres (ablation)."),
     no_hand_aug: bool = typer.Option(False, "--no-hand-aug", help="One fixed hand shape and appearance (ablation)."),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
@@ -104,7 +106,7 @@ def generate(
         overrides["hand"] = {"augment": False}
     cfg = load_config(config, **overrides)
     report = run(n, out, scenes=scenes, workers=workers, seed=seed, config=cfg, progress=not quiet,
-                 intrinsics=_parse_intrinsics(intrinsics), depth_scale=depth_scale)
+                 intrinsics=_parse_intrinsics(intrinsics), depth_scale=depth_scale, detect=detect)
     typer.echo(f"{report['samples']} samples in {report['shards']} shard(s) in {report['out']} "
                f"({report['mb_per_sample']:.2f} MB/sample); made {report['made_now']} now in "
                f"{report['seconds']:.0f} s ({report['samples_per_s']:.2f} samples/s, "
@@ -159,6 +161,41 @@ def scenes(
     from sim.tabletop import export_scenes
     paths = export_scenes(n, out, seed=seed, progress=not quiet)
     typer.echo(f"wrote {len(paths)} scenes to {out}")
+
+
+@gesdata.command()
+@_user_errors
+def detect(
+    scenes: Path = typer.Option(..., "--scenes", help="Folder of RGB-D scenes (see README 'Scene folders')."),
+    method: str = typer.Option("auto", "--method", help="auto (annotations if a scene has them, else gdino "
+                               "with --weights, else tabletop), annotations, tabletop (no weights) or gdino."),
+    labels: Optional[str] = typer.Option(None, "--labels", help='What GroundingDINO looks for, e.g. '
+                                         '"block . plate . cup".'),
+    weights: Optional[Path] = typer.Option(None, "--weights", help="Local GroundingDINO folder (transformers "
+                                           "format); nothing is downloaded."),
+    annotations: Optional[Path] = typer.Option(None, "--annotations", help="A COCO instances JSON for the "
+                                               "folder (matched to scenes by file_name)."),
+    out: Optional[Path] = typer.Option(None, "--out", help="Write candidates, overlays and the contact sheet "
+                                       "here instead of beside the scenes (SCENES/.detect)."),
+    evaluate: bool = typer.Option(False, "--eval", help="Score the detector against the scenes' annotations "
+                                  "or masks (recall, precision at IoU >= 0.5); writes no candidates."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace a scene's existing candidates file."),
+    intrinsics: Optional[str] = typer.Option(None, "--intrinsics", help="fx,fy,cx,cy for scenes that ship none."),
+    depth_scale: Optional[float] = typer.Option(None, "--depth-scale", help="Metres per depth unit for "
+                                                "integer depth."),
+    quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
+):
+    """Find candidate objects in scenes that come without them; draw them; optionally score them."""
+    from dataengine.detect import detect_folder, format_report
+    from dataengine.errors import UserError
+    if labels is not None and method == "tabletop":
+        raise UserError("--labels is the GroundingDINO prompt; the tabletop detector names objects by colour")
+    report = detect_folder(scenes, method, labels=labels, weights=weights, annotations=annotations, out=out,
+                           evaluate_only=evaluate, overwrite=overwrite, intrinsics=_parse_intrinsics(intrinsics),
+                           depth_scale=depth_scale, progress=not quiet)
+    typer.echo(format_report(report))
+    if not report.results:
+        raise UserError(f"{scenes}: no scene gave candidates (see the warnings above)")
 
 
 def gesdata_main() -> None:

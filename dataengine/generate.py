@@ -9,6 +9,7 @@ their samples made again, and no sample is written twice.
 """
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import logging
@@ -29,6 +30,9 @@ from dataengine.shards import ShardReader, ShardWriter
 from schemas import shard as S
 
 log = logging.getLogger("gesdata")
+
+DETECT_MODES = ("auto", "off")  # candidates for scenes without annotations: the tabletop detector, or none
+DETECTED = "detected"          # the folder in a dataset that keeps the candidates generation detected
 
 
 # --- scene sources -----------------------------------------------------------------------------
@@ -54,15 +58,23 @@ def load_source(ref):
 
 
 def scene_sources(scenes: str | Path | None, cfg: GenConfig, intrinsics=None, depth_scale=None,
-                  validate: bool = True) -> list:
+                  validate: bool = True, *, detected: Path, detect: str = "auto") -> list:
     """The usable scenes: built-in ones, or those of a folder that load and have candidates.
 
-    Each unusable scene is reported with one warning line; none usable is an error.
+    A scene's candidates are its candidates file, else its other annotations (LabelMe, instance
+    masks), else, with `detect="auto"`, what the tabletop detector finds. Candidates that are not
+    in the scene's own candidates file are written to `detected/<scene id>.boxes.json` and the
+    scene's reference points there, so workers load them like any other. Each unusable scene is
+    reported with one warning line; none usable is an error.
     """
     if scenes is None:
         return [SimSceneRef(j) for j in range(cfg.sim_scenes)]
-    from dataengine.scenes import discover, load_scene
+    if detect not in DETECT_MODES:
+        raise UserError(f"--detect must be one of {', '.join(DETECT_MODES)}, got {detect!r}")
+    from dataengine.annotations import load_annotated
+    from dataengine.scenes import discover, write_candidates
     from dataengine.targets import feasible_tasks
+    from dataengine.tabletop_detector import tabletop
     refs, warnings = discover(scenes, intrinsics=intrinsics, depth_scale=depth_scale)
     for w in warnings:
         log.warning(w)
@@ -70,14 +82,16 @@ def scene_sources(scenes: str | Path | None, cfg: GenConfig, intrinsics=None, de
     for ref in refs:
         if validate:
             try:
-                scene = load_scene(ref)
+                scene, source = load_annotated(ref)
+                if not scene.candidates and detect == "auto":
+                    scene.candidates = tabletop(scene)
             except SceneError as e:
                 log.warning(f"skipping scene {ref.scene_id}: {e}")
                 skipped += 1
                 continue
             if not scene.candidates:
                 log.warning(f"skipping scene {ref.scene_id}: no candidate objects (add boxes.json, "
-                            "or run `gesdata detect`)")
+                            "run `gesdata detect`, or leave --detect at auto)")
                 skipped += 1
                 continue
             if not feasible_tasks(scene, cfg.tasks, cfg.target):
@@ -85,6 +99,11 @@ def scene_sources(scenes: str | Path | None, cfg: GenConfig, intrinsics=None, de
                             f"{', '.join(cfg.tasks)}")
                 skipped += 1
                 continue
+            own_file = Path(ref.boxes) if ref.boxes else None
+            if source is None or source != own_file:
+                path = detected / f"{ref.scene_id}.boxes.json"
+                write_candidates(path, scene.candidates)
+                ref = dataclasses.replace(ref, boxes=str(path))
         usable.append(ref)
     if skipped:
         log.warning(f"{skipped} scene(s) skipped, {len(usable)} usable")
@@ -262,7 +281,7 @@ class _Run:
 
 def generate(n: int, out: str | Path, scenes: str | Path | None = None, workers: int | None = None,
              seed: int = 0, config: GenConfig | None = None, progress: bool = True,
-             intrinsics=None, depth_scale=None) -> dict:
+             intrinsics=None, depth_scale=None, detect: str = "auto") -> dict:
     """Make a dataset of n samples in `out` (or continue one there). Returns a report dict."""
     cfg = config or GenConfig()
     if n <= 0:
@@ -279,7 +298,7 @@ def generate(n: int, out: str | Path, scenes: str | Path | None = None, workers:
     except OSError as e:
         raise UserError(f"{out}: output folder is not writable ({e.strerror})") from None
 
-    sources = scene_sources(scenes, cfg, intrinsics, depth_scale)
+    sources = scene_sources(scenes, cfg, intrinsics, depth_scale, detect=detect, detected=out / DETECTED)
     splits = [split_of(r.scene_id, cfg.shard.val_fraction) if len(sources) > 1 else "train" for r in sources]
     run = _Run(out, cfg, seed, sources, scenes)
     written = len(run.done)

@@ -38,7 +38,7 @@ def generate_args(scenes, out, n=1):
 
 
 def test_help_explains_every_command():
-    for cmd in ([], ["generate"], ["inspect"], ["scenes"]):
+    for cmd in ([], ["generate"], ["inspect"], ["scenes"], ["detect"]):
         result = run(*cmd, "--help")
         assert result.exit_code == 0 and "Usage" in result.output
     assert "--scenes" in run("generate", "--help").output
@@ -64,23 +64,28 @@ def test_missing_scenes_folder_is_named(tmp_path):
     assert result.exit_code == 2 and "nope" in one_error_line(result)
 
 
-def _only_bad_scene(tmp_path, spoil) -> tuple:
+def _only_bad_scene(tmp_path, spoil, *extra) -> tuple:
     folder = good_scene(tmp_path / "rgbd")
     spoil(folder)
-    result = run(*generate_args(tmp_path / "rgbd", tmp_path / "out"))
+    result = run(*generate_args(tmp_path / "rgbd", tmp_path / "out"), *extra)
     return result, folder
 
 
-@pytest.mark.parametrize("case, spoil, expected", [
-    ("unreadable image", lambda f: (f / "color.png").write_bytes(b"\x89PNG garbage"), "color.png"),
-    ("depth size differs", lambda f: cv2.imwrite(str(f / "depth.png"), np.full((90, 160), 700, np.uint16)), "depth"),
-    ("all-zero depth", lambda f: cv2.imwrite(str(f / "depth.png"), np.zeros((180, 320), np.uint16)), "depth.png"),
+@pytest.mark.parametrize("case, spoil, expected, extra", [
+    ("unreadable image", lambda f: (f / "color.png").write_bytes(b"\x89PNG garbage"), "color.png", ()),
+    ("depth size differs", lambda f: cv2.imwrite(str(f / "depth.png"), np.full((90, 160), 700, np.uint16)), "depth",
+     ()),
+    ("all-zero depth", lambda f: cv2.imwrite(str(f / "depth.png"), np.zeros((180, 320), np.uint16)), "depth.png", ()),
     ("NaN intrinsics", lambda f: (f / "intrinsics.json").write_text(
-        json.dumps({**json.loads((f / "intrinsics.json").read_text()), "fx": float("nan")})), "intrinsics"),
-    ("no objects", lambda f: (f / "boxes.json").unlink(), "no candidate objects"),
+        json.dumps({**json.loads((f / "intrinsics.json").read_text()), "fx": float("nan")})), "intrinsics", ()),
+    ("no objects, detection off", lambda f: (f / "boxes.json").unlink(), "no candidate objects",
+     ("--detect", "off")),
+    ("a flat table, nothing on it", lambda f: ((f / "boxes.json").unlink(), cv2.imwrite(
+        str(f / "depth.png"), (table_scene(320, 180, objects=[]).depth * 1000).astype(np.uint16))),
+     "nothing stands above the table plane", ()),
 ])
-def test_a_bad_only_scene_is_reported_and_fails(tmp_path, case, spoil, expected):
-    result, folder = _only_bad_scene(tmp_path, spoil)
+def test_a_bad_only_scene_is_reported_and_fails(tmp_path, case, spoil, expected, extra):
+    result, folder = _only_bad_scene(tmp_path, spoil, *extra)
     assert result.exit_code == 2
     warnings = [l for l in result.stderr.splitlines() if l.startswith("warning:")]
     assert any(expected in w for w in warnings), result.stderr

@@ -1,11 +1,28 @@
 """Candidate objects on scenes without annotations (`dataengine.detect`, `gesdata detect`)."""
 from __future__ import annotations
 
+import json
+import os
+from pathlib import Path
+
+import cv2
 import numpy as np
 import pytest
+from typer.testing import CliRunner
 
+from cli import gesdata
+from dataengine.annotations import (CocoIndex, _coco_mask, _rle_string, load_annotated, read_instance_mask,
+                                    read_labelme)
+from dataengine.config import GenConfig, load_config
+from dataengine.detect import Counts, box_iou, detect, detect_folder, evaluate
+from dataengine.generate import generate, scene_sources
+from dataengine.errors import SceneError
 from dataengine.geometry import estimate_table_plane
-from schemas.scene import Intrinsics
+from dataengine.scenes import discover, load_scene, read_candidates, write_scene
+from dataengine.shards import Dataset
+from dataengine.tabletop_detector import tabletop
+from schemas.scene import OBJECT, PLACE, Candidate, Intrinsics, default_role
+from synthetic import table_scene
 
 K = Intrinsics(400.0, 400.0, 199.5, 149.5, 400, 300)
 
@@ -51,3 +68,448 @@ def test_plates_side_by_side_do_not_count_as_a_higher_table():
     depth[100:220, 80:320] = plane_depth(n_true, 0.585)[100:220, 80:320]  # 1.5 cm up, 24 % of it
     n, d = estimate_table_plane(depth, K)
     assert d == pytest.approx(0.6, rel=0.005)
+
+
+# ----------------------------------------------------------------------------------------------
+# the tabletop detector
+
+
+def best_iou(box, candidates) -> float:
+    return max((box_iou(box, c.box) for c in candidates), default=0.0)
+
+
+def test_objects_on_a_table_get_tight_boxes_masks_colours_and_roles():
+    scene = table_scene()      # a red and a blue block, a green plate, on a table seen at 50°
+    found = tabletop(scene)
+    assert len(found) == 3
+    for truth in scene.candidates:
+        match = max(found, key=lambda c: box_iou(truth.box, c.box))
+        assert box_iou(truth.box, match.box) > 0.9
+        assert (match.mask & truth.mask).sum() / (match.mask | truth.mask).sum() > 0.9
+        assert match.label.split()[0] == truth.label.split()[0]     # the colour word
+        assert match.role == truth.role and 0 < match.score <= 1
+    assert sorted(c.label for c in found if c.role == PLACE) == ["green plate"]
+
+
+def test_touching_boxes_of_different_heights_are_split():
+    scene = table_scene(objects=[("red block", OBJECT, (0.45, 0.55), (0.1, 0.12), 0.04),
+                                 ("red block", OBJECT, (0.55, 0.55), (0.1, 0.12), 0.07)])
+    assert scene.candidates[0].box[2] == scene.candidates[1].box[0]  # they touch
+    found = tabletop(scene)
+    assert len(found) == 2 and all(best_iou(t.box, found) > 0.9 for t in scene.candidates)
+
+
+def test_a_cup_on_a_plate_is_its_own_candidate_even_in_the_same_colour():
+    """The paper's "Select Jelly": cups stand on plates, and both are targets."""
+    scene = table_scene(objects=[("green plate", PLACE, (0.5, 0.55), (0.3, 0.25), 0.015),
+                                 ("green cup", OBJECT, (0.5, 0.5), (0.06, 0.09), 0.06)])
+    found = tabletop(scene)
+    assert len(found) == 2
+    plate, cup = sorted(found, key=lambda c: -c.size[0] * c.size[1])
+    assert plate.role == PLACE and cup.role == OBJECT
+    assert box_iou(cup.box, scene.candidates[1].box) > 0.85
+    assert box_iou(plate.box, scene.candidates[0].box) > 0.9
+
+
+def test_relative_uint8_depth_gives_the_same_objects(tmp_path):
+    """8-bit depth spread over the scene's range: one unit is 7 mm here, so a plate is 3 units."""
+    scene = table_scene(objects=[("red block", OBJECT, (0.35, 0.55), (0.07, 0.1), 0.04),
+                                 ("blue block", OBJECT, (0.6, 0.6), (0.07, 0.1), 0.04),
+                                 ("green plate", PLACE, (0.5, 0.35), (0.16, 0.1), 0.02)])
+    write_scene(scene, tmp_path / "s")
+    scale = float(scene.depth.max()) / 255
+    cv2.imwrite(str(tmp_path / "s" / "depth.png"), np.round(scene.depth / scale).astype(np.uint8))
+    (tmp_path / "s" / "boxes.json").unlink()
+    loaded = load_scene(discover(tmp_path / "s", depth_scale=scale)[0][0])
+    assert not loaded.depth_metric and np.unique(loaded.depth).size < 256
+    found = tabletop(loaded)
+    assert len(found) == 3 and all(best_iou(t.box, found) > 0.85 for t in scene.candidates)
+
+
+def test_holes_are_ignored_and_objects_cut_by_the_border_or_the_wedge_are_dropped():
+    scene = table_scene(objects=[("red block", OBJECT, (0.5, 0.55), (0.08, 0.1), 0.04),
+                                 ("blue block", OBJECT, (0.98, 0.5), (0.08, 0.1), 0.04),   # past the border
+                                 ("green block", OBJECT, (0.2, 0.5), (0.08, 0.1), 0.04)])  # in the wedge
+    rng = np.random.default_rng(1)
+    scene.depth[rng.random(scene.depth.shape) < 0.1] = 0         # speckle holes everywhere
+    scene.depth[:, :140] = 0                                     # the wedge: no depth on the left
+    found = tabletop(scene)
+    assert len(found) == 1 and best_iou(scene.candidates[0].box, found) > 0.85
+
+
+def test_too_small_and_too_large_things_are_not_objects():
+    scene = table_scene(objects=[("red block", OBJECT, (0.5, 0.7), (0.08, 0.1), 0.04),
+                                 ("crumb", OBJECT, (0.3, 0.8), (0.01, 0.015), 0.01),
+                                 ("bench", OBJECT, (0.5, 0.3), (0.9, 0.2), 0.06)])
+    found = tabletop(scene)
+    assert len(found) == 1 and best_iou(scene.candidates[0].box, found) > 0.9
+
+
+@pytest.mark.parametrize("spoil, reason", [
+    (lambda s: s.depth.fill(0), "depth is missing"),
+    (lambda s: s.depth.__setitem__(slice(None), np.random.default_rng(0).uniform(0.3, 3, s.depth.shape)),
+     "no table plane found"),
+    (lambda s: None, "nothing stands above the table plane"),
+])
+def test_a_scene_without_table_or_objects_is_one_clear_error(spoil, reason):
+    scene = table_scene(objects=[])
+    spoil(scene)
+    with pytest.raises(SceneError, match=reason) as e:
+        tabletop(scene)
+    assert "\n" not in str(e.value)
+
+
+# ----------------------------------------------------------------------------------------------
+# annotation readers
+
+
+def labelme_doc(shapes, size=(180, 320)) -> dict:
+    return {"version": "5.4.1", "shapes": shapes, "imagePath": "color.png",
+            "imageHeight": size[0], "imageWidth": size[1]}
+
+
+def test_labelme_polygons_rectangles_circles_and_groups(tmp_path):
+    path = tmp_path / "color.json"
+    path.write_text(json.dumps(labelme_doc([
+        {"label": "red block", "points": [[10, 10], [40, 10], [40, 30], [10, 30]], "shape_type": "polygon"},
+        {"label": "blue plate", "points": [[100, 50], [160, 90]], "shape_type": "rectangle"},
+        {"label": "cup", "points": [[250, 100], [260, 100]], "shape_type": "circle"},
+        {"label": "mug", "points": [[200, 20], [220, 20], [220, 40], [200, 40]], "group_id": 7},
+        {"label": "mug", "points": [[220, 25], [228, 25], [228, 35], [220, 35]], "group_id": 7},  # its handle
+        {"label": "pointer", "points": [[5, 5]], "shape_type": "point"},
+    ])))
+    found = {c.label: c for c in read_labelme(path)}
+    assert set(found) == {"red block", "blue plate", "cup", "mug"}          # the point is no object
+    assert found["red block"].box == (10, 10, 41, 31) and found["red block"].mask.sum() == 31 * 21
+    assert found["blue plate"].box == (100, 50, 160, 90) and found["blue plate"].role == PLACE
+    assert found["cup"].box == (240, 90, 261, 111)
+    assert found["mug"].box == (200, 20, 229, 41)                           # both parts, one object
+
+
+def test_instance_masks_with_a_labels_file(tmp_path):
+    ids = np.zeros((60, 80), np.uint16)
+    ids[5:15, 10:30] = 3
+    ids[30:50, 40:70] = 1000
+    cv2.imwrite(str(tmp_path / "instances.png"), ids)
+    (tmp_path / "labels.json").write_text(json.dumps({"3": "red block", "1000": {"label": "tray", "role": "place"},
+                                                      "4": "unused"}))
+    found = read_instance_mask(tmp_path / "instances.png", tmp_path / "labels.json")
+    assert [(c.label, c.box, c.role) for c in found] == [("red block", (10, 5, 30, 15), OBJECT),
+                                                         ("tray", (40, 30, 70, 50), PLACE)]
+    unnamed = read_instance_mask(tmp_path / "instances.png")
+    assert [c.label for c in unnamed] == ["object 3", "object 1000"]
+
+
+@pytest.mark.parametrize("labels, problem", [
+    ({"3": "red block"}, "ids 1000 have no label in"),
+    ({"3": "red block", "1000": "tray", "first": "cup"}, "labels.json"),
+    ({"3": "red block", "1000": {"label": "tray", "role": "shelf"}}, "labels.json"),
+])
+def test_a_labels_file_that_does_not_fit_the_mask_is_one_clear_error(tmp_path, labels, problem):
+    ids = np.zeros((60, 80), np.uint16)
+    ids[5:15, 10:30], ids[30:50, 40:70] = 3, 1000
+    cv2.imwrite(str(tmp_path / "instances.png"), ids)
+    (tmp_path / "labels.json").write_text(json.dumps(labels))
+    with pytest.raises(SceneError, match=problem) as e:
+        read_instance_mask(tmp_path / "instances.png", tmp_path / "labels.json")
+    assert "\n" not in str(e.value)
+
+
+def coco_rle(mask: np.ndarray) -> list[int]:
+    """Uncompressed COCO RLE: run lengths down the columns, starting with a run of zeros."""
+    counts, value, run = [], False, 0
+    for v in mask.T.ravel():
+        if v == value:
+            run += 1
+        else:
+            counts.append(run)
+            value, run = v, 1
+    return counts + [run]
+
+
+def coco_rle_string(counts: list[int]) -> str:
+    """pycocotools' rleToString, line by line: what a COCO file holds as compressed RLE."""
+    out = []
+    for i, x in enumerate(counts):
+        x = x - counts[i - 2] if i > 2 else x
+        more = True
+        while more:
+            c = x & 0x1F
+            x >>= 5
+            more = x != -1 if c & 0x10 else x != 0
+            out.append(chr((c | 0x20 if more else c) + 48))
+    return "".join(out)
+
+
+def test_coco_polygons_rle_and_boxes_are_matched_to_scenes_by_file_name(tmp_path):
+    root = tmp_path / "osd"
+    scene = table_scene(320, 180, objects=[])
+    for stem in ("a", "b"):
+        write_scene(scene, root / stem)
+    (root / "a" / "boxes.json").unlink()
+    (root / "b" / "boxes.json").unlink()
+    disc = np.zeros((180, 320), bool)
+    disc[40:60, 100:130] = True
+    doc = {"images": [{"id": 1, "file_name": "a/color.png", "width": 320, "height": 180},
+                      {"id": 2, "file_name": "b/color.png", "width": 320, "height": 180}],
+           "categories": [{"id": 1, "name": "block"}, {"id": 2, "name": "plate"}],
+           "annotations": [
+               {"id": 1, "image_id": 1, "category_id": 1, "bbox": [10, 10, 30, 20],
+                "segmentation": [[10, 10, 40, 10, 40, 30, 10, 30]]},
+               {"id": 2, "image_id": 1, "category_id": 2, "bbox": [100, 40, 30, 20],
+                "segmentation": {"size": [180, 320], "counts": coco_rle(disc)}},
+               {"id": 3, "image_id": 2, "category_id": 1, "bbox": [5, 6, 7, 8]},
+               {"id": 4, "image_id": 2, "category_id": 1, "bbox": [0, 0, 320, 180], "iscrowd": 1}]}
+    (tmp_path / "coco.json").write_text(json.dumps(doc))
+    coco = CocoIndex(tmp_path / "coco.json")
+    refs = {r.scene_id: r for r in discover(root)[0]}
+    a, source = load_annotated(refs["osd/a"], coco)
+    assert source == tmp_path / "coco.json"
+    assert [(c.label, c.box, c.role) for c in a.candidates] == [("block", (10, 10, 41, 31), OBJECT),
+                                                                ("plate", (100, 40, 130, 60), PLACE)]
+    assert np.array_equal(a.candidates[1].mask, disc)
+    b, _ = load_annotated(refs["osd/b"], coco)
+    assert [(c.label, c.box, c.mask) for c in b.candidates] == [("block", (5, 6, 12, 14), None)]
+
+
+def test_coco_compressed_rle_is_decoded():
+    mask = np.zeros((4, 3), bool)
+    mask[1, 0] = mask[2, 0] = mask[1, 1] = mask[3, 2] = True
+    assert coco_rle(mask) == [1, 2, 2, 1, 5, 1] and coco_rle_string([1, 2, 2, 1, 5, 1]) == "122O30"
+    assert _rle_string("122O30") == [1, 2, 2, 1, 5, 1]
+    rng = np.random.default_rng(0)
+    big = rng.random((90, 70)) < 0.02                                   # long runs and short ones
+    big[10:60, 5:50] = True
+    text = coco_rle_string(coco_rle(big))
+    assert np.array_equal(_coco_mask({"size": [90, 70], "counts": text}, (90, 70), "x"), big)
+
+
+def test_coco_annotation_of_an_unknown_category_is_one_clear_error(tmp_path):
+    doc = {"images": [{"id": 1, "file_name": "a.png", "width": 4, "height": 4}],
+           "categories": [{"id": 1, "name": "block"}],
+           "annotations": [{"id": 9, "image_id": 1, "category_id": 5, "bbox": [0, 0, 1, 1]}]}
+    (tmp_path / "coco.json").write_text(json.dumps(doc))
+    with pytest.raises(SceneError, match=r"coco.json: annotations\[0\] has category_id 5"):
+        CocoIndex(tmp_path / "coco.json")
+
+
+def test_annotations_are_read_in_order_candidates_file_labelme_instance_masks(tmp_path):
+    scene = table_scene(320, 180)
+    write_scene(scene, tmp_path / "s")
+    (tmp_path / "s" / "color.json").write_text(json.dumps(labelme_doc(
+        [{"label": "from labelme", "points": [[1, 1], [9, 9]], "shape_type": "rectangle"}])))
+    ids = np.zeros((180, 320), np.uint8)
+    ids[100:120, 10:20] = 1
+    cv2.imwrite(str(tmp_path / "s" / "instances.png"), ids)
+    ref = discover(tmp_path / "s")[0][0]
+    first, source = load_annotated(ref)
+    assert source == tmp_path / "s" / "boxes.json" and len(first.candidates) == 3
+    (tmp_path / "s" / "boxes.json").unlink()
+    ref = discover(tmp_path / "s")[0][0]
+    assert [c.label for c in load_annotated(ref)[0].candidates] == ["from labelme"]
+    (tmp_path / "s" / "color.json").unlink()
+    assert [c.label for c in load_annotated(ref)[0].candidates] == ["object 1"]
+    (tmp_path / "s" / "instances.png").unlink()
+    scene, source = load_annotated(ref)
+    assert source is None and not scene.candidates
+
+
+# ----------------------------------------------------------------------------------------------
+# GroundingDINO through transformers
+
+
+@pytest.fixture(scope="module")
+def tiny_gdino(tmp_path_factory) -> Path:
+    """A GroundingDINO with random weights and a 12-word BERT tokenizer, saved like a real one,
+    so loading, preprocessing and post-processing all run for real."""
+    transformers = pytest.importorskip("transformers")
+    import torch
+    folder = tmp_path_factory.mktemp("tiny-gdino")
+    vocab = folder / "vocab.txt"
+    vocab.write_text("\n".join(["[PAD]", "[UNK]", "[CLS]", "[SEP]", "[MASK]", ".", "block", "plate", "cup",
+                                "red", "blue", "bowl"]) + "\n")
+    config = transformers.GroundingDinoConfig(
+        backbone_config=transformers.SwinConfig(embed_dim=16, depths=[1, 1, 1, 1], num_heads=[1, 1, 1, 1],
+                                                out_features=["stage2", "stage3", "stage4"]),
+        text_config=transformers.BertConfig(hidden_size=32, num_hidden_layers=1, num_attention_heads=2,
+                                            intermediate_size=32, vocab_size=12, max_position_embeddings=32),
+        d_model=32, num_queries=20, disable_custom_kernels=True, encoder_layers=1, decoder_layers=2,
+        encoder_ffn_dim=32, decoder_ffn_dim=32, encoder_attention_heads=2, decoder_attention_heads=2,
+        encoder_n_points=1, decoder_n_points=1, max_text_len=32)
+    torch.manual_seed(0)
+    transformers.GroundingDinoForObjectDetection(config).save_pretrained(folder)
+    processor = transformers.GroundingDinoProcessor(
+        image_processor=transformers.GroundingDinoImageProcessorPil(size={"shortest_edge": 64,
+                                                                          "longest_edge": 96}),
+        tokenizer=transformers.BertTokenizerFast(str(vocab)))
+    processor.save_pretrained(folder)
+    return folder
+
+
+def test_gdino_round_trip_through_a_saved_tiny_model(tiny_gdino):
+    scene = table_scene(320, 180)
+    found = detect(scene, "gdino", labels="block . plate", weights=tiny_gdino)
+    assert found
+    scores = [c.score for c in found]
+    assert scores == sorted(scores, reverse=True) and all(0.35 < s <= 1 for s in scores)
+    for c in found:
+        assert c.label in ("block", "plate") and c.role == default_role(c.label)
+        x0, y0, x1, y1 = c.box
+        assert 0 <= x0 < x1 <= 320 and 0 <= y0 < y1 <= 180 and c.mask is None
+    assert all(box_iou(a.box, b.box) <= 0.5 for i, a in enumerate(found) for b in found[i + 1:])  # NMS
+
+
+def test_a_folder_that_is_not_a_groundingdino_model_skips_each_scene_with_one_line(tmp_path):
+    scenes = tmp_path / "rgbd"
+    write_scene(table_scene(320, 180, scene_id="a"), scenes / "a")
+    (scenes / "a" / "boxes.json").unlink()
+    weights = tmp_path / "bert"
+    weights.mkdir()
+    (weights / "config.json").write_text(json.dumps({"model_type": "bert"}))
+    result = run_cli("detect", "--scenes", scenes, "--method", "gdino", "--weights", weights, "--quiet")
+    assert result.exit_code == 2 and "Traceback" not in result.output + result.stderr
+    assert ("warning: skipping scene rgbd/a: bert: not a GroundingDINO model folder (its config.json has "
+            "model_type 'bert')") in result.stderr.replace(str(tmp_path) + "/", "")
+    assert "1 scene(s) skipped" in result.output
+
+
+# ----------------------------------------------------------------------------------------------
+# gesdata detect: a folder
+
+
+def run_cli(*args):
+    return CliRunner().invoke(gesdata, [str(a) for a in args])
+
+
+def unannotated(folder: Path, *names: str, **kw) -> Path:
+    for name in names:
+        write_scene(table_scene(320, 180, scene_id=name, **kw), folder / name)
+        (folder / name / "boxes.json").unlink()
+    return folder
+
+
+def test_detect_writes_candidates_beside_the_scenes_an_overlay_each_and_one_sheet(tmp_path):
+    scenes = unannotated(tmp_path / "rgbd", "a", "b")
+    result = run_cli("detect", "--scenes", scenes, "--quiet")
+    assert result.exit_code == 0, result.output + result.stderr
+    for name in ("a", "b"):
+        cands = read_candidates(scenes / name / "boxes.json")
+        assert sorted(c.label for c in cands) == ["blue object", "green plate", "red object"]
+        assert all(c.mask is not None and c.mask.shape == (180, 320) for c in cands)
+        assert cv2.imread(str(scenes / ".detect" / "overlays" / f"rgbd__{name}.png")).shape == (180, 320, 3)
+    sheet = cv2.imread(str(scenes / ".detect" / "sheet.png"))
+    assert sheet.shape[:2] == (180, 2 * 320) and "2 scene(s), 6 candidates" in result.output
+    assert [r.scene_id for r in discover(scenes)[0]] == ["rgbd/a", "rgbd/b"]   # overlays are no scenes
+
+
+def test_a_second_run_keeps_the_candidates_files_unless_asked(tmp_path):
+    scenes = unannotated(tmp_path / "rgbd", "a")
+    run_cli("detect", "--scenes", scenes, "--quiet")
+    (scenes / "a" / "boxes.json").write_text(json.dumps({"candidates": [{"label": "mine", "box": [1, 1, 9, 9]}]}))
+    again = run_cli("detect", "--scenes", scenes, "--quiet")          # auto: they are annotations now
+    assert again.exit_code == 0 and "1 candidate(s) by annotations" in again.output
+    assert [c.label for c in read_candidates(scenes / "a" / "boxes.json")] == ["mine"]
+    refused = run_cli("detect", "--scenes", scenes, "--method", "tabletop", "--quiet")
+    assert refused.exit_code == 2 and "pass --overwrite" in refused.stderr
+    assert [c.label for c in read_candidates(scenes / "a" / "boxes.json")] == ["mine"]
+    forced = run_cli("detect", "--scenes", scenes, "--method", "tabletop", "--overwrite", "--quiet")
+    assert forced.exit_code == 0 and len(read_candidates(scenes / "a" / "boxes.json")) == 3
+
+
+def test_out_takes_everything_when_the_scenes_are_read_only(tmp_path):
+    scenes = unannotated(tmp_path / "rgbd", "a")
+    result = run_cli("detect", "--scenes", scenes, "--out", tmp_path / "out", "--quiet")
+    assert result.exit_code == 0 and not (scenes / "a" / "boxes.json").exists()
+    assert len(read_candidates(tmp_path / "out" / "rgbd" / "a.boxes.json")) == 3
+    assert (tmp_path / "out" / "sheet.png").is_file() and (tmp_path / "out" / "overlays" / "rgbd__a.png").is_file()
+
+
+def test_a_bad_scene_is_skipped_with_one_line_and_counted(tmp_path):
+    scenes = unannotated(tmp_path / "rgbd", "a")
+    unannotated(scenes, "empty", objects=[])
+    result = run_cli("detect", "--scenes", scenes, "--quiet")
+    assert result.exit_code == 0
+    assert "warning: skipping scene rgbd/empty: nothing stands above the table plane" in result.stderr
+    assert "1 scene(s) skipped" in result.output and "rgbd/a: 3 candidate(s) by tabletop" in result.output
+
+
+# ----------------------------------------------------------------------------------------------
+# --eval
+
+
+def test_eval_counts_recall_and_precision_against_the_annotations(tmp_path):
+    scene = table_scene(320, 180, scene_id="a")
+    scene.candidates.append(Candidate("ghost", (250, 140, 290, 170)))     # annotated, not there
+    write_scene(scene, tmp_path / "rgbd" / "a")
+    result = run_cli("detect", "--scenes", tmp_path / "rgbd", "--eval", "--quiet")
+    assert result.exit_code == 0, result.stderr
+    assert "recall 75.0% (3/4), precision 100.0% (3/3) at IoU >= 0.5" in result.output
+    doc = json.loads((tmp_path / "rgbd" / ".detect" / "eval.json").read_text())
+    assert (doc["truth"], doc["matched"], doc["found"], doc["found_matched"]) == (4, 3, 3, 3)
+    assert len(read_candidates(tmp_path / "rgbd" / "a" / "boxes.json")) == 4   # the truth is untouched
+
+
+def test_eval_against_a_scene_mask_gives_recall_only():
+    truth = [Candidate("masked object", (0, 0, 10, 10)), Candidate("masked object", (50, 50, 60, 60))]
+    counts = evaluate([Candidate("x", (0, 0, 10, 11)), Candidate("y", (100, 0, 110, 10))], truth,
+                      complete=False)
+    assert (counts.recall, counts.precision) == (0.5, None)
+    assert evaluate([Candidate("x", (0, 0, 10, 21))], truth).matched == 0         # IoU 0.48 < 0.5
+
+
+def test_eval_on_exported_sim_scenes_meets_the_quality_bar(tmp_path):
+    from sim.tabletop import export_scenes
+    export_scenes(3, tmp_path / "sim", seed=0, progress=False)
+    result = run_cli("detect", "--scenes", tmp_path / "sim", "--eval", "--quiet")
+    assert result.exit_code == 0, result.stderr
+    doc = json.loads((tmp_path / "sim" / ".detect" / "eval.json").read_text())
+    assert doc["truth"] == 18 and doc["recall"] >= 0.95 and doc["precision"] >= 0.9
+
+
+# ----------------------------------------------------------------------------------------------
+# generate --detect auto
+
+
+def test_generate_detects_candidates_for_scenes_without_annotations(tmp_path):
+    scenes = unannotated(tmp_path / "rgbd", "a")
+    out = tmp_path / "data"
+    report = generate(2, out, scenes=scenes, workers=1, seed=0, progress=False,
+                      config=load_config(None, tasks=("grab_and_move",)))
+    assert report["samples"] == 2
+    kept = read_candidates(out / "detected" / "rgbd" / "a.boxes.json")
+    assert sorted(c.label for c in kept) == ["blue object", "green plate", "red object"]
+    ds = Dataset(out)
+    try:
+        targets = [t["label"] for i in range(len(ds)) for t in ds[i].label["targets"]]
+    finally:
+        ds.close()
+    assert set(targets) <= {"blue object", "green plate", "red object"} and "green plate" in targets
+    assert not (scenes / "a" / "boxes.json").exists()            # the user's folder is left as it was
+
+
+def test_generate_with_detection_off_skips_scenes_without_annotations(tmp_path):
+    scenes = unannotated(tmp_path / "rgbd", "a")
+    write_scene(table_scene(320, 180, scene_id="b"), scenes / "b")
+    sources = scene_sources(scenes, GenConfig(), detect="off", detected=tmp_path / "detected")
+    assert [r.scene_id for r in sources] == ["rgbd/b"] and not (tmp_path / "detected").exists()
+
+
+# ----------------------------------------------------------------------------------------------
+# the shared real captures
+
+
+def shared_set(name: str) -> Path:
+    root = Path(os.environ.get("GESVLA_SHARED", Path(__file__).resolve().parents[2] / "shared"))
+    path = root / "data" / "rgbd" / name
+    if not path.is_dir():
+        pytest.skip(f"shared test data not found at {path} (set GESVLA_SHARED to the shared folder)")
+    return path
+
+
+def test_cleargrasp_opaque_objects_are_found_against_the_masks(tmp_path):
+    """The opaque captures put painted copies where the mask's transparent objects stand; where
+    two touch, the mask has one region, which splitting them correctly misses (130, 153)."""
+    report = detect_folder(shared_set("cleargrasp_d435"), "tabletop", out=tmp_path, evaluate_only=True)
+    opaque = sum((r.counts for r in report.results if "opaque" in r.scene_id), Counts())
+    assert len(report.results) == 8 and not report.skipped
+    assert opaque.truth == 11 and opaque.matched >= 9
