@@ -57,6 +57,8 @@ class TabletopConfig:
     max_border: float = 0.1         # share of the outline on the image border or the void
     flat_ratio: float = 0.2         # height / footprint width below this: a plate (a place)
     grow_px: int = 4                # edge pixels are given back to the object beside them
+    hill_height: float = 0.05       # x d: parts with two hills higher than this are two objects
+    hill_pixels: int = 150          # work-size pixels of a hill that counts
 
 
 class _View:
@@ -72,11 +74,11 @@ class _View:
         self.depth = cv2.resize(scene.depth, self.size, interpolation=cv2.INTER_NEAREST)
         self.valid = self.depth > 0
         if self.valid.sum() < 50:
-            raise SceneError(f"{scene.scene_id}: depth is missing almost everywhere")
+            raise SceneError("depth is missing almost everywhere")
         try:
             self.normal, self.offset = estimate_table_plane(self.depth, self.K)
         except ValueError as e:
-            raise SceneError(f"{scene.scene_id}: no table plane found ({e})") from None
+            raise SceneError(f"no table plane found ({e})") from None
         vs, us = np.mgrid[0:self.size[1], 0:self.size[0]]
         self.points = backproject_pixels(us, vs, self.depth, self.K)
         self.height = np.where(self.valid, self.points @ self.normal + self.offset, np.nan)
@@ -85,7 +87,8 @@ class _View:
 def tabletop(scene: Scene, config: TabletopConfig = TabletopConfig()) -> list[Candidate]:
     """Objects standing on the table, each with a box, a mask, a score and a colour label.
 
-    Raises SceneError (naming the scene) when there is no depth, no plane, or nothing on it.
+    Raises SceneError (one line; the caller names the scene) when there is no depth, no plane,
+    or nothing on it.
     """
     cfg = config
     view = _View(scene, cfg)
@@ -93,11 +96,11 @@ def tabletop(scene: Scene, config: TabletopConfig = TabletopConfig()) -> list[Ca
     band = max(cfg.min_height * d, cfg.noise_factor * _table_sigma(view.height, cfg.min_height * d))
     share = float(np.mean(np.abs(view.height[view.valid]) <= band))
     if share < cfg.min_table:
-        raise SceneError(f"{scene.scene_id}: no table plane found (the best plane fits only "
+        raise SceneError(f"no table plane found (the best plane fits only "
                          f"{share:.0%} of the depth)")
     above = (view.height > band) & (view.height < cfg.max_height * d)  # NaN (no depth) is neither
     if not above.any():
-        raise SceneError(f"{scene.scene_id}: nothing stands above the table plane")
+        raise SceneError("nothing stands above the table plane")
     table = _table_region(view, band, cfg.min_patch)
     void = _void(view.valid)
     labels = _segment(view, above, cfg)
@@ -108,7 +111,7 @@ def tabletop(scene: Scene, config: TabletopConfig = TabletopConfig()) -> list[Ca
         if cand is not None:
             candidates.append(cand)
     if not candidates:
-        raise SceneError(f"{scene.scene_id}: no object found above the table plane")
+        raise SceneError("no object found above the table plane")
     return [_full_size(c, scene, view, band) for c in candidates]
 
 
@@ -168,7 +171,61 @@ def _segment(view: _View, above: np.ndarray, cfg: TabletopConfig) -> np.ndarray:
     _, frag = cv2.connectedComponents((above & ~strong & ~colour).astype(np.uint8), connectivity=4)
     frag = _grow(frag, above & ~strong, view.depth, cfg.depth_step, cfg.grow_px)
     frag = _merge(frag, weak, cfg)
-    return _grow(frag, above, view.depth, cfg.depth_step, cfg.grow_px)
+    return _split_hills(view, _grow(frag, above, view.depth, cfg.depth_step, cfg.grow_px), strong, cfg)
+
+
+def _split_hills(view: _View, labels: np.ndarray, strong: np.ndarray, cfg: TabletopConfig) -> np.ndarray:
+    """Split parts that rise as two or more hills: objects that touch only near the table (a
+    box and the drill lying against it, a can standing in a bowl, whose rim is a hill of its own)
+    are apart `hill_height` above it (and across the strong edges). Each hill then takes the
+    part's pixels down its own slopes (`_flood`), so the border between them is the saddle."""
+    out = labels.copy()
+    top = cfg.hill_height * view.offset
+    next_label = int(labels.max()) + 1
+    for i in range(1, int(labels.max()) + 1):
+        part = labels == i
+        ys, xs = np.nonzero(part)
+        if len(xs) < 2 * cfg.hill_pixels:
+            continue
+        y0, y1, x0, x1 = ys.min(), ys.max() + 1, xs.min(), xs.max() + 1
+        crop = part[y0:y1, x0:x1]
+        height = view.height[y0:y1, x0:x1]
+        high = crop & (height > top) & ~strong[y0:y1, x0:x1]
+        n, hills, stats, _ = cv2.connectedComponentsWithStats(high.astype(np.uint8), connectivity=4)
+        # A hill must rise well above the level: the rim of a plate just over it is no hill.
+        big = [k for k in range(1, n) if stats[k, cv2.CC_STAT_AREA] >= cfg.hill_pixels
+               and np.percentile(height[hills == k], 98) > 1.5 * top]
+        if len(big) < 2:
+            continue
+        seeds = np.zeros(crop.shape, np.int32)
+        for j, k in enumerate(big):
+            seeds[hills == k] = 1 + j
+        flooded = _flood(seeds, crop, np.nan_to_num(height, nan=0.0), top)
+        region = out[y0:y1, x0:x1]
+        for j in range(2, len(big) + 1):
+            region[crop & (flooded == j)] = next_label
+            next_label += 1
+    return out
+
+
+def _flood(seeds: np.ndarray, mask: np.ndarray, height: np.ndarray, top: float, levels: int = 8
+           ) -> np.ndarray:
+    """Watershed by immersion, in reverse: the hills grow down the slopes of `height` level by
+    level, each over the pixels of `mask` it reaches first, so two hills meet at the saddle."""
+    labels = seeds.copy()
+    kernel = np.array([[0, 1, 0], [1, 1, 1], [0, 1, 0]], np.uint8)
+    for level in [*np.linspace(top, 0, levels), -np.inf]:
+        free = mask & (height > level)
+        while True:
+            grown = False
+            for j in range(1, int(seeds.max()) + 1):
+                reach = cv2.dilate((labels == j).astype(np.uint8), kernel).astype(bool) & free & (labels == 0)
+                if reach.any():
+                    labels[reach] = j
+                    grown = True
+            if not grown:
+                break
+    return labels
 
 
 def _depth_edges(depth: np.ndarray, step: float) -> np.ndarray:

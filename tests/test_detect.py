@@ -99,6 +99,18 @@ def test_touching_boxes_of_different_heights_are_split():
     assert len(found) == 2 and all(best_iou(t.box, found) > 0.9 for t in scene.candidates)
 
 
+def test_objects_that_touch_only_near_the_table_are_split_at_the_saddle():
+    """Two red 6 cm mounds whose slopes meet 3 cm up: no depth step, no colour edge between them."""
+    scene = table_scene(objects=[])
+    vs, us = np.mgrid[0:360, 0:640]
+    height = sum(0.06 * np.exp(-(((us - cu) / 18.0) ** 2 + ((vs - 200) / 14.0) ** 2) / 2) for cu in (290, 350))
+    height[height < 0.004] = 0
+    scene.depth *= ((0.6 - height) / 0.6).astype(np.float32)
+    scene.rgb[height > 0] = (200, 40, 40)
+    found = sorted(tabletop(scene), key=lambda c: c.box[0])
+    assert [c.box[0] for c in found] == [250, 321] and found[0].box[2] == 321     # apart at u = 320
+
+
 def test_a_cup_on_a_plate_is_its_own_candidate_even_in_the_same_colour():
     """The paper's "Select Jelly": cups stand on plates, and both are targets."""
     scene = table_scene(objects=[("green plate", PLACE, (0.5, 0.55), (0.3, 0.25), 0.015),
