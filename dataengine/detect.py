@@ -27,6 +27,8 @@ import numpy as np
 
 from dataengine.annotations import CocoIndex, load_annotated, read_object_mask
 from dataengine.errors import SceneError, UserError
+from dataengine.inspect import caption, put_label, tile_grid, write_png
+from dataengine.progress import progress_bar
 from dataengine.scenes import discover, show_path, sidecar, write_candidates
 from dataengine.tabletop_detector import TabletopConfig, tabletop
 from schemas.scene import Candidate, Scene, default_role
@@ -209,8 +211,6 @@ def detect_folder(scenes, method: str = "auto", *, labels: str | None = None, we
     the detector runs as if there were no annotations and is scored against them, or against the
     scene mask (recall only). A scene that cannot be used is skipped with one line.
     """
-    from dataengine.inspect import caption, tile_grid, write_png
-    from dataengine.progress import progress_bar
     if evaluate_only and method == "annotations":
         raise UserError("--eval scores a detector against the annotations; use --method tabletop, "
                         "gdino or auto")
@@ -393,8 +393,5 @@ def draw_candidates(scene: Scene, candidates: list[Candidate], truth: list[Candi
         tint = _TINTS[i % len(_TINTS)]
         x0, y0, x1, y1 = map(int, c.box)
         cv2.rectangle(out, (x0, y0), (x1 - 1, y1 - 1), tint, 2 * s, cv2.LINE_AA)
-        text = f"{c.label} {c.score:.2f}"
-        org = (x0, max(12 * s, y0 - 4 * s))
-        cv2.putText(out, text, org, cv2.FONT_HERSHEY_SIMPLEX, 0.45 * s, (0, 0, 0), 3 * s, cv2.LINE_AA)
-        cv2.putText(out, text, org, cv2.FONT_HERSHEY_SIMPLEX, 0.45 * s, tint, s, cv2.LINE_AA)
+        put_label(out, f"{c.label} {c.score:.2f}", (x0, max(14 * s, y0 - 4 * s)), tint, 0.45 * s, s)
     return out

@@ -206,10 +206,18 @@ def draw_overlay(img: np.ndarray, label: dict, px: np.ndarray | None, vis: np.nd
 def caption(img: np.ndarray, lines: list[str]) -> np.ndarray:
     out = img.copy()
     for j, text in enumerate(lines):
-        y = 18 + 18 * j
-        cv2.putText(out, text, (6, y), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 3, cv2.LINE_AA)
-        cv2.putText(out, text, (6, y), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA)
+        put_label(out, text, (6, 18 + 18 * j), (255, 255, 255))
     return out
+
+
+def put_label(img: np.ndarray, text: str, org: tuple[int, int], colour, scale: float = 0.45,
+              thickness: int = 1) -> None:
+    """Text on a dark box, readable on any background. (A thick dark copy under the text does
+    not work: OpenCV 5 spaces thick text wider, so the two copies drift apart.)"""
+    (w, h), base = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, thickness)
+    x, y = org
+    cv2.rectangle(img, (x - 2, y - h - 3), (x + w + 2, y + base), (0, 0, 0), -1)
+    cv2.putText(img, text, (x, y), cv2.FONT_HERSHEY_SIMPLEX, scale, colour, thickness, cv2.LINE_AA)
 
 
 def contact_sheet(path: str | Path, out: str | Path, max_samples: int = 12, tile_width: int = 480,
