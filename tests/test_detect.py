@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import cv2
@@ -23,6 +22,7 @@ from dataengine.shards import Dataset
 from dataengine.tabletop_detector import tabletop
 from schemas.scene import OBJECT, PLACE, Candidate, Intrinsics, default_role
 from synthetic import table_scene
+from test_scenes import shared_set
 
 K = Intrinsics(400.0, 400.0, 199.5, 149.5, 400, 300)
 
@@ -508,14 +508,6 @@ def test_generate_with_detection_off_skips_scenes_without_annotations(tmp_path):
 
 # ----------------------------------------------------------------------------------------------
 # the shared real captures
-
-
-def shared_set(name: str) -> Path:
-    root = Path(os.environ.get("GESVLA_SHARED", Path(__file__).resolve().parents[2] / "shared"))
-    path = root / "data" / "rgbd" / name
-    if not path.is_dir():
-        pytest.skip(f"shared test data not found at {path} (set GESVLA_SHARED to the shared folder)")
-    return path
 
 
 def test_cleargrasp_opaque_objects_are_found_against_the_masks(tmp_path):
