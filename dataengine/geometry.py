@@ -11,15 +11,20 @@ def backproject(u: float, v: float, z: float, K: Intrinsics) -> np.ndarray:
     return np.array([(u - K.cx) * z / K.fx, (v - K.cy) * z / K.fy, z], dtype=np.float64)
 
 
+def backproject_pixels(us: np.ndarray, vs: np.ndarray, z: np.ndarray, K: Intrinsics) -> np.ndarray:
+    """`backproject` for arrays of pixels and depths (any one shape): points of shape (..., 3)."""
+    z = np.asarray(z, dtype=np.float64)
+    return np.stack([(us - K.cx) * z / K.fx, (vs - K.cy) * z / K.fy, z], axis=-1)
+
+
 def backproject_depth(depth: np.ndarray, K: Intrinsics, stride: int = 1) -> tuple[np.ndarray, np.ndarray]:
     """All valid depth pixels (every `stride`-th) as camera-frame points; returns (points, (v, u))."""
     d = depth[::stride, ::stride]
     vs, us = np.nonzero(d > 0)
-    z = d[vs, us].astype(np.float64)
+    z = d[vs, us]
     us = us * stride
     vs = vs * stride
-    pts = np.stack([(us - K.cx) * z / K.fx, (vs - K.cy) * z / K.fy, z], axis=1)
-    return pts, np.stack([vs, us], axis=1)
+    return backproject_pixels(us, vs, z, K), np.stack([vs, us], axis=1)
 
 
 def project(points: np.ndarray, K: Intrinsics) -> np.ndarray:
@@ -108,12 +113,18 @@ def angle_between(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
 
 
-def estimate_table_plane(depth: np.ndarray, K: Intrinsics, rng: np.random.Generator | None = None
+def estimate_table_plane(depth: np.ndarray, K: Intrinsics, rng: np.random.Generator | None = None,
+                         min_share: float = 0.15, max_tilt_deg: float = 10.0, min_gap: float = 0.15
                          ) -> tuple[np.ndarray, float]:
-    """The dominant plane of a tabletop view (RANSAC on the back-projected depth).
+    """The table plane of a tabletop view (RANSAC on the back-projected depth).
 
     The inlier threshold is relative to the scene's median depth (0.8 %), so it works for depth in
-    metres and for relative (non-metric) units alike. Returns (unit normal toward the camera, d).
+    metres and for relative (non-metric) units alike. The dominant plane is not always the table:
+    around a small table the floor can hold more points. So the table is the highest plane that is
+    parallel to the dominant one (within `max_tilt_deg`), at least `min_gap` x the camera's height
+    above it, and holds at least `min_share` of the points; objects on the table are too small or
+    too low to count (several plates side by side are one plane, a few centimetres up). Returns
+    (unit normal toward the camera, d).
     """
     pts, _ = backproject_depth(depth, K, stride=max(1, min(depth.shape) // 120))
     if len(pts) < 50:
@@ -123,4 +134,11 @@ def estimate_table_plane(depth: np.ndarray, K: Intrinsics, rng: np.random.Genera
         pts = pts[rng.choice(len(pts), 20000, replace=False)]
     threshold = 0.008 * float(np.median(pts[:, 2]))
     n, d, _ = fit_plane_ransac(pts, threshold, iters=300, rng=rng)
+    above = pts[pts @ n + d > min_gap * d]
+    while len(above) >= min_share * len(pts):
+        n2, d2, inliers = fit_plane_ransac(above, threshold, iters=300, rng=rng)
+        if inliers.sum() < min_share * len(pts) or angle_between(n, n2) > max_tilt_deg:
+            break
+        n, d = n2, d2
+        above = above[above @ n + d > min_gap * d]
     return n, d

@@ -15,7 +15,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from dataengine.inspect import caption, draw_overlay, open_dataset, write_grid
+from dataengine.inspect import caption, draw_overlay, open_dataset, tile_grid, write_png
 from dataengine.keypoints import extract_keypoints
 from schemas import gesture as G
 from schemas import landmarks as LM
@@ -117,7 +117,7 @@ def worst_sheet(path: str | Path, report: dict, out: str | Path, count: int = 12
             tiles.append(caption(_crop(pic, gt, tile), [f"#{r['sample']} frame {r['frame']} {r['side']}", text]))
     finally:
         ds.close()
-    return write_grid(out, tiles, columns)
+    return write_png(out, tile_grid(tiles, columns))
 
 
 def _crop(img: np.ndarray, gt: np.ndarray, tile: int) -> np.ndarray:

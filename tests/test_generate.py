@@ -153,7 +153,7 @@ def test_rerun_with_other_settings_is_refused(scenes, dataset):
 
 
 def test_resume_after_a_killed_run_gives_the_clean_result(scenes, tmp_path):
-    n = 10
+    n = 16
     shard = {"val_fraction": 0.34, "max_bytes": 200_000}  # several small shards: some close before the kill
     clean = tmp_path / "clean"
     generate(n, clean, scenes=scenes, workers=1, seed=5, config=small_config(**shard), progress=False)
@@ -168,7 +168,7 @@ def test_resume_after_a_killed_run_gives_the_clean_result(scenes, tmp_path):
         m = killed / "manifest.json"
         if m.exists() and json.loads(m.read_text())["shards"] and list(killed.glob("*.partial")):
             break
-        time.sleep(0.05)
+        time.sleep(0.01)
     assert proc.poll() is None, "the run finished before it could be killed"
     proc.send_signal(signal.SIGKILL)
     proc.wait()
