@@ -36,7 +36,8 @@ test: install
 	$(PY) -m pytest -q tests
 
 demo: install
-	$(BIN)/gesdata generate --n $(DEMO_N) --out $(DEMO_DIR)/data --workers $(WORKERS) --seed 0
+	@mkdir -p $(DEMO_DIR) && printf 'samples_per_scene_block: 4  # a small demo still shows many scenes\n' > $(DEMO_DIR)/gen.yaml
+	$(BIN)/gesdata generate --n $(DEMO_N) --out $(DEMO_DIR)/data --workers $(WORKERS) --seed 0 --config $(DEMO_DIR)/gen.yaml
 	$(BIN)/gesdata inspect $(DEMO_DIR)/data --check --sheet $(DEMO_DIR)/sheet.png --video $(DEMO_DIR)/sample0.mp4
 	@echo "demo: dataset in $(DEMO_DIR)/data (open the .mcap files in Foxglove), contact sheet $(DEMO_DIR)/sheet.png, video $(DEMO_DIR)/sample0.mp4"
 
