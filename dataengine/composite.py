@@ -11,7 +11,7 @@ blur along the hand's image motion during the exposure, and a soft contact shado
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
@@ -25,6 +25,12 @@ class Look:
     noise_sigma: float = 0.0      # sensor noise of the scene (grey levels)
     shutter: float = 0.0          # exposure as a fraction of the frame time (motion blur length)
     shadow: float = 0.0           # contact shadow opacity when the hand touches the table
+    # Unit Gaussian noise drawn once per sample; each frame reads it at a random offset.
+    noise_tile: np.ndarray | None = field(default=None, compare=False, repr=False)
+
+    @staticmethod
+    def noise_for(rng: np.random.Generator, size: int = 512) -> np.ndarray:
+        return rng.standard_normal((size, size, 3), dtype=np.float32)
 
 
 _LAPLACE_DIFF = np.array([[1, -2, 1], [-2, 4, -2], [1, -2, 1]], np.float32)
@@ -45,17 +51,15 @@ def visibility_mask(hand_depth: np.ndarray, scene_depth: np.ndarray, margin: flo
     return drawn & ~occluded
 
 
-_NOISE_TILE = 128
-
-
-def _noise(rng: np.random.Generator, shape: tuple[int, ...], sigma: float) -> np.ndarray:
-    """Gaussian noise of `shape` from one small random tile at a random offset: per-pixel noise
-    looks the same and costs a fraction of drawing a normal per pixel of every window."""
-    tile = rng.standard_normal((_NOISE_TILE, _NOISE_TILE, shape[-1]), dtype=np.float32)
+def _noise(rng: np.random.Generator, tile: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
+    """Unit noise of `shape` read from a tile at a random offset (tiled when the window is larger):
+    per-pixel noise that changes every frame, without drawing a normal per pixel per frame."""
+    t = tile.shape[0]
     h, w = shape[:2]
-    reps = (-(-h // _NOISE_TILE) + 1, -(-w // _NOISE_TILE) + 1, 1)
-    oy, ox = rng.integers(_NOISE_TILE, size=2)
-    return sigma * np.tile(tile, reps)[oy:oy + h, ox:ox + w]
+    if h > t // 2 or w > t // 2:
+        tile = np.tile(tile, (-(-h // t) + 1, -(-w // t) + 1, 1))
+    oy, ox = rng.integers(t // 2, size=2)
+    return tile[oy:oy + h, ox:ox + w, : shape[-1]]
 
 
 MAX_BLUR = 25  # pixels: longer streaks only happen for hands faster than any pointing motion
@@ -106,17 +110,18 @@ def composite(background: np.ndarray, scene_depth: np.ndarray, hand_rgb: np.ndar
     alpha = cv2.GaussianBlur(m, (3, 3), 0.65, borderType=cv2.BORDER_CONSTANT) * m
     colour = hand_rgb[win].astype(np.float32)
     if look.blur_sigma > 0 or kernel is not None:
-        # Blur premultiplied colour and coverage together, so edges soften without dark fringes.
-        pre = colour * alpha[..., None]
+        # Blur premultiplied colour and coverage together (one RGBA image, one pass per filter),
+        # so edges soften without dark fringes.
+        rgba = np.dstack([colour * alpha[..., None], alpha])
         if look.blur_sigma > 0:
-            pre = cv2.GaussianBlur(pre, (0, 0), look.blur_sigma)
-            alpha = cv2.GaussianBlur(alpha, (0, 0), look.blur_sigma)
+            rgba = cv2.GaussianBlur(rgba, (0, 0), look.blur_sigma)
         if kernel is not None:
-            pre = cv2.filter2D(pre, -1, kernel, borderType=cv2.BORDER_CONSTANT)
-            alpha = cv2.filter2D(alpha, -1, kernel, borderType=cv2.BORDER_CONSTANT)
-        colour = pre / np.maximum(alpha, 1e-6)[..., None]
+            rgba = cv2.filter2D(rgba, -1, kernel, borderType=cv2.BORDER_CONSTANT)
+        alpha = rgba[..., 3]
+        colour = rgba[..., :3] / np.maximum(alpha, 1e-6)[..., None]
     if look.noise_sigma > 0 and rng is not None:
-        colour += _noise(rng, colour.shape, look.noise_sigma)
+        tile = look.noise_tile if look.noise_tile is not None else Look.noise_for(rng)
+        colour += look.noise_sigma * _noise(rng, tile, colour.shape)
     bg = background[win].astype(np.float32)
     a = np.clip(alpha, 0.0, 1.0)[..., None]
     out[win] = np.clip(bg + a * (colour - bg) + 0.5, 0, 255).astype(np.uint8)

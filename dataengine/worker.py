@@ -122,7 +122,7 @@ class Engine:
         self.renderer.set_groups(*self.hand.render_groups)
         rc = cfg.render
         look = Look(blur_sigma=rng.uniform(*rc.camera_blur), noise_sigma=prep.noise_sigma if rc.match_noise else 0.0,
-                    shutter=rng.uniform(*rc.shutter), shadow=rng.uniform(*rc.shadow))
+                    shutter=rng.uniform(*rc.shutter), shadow=rng.uniform(*rc.shadow), noise_tile=Look.noise_for(rng))
 
         failures = {"targets": 0, "placement": 0}
         for _ in range(cfg.motion.retries):
@@ -274,12 +274,12 @@ class Engine:
         vis &= ~((z > 0) & (z < lm[:, 2] - self.cfg.render.occlusion_margin - 0.01))
         return vis
 
-    def _shadow(self, prep: PreparedScene, look: Look):
+    def _shadow(self, prep: PreparedScene, look: Look, spheres):
         """The hand's soft contact shadow on the table for the current pose (or None)."""
         if look.shadow <= 0:
             return None
         K = prep.scene.intrinsics
-        c, r = self.hand.bounding_spheres()
+        c, r = spheres
         height = c @ prep.up + prep.plane_d - r
         feet = c - (c @ prep.up + prep.plane_d)[:, None] * prep.up
         ok = feet[:, 2] > 0.05
@@ -321,7 +321,8 @@ class Engine:
             # Without video only the keyframes are rendered (the hand rests there: same pose).
             if (moving and with_video) or (not with_video and k in keyset):
                 blur_px = 4 + int(np.ceil(look.shutter * np.hypot(*motion) / 2 + 2 * look.blur_sigma))
-                region = hand_region(*self.hand.bounding_spheres(), K, margin=blur_px)
+                spheres = self.hand.bounding_spheres()
+                region = hand_region(*spheres, K, margin=blur_px)
                 if prev_region is not None and with_video:
                     frame.reset(prev_region.x0, prev_region.y0, prev_region.w, prev_region.h)
                 last_window = None
@@ -331,7 +332,7 @@ class Engine:
                     t_render += time.perf_counter() - t0
                     rendered += 1
                     region_pixels += region.w * region.h
-                    shadow = self._shadow(prep, look)
+                    shadow = self._shadow(prep, look, spheres)
                     window_region = region if shadow is None else region.union(_even_region(shadow[0]))
                     ys, xs = window_region.slices
                     back = bg[ys, xs]
