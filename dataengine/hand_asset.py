@@ -219,8 +219,7 @@ class AssetSkeleton:
 
 def _body_axes(T: np.ndarray) -> np.ndarray:
     """WebXR joint frame (−Z along the bone, +Y out of the back) to our body axes."""
-    X, Y, Z = T[:3, 0], T[:3, 1], T[:3, 2]
-    x, z = -Z, Y
+    x, z = -T[:3, 2], T[:3, 1]
     return np.stack([x, np.cross(z, x), z], axis=1)
 
 

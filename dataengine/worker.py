@@ -222,8 +222,7 @@ class Engine:
     def _plan(self, prep: PreparedScene, points: np.ndarray, rng: np.random.Generator) -> GesturePlan | None:
         """A gesture whose pause poses are physically plausible and in view, or None."""
         cfg = self.cfg.motion
-        scene, up = prep.scene, prep.up
-        K = scene.intrinsics
+        up = prep.up
         # Axes in the table plane: toward the image's right, and toward the camera.
         right = np.array([1.0, 0, 0]) - up[0] * up
         right /= np.linalg.norm(right)
@@ -251,6 +250,8 @@ class Engine:
         centres, radii = self.hand.bounding_spheres()
         if np.any(centres[:, 2] - radii < cfg.min_camera_distance):
             return False
+        # The bounding spheres overshoot the surface (by the skin margin at least), so half the
+        # clearance on them keeps the real surface about the full clearance above the table.
         if np.any(centres @ prep.up + prep.plane_d - radii < cfg.table_clearance * 0.5):
             return False
         # The pointing finger and the wrist must be in the picture, the finger mostly unoccluded.

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 import dataengine
-from dataengine.config import GenConfig, ShardConfig, load_config
+from dataengine.config import GenConfig, load_config
 from dataengine.generate import generate, split_of
 from dataengine.inspect import check
 from dataengine.scenes import write_scene

@@ -565,7 +565,7 @@ def test_unusable_intrinsics_file_skips_its_scenes_with_a_warning(tmp_path, text
 
 def test_boxes_file_failing_the_schema_fails_the_scene(tmp_path):
     generic_scene(tmp_path)
-    boxes = write_json(tmp_path / "boxes.json", {"candidates": [{"label": "a", "box": "wide"}]})
+    write_json(tmp_path / "boxes.json", {"candidates": [{"label": "a", "box": "wide"}]})
     with pytest.raises(SceneError, match=r"\$\.candidates\[0\]\.box") as e:
         only_scene(tmp_path)
     assert names(e, "boxes.json")
@@ -574,7 +574,7 @@ def test_boxes_file_failing_the_schema_fails_the_scene(tmp_path):
 def test_mask_of_another_size_is_a_scene_error(tmp_path):
     generic_scene(tmp_path)
     write_image(tmp_path / "masks" / "0.png", np.full((3, 4), 255, np.uint8))
-    boxes = write_json(tmp_path / "boxes.json", [{"label": "a", "box": [0, 0, 2, 2],
+    write_json(tmp_path / "boxes.json", [{"label": "a", "box": [0, 0, 2, 2],
                                                   "mask": "masks/0.png"}])
     with pytest.raises(SceneError, match="mask is 4x3 but the image is 8x6") as e:
         only_scene(tmp_path)
