@@ -165,6 +165,136 @@ def scenes(
     typer.echo(f"wrote {len(paths)} scenes to {out}")
 
 
+# --- gestrain ----------------------------------------------------------------------------------
+
+def _input_size(text: str | None):
+    if text is None:
+        return None
+    from dataengine.errors import UserError
+    try:
+        w, h = (int(x) for x in text.lower().split("x"))
+    except ValueError:
+        raise UserError(f"--input-size expects WIDTHxHEIGHT, e.g. 192x112, got {text!r}") from None
+    return (w, h)
+
+
+@gestrain.command()
+@_user_errors
+def stage1(
+    data: Optional[Path] = typer.Option(None, "--data", help="Dataset folder from `gesdata generate` (train/val "
+                                        "by scene from its manifest)."),
+    out: Path = typer.Option(..., "--out", help="Run folder: checkpoints/, log.jsonl, loss.png."),
+    preset: str = typer.Option("sim-cpu", "--preset", help="Named settings: sim-cpu, sim-gpu, tiny."),
+    config: Optional[Path] = typer.Option(None, "--config", help="YAML/JSON file over the preset "
+                                          "(trainer/config.py names every setting; model ones under `model:`)."),
+    resume: bool = typer.Option(False, "--resume", help="Continue the run in --out exactly where it stopped."),
+    steps: Optional[int] = typer.Option(None, "--steps", help="Total optimizer steps."),
+    batch_size: Optional[int] = typer.Option(None, "--batch-size", help="Samples per step (per process)."),
+    lr: Optional[float] = typer.Option(None, "--lr", help="Peak learning rate."),
+    warmup: Optional[int] = typer.Option(None, "--warmup", help="Warmup steps."),
+    seed: Optional[int] = typer.Option(None, "--seed"),
+    workers: Optional[int] = typer.Option(None, "--workers", help="DataLoader worker processes."),
+    device: Optional[str] = typer.Option(None, "--device", help="auto, cpu, cuda, cuda:N."),
+    precision: Optional[str] = typer.Option(None, "--precision", help="auto (bf16 on CUDA), fp32, bf16."),
+    max_minutes: Optional[float] = typer.Option(None, "--max-minutes", help="Stop and save after this long."),
+    save_every: Optional[int] = typer.Option(None, "--save-every", help="Checkpoint every N steps."),
+    val_every: Optional[int] = typer.Option(None, "--val-every", help="Held-out loss every N steps (0: never)."),
+    tasks: Optional[List[str]] = typer.Option(None, "--tasks", help="Train on these tasks only (repeatable)."),
+    backbone: Optional[str] = typer.Option(None, "--backbone", help="small (from scratch) or paligemma."),
+    weights: Optional[Path] = typer.Option(None, "--weights", help="--backbone paligemma: a local PaliGemma folder."),
+    init: Optional[Path] = typer.Option(None, "--init", help="Start from this checkpoint's weights."),
+    input_size: Optional[str] = typer.Option(None, "--input-size", help="Model input WIDTHxHEIGHT."),
+    keyframes: Optional[int] = typer.Option(None, "--keyframes", help="Keyframe images per sample (K)."),
+    bins: Optional[int] = typer.Option(None, "--bins", help="Coordinate bins per axis (2..1024)."),
+    no_gesture_mlp: bool = typer.Option(False, "--no-gesture-mlp", help="No φ gesture tokens (ablation)."),
+    no_augment: bool = typer.Option(False, "--no-augment", help="No colour jitter, crop or translation (ablation)."),
+    quiet: bool = typer.Option(False, "--quiet", help="No progress bar; log lines only."),
+):
+    """Train the intent model VLM_int (stage 1) on data-engine shards."""
+    from trainer import train as T
+    from trainer.config import stage1_config
+    if resume:
+        result = T.resume(out, steps=steps, max_minutes=max_minutes, progress=not quiet)
+    else:
+        from dataengine.errors import UserError
+        if data is None:
+            raise UserError("--data is required for a new run")
+        model = {"backbone": backbone, "input_size": _input_size(input_size), "max_keyframes": keyframes,
+                 "num_bins": bins, "gesture_tokens": False if no_gesture_mlp else None}
+        cfg = stage1_config(preset, config, data=str(data), out=str(out), steps=steps, batch_size=batch_size, lr=lr,
+                            warmup=warmup, seed=seed, workers=workers, device=device, precision=precision,
+                            max_minutes=max_minutes, save_every=save_every, val_every=val_every,
+                            tasks=tuple(tasks) if tasks else None, weights=str(weights) if weights else None,
+                            init=str(init) if init else None, augment=False if no_augment else None, model=model)
+        result = T.train(cfg, progress=not quiet)
+    typer.echo(f"trained {result['steps']} steps in {result['minutes']:.1f} min; checkpoint "
+               f"{Path(result['out']) / 'checkpoints' / str(result['last_checkpoint'])}; loss curve "
+               f"{Path(result['out']) / 'loss.png'}")
+
+
+@gestrain.command("eval-intent")
+@_user_errors
+def eval_intent(
+    ckpt: Path = typer.Option(..., "--ckpt", help="A run folder (its last checkpoint), a checkpoint folder or a "
+                              "pretrained_model folder."),
+    data: Path = typer.Option(..., "--data", help="Dataset folder to evaluate on."),
+    split: str = typer.Option("val", "--split", help="val (held-out scenes) or train."),
+    keypoints: str = typer.Option("gt", "--keypoints", help="Gesture keypoint source for model and baseline: "
+                                  "gt, gt+noise."),
+    min_objects: int = typer.Option(7, "--min-objects", help="The crowded-scene group: at least this many "
+                                    "candidates (the paper tests with 7)."),
+    limit: int = typer.Option(0, "--limit", help="Evaluate a fixed random subset of this many samples (0: all)."),
+    batch_size: int = typer.Option(32, "--batch-size"),
+    out: Optional[Path] = typer.Option(None, "--out", help="Folder for intent_eval.json and failures.png "
+                                       "(default: CKPT/eval-<split>)."),
+    all_checkpoints: bool = typer.Option(False, "--all-checkpoints", help="Evaluate every checkpoint of the run "
+                                         "in --ckpt and draw accuracy against training minutes."),
+    device: str = typer.Option("cpu", "--device"),
+    as_json: bool = typer.Option(False, "--json", help="Print the figures as JSON."),
+    quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
+):
+    """Intent accuracy and progress score of VLM_int beside the geometric baseline."""
+    from trainer import evaluate as E
+    if all_checkpoints:
+        result = E.learning_curve(ckpt, data, split=split, keypoints=keypoints, min_objects=min_objects, limit=limit,
+                                  batch_size=batch_size, out=out, device=device, progress=not quiet)
+        typer.echo(json.dumps(result["points"], indent=1) if as_json else E.format_curve(result))
+        return
+    out = out or (ckpt if ckpt.is_dir() else ckpt.parent) / f"eval-{split}"
+    result = E.evaluate(ckpt, data, split=split, keypoints=keypoints, batch_size=batch_size, limit=limit,
+                        min_objects=min_objects, out=out, device=device, progress=not quiet)
+    typer.echo(json.dumps(result["figures"], indent=1) if as_json else E.format_figures(result))
+    typer.echo(f"figures and per-sample results: {out / 'intent_eval.json'}"
+               + (f"; failures: {result['failures_png']}" if result.get("failures_png") else ""))
+
+
+@gestrain.command()
+@_user_errors
+def predict(
+    ckpt: Path = typer.Option(..., "--ckpt", help="A run, checkpoint or pretrained_model folder."),
+    sample: Optional[str] = typer.Option(None, "--sample", help="SHARD:INDEX, a .mcap shard or dataset folder and "
+                                         "the sample's position in it."),
+    frames: Optional[Path] = typer.Option(None, "--frames", help="Instead of --sample: a folder of keyframe images "
+                                          "(sorted by name)..."),
+    gesture: Optional[Path] = typer.Option(None, "--gesture", help="...a JSON list of their 12-vectors "
+                                           "(schemas/gesture.py)..."),
+    instruction: Optional[str] = typer.Option(None, "--instruction", help="...and the instruction."),
+    keypoints: str = typer.Option("gt", "--keypoints", help="With --sample: gesture keypoint source."),
+    out: Path = typer.Option(Path("prediction.png"), "--out", help="PNG with predicted (red rings) and true targets."),
+):
+    """Print VLM_int's answer for one sample and draw it."""
+    from trainer import predict as P
+    if sample is not None:
+        result = P.predict_sample(ckpt, sample, out, keypoints=keypoints)
+    else:
+        result = P.predict_frames(ckpt, frames, gesture, instruction, out)
+    typer.echo(f"instruction: {result['instruction']}")
+    typer.echo(f"answer:      {result['answer']}")
+    if result.get("true"):
+        typer.echo(f"true:        {result['true']}")
+    typer.echo(f"picture: {result['png']}")
+
+
 def gesdata_main() -> None:
     gesdata()
 

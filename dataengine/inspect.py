@@ -240,10 +240,10 @@ def contact_sheet(path: str | Path, out: str | Path, max_samples: int = 12, tile
     while len(tiles) % columns:
         tiles.append(np.zeros_like(tiles[0]))
     rows = [np.hstack(tiles[r:r + columns]) for r in range(0, len(tiles), columns)]
-    return _write_png(out, np.vstack(rows))
+    return write_png(out, np.vstack(rows))
 
 
-def _write_png(out: str | Path, rgb: np.ndarray) -> Path:
+def write_png(out: str | Path, rgb: np.ndarray) -> Path:
     out = Path(out)
     try:
         out.parent.mkdir(parents=True, exist_ok=True)

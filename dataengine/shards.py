@@ -92,8 +92,12 @@ class Sample:
             out.append(decoded[max(j, 0)])
         return out
 
-    def keyframe_images(self) -> list[np.ndarray]:
-        return [cv2.imdecode(np.frombuffer(b, np.uint8), cv2.IMREAD_COLOR)[:, :, ::-1] for _, b in self.keyframes]
+    def keyframe_images(self, reduce: int = 1) -> list[np.ndarray]:
+        """The RGB keyframes; `reduce` 2, 4 or 8 decodes them at that fraction of the size (JPEG's
+        own DCT scaling: several times faster than decoding in full and resizing)."""
+        flag = {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4,
+                8: cv2.IMREAD_REDUCED_COLOR_8}[reduce]
+        return [cv2.imdecode(np.frombuffer(b, np.uint8), flag)[:, :, ::-1] for _, b in self.keyframes]
 
 
 # --- writing -----------------------------------------------------------------------------------

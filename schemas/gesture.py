@@ -17,6 +17,12 @@ KEYPOINT_NAMES = tuple(LM.NAMES[i] for i in KEYPOINTS)
 DIM = 3 * len(KEYPOINTS)
 SOURCES = ("gt", "gt+noise", "mediapipe")
 
+# A model's input scale: image coordinates to [-1, 1], depth centred on a tabletop working
+# distance. Fixed numbers rather than dataset statistics, so that one model reads every dataset's
+# vectors (sim, real captures, MediaPipe at inference) on the same scale.
+DEPTH_CENTRE_M = 1.0
+DEPTH_SCALE_M = 0.5
+
 
 def gesture_vector(pixels: np.ndarray, depths: np.ndarray, width: int, height: int) -> np.ndarray:
     """The 12-vector from 21 landmark pixels (21, 2) and their depths (21,)."""
@@ -29,3 +35,10 @@ def keypoints_from_vector(h: np.ndarray, width: int, height: int) -> tuple[np.nd
     """Inverse of gesture_vector: (4, 2) pixels and (4,) depths."""
     k = np.asarray(h, dtype=np.float64).reshape(len(KEYPOINTS), 3)
     return np.stack([k[:, 0] * width, k[:, 1] * height], axis=1), k[:, 2]
+
+
+def normalize(h: np.ndarray) -> np.ndarray:
+    """(..., 12) vectors to a model's input scale: 2x - 1, 2y - 1, (d - DEPTH_CENTRE_M) / DEPTH_SCALE_M."""
+    k = np.asarray(h, dtype=np.float32).reshape(*np.shape(h)[:-1], len(KEYPOINTS), 3)
+    out = np.concatenate([2 * k[..., :2] - 1, (k[..., 2:] - DEPTH_CENTRE_M) / DEPTH_SCALE_M], axis=-1)
+    return out.reshape(np.shape(h)).astype(np.float32)

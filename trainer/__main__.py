@@ -1,0 +1,4 @@
+"""`python -m trainer ...` is `gestrain ...`."""
+from cli import gestrain_main
+
+gestrain_main()

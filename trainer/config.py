@@ -1,0 +1,134 @@
+"""Stage-1 training configuration: frozen dataclasses, named presets, a config file, flag overrides.
+
+    cfg = stage1_config("sim-cpu", file="s1.yaml", data="data", out="runs/s1", steps=2000)
+
+Precedence: preset < config file < explicit overrides (CLI flags). Model settings live under
+`model:` in a file and in `IntentConfig`; everything else is `TrainConfig`.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from dataengine.errors import UserError
+from trainer.intent.configuration_intent import IntentConfig
+from trainer.intent.processor_intent import Augment
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    data: str = ""
+    out: str = ""
+    model: IntentConfig = field(default_factory=IntentConfig)
+    augment: Augment | None = field(default_factory=Augment)    # None: the paper's "w/o data augm."
+    tasks: tuple[str, ...] | None = None        # train on these tasks only (default: all)
+    steps: int = 4000
+    batch_size: int = 32                        # per process
+    lr: float = 1e-3
+    min_lr: float = 5e-5
+    warmup: int = 200
+    weight_decay: float = 0.05
+    betas: tuple[float, float] = (0.9, 0.98)
+    grad_clip: float = 1.0
+    ema: float = 0.999                          # EMA decay of the weights; 0 turns EMA off
+    seed: int = 0
+    workers: int = 1                            # DataLoader worker processes
+    cache_workers: int = 2                      # processes that decode keyframes into the cache
+    threads: int = 2                            # torch CPU threads
+    device: str = "auto"                        # auto | cpu | cuda | cuda:N
+    precision: str = "auto"                     # auto (bf16 on CUDA where supported) | fp32 | bf16
+    log_every: int = 20
+    save_every: int = 500
+    val_every: int = 500                        # val loss on `val_samples` held-out samples
+    val_samples: int = 256
+    max_minutes: float = 0.0                    # stop (and save) after this long; 0 = no limit
+    init: str = ""                              # start from this pretrained_model's weights
+    weights: str = ""                           # --backbone paligemma: a local PaliGemma folder
+
+
+PRESETS: dict[str, dict] = {
+    # Trained in about an hour on 2 CPU cores (README, "Stage 1"): 192x112 inputs, stride-16 CNN,
+    # 4 layers of width 192.
+    "sim-cpu": {},
+    # A GPU: bigger model and batch, bf16.
+    "sim-gpu": {"batch_size": 128, "lr": 1e-3, "steps": 20000, "workers": 8, "threads": 8,
+                "model": {"input_size": (256, 144), "d_model": 384, "n_layers": 8, "n_heads": 6,
+                          "cnn_channels": (48, 96, 192, 384)}},
+    # Seconds on a CPU: for tests and smoke runs.
+    "tiny": {"batch_size": 8, "steps": 30, "warmup": 5, "lr": 3e-3, "ema": 0.0, "workers": 0, "log_every": 5,
+             "save_every": 1000, "val_every": 0, "val_samples": 16,
+             "model": {"input_size": (96, 56), "d_model": 64, "n_layers": 2, "n_heads": 2,
+                       "gesture_hidden": 64, "cnn_channels": (16, 32, 64)}},
+}
+
+
+def _merge(base: dict, over: dict) -> dict:
+    out = dict(base)
+    for k, v in over.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def _tuples(d):
+    if isinstance(d, dict):
+        return {k: _tuples(v) for k, v in d.items()}
+    return tuple(_tuples(x) for x in d) if isinstance(d, list) else d
+
+
+def read_file(path: str | Path) -> dict:
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as e:
+        raise UserError(f"{path}: cannot read ({e.strerror})") from None
+    try:
+        if path.suffix in (".yaml", ".yml"):
+            import yaml
+            d = yaml.safe_load(text) or {}
+        else:
+            d = json.loads(text)
+    except Exception as e:  # a parser error of any kind is the file's problem
+        raise UserError(f"{path}: not valid {'YAML' if path.suffix in ('.yaml', '.yml') else 'JSON'} ({e})") from None
+    if not isinstance(d, dict):
+        raise UserError(f"{path}: expected a mapping of settings")
+    return d
+
+
+def build(d: dict, where: str = "settings") -> TrainConfig:
+    """A TrainConfig from a nested dict; unknown keys are an error that names them."""
+    d = _tuples(d)
+    names = {f.name for f in dataclasses.fields(TrainConfig)}
+    unknown = set(d) - names
+    if unknown:
+        raise UserError(f"{where}: unknown setting(s) {', '.join(sorted(unknown))}; known: {', '.join(sorted(names))}")
+    model_names = {f.name for f in dataclasses.fields(IntentConfig)}
+    m = dict(d.get("model") or {})
+    unknown = set(m) - model_names
+    if unknown:
+        raise UserError(f"{where}: unknown model setting(s) {', '.join(sorted(unknown))}")
+    kw = dict(d)
+    kw["model"] = IntentConfig(**m)
+    aug = d.get("augment", {})
+    kw["augment"] = None if aug in (None, False) else Augment(**({} if aug is True else aug))
+    return TrainConfig(**kw)
+
+
+def stage1_config(preset: str = "sim-cpu", file: str | Path | None = None, **overrides) -> TrainConfig:
+    """Preset, then file, then overrides (a None override means "not given")."""
+    if preset not in PRESETS:
+        raise UserError(f"unknown preset {preset!r}; presets: {', '.join(PRESETS)}")
+    d = PRESETS[preset]
+    if file is not None:
+        d = _merge(d, read_file(file))
+    over = {k: v for k, v in overrides.items() if v is not None and k != "model"}
+    model_over = {k: v for k, v in (overrides.get("model") or {}).items() if v is not None}
+    d = _merge(d, over)
+    if model_over:
+        d = _merge(d, {"model": model_over})
+    return build(d, str(file) if file else f"preset {preset}")
+
+
+def to_dict(cfg: TrainConfig) -> dict:
+    return dataclasses.asdict(cfg)

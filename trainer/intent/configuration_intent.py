@@ -1,0 +1,71 @@
+"""VLM_int's configuration: a frozen dataclass, saved as the checkpoint's config.json."""
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from dataengine.errors import UserError
+
+MODEL_TYPE = "gesvla-intent"
+BACKBONES = ("small", "paligemma")
+
+
+@dataclass(frozen=True)
+class IntentConfig:
+    backbone: str = "small"                 # "small": from scratch (below); "paligemma": transformers
+    input_size: tuple[int, int] = (192, 112)  # model input (width, height); images are letterboxed into it
+    num_bins: int = 256                     # coordinate bins per axis (schemas/tokens.py)
+    max_keyframes: int = 3                  # keyframe images per sample (K)
+    max_targets: int = 4                    # gesture tokens per sample: one per keyframe
+    gesture_tokens: bool = True             # the φ tokens; False is the paper's "w/o gesture MLP"
+    gesture_hidden: int = 256               # φ's hidden width
+    fourier_freqs: int = 8                  # sin/cos frequencies for positions in [0, 1]
+    max_answer: int = 32                    # answer tokens, <bos> and <eos> included
+    # small backbone
+    d_model: int = 192
+    n_layers: int = 4
+    n_heads: int = 6
+    mlp_ratio: float = 4.0
+    dropout: float = 0.0
+    cnn_channels: tuple[int, ...] = (32, 64, 128, 192)   # one stride-2 stage each: stride 2**len
+    # paligemma backbone: the transformers PaliGemmaConfig as a dict (filled from --weights)
+    paligemma: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        if self.backbone not in BACKBONES:
+            raise UserError(f"backbone {self.backbone!r}: known backbones are {', '.join(BACKBONES)}")
+        if self.backbone == "small" and self.d_model % self.n_heads:
+            raise UserError(f"d_model {self.d_model} is not a multiple of n_heads {self.n_heads}")
+        if self.max_keyframes < 1 or self.max_targets < self.max_keyframes:
+            raise UserError(f"need 1 <= max_keyframes <= max_targets, got {self.max_keyframes}, {self.max_targets}")
+
+    @property
+    def patch_stride(self) -> int:
+        return 2 ** len(self.cnn_channels)
+
+    def to_dict(self) -> dict:
+        return {"model_type": MODEL_TYPE, **dataclasses.asdict(self)}
+
+    def save(self, path: str | Path) -> None:
+        Path(path).write_text(json.dumps(self.to_dict(), indent=1))
+
+    @classmethod
+    def from_dict(cls, d: dict, where: str = "config") -> "IntentConfig":
+        if d.get("model_type") != MODEL_TYPE:
+            raise UserError(f"{where}: a {d.get('model_type') or 'unknown'!s} model, not a {MODEL_TYPE} checkpoint")
+        names = {f.name for f in dataclasses.fields(cls)}
+        kw = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items() if k in names}
+        return cls(**kw)
+
+    @classmethod
+    def load(cls, path: str | Path) -> "IntentConfig":
+        path = Path(path)
+        try:
+            d = json.loads(path.read_text())
+        except FileNotFoundError:
+            raise UserError(f"{path}: no config.json (not a checkpoint's pretrained_model folder)") from None
+        except (OSError, json.JSONDecodeError) as e:
+            raise UserError(f"{path}: unreadable ({e})") from None
+        return cls.from_dict(d, str(path))

@@ -1,0 +1,374 @@
+"""VLM_int, the intent model (paper, "Gesture-aware Dual-VLM Architecture").
+
+    (y, K_int, V_int) = VLM_int(G, T)
+
+A prefix LM in the way of PaliGemma. The prefix is, in order: the tokens of each keyframe image
+g_i, one gesture token z_i^g = φ(h_i) per keyframe (h_i the 12-vector of schemas/gesture.py), and
+the instruction T. The answer y (schemas/answer.py; coordinates as `<locNNNN>` bins of
+schemas/tokens.py) follows. Attention is bidirectional over the prefix and causal over the
+answer; the loss is teacher-forced cross-entropy on the answer tokens only:
+
+    L_int = -1/M sum_i log P(a_i | a_<i, G, T)
+
+Positions speak one language throughout: image patches, gesture keypoints and coordinate bins
+are all points of the model input in [0, 1], embedded through the same sin/cos features, so the
+model can relate "where the finger points" to "where that patch is" to "which bin to write"
+with dot products from the first step of training.
+
+Backbones: "small" (below: a CNN over each keyframe and a pre-norm transformer, from scratch,
+trainable on a CPU) or "paligemma" (trainer/intent/paligemma.py). Both see the same prefix,
+mask and positions; VLM_int owns φ, the keyframe embeddings and decoding.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from dataengine.errors import UserError
+from schemas import gesture as G
+from schemas.answer import AnswerTarget, format_answer
+from schemas.tokens import CoordinateBins
+from trainer.intent.configuration_intent import IntentConfig
+from trainer.intent.processor_intent import IntentProcessor, letterbox
+from trainer.tokenizer import AnswerGrammar, Tokenizer
+
+KVCache = list  # one (keys, values) per layer, each (batch, kv_heads, tokens, head_dim)
+
+
+class FourierFeatures(nn.Module):
+    """γ(p) = [sin(2^k π p), cos(2^k π p)]_k for coordinates p in [0, 1] (fixed, not learned)."""
+
+    def __init__(self, n_freqs: int):
+        super().__init__()
+        self.register_buffer("freqs", math.pi * 2.0 ** torch.arange(n_freqs), persistent=False)
+        self.dim = 2 * n_freqs
+
+    def forward(self, p: torch.Tensor) -> torch.Tensor:          # (...,) -> (..., 2F)
+        a = p.unsqueeze(-1) * self.freqs
+        return torch.cat([a.sin(), a.cos()], dim=-1)
+
+
+# --- the prefix: image tokens, gesture tokens ---------------------------------------------------
+
+class ConvStage(nn.Module):
+    """Stride-2 conv, then a residual 3x3 conv; GroupNorm because CPU batches are small."""
+
+    def __init__(self, c_in: int, c_out: int):
+        super().__init__()
+        self.down = nn.Sequential(nn.Conv2d(c_in, c_out, 3, 2, 1, bias=False), nn.GroupNorm(8, c_out), nn.GELU())
+        self.res = nn.Sequential(nn.Conv2d(c_out, c_out, 3, 1, 1, bias=False), nn.GroupNorm(8, c_out), nn.GELU())
+
+    def forward(self, x):
+        x = self.down(x)
+        return x + self.res(x)
+
+
+class ImageEncoder(nn.Module):
+    """A small CNN over a keyframe -> a grid of tokens, each with its patch centre's position."""
+
+    def __init__(self, cfg: IntentConfig, fourier: FourierFeatures):
+        super().__init__()
+        chans = (3, *cfg.cnn_channels)
+        self.stages = nn.Sequential(*[ConvStage(a, b) for a, b in zip(chans[:-1], chans[1:])])
+        self.proj = nn.Linear(chans[-1], cfg.d_model)
+        self.fourier = fourier
+        self.pos = nn.Linear(2 * fourier.dim, cfg.d_model)
+        W, H = cfg.input_size
+        s = cfg.patch_stride
+        gy, gx = torch.meshgrid(torch.arange(math.ceil(H / s)), torch.arange(math.ceil(W / s)), indexing="ij")
+        centres = torch.stack([(gx.flatten() + 0.5) * s / W, (gy.flatten() + 0.5) * s / H], dim=-1)
+        self.register_buffer("centres", centres, persistent=False)      # (T, 2) in [0, 1]
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:            # (N, 3, H, W) in [-1, 1]
+        f = self.stages(images).flatten(2).transpose(1, 2)             # (N, T, C)
+        pos = self.pos(self.fourier(self.centres).flatten(-2))
+        return self.proj(f) + pos
+
+
+class GestureEncoder(nn.Module):
+    """φ (paper, "Gesture Embedding"): z_i^g = φ(h_i), an MLP from the 12-vector to one token.
+
+    φ reads h_i together with γ of its four keypoints' image positions, so that its output can
+    speak the positional language of the image tokens and coordinate bins.
+    """
+
+    def __init__(self, cfg: IntentConfig, d_out: int, fourier: FourierFeatures):
+        super().__init__()
+        self.fourier = fourier
+        n_in = G.DIM + 2 * len(G.KEYPOINTS) * fourier.dim
+        self.mlp = nn.Sequential(nn.Linear(n_in, cfg.gesture_hidden), nn.GELU(),
+                                 nn.Linear(cfg.gesture_hidden, cfg.gesture_hidden), nn.GELU(),
+                                 nn.Linear(cfg.gesture_hidden, d_out))
+
+    def forward(self, h: torch.Tensor) -> torch.Tensor:                 # (B, n, 12), normalised
+        k = h.unflatten(-1, (len(G.KEYPOINTS), 3))
+        xy01 = (k[..., :2] + 1) / 2                                     # back to [0, 1] of the input
+        return self.mlp(torch.cat([h, self.fourier(xy01).flatten(-3)], dim=-1))
+
+
+# --- the small backbone: a pre-norm transformer with rotary positions -------------------------
+
+def rotary(x: torch.Tensor, pos: torch.Tensor) -> torch.Tensor:
+    """RoPE over the last dim of (B, h, L, d) at positions (B, L)."""
+    d = x.shape[-1]
+    inv = 1.0 / (10000 ** (torch.arange(0, d, 2, device=x.device, dtype=torch.float32) / d))
+    a = pos.unsqueeze(1).unsqueeze(-1).float() * inv                   # (B, 1, L, d/2)
+    cos, sin = a.cos().to(x.dtype), a.sin().to(x.dtype)
+    x1, x2 = x[..., 0::2], x[..., 1::2]
+    return torch.stack([x1 * cos - x2 * sin, x1 * sin + x2 * cos], dim=-1).flatten(-2)
+
+
+class Attention(nn.Module):
+    def __init__(self, cfg: IntentConfig):
+        super().__init__()
+        self.h = cfg.n_heads
+        self.qkv = nn.Linear(cfg.d_model, 3 * cfg.d_model)
+        self.out = nn.Linear(cfg.d_model, cfg.d_model)
+        self.dropout = cfg.dropout
+
+    def forward(self, x, pos, mask, past=None):
+        q, k, v = self.qkv(x).unflatten(-1, (3, self.h, -1)).permute(2, 0, 3, 1, 4)
+        q, k = rotary(q, pos), rotary(k, pos)
+        if past is not None:
+            k, v = torch.cat([past[0], k], dim=2), torch.cat([past[1], v], dim=2)
+        y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, dropout_p=self.dropout if self.training else 0.0)
+        return self.out(y.transpose(1, 2).flatten(2)), (k, v)
+
+
+class Block(nn.Module):
+    def __init__(self, cfg: IntentConfig):
+        super().__init__()
+        self.ln1, self.ln2 = nn.LayerNorm(cfg.d_model), nn.LayerNorm(cfg.d_model)
+        self.attn = Attention(cfg)
+        hidden = int(cfg.mlp_ratio * cfg.d_model)
+        self.mlp = nn.Sequential(nn.Linear(cfg.d_model, hidden), nn.GELU(), nn.Linear(hidden, cfg.d_model),
+                                 nn.Dropout(cfg.dropout))
+
+    def forward(self, x, pos, mask, past=None):
+        a, kv = self.attn(self.ln1(x), pos, mask, past)
+        x = x + a
+        return x + self.mlp(self.ln2(x)), kv
+
+
+class SmallBackbone(nn.Module):
+    """Word embeddings, loc-bin embeddings (γ of the bin centre plus a learned residual), the
+    image encoder, the transformer, and an output head tied to the embeddings."""
+
+    def __init__(self, cfg: IntentConfig, tok: Tokenizer, fourier: FourierFeatures):
+        super().__init__()
+        self.cfg, self.d_model = cfg, cfg.d_model
+        self.n_words = tok.loc_base
+        self.words = nn.Embedding(tok.loc_base, cfg.d_model)
+        self.fourier = fourier
+        self.loc_proj = nn.Linear(fourier.dim, cfg.d_model)
+        self.loc_residual = nn.Parameter(torch.zeros(cfg.num_bins, cfg.d_model))
+        self.register_buffer("bin_centres", (torch.arange(cfg.num_bins) + 0.5) / cfg.num_bins, persistent=False)
+        self.image_encoder = ImageEncoder(cfg, fourier)
+        self.blocks = nn.ModuleList([Block(cfg) for _ in range(cfg.n_layers)])
+        self.ln_f = nn.LayerNorm(cfg.d_model)
+        self.apply(self._init)
+
+    @staticmethod
+    def _init(m):
+        if isinstance(m, (nn.Linear, nn.Embedding)):
+            nn.init.normal_(m.weight, std=0.02)
+            if getattr(m, "bias", None) is not None:
+                nn.init.zeros_(m.bias)
+
+    def embedding_table(self) -> torch.Tensor:
+        loc = self.loc_proj(self.fourier(self.bin_centres)) + self.loc_residual
+        return torch.cat([self.words.weight, loc], dim=0)
+
+    def embed_tokens(self, ids: torch.Tensor) -> torch.Tensor:
+        return F.embedding(ids, self.embedding_table())
+
+    def embed_images(self, images: torch.Tensor) -> torch.Tensor:
+        return self.image_encoder(images)
+
+    def forward(self, x, pos, mask, cache: KVCache | None = None) -> tuple[torch.Tensor, KVCache]:
+        new = []
+        for i, block in enumerate(self.blocks):
+            x, kv = block(x, pos, mask, None if cache is None else cache[i])
+            new.append(kv)
+        return self.ln_f(x), new
+
+    def logits(self, h: torch.Tensor) -> torch.Tensor:
+        return h @ self.embedding_table().t()
+
+    @staticmethod
+    def kv_pairs(cache: KVCache) -> KVCache:
+        return cache
+
+
+# --- VLM_int ---------------------------------------------------------------------------------
+
+@dataclass
+class IntentPrediction:
+    """One sample's answer: text, targets in original-image pixels, and the KV cache over the
+    prefix and the answer, which stage 2's VLM_per attends to."""
+
+    text: str
+    targets: list[AnswerTarget]
+    kv_cache: KVCache
+    prefix_length: int
+
+
+class IntentModel(nn.Module):
+    def __init__(self, config: IntentConfig, tokenizer: Tokenizer, backbone: nn.Module | None = None):
+        super().__init__()
+        if tokenizer.num_bins != config.num_bins:
+            raise UserError(f"tokenizer has {tokenizer.num_bins} bins, config {config.num_bins}")
+        self.config, self.tokenizer = config, tokenizer
+        self.bins = CoordinateBins(config.num_bins, tuple(config.input_size))
+        self.processor = IntentProcessor(tokenizer, self.bins, config.max_keyframes, config.max_targets)
+        fourier = FourierFeatures(config.fourier_freqs)
+        if backbone is None:
+            if config.backbone == "paligemma":
+                from trainer.intent.paligemma import PaliGemmaBackbone
+                backbone = PaliGemmaBackbone(config, tokenizer)
+            else:
+                backbone = SmallBackbone(config, tokenizer, fourier)
+        self.backbone = backbone
+        d = backbone.d_model
+        self.gesture_encoder = GestureEncoder(config, d, fourier) if config.gesture_tokens else None
+        # Which keyframe an image or gesture token belongs to; zero at the start, so a pretrained
+        # backbone first sees its own embeddings unchanged.
+        self.keyframe = nn.Parameter(torch.zeros(config.max_targets, d))
+
+    # The prefix and its mask -----------------------------------------------------------------
+
+    def embed_prefix(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
+        """(B, P, d) prefix embeddings and (B, P) validity; P = images + gestures + instruction."""
+        images = batch["images"]
+        B, K = images.shape[:2]
+        px = images.flatten(0, 1).float() / 127.5 - 1.0                # uint8 -> [-1, 1] (SigLIP's range)
+        img = self.backbone.embed_images(px.to(self.keyframe.dtype)).unflatten(0, (B, K))   # (B, K, T, d)
+        img = img + self.keyframe[batch["image_keyframe"]].unsqueeze(2)
+        parts = [img.flatten(1, 2)]
+        valid = [torch.ones(B, img.shape[1] * img.shape[2], dtype=torch.bool, device=images.device)]
+        if self.gesture_encoder is not None:
+            n = batch["gesture"].shape[1]
+            z = self.gesture_encoder(batch["gesture"].to(self.keyframe.dtype)) + self.keyframe[:n]
+            parts.append(z)
+            valid.append(batch["gesture_mask"])
+        parts.append(self.backbone.embed_tokens(batch["text"]))
+        valid.append(batch["text_mask"])
+        return torch.cat(parts, dim=1), torch.cat(valid, dim=1)
+
+    @staticmethod
+    def attention_mask(key_valid: torch.Tensor, prefix_len: int) -> torch.Tensor:
+        """(B, 1, L, L) bool, True = may attend: bidirectional over the prefix, causal after it.
+
+        A query attends to every valid key of the prefix and, past the prefix, to earlier answer
+        tokens and itself; prefix queries never see the answer.
+        """
+        L = key_valid.shape[1]
+        i = torch.arange(L, device=key_valid.device)
+        allowed = (i[None, :] < prefix_len) | (i[None, :] <= i[:, None])
+        return (allowed[None] & key_valid[:, None, :]).unsqueeze(1)
+
+    @staticmethod
+    def positions(valid: torch.Tensor) -> torch.Tensor:
+        """Sequence positions that padding does not advance: a sample's answer starts right after
+        its own prefix whatever the batch's padding."""
+        return (valid.long().cumsum(1) - 1).clamp(min=0)
+
+    # Training ------------------------------------------------------------------------------
+
+    def forward(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
+        """Teacher forcing: (logits at answer positions (B, A-1, V), loss on answer tokens only)."""
+        prefix, pvalid = self.embed_prefix(batch)
+        ans = batch["answer"]
+        x = torch.cat([prefix, self.backbone.embed_tokens(ans[:, :-1])], dim=1)
+        valid = torch.cat([pvalid, batch["answer_mask"][:, :-1]], dim=1)
+        P = prefix.shape[1]
+        h, _ = self.backbone(x, self.positions(valid), self.attention_mask(valid, P))
+        logits = self.backbone.logits(h[:, P:]).float()
+        target = ans[:, 1:].masked_fill(~batch["answer_mask"][:, 1:], -100)
+        loss = F.cross_entropy(logits.flatten(0, 1), target.flatten(), ignore_index=-100)
+        return logits, loss
+
+    # Inference -----------------------------------------------------------------------------
+
+    @torch.no_grad()
+    def generate(self, batch: dict) -> tuple[torch.Tensor, KVCache, int]:
+        """Greedy decoding that can only emit well-formed answers (`AnswerGrammar`).
+
+        Returns the answer ids (B, A) after <bos>, the KV cache (prefix + answer) and the padded
+        prefix length.
+        """
+        prefix, valid = self.embed_prefix(batch)
+        B, P = valid.shape
+        dev = valid.device
+        h, cache = self.backbone(prefix, self.positions(valid), self.attention_mask(valid, P))
+        n_prefix = valid.sum(1)
+        grammar = AnswerGrammar(self.tokenizer, B, self.config.max_targets, device=dev)
+        tok = torch.full((B,), self.tokenizer.bos_id, dtype=torch.long, device=dev)
+        out = []
+        for t in range(self.config.max_answer - 1):
+            valid = torch.cat([valid, torch.ones(B, 1, dtype=torch.bool, device=dev)], dim=1)
+            mask = valid[:, None, None, :]                               # a new token sees all valid keys
+            h, cache = self.backbone(self.backbone.embed_tokens(tok[:, None]), (n_prefix + t)[:, None], mask, cache)
+            logits = self.backbone.logits(h[:, -1]).float().masked_fill(~grammar.mask(), float("-inf"))
+            tok = logits.argmax(-1)
+            out.append(tok)
+            grammar.step(tok)
+            if bool(grammar.done.all()):
+                break
+        return torch.stack(out, dim=1), self.backbone.kv_pairs(cache), P
+
+    @torch.no_grad()
+    def predict(self, keyframes: list[np.ndarray], gesture: np.ndarray, instruction: str) -> IntentPrediction:
+        """The answer for one sample: RGB keyframes (any size, one per gesture vector), their
+        12-vectors (schemas/gesture.py, of the same image size) and the instruction."""
+        if len(keyframes) == 0:
+            raise UserError("predict needs at least one keyframe")
+        h, w = keyframes[0].shape[:2]
+        images = np.stack([letterbox(np.asarray(k), self.bins.input_size) for k in keyframes])
+        from trainer.data import collate
+        ex = self.processor.example(images, np.asarray(gesture, dtype=np.float32).reshape(-1, G.DIM), instruction, (w, h))
+        dev = self.keyframe.device
+        batch = {k: v.to(dev) for k, v in collate([ex], self.tokenizer.pad_id).items()}
+        was = self.training
+        self.eval()
+        ids, cache, P = self.generate(batch)
+        self.train(was)
+        targets = self.tokenizer.decode_answer(ids[0].tolist(), self.bins, (w, h))
+        return IntentPrediction(format_answer(targets), targets, cache, P)
+
+    # Checkpoints ---------------------------------------------------------------------------
+
+    def save_pretrained(self, folder: str | Path) -> Path:
+        """config.json, tokenizer.json and model.safetensors (LeRobot's pretrained_model layout)."""
+        from safetensors.torch import save_model
+        folder = Path(folder)
+        folder.mkdir(parents=True, exist_ok=True)
+        self.config.save(folder / "config.json")
+        self.tokenizer.save(folder / "tokenizer.json")
+        save_model(self, str(folder / "model.safetensors"))
+        return folder
+
+    @classmethod
+    def from_pretrained(cls, folder: str | Path, device: str | torch.device = "cpu") -> "IntentModel":
+        from safetensors import SafetensorError
+        from safetensors.torch import load_model
+        folder = Path(folder)
+        if (folder / "pretrained_model").is_dir():
+            folder = folder / "pretrained_model"
+        config = IntentConfig.load(folder / "config.json")
+        try:
+            tok = Tokenizer.load(folder / "tokenizer.json")
+        except (OSError, ValueError, KeyError) as e:
+            raise UserError(f"{folder / 'tokenizer.json'}: missing or unreadable ({e})") from None
+        model = cls(config, tok)
+        try:
+            load_model(model, str(folder / "model.safetensors"), device=str(device))
+        except (OSError, SafetensorError, RuntimeError) as e:
+            raise UserError(f"{folder / 'model.safetensors'}: does not hold this model's weights ({e})") from None
+        return model.to(device).eval()

@@ -1,0 +1,72 @@
+"""One prediction, printed and drawn: a sample of a shard (with its true targets) or a folder of
+keyframes with their gesture vectors and an instruction."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from dataengine.errors import UserError
+from dataengine.inspect import write_png
+from dataengine.shards import Dataset
+from schemas import gesture as G
+from trainer.data import stage1_record
+from trainer.evaluate import draw_prediction
+from trainer.intent.modeling_intent import IntentModel
+from trainer.keypoints import gesture_vectors
+from trainer.train import checkpoint_model_dir
+
+
+def _load(ckpt) -> IntentModel:
+    return IntentModel.from_pretrained(checkpoint_model_dir(ckpt))
+
+
+def predict_sample(ckpt, spec: str, out: str | Path, keypoints: str = "gt") -> dict:
+    """`spec` = SHARD:INDEX: a shard file or dataset folder, and a sample position in it."""
+    path, sep, index = spec.rpartition(":")
+    if not sep or not index.lstrip("-").isdigit():
+        raise UserError(f"--sample expects SHARD:INDEX (e.g. data/val-00000.mcap:3), got {spec!r}")
+    if not Path(path).exists():
+        raise UserError(f"{path}: no such shard or dataset folder")
+    model = _load(ckpt)
+    ds = Dataset(path)
+    try:
+        s = ds[int(index)]
+    except IndexError as e:
+        raise UserError(f"{path}: {e}") from None
+    finally:
+        ds.close()
+    rec = stage1_record(s.label)
+    images = s.keyframe_images()
+    pred = model.predict(images, gesture_vectors(rec, keypoints), rec["instruction"])
+    k = s.label["keyframes"][-1]
+    rows = [[t.verb, t.label, t.u, t.v] for t in pred.targets]
+    png = write_png(out, draw_prediction(images[-1], s.label, rows, s.landmarks_px[k], s.visible[k]))
+    return {"instruction": rec["instruction"], "answer": pred.text, "true": s.label["answer"], "png": str(png),
+            "targets": rows}
+
+
+def predict_frames(ckpt, frames: Path | None, gesture: Path | None, instruction: str | None, out) -> dict:
+    if frames is None or gesture is None or instruction is None:
+        raise UserError("give --sample SHARD:INDEX, or all of --frames DIR, --gesture FILE and --instruction TEXT")
+    files = sorted(p for p in Path(frames).glob("*") if p.suffix.lower() in (".png", ".jpg", ".jpeg"))
+    if not files:
+        raise UserError(f"{frames}: no .png or .jpg keyframes")
+    images = []
+    for f in files:
+        im = cv2.imread(str(f), cv2.IMREAD_COLOR)
+        if im is None:
+            raise UserError(f"{f}: not a readable image")
+        images.append(im[:, :, ::-1])
+    try:
+        h = np.asarray(json.loads(Path(gesture).read_text()), dtype=np.float32)
+    except (OSError, ValueError) as e:
+        raise UserError(f"{gesture}: not a JSON list of 12-vectors ({e})") from None
+    if h.ndim != 2 or h.shape != (len(images), G.DIM):
+        raise UserError(f"{gesture}: need {len(images)} vectors of {G.DIM} numbers (one per keyframe), got {h.shape}")
+    pred = _load(ckpt).predict(images, h, instruction)
+    rows = [[t.verb, t.label, t.u, t.v] for t in pred.targets]
+    png = write_png(out, draw_prediction(images[-1], {"targets": []}, rows))
+    return {"instruction": instruction, "answer": pred.text, "png": str(png), "targets": rows}

@@ -1,0 +1,327 @@
+"""Stage 1 training: VLM_int on the data engine's samples (paper, "Intent Reasoning Pre-training").
+
+AdamW with linear warmup and cosine decay, an EMA of the weights, gradient clipping, seeds; CPU,
+or CUDA with bf16 autocast where the GPU supports it; DDP when launched by `torchrun`. The run
+folder follows LeRobot:
+
+    OUT/checkpoints/<step>/pretrained_model/{config.json, tokenizer.json, model.safetensors}
+    OUT/checkpoints/<step>/training_state/{state.pt, model.safetensors, training_step.json}
+    OUT/checkpoints/last -> <step>
+    OUT/train_config.json, OUT/log.jsonl, OUT/loss.png
+
+`pretrained_model` holds the EMA weights (what inference should use); `training_state` the raw
+weights, optimizer, schedule, RNG states and the data position, so `--resume` continues with the
+very batches, augmentations and dropout masks an uninterrupted run would have used.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import random
+import shutil
+import time
+from contextlib import nullcontext
+from dataclasses import replace
+from functools import partial
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from dataengine.errors import UserError
+from dataengine.progress import progress_bar
+from trainer.config import TrainConfig, build, to_dict
+from trainer.data import IntentDataset, KeyframeCache, batches, collate, require_samples
+from trainer.intent.modeling_intent import IntentModel
+from trainer.tokenizer import Tokenizer
+
+log = logging.getLogger("gesdata.train")
+
+
+class TrainingDiverged(UserError):
+    """The loss became NaN or infinite; the message names the last good checkpoint."""
+
+
+def lr_at(step: int, cfg: TrainConfig) -> float:
+    """Linear warmup to cfg.lr, then cosine decay to cfg.min_lr at cfg.steps."""
+    if step < cfg.warmup:
+        return cfg.lr * (step + 1) / cfg.warmup
+    t = min(1.0, (step - cfg.warmup) / max(1, cfg.steps - cfg.warmup))
+    return cfg.min_lr + 0.5 * (cfg.lr - cfg.min_lr) * (1 + math.cos(math.pi * t))
+
+
+class EMA:
+    """θ_ema <- d θ_ema + (1 - d) θ, with d ramped up as min(decay, (1 + t) / (10 + t)) so the
+    average is not dominated by the random initialisation early on."""
+
+    def __init__(self, model: torch.nn.Module, decay: float):
+        self.decay = decay
+        self.shadow = {k: v.detach().clone() for k, v in model.state_dict().items()}
+
+    @torch.no_grad()
+    def update(self, model: torch.nn.Module, step: int) -> None:
+        d = min(self.decay, (1 + step) / (10 + step))
+        for k, v in model.state_dict().items():
+            if v.dtype.is_floating_point:
+                self.shadow[k].mul_(d).add_(v.detach(), alpha=1 - d)
+            else:
+                self.shadow[k].copy_(v)
+
+
+def _device(cfg: TrainConfig, local_rank: int) -> torch.device:
+    if cfg.device == "auto":
+        return torch.device(f"cuda:{local_rank}" if torch.cuda.is_available() else "cpu")
+    dev = torch.device(cfg.device)
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise UserError(f"--device {cfg.device}: no CUDA device here")
+    return dev
+
+
+def _autocast(cfg: TrainConfig, device: torch.device):
+    bf16 = cfg.precision == "bf16" or (cfg.precision == "auto" and device.type == "cuda"
+                                       and torch.cuda.is_bf16_supported())
+    return partial(torch.autocast, device.type, dtype=torch.bfloat16) if bf16 else nullcontext
+
+
+def _rng_state() -> dict:
+    st = {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state()}
+    if torch.cuda.is_available():
+        st["cuda"] = torch.cuda.get_rng_state_all()
+    return st
+
+
+def _set_rng_state(st: dict) -> None:
+    random.setstate(st["python"])
+    np.random.set_state(st["numpy"])
+    torch.set_rng_state(st["torch"])
+    if "cuda" in st and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(st["cuda"])
+
+
+def _build_tokenizer(cache: KeyframeCache, cfg: TrainConfig) -> Tokenizer:
+    recs = [cache.records[i] for i in cache.split("train")]
+    return Tokenizer.build([r["instruction"] for r in recs], [t["label"] for r in recs for t in r["targets"]],
+                           cfg.model.num_bins)
+
+
+def _new_model(cfg: TrainConfig, tok: Tokenizer) -> IntentModel:
+    """A fresh model: from `init` (a pretrained_model folder), from PaliGemma `weights`, or random."""
+    if cfg.init:
+        return IntentModel.from_pretrained(cfg.init).train()
+    if cfg.model.backbone == "paligemma":
+        from trainer.intent.paligemma import PaliGemmaBackbone, input_size_of, paligemma_config
+        if not cfg.weights:
+            raise UserError("--backbone paligemma needs --weights DIR (a local PaliGemma folder)")
+        pg = paligemma_config(cfg.weights)
+        mcfg = replace(cfg.model, paligemma=pg, input_size=input_size_of(pg))
+        return IntentModel(mcfg, tok, PaliGemmaBackbone(mcfg, tok, weights=cfg.weights)).train()
+    return IntentModel(cfg.model, tok).train()
+
+
+def save_checkpoint(out: Path, step: int, model: IntentModel, ema: EMA | None, opt, state: dict) -> Path:
+    """Write checkpoints/<step>/ and point `last` at it; the folder appears only once complete."""
+    from safetensors.torch import save_model
+    ck = out / "checkpoints"
+    final = ck / f"{step:06d}"
+    tmp = ck / f".{step:06d}.partial"
+    ts = tmp / "training_state"
+    ts.mkdir(parents=True, exist_ok=True)
+    save_model(model, str(ts / "model.safetensors"))
+    if ema is None:
+        model.save_pretrained(tmp / "pretrained_model")
+    else:
+        raw = {k: v.clone() for k, v in model.state_dict().items()}
+        model.load_state_dict(ema.shadow)
+        model.save_pretrained(tmp / "pretrained_model")
+        model.load_state_dict(raw)
+    torch.save({"optimizer": opt.state_dict(), "ema": None if ema is None else ema.shadow, "rng": _rng_state()},
+               ts / "state.pt")
+    (ts / "training_step.json").write_text(json.dumps(state, indent=1))
+    if final.exists():
+        shutil.rmtree(final)
+    os.replace(tmp, final)
+    tmp_link = ck / ".last.tmp"
+    tmp_link.unlink(missing_ok=True)
+    tmp_link.symlink_to(final.name)
+    os.replace(tmp_link, ck / "last")
+    return final
+
+
+def _write_loss_png(out: Path) -> None:
+    from trainer.plots import loss_curves
+    loss_curves(out / "log.jsonl", out / "loss.png")
+
+
+def train(cfg: TrainConfig, progress: bool = True) -> dict:
+    """A new stage-1 run in cfg.out. Returns the run's summary and per-step records."""
+    if (Path(cfg.out) / "checkpoints" / "last").exists():
+        raise UserError(f"{cfg.out}: already holds a run; pass --resume to continue it or choose another --out")
+    return _run(cfg, resume=False, progress=progress)
+
+
+def resume(out: str | Path, steps: int | None = None, max_minutes: float | None = None,
+           progress: bool = True) -> dict:
+    """Continue the run in `out` from checkpoints/last with its saved settings (optionally a new
+    total step count or time limit)."""
+    out = Path(out)
+    if not (out / "checkpoints" / "last").exists() or not (out / "train_config.json").exists():
+        raise UserError(f"{out}: nothing to resume (no checkpoints/last or train_config.json)")
+    saved = json.loads((out / "train_config.json").read_text())
+    over = {k: v for k, v in (("steps", steps), ("max_minutes", max_minutes)) if v is not None}
+    return _run(build({**saved, **over, "out": str(out)}, str(out / "train_config.json")), resume=True,
+                progress=progress)
+
+
+def _worker_init(_) -> None:
+    torch.set_num_threads(1)   # workers share the cores with the update
+
+
+def _run(cfg: TrainConfig, resume: bool, progress: bool) -> dict:
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    rank, local_rank = int(os.environ.get("RANK", "0")), int(os.environ.get("LOCAL_RANK", "0"))
+    out = Path(cfg.out)
+    last = out / "checkpoints" / "last"
+    torch.set_num_threads(max(1, cfg.threads))
+    device = _device(cfg, local_rank)
+    if world > 1:
+        backend = "nccl" if device.type == "cuda" else "gloo"
+        torch.distributed.init_process_group(backend)
+        if device.type == "cuda":
+            torch.cuda.set_device(device)
+    main = rank == 0
+
+    cache = KeyframeCache.open(cfg.data, tuple(cfg.model.input_size), cfg.cache_workers, progress and main)
+    tok = Tokenizer.load(last / "pretrained_model" / "tokenizer.json") if resume else _build_tokenizer(cache, cfg)
+    random.seed(cfg.seed)
+    np.random.seed(cfg.seed)
+    torch.manual_seed(cfg.seed)
+    model = (IntentModel(cfg.model, tok).train() if resume else _new_model(cfg, tok)).to(device)
+    cfg = replace(cfg, model=model.config)
+    train_set = IntentDataset(cache, "train", model.processor, cfg.augment, cfg.seed, cfg.tasks)
+    require_samples(train_set, cfg.data, "train")
+    val_set = IntentDataset(cache, "val", model.processor, None, cfg.seed, cfg.tasks)
+    val_batches = batches(val_set, cfg.batch_size, cfg.seed, 0, shuffle=False)
+    if cfg.val_samples:
+        keep = set(np.random.default_rng(cfg.seed).permutation(len(val_set))[:cfg.val_samples].tolist())
+        val_batches = [b for b in ([j for j in b if j in keep] for b in val_batches) if b]
+
+    decay, no_decay = [], []
+    for name, p in model.named_parameters():
+        (no_decay if p.ndim < 2 or "norm" in name or name.endswith("keyframe") else decay).append(p)
+    opt = torch.optim.AdamW([{"params": decay, "weight_decay": cfg.weight_decay},
+                             {"params": no_decay, "weight_decay": 0.0}], lr=cfg.lr, betas=cfg.betas,
+                            fused=device.type == "cuda")
+    ema = EMA(model, cfg.ema) if cfg.ema > 0 else None
+    step, epoch, position, elapsed = 0, 0, 0, 0.0
+    if resume:
+        from safetensors.torch import load_model
+        st = json.loads((last / "training_state" / "training_step.json").read_text())
+        step, epoch, position, elapsed = st["step"], st["epoch"], st["position"], st["elapsed_s"]
+        load_model(model, str(last / "training_state" / "model.safetensors"), device=str(device))
+        state = torch.load(last / "training_state" / "state.pt", map_location=device, weights_only=False)
+        opt.load_state_dict(state["optimizer"])
+        if ema is not None:
+            ema.shadow = state["ema"]
+        _set_rng_state(state["rng"])
+    if main:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "train_config.json").write_text(json.dumps(to_dict(cfg), indent=1))
+    net = torch.nn.parallel.DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None) \
+        if world > 1 else model
+    autocast = _autocast(cfg, device)
+    collate_fn = partial(collate, pad_id=tok.pad_id)
+
+    def val_loss() -> float:
+        model.eval()
+        total, n = 0.0, 0
+        with torch.no_grad(), autocast():
+            for b in val_batches:
+                batch = {k: v.to(device) for k, v in collate_fn([val_set[j] for j in b]).items()}
+                total += float(model(batch)[1]) * len(b)
+                n += len(b)
+        model.train()
+        return total / max(n, 1)
+
+    history, last_good = [], last.resolve().name if resume else None
+    logf = open(out / "log.jsonl", "a") if main else None
+    start_time = time.time() - elapsed
+    done = False
+    try:
+        with progress_bar("steps", enabled=progress and main) as bar:
+            task = bar.add_task("stage 1", total=cfg.steps, completed=step)
+            while not done and step < cfg.steps:
+                train_set.epoch = epoch
+                epoch_batches = batches(train_set, cfg.batch_size, cfg.seed, epoch, rank=rank, world=world)
+                # The loader gets its own generator: drawing worker seeds from the global one would
+                # shift the dropout masks of a resumed run.
+                loader = torch.utils.data.DataLoader(train_set, batch_sampler=epoch_batches[position:],
+                                                     num_workers=cfg.workers, collate_fn=collate_fn,
+                                                     worker_init_fn=_worker_init,
+                                                     generator=torch.Generator().manual_seed(cfg.seed + epoch))
+                t_data = time.time()
+                for batch in loader:
+                    batch = {k: v.to(device, non_blocking=True) for k, v in batch.items()}
+                    t0 = time.time()
+                    lr = lr_at(step, cfg)
+                    for g in opt.param_groups:
+                        g["lr"] = lr
+                    with autocast():
+                        _, loss = net(batch)
+                    if not torch.isfinite(loss):
+                        where = f"checkpoints/{last_good}" if last_good else "none (no checkpoint was saved yet)"
+                        raise TrainingDiverged(f"loss became {float(loss)} at step {step + 1}; stopped. Last good "
+                                               f"checkpoint: {where}. Lower --lr or raise --warmup.")
+                    opt.zero_grad(set_to_none=True)
+                    loss.backward()
+                    grad = float(torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip))
+                    opt.step()
+                    if ema is not None:
+                        ema.update(model, step)
+                    step += 1
+                    position += 1
+                    rec = {"step": step, "loss": loss.item(), "lr": lr, "grad_norm": grad, "data_s": t0 - t_data,
+                           "update_s": time.time() - t0, "elapsed_s": time.time() - start_time, "epoch": epoch}
+                    history.append(rec)
+                    out_of_time = bool(cfg.max_minutes) and rec["elapsed_s"] >= cfg.max_minutes * 60
+                    done = step >= cfg.steps or out_of_time
+                    if main:
+                        bar.advance(task)
+                        if cfg.val_every and step % cfg.val_every == 0 and val_batches:
+                            rec["val_loss"] = val_loss()
+                        logf.write(json.dumps(rec) + "\n")
+                        logf.flush()
+                        if step % cfg.log_every == 0 or step == 1 or "val_loss" in rec:
+                            line = (f"step {step}/{cfg.steps} | loss {rec['loss']:.4f} | lr {lr:.2e} | "
+                                    f"grad {grad:.2f} | data {rec['data_s']:.3f} s | update {rec['update_s']:.3f} s"
+                                    f" | {rec['elapsed_s'] / 60:.1f} min"
+                                    + (f" | val loss {rec['val_loss']:.4f}" if "val_loss" in rec else ""))
+                            bar.console.print(line) if progress else log.info(line)
+                        if step % cfg.save_every == 0 or done:
+                            state = {"step": step, "epoch": epoch, "position": position,
+                                     "elapsed_s": time.time() - start_time, "loss": float(loss)}
+                            last_good = save_checkpoint(out, step, model, ema, opt, state).name
+                            _write_loss_png(out)
+                    if done:
+                        break
+                    t_data = time.time()
+                else:
+                    epoch, position = epoch + 1, 0
+    finally:
+        if logf:
+            logf.close()
+        if world > 1:
+            torch.distributed.destroy_process_group()
+    return {"out": str(out), "steps": step, "minutes": (time.time() - start_time) / 60,
+            "last_checkpoint": last_good, "history": history}
+
+
+def checkpoint_model_dir(path: str | Path) -> Path:
+    """A run folder, a checkpoint folder or a pretrained_model folder -> the pretrained_model folder."""
+    p = Path(path)
+    for cand in (p / "checkpoints" / "last" / "pretrained_model", p / "pretrained_model", p):
+        if (cand / "config.json").exists():
+            return cand
+    raise UserError(f"{p}: no checkpoint here (expected pretrained_model/config.json, a checkpoint folder or a run)")
+
