@@ -243,7 +243,7 @@ def eval_intent(
                                   "gt, gt+noise."),
     min_objects: int = typer.Option(7, "--min-objects", help="The crowded-scene group: at least this many "
                                     "candidates (the paper tests with 7)."),
-    limit: int = typer.Option(0, "--limit", help="Evaluate a fixed random subset of this many samples (0: all)."),
+    limit: int = typer.Option(0, "--limit", help="Evaluate the first N samples of the split only (0: all)."),
     batch_size: int = typer.Option(32, "--batch-size"),
     out: Optional[Path] = typer.Option(None, "--out", help="Folder for intent_eval.json and failures.png "
                                        "(default: CKPT/eval-<split>)."),

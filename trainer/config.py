@@ -24,6 +24,7 @@ class TrainConfig:
     model: IntentConfig = field(default_factory=IntentConfig)
     augment: Augment | None = field(default_factory=Augment)    # None: the paper's "w/o data augm."
     tasks: tuple[str, ...] | None = None        # train on these tasks only (default: all)
+    train_samples: int = 0                      # train on the first N samples only (0: all); for overfit checks
     steps: int = 4000
     batch_size: int = 32                        # per process
     lr: float = 1e-3

@@ -20,7 +20,7 @@ from dataengine.errors import UserError
 from dataengine.inspect import write_png, draw_overlay
 from dataengine.progress import progress_bar
 from dataengine.shards import ShardReader
-from schemas.scene import Intrinsics
+from schemas.scene import OBJECT, PLACE, Intrinsics
 from trainer.baseline import candidate_centres, pointed_candidate
 from trainer.data import IntentDataset, KeyframeCache, batches, collate, require_samples
 from trainer.intent.modeling_intent import IntentModel
@@ -28,17 +28,29 @@ from trainer.keypoints import gesture_vectors
 from trainer.train import checkpoint_model_dir
 
 
-def assign(point: tuple[float, float], boxes: np.ndarray) -> int:
-    """The candidate a pointed pixel names: smallest box containing it, else the nearest box."""
+def assign(point: tuple[float, float], boxes: np.ndarray, roles: list[str] | None = None, verb: str = "point") -> int:
+    """The candidate a pointed pixel names: smallest box containing it, else the nearest box.
+
+    Only candidates of the role the clause's verb names take part (pick: objects, place: places,
+    point: all): a cup standing on a plate has a smaller box inside the plate's, and "place" at
+    a pixel of the plate must still name the plate.
+    """
     b = np.asarray(boxes, dtype=np.float64)
+    role = VERB_ROLE.get(verb)
+    eligible = np.ones(len(b), bool)
+    if roles is not None and role is not None and role in roles:
+        eligible = np.array([r == role for r in roles])
     u, v = point
-    inside = (b[:, 0] <= u) & (u <= b[:, 2]) & (b[:, 1] <= v) & (v <= b[:, 3])
+    inside = eligible & (b[:, 0] <= u) & (u <= b[:, 2]) & (b[:, 1] <= v) & (v <= b[:, 3])
     if inside.any():
         area = (b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1])
         return int(np.argmin(np.where(inside, area, np.inf)))
     du = np.maximum(np.maximum(b[:, 0] - u, 0), u - b[:, 2])
     dv = np.maximum(np.maximum(b[:, 1] - v, 0), v - b[:, 3])
-    return int(np.argmin(du ** 2 + dv ** 2))
+    return int(np.argmin(np.where(eligible, du ** 2 + dv ** 2, np.inf)))
+
+
+VERB_ROLE = {"pick": OBJECT, "place": PLACE}
 
 
 def score(predicted: list[int], true: list[int]) -> tuple[bool, float]:
@@ -80,10 +92,9 @@ def evaluate(ckpt: str | Path, data: str | Path, split: str = "val", keypoints: 
     cache = KeyframeCache.open(data, tuple(model.config.input_size), progress=progress)
     ds = IntentDataset(cache, split, model.processor, None, keypoints=keypoints)
     require_samples(ds, data, split)
-    order = [b for b in batches(ds, batch_size, 0, 0, shuffle=False)]
     if limit:
-        keep = set(np.random.default_rng(0).permutation(len(ds))[:limit].tolist())
-        order = [b for b in ([j for j in b if j in keep] for b in order) if b]
+        ds.indices = ds.indices[:limit]
+    order = batches(ds, batch_size, 0, 0, shuffle=False)
     readers: dict[str, ShardReader] = {}
     rows = []
     try:
@@ -116,7 +127,8 @@ def _row(model: IntentModel, rec: dict, seq: list[int], keypoints: str, readers:
     pred = model.tokenizer.decode_answer(seq, model.bins, size)
     boxes = np.array([c["box"] for c in rec["candidates"]])
     true = [t["candidate"] for t in rec["targets"]]
-    pred_c = [assign((p.u, p.v), boxes) for p in pred]
+    roles = [c["role"] for c in rec["candidates"]]
+    pred_c = [assign((p.u, p.v), boxes, roles, p.verb) for p in pred]
     ok, prog = score(pred_c, true)
     if rec["shard"] not in readers:
         readers[rec["shard"]] = ShardReader(root / rec["shard"])

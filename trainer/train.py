@@ -34,6 +34,7 @@ from dataengine.errors import UserError
 from dataengine.progress import progress_bar
 from trainer.config import TrainConfig, build, to_dict
 from trainer.data import IntentDataset, KeyframeCache, batches, collate, require_samples
+from trainer.intent.configuration_intent import IntentConfig
 from trainer.intent.modeling_intent import IntentModel
 from trainer.tokenizer import Tokenizer
 
@@ -106,17 +107,26 @@ def _build_tokenizer(cache: KeyframeCache, cfg: TrainConfig) -> Tokenizer:
                            cfg.model.num_bins)
 
 
-def _new_model(cfg: TrainConfig, tok: Tokenizer) -> IntentModel:
-    """A fresh model: from `init` (a pretrained_model folder), from PaliGemma `weights`, or random."""
+def _model_config(cfg: TrainConfig) -> IntentConfig:
+    """The model settings of a new run: from `init`, from the PaliGemma folder, or cfg.model."""
     if cfg.init:
-        return IntentModel.from_pretrained(cfg.init).train()
+        return IntentConfig.load(checkpoint_model_dir(cfg.init) / "config.json")
     if cfg.model.backbone == "paligemma":
-        from trainer.intent.paligemma import PaliGemmaBackbone, input_size_of, paligemma_config
+        from trainer.intent.paligemma import input_size_of, paligemma_config
         if not cfg.weights:
             raise UserError("--backbone paligemma needs --weights DIR (a local PaliGemma folder)")
         pg = paligemma_config(cfg.weights)
-        mcfg = replace(cfg.model, paligemma=pg, input_size=input_size_of(pg))
-        return IntentModel(mcfg, tok, PaliGemmaBackbone(mcfg, tok, weights=cfg.weights)).train()
+        return replace(cfg.model, paligemma=pg, input_size=input_size_of(pg))
+    return cfg.model
+
+
+def _new_model(cfg: TrainConfig, tok: Tokenizer) -> IntentModel:
+    """A fresh model of cfg.model: `init`'s weights, PaliGemma's `weights`, or random."""
+    if cfg.init:
+        return IntentModel.from_pretrained(checkpoint_model_dir(cfg.init)).train()
+    if cfg.model.backbone == "paligemma":
+        from trainer.intent.paligemma import PaliGemmaBackbone
+        return IntentModel(cfg.model, tok, PaliGemmaBackbone(cfg.model, tok, weights=cfg.weights)).train()
     return IntentModel(cfg.model, tok).train()
 
 
@@ -192,14 +202,22 @@ def _run(cfg: TrainConfig, resume: bool, progress: bool) -> dict:
             torch.cuda.set_device(device)
     main = rank == 0
 
+    if not resume:
+        cfg = replace(cfg, model=_model_config(cfg))
     cache = KeyframeCache.open(cfg.data, tuple(cfg.model.input_size), cfg.cache_workers, progress and main)
-    tok = Tokenizer.load(last / "pretrained_model" / "tokenizer.json") if resume else _build_tokenizer(cache, cfg)
+    if resume:
+        tok = Tokenizer.load(last / "pretrained_model" / "tokenizer.json")
+    elif cfg.init:
+        tok = Tokenizer.load(checkpoint_model_dir(cfg.init) / "tokenizer.json")
+    else:
+        tok = _build_tokenizer(cache, cfg)
     random.seed(cfg.seed)
     np.random.seed(cfg.seed)
     torch.manual_seed(cfg.seed)
     model = (IntentModel(cfg.model, tok).train() if resume else _new_model(cfg, tok)).to(device)
-    cfg = replace(cfg, model=model.config)
     train_set = IntentDataset(cache, "train", model.processor, cfg.augment, cfg.seed, cfg.tasks)
+    if cfg.train_samples:
+        train_set.indices = train_set.indices[:cfg.train_samples]
     require_samples(train_set, cfg.data, "train")
     val_set = IntentDataset(cache, "val", model.processor, None, cfg.seed, cfg.tasks)
     val_batches = batches(val_set, cfg.batch_size, cfg.seed, 0, shuffle=False)
@@ -271,7 +289,7 @@ def _run(cfg: TrainConfig, resume: bool, progress: bool) -> dict:
                         _, loss = net(batch)
                     if not torch.isfinite(loss):
                         where = f"checkpoints/{last_good}" if last_good else "none (no checkpoint was saved yet)"
-                        raise TrainingDiverged(f"loss became {float(loss)} at step {step + 1}; stopped. Last good "
+                        raise TrainingDiverged(f"loss became {loss.item()} at step {step + 1}; stopped. Last good "
                                                f"checkpoint: {where}. Lower --lr or raise --warmup.")
                     opt.zero_grad(set_to_none=True)
                     loss.backward()
@@ -300,7 +318,7 @@ def _run(cfg: TrainConfig, resume: bool, progress: bool) -> dict:
                             bar.console.print(line) if progress else log.info(line)
                         if step % cfg.save_every == 0 or done:
                             state = {"step": step, "epoch": epoch, "position": position,
-                                     "elapsed_s": time.time() - start_time, "loss": float(loss)}
+                                     "elapsed_s": time.time() - start_time, "loss": rec["loss"]}
                             last_good = save_checkpoint(out, step, model, ema, opt, state).name
                             _write_loss_png(out)
                     if done:

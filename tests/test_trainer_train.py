@@ -1,0 +1,171 @@
+"""Stage-1 training, resume, evaluation, CLI and bad input, on a tiny generated dataset.
+
+The dataset (40 `--no-video` samples of 6 built-in scenes, one of them held out) is made once per
+session; models are the `tiny` preset, so the whole file runs in about a minute on 2 CPU cores.
+"""
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+import torch
+from typer.testing import CliRunner
+
+import cli
+import dataengine
+from dataengine.config import load_config
+from dataengine.errors import UserError
+from trainer import train as T
+from trainer.config import stage1_config
+from trainer.evaluate import evaluate
+from trainer.intent import IntentModel
+
+
+@pytest.fixture(scope="session")
+def data(tmp_path_factory):
+    out = tmp_path_factory.mktemp("s1") / "data"
+    dataengine.generate(n=40, out=out, workers=1, seed=0, config=load_config(None, sim_scenes=6, render={"video": False}),
+                        progress=False)
+    return out
+
+
+def tiny(data, out, **kw):
+    return stage1_config("tiny", data=str(data), out=str(out), **kw)
+
+
+def test_a_few_steps_lower_the_loss(data, tmp_path):
+    r = T.train(tiny(data, tmp_path / "run", steps=25), progress=False)
+    loss = [h["loss"] for h in r["history"]]
+    assert np.mean(loss[-5:]) < 0.75 * np.mean(loss[:5])
+    ck = tmp_path / "run" / "checkpoints"
+    assert (ck / "last").resolve().name == "000025"
+    for f in ("pretrained_model/config.json", "pretrained_model/model.safetensors", "training_state/state.pt"):
+        assert (ck / "last" / f).exists()
+    assert (tmp_path / "run" / "loss.png").stat().st_size > 0
+
+
+def test_overfitting_16_samples_reaches_full_accuracy(data, tmp_path):
+    cfg = tiny(data, tmp_path / "run", steps=240, train_samples=16, augment=False, lr=4e-3, warmup=20)
+    T.train(cfg, progress=False)
+    res = evaluate(tmp_path / "run", data, split="train", limit=16, progress=False)
+    assert res["figures"]["all"]["model"]["samples"] == 16
+    assert res["figures"]["all"]["model"]["accuracy"] == 1.0
+
+
+def test_resume_continues_with_the_same_next_loss(data, tmp_path):
+    whole = T.train(tiny(data, tmp_path / "a", steps=6, save_every=4, augment={}), progress=False)
+    part = T.train(tiny(data, tmp_path / "b", steps=4, save_every=4, augment={}), progress=False)
+    assert [h["loss"] for h in part["history"]] == [h["loss"] for h in whole["history"][:4]]
+    rest = T.resume(tmp_path / "b", steps=6, progress=False)
+    assert rest["history"][0]["step"] == 5
+    assert [h["loss"] for h in rest["history"]] == [h["loss"] for h in whole["history"][4:]]
+
+
+def test_nan_loss_stops_and_keeps_the_last_good_checkpoint(data, tmp_path, monkeypatch):
+    real = IntentModel.forward
+    calls = {"n": 0}
+
+    def forward(self, batch):
+        logits, loss = real(self, batch)
+        calls["n"] += 1
+        return logits, loss * float("nan") if calls["n"] == 4 else loss
+
+    monkeypatch.setattr(IntentModel, "forward", forward)
+    with pytest.raises(T.TrainingDiverged, match=r"step 4.*checkpoints/000002"):
+        T.train(tiny(data, tmp_path / "run", steps=10, save_every=2), progress=False)
+    assert (tmp_path / "run" / "checkpoints" / "last").resolve().name == "000002"
+
+
+def test_tiny_paligemma_trains_saves_and_loads_with_identical_answers(data, tmp_path):
+    from transformers import PaliGemmaConfig, PaliGemmaForConditionalGeneration
+    pg = PaliGemmaConfig(
+        vision_config=dict(model_type="siglip_vision_model", hidden_size=32, intermediate_size=64, num_hidden_layers=1,
+                           num_attention_heads=2, image_size=32, patch_size=8),
+        text_config=dict(model_type="gemma", vocab_size=1000, hidden_size=64, intermediate_size=128, num_hidden_layers=2,
+                         num_attention_heads=2, num_key_value_heads=1, head_dim=32),
+        image_token_id=999, projection_dim=64)
+    torch.manual_seed(0)
+    PaliGemmaForConditionalGeneration(pg).save_pretrained(tmp_path / "pg")
+    cfg = tiny(data, tmp_path / "run", steps=3, weights=str(tmp_path / "pg"), model={"backbone": "paligemma"})
+    T.train(cfg, progress=False)
+    model = IntentModel.from_pretrained(tmp_path / "run" / "checkpoints" / "last")
+    assert model.config.input_size == (32, 32) and model.config.paligemma["text_config"]["hidden_size"] == 64
+    s = dataengine.read_sample(data, 0)
+    h = np.array(s.label["gesture"]["features"], np.float32)
+    a = model.predict(s.keyframe_images(), h, s.label["instruction"])
+    model.save_pretrained(tmp_path / "again")
+    b = IntentModel.from_pretrained(tmp_path / "again").predict(s.keyframe_images(), h, s.label["instruction"])
+    assert a.text == b.text and len(a.targets) >= 1
+    assert len(a.kv_cache) == 2 and a.kv_cache[0][0].shape[1] == 1        # Gemma's one KV head
+    torch.testing.assert_close(a.kv_cache[1][1], b.kv_cache[1][1], atol=0, rtol=0)
+
+
+def test_cli_trains_evaluates_and_predicts(data, tmp_path):
+    runner = CliRunner()
+    r = runner.invoke(cli.gestrain, ["stage1", "--preset", "tiny", "--data", str(data), "--out", str(tmp_path / "run"),
+                                     "--steps", "4", "--quiet", "--no-gesture-mlp"])
+    assert r.exit_code == 0, r.output
+    assert json.loads((tmp_path / "run" / "train_config.json").read_text())["model"]["gesture_tokens"] is False
+    r = runner.invoke(cli.gestrain, ["eval-intent", "--ckpt", str(tmp_path / "run"), "--data", str(data), "--quiet",
+                                     "--out", str(tmp_path / "ev")])
+    assert r.exit_code == 0, r.output
+    res = json.loads((tmp_path / "ev" / "intent_eval.json").read_text())
+    assert res["figures"]["all"]["model"]["samples"] == res["figures"]["all"]["baseline"]["samples"] > 0
+    assert {"model", "baseline"} <= set(res["figures"]["objects>=7"]) if "objects>=7" in res["figures"] else True
+    assert (tmp_path / "ev" / "failures.png").exists()
+    r = runner.invoke(cli.gestrain, ["predict", "--ckpt", str(tmp_path / "run"), "--sample", f"{data}:1",
+                                     "--out", str(tmp_path / "p.png")])
+    assert r.exit_code == 0, r.output
+    assert "answer:" in r.output and (tmp_path / "p.png").stat().st_size > 0
+
+
+def _rewrite_with_version(shard, version, monkeypatch):
+    """The same samples in a shard that says it is format `version`."""
+    from dataengine.shards import ShardReader, ShardWriter
+    from schemas import shard as S
+    with ShardReader(shard) as r:
+        samples = [r.read(k) for k in range(len(r))]
+        config_hash = r.config_hash
+    monkeypatch.setattr(S, "VERSION", version)
+    w = ShardWriter(shard, config_hash)
+    for smp in samples:
+        w.write(smp)
+    w.close()
+
+
+@pytest.mark.parametrize("case,expect", [("missing shard", "listed in the manifest but missing"),
+                                         ("corrupt shard", "truncated or corrupt"),
+                                         ("other version", "this reader reads gesvla-shard v1"),
+                                         ("empty split", "split has no samples"),
+                                         ("other model", "not a gesvla-intent checkpoint")])
+def test_bad_input_gives_one_line_and_a_nonzero_exit(case, expect, data, tmp_path, monkeypatch):
+    d = tmp_path / "data"
+    shutil.copytree(data, d, ignore=shutil.ignore_patterns(".cache"))
+    shard = sorted(d.glob("train-*.mcap"))[0]
+    args = ["stage1", "--preset", "tiny", "--data", str(d), "--out", str(tmp_path / "run"), "--quiet"]
+    if case == "missing shard":
+        shard.unlink()
+    elif case == "corrupt shard":
+        shard.write_bytes(shard.read_bytes()[: shard.stat().st_size // 2])
+    elif case == "other version":
+        _rewrite_with_version(shard, 2, monkeypatch)
+        monkeypatch.undo()
+    elif case == "empty split":
+        T.train(tiny(data, tmp_path / "ckpt", steps=1), progress=False)
+        args = ["eval-intent", "--ckpt", str(tmp_path / "ckpt"), "--data", str(d), "--split", "test", "--quiet"]
+    elif case == "other model":
+        (tmp_path / "ckpt").mkdir()
+        (tmp_path / "ckpt" / "config.json").write_text(json.dumps({"model_type": "gpt2"}))
+        args = ["eval-intent", "--ckpt", str(tmp_path / "ckpt"), "--data", str(d), "--quiet"]
+    r = CliRunner().invoke(cli.gestrain, args)
+    assert r.exit_code == 2, r.output
+    lines = [ln for ln in r.output.splitlines() if ln.startswith("error:")]
+    assert len(lines) == 1 and expect in lines[0], r.output
+
+
+def test_a_new_run_refuses_a_folder_that_holds_one(data, tmp_path):
+    T.train(tiny(data, tmp_path / "run", steps=1), progress=False)
+    with pytest.raises(UserError, match="--resume"):
+        T.train(tiny(data, tmp_path / "run", steps=1), progress=False)
