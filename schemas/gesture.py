@@ -38,7 +38,8 @@ def keypoints_from_vector(h: np.ndarray, width: int, height: int) -> tuple[np.nd
 
 
 def normalize(h: np.ndarray) -> np.ndarray:
-    """(..., 12) vectors to a model's input scale: 2x - 1, 2y - 1, (d - DEPTH_CENTRE_M) / DEPTH_SCALE_M."""
-    k = np.asarray(h, dtype=np.float32).reshape(*np.shape(h)[:-1], len(KEYPOINTS), 3)
+    """(..., 3k) points laid out like h (x/W, y/H, depth each) to a model's input scale:
+    2x - 1, 2y - 1, (d - DEPTH_CENTRE_M) / DEPTH_SCALE_M."""
+    k = np.asarray(h, dtype=np.float32).reshape(*np.shape(h)[:-1], -1, 3)
     out = np.concatenate([2 * k[..., :2] - 1, (k[..., 2:] - DEPTH_CENTRE_M) / DEPTH_SCALE_M], axis=-1)
     return out.reshape(np.shape(h)).astype(np.float32)

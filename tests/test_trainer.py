@@ -142,7 +142,8 @@ def test_loss_is_cross_entropy_on_answer_tokens_only():
     model = IntentModel(TINY, tokenizer())
     exs = _batch(model, (2, 2))
     batch = collate(exs, model.tokenizer.pad_id)
-    logits, loss = model(batch)
+    out = model(batch)
+    logits, loss = out.logits, out.loss
     A = batch["answer"].shape[1]
     assert logits.shape[:2] == (2, A - 1)          # logits exist only where answer tokens are predicted
     tgt, m = batch["answer"][:, 1:], batch["answer_mask"][:, 1:]
@@ -152,7 +153,7 @@ def test_loss_is_cross_entropy_on_answer_tokens_only():
     exs2 = [dict(e) for e in exs]
     exs2.append({**exs[0], "text": np.concatenate([exs[0]["text"]] * 3),
                  "answer": np.concatenate([exs[0]["answer"]] * 2)})
-    logits2, _ = model(collate(exs2, model.tokenizer.pad_id))
+    logits2 = model(collate(exs2, model.tokenizer.pad_id)).logits
     torch.testing.assert_close(logits2[:2, :A - 1], logits, atol=1e-5, rtol=1e-4)
 
 
@@ -168,10 +169,10 @@ def test_saved_model_loads_with_identical_outputs(tmp_path):
     torch.manual_seed(0)
     model = IntentModel(TINY, tokenizer()).eval()
     batch = collate(_batch(model, (2,)), model.tokenizer.pad_id)
-    logits, _ = model(batch)
+    logits = model(batch).logits
     model.save_pretrained(tmp_path / "pretrained_model")
     back = IntentModel.from_pretrained(tmp_path)
-    torch.testing.assert_close(back(batch)[0], logits, atol=0, rtol=0)
+    torch.testing.assert_close(back(batch).logits, logits, atol=0, rtol=0)
     rng = np.random.default_rng(1)
     frames = [rng.integers(0, 255, (400, 640, 3), dtype=np.uint8) for _ in range(2)]
     h = rng.uniform(0.2, 0.8, (2, G.DIM)).astype(np.float32)

@@ -68,9 +68,11 @@ def test_nan_loss_stops_and_keeps_the_last_good_checkpoint(data, tmp_path, monke
     calls = {"n": 0}
 
     def forward(self, batch):
-        logits, loss = real(self, batch)
+        out = real(self, batch)
         calls["n"] += 1
-        return logits, loss * float("nan") if calls["n"] == 4 else loss
+        if calls["n"] == 4:
+            out.loss = out.loss * float("nan")
+        return out
 
     monkeypatch.setattr(IntentModel, "forward", forward)
     with pytest.raises(T.TrainingDiverged, match=r"step 4.*checkpoints/000002"):

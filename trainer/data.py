@@ -2,8 +2,8 @@
 
 Decoding a 1280x720 JPEG costs more than a training step of the CPU model wants to spend on
 data, so a one-off pass (parallel over shards) decodes every keyframe at a reduced size (JPEG's
-own DCT scaling), letterboxes it into the model input and keeps it in a uint8 `.npy` beside a
-JSON list of what each sample needs (instruction, targets, candidates, gesture vectors). The
+own DCT scaling), letterboxes it into the model input and keeps it in a raw uint8 file (the
+scene depth likewise, float16, for the auxiliary depth loss) beside a JSON list of what each sample needs (instruction, targets, candidates, gesture vectors). The
 cache lives in the dataset folder under `.cache/`, keyed by the input size and the manifest, and
 is rebuilt when either changes. Train/val come from the manifest's split by scene.
 """
@@ -15,6 +15,7 @@ import os
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
+import cv2
 import numpy as np
 import torch
 
@@ -22,10 +23,11 @@ from dataengine.errors import UserError
 from dataengine.progress import progress_bar
 from dataengine.shards import ShardReader, read_manifest
 from schemas.answer import AnswerTarget
+from schemas.scene import Intrinsics
 from trainer.intent.processor_intent import Augment, IntentProcessor, letterbox
 from trainer.keypoints import gesture_vectors
 
-CACHE_VERSION = 1
+CACHE_VERSION = 2
 _REDUCE = (8, 4, 2, 1)
 
 
@@ -46,9 +48,9 @@ def _reduce_for(image_size: tuple[int, int], input_size: tuple[int, int]) -> int
     return next(r for r in _REDUCE if w // r >= W and h // r >= H or r == 1)
 
 
-def _cache_shard(args) -> tuple[list[dict], np.ndarray]:
+def _cache_shard(args) -> tuple[list[dict], np.ndarray, np.ndarray]:
     path, indices, input_size = args
-    records, images = [], []
+    records, images, depths = [], [], []
     with ShardReader(path) as reader:
         for i in indices:
             s = reader.read_index(i)
@@ -59,9 +61,11 @@ def _cache_shard(args) -> tuple[list[dict], np.ndarray]:
                                 f"{len(rec['gesture'])} gesture vectors")
             for im in s.keyframe_images(_reduce_for(tuple(rec["image_size"]), input_size)):
                 images.append(letterbox(im, input_size))
+            depths.append(letterbox(s.depth(), input_size, cv2.INTER_NEAREST).astype(np.float16))
             records.append(rec)
     W, H = input_size
-    return records, np.stack(images) if images else np.zeros((0, H, W, 3), np.uint8)
+    return (records, np.stack(images) if images else np.zeros((0, H, W, 3), np.uint8),
+            np.stack(depths) if depths else np.zeros((0, H, W), np.float16))
 
 
 def _cache_key(manifest: dict, input_size: tuple[int, int]) -> str:
@@ -79,8 +83,11 @@ class KeyframeCache:
         self.input_size = tuple(meta["input_size"])
         self.records: list[dict] = meta["records"]
         W, H = self.input_size
-        self.images = np.zeros((0, H, W, 3), np.uint8) if meta["frames"] == 0 else np.memmap(folder / "images.u8", dtype=np.uint8, mode="r", shape=(meta["frames"], H, W, 3))
+        self.images = np.zeros((0, H, W, 3), np.uint8) if meta["frames"] == 0 else np.memmap(
+            folder / "images.u8", dtype=np.uint8, mode="r", shape=(meta["frames"], H, W, 3))
         self.offsets = np.cumsum([0] + [len(r["gesture"]) for r in self.records])
+        self.depths = np.zeros((0, H, W), np.float16) if not self.records else np.memmap(
+            folder / "depth.f16", dtype=np.float16, mode="r", shape=(len(self.records), H, W))
 
     @classmethod
     def open(cls, root: str | Path, input_size: tuple[int, int], workers: int = 2, progress: bool = True
@@ -98,6 +105,10 @@ class KeyframeCache:
     def keyframes(self, i: int) -> np.ndarray:
         return self.images[self.offsets[i]:self.offsets[i + 1]]
 
+    def depth(self, i: int) -> np.ndarray:
+        """The scene depth (metres, 0 = missing), letterboxed like the keyframes."""
+        return np.asarray(self.depths[i], dtype=np.float32)
+
     def split(self, split: str | None) -> list[int]:
         return [i for i, r in enumerate(self.records) if split is None or r["split"] == split]
 
@@ -112,12 +123,14 @@ def _build(root: Path, manifest: dict, folder: Path, input_size, workers: int, p
     tmp = folder.with_name(folder.name + ".partial")
     tmp.mkdir(parents=True, exist_ok=True)
     records, frames = [], 0
-    with progress_bar("samples", enabled=progress) as bar, open(tmp / "images.u8", "wb") as f:
+    with progress_bar("samples", enabled=progress) as bar, open(tmp / "images.u8", "wb") as f, \
+            open(tmp / "depth.f16", "wb") as fd:
         task = bar.add_task(f"caching keyframes at {input_size[0]}x{input_size[1]}",
                             total=sum(len(j[1]) for j in jobs))
         with ProcessPoolExecutor(max(1, workers)) as pool:
-            for recs, ims in pool.map(_cache_shard, jobs):
+            for recs, ims, depths in pool.map(_cache_shard, jobs):
                 f.write(ims.tobytes())
+                fd.write(depths.tobytes())
                 records += recs
                 frames += len(ims)
                 bar.advance(task, len(recs))
@@ -137,9 +150,9 @@ class IntentDataset(torch.utils.data.Dataset):
 
     def __init__(self, cache: KeyframeCache, split: str | None, processor: IntentProcessor,
                  augment: Augment | None = None, seed: int = 0, tasks: tuple[str, ...] | None = None,
-                 keypoints: str = "gt"):
+                 keypoints: str = "gt", depth_patch: int = 0):
         self.cache, self.processor, self.augment, self.seed = cache, processor, augment, seed
-        self.keypoints = keypoints
+        self.keypoints, self.depth_patch = keypoints, depth_patch
         self.indices = [i for i in cache.split(split) if tasks is None or cache.records[i]["task"] in tasks]
         self.epoch = 0
         too_many = [i for i in self.indices if len(cache.records[i]["gesture"]) > processor.max_targets]
@@ -161,8 +174,9 @@ class IntentDataset(torch.utils.data.Dataset):
         rec = self.cache.records[i]
         rng = np.random.default_rng([self.seed, self.epoch, i]) if self.augment is not None else None
         ex = self.processor.example(np.asarray(self.cache.keyframes(i)), gesture_vectors(rec, self.keypoints, self.seed),
-                                    rec["instruction"],
-                                    tuple(rec["image_size"]), answer_targets(rec), rng, self.augment)
+                                    rec["instruction"], tuple(rec["image_size"]), answer_targets(rec), rng,
+                                    self.augment, Intrinsics.from_dict(rec["intrinsics"]),
+                                    self.cache.depth(i) if self.depth_patch else None, self.depth_patch or 16)
         ex["index"] = j
         return ex
 
@@ -206,6 +220,9 @@ def collate(examples: list[dict], pad_id: int) -> dict:
     batch = {"images": torch.from_numpy(np.stack([e["images"] for e in examples])),
              "image_keyframe": torch.from_numpy(np.stack([e["image_keyframe"] for e in examples]))}
     batch["gesture"], batch["gesture_mask"] = pad("gesture")
+    if "depth" in examples[0]:
+        batch["depth"] = torch.from_numpy(np.stack([e["depth"] for e in examples]))
+        batch["depth_mask"] = torch.from_numpy(np.stack([e["depth_mask"] for e in examples]))
     batch["text"], batch["text_mask"] = pad("text", pad_id)
     if "answer" in examples[0]:
         batch["answer"], batch["answer_mask"] = pad("answer", pad_id)

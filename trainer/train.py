@@ -215,7 +215,8 @@ def _run(cfg: TrainConfig, resume: bool, progress: bool) -> dict:
     np.random.seed(cfg.seed)
     torch.manual_seed(cfg.seed)
     model = (IntentModel(cfg.model, tok).train() if resume else _new_model(cfg, tok)).to(device)
-    train_set = IntentDataset(cache, "train", model.processor, cfg.augment, cfg.seed, cfg.tasks)
+    train_set = IntentDataset(cache, "train", model.processor, cfg.augment, cfg.seed, cfg.tasks,
+                              depth_patch=model.backbone.patch if cfg.model.depth_loss > 0 else 0)
     if cfg.train_samples:
         train_set.indices = train_set.indices[:cfg.train_samples]
     require_samples(train_set, cfg.data, "train")
@@ -257,7 +258,7 @@ def _run(cfg: TrainConfig, resume: bool, progress: bool) -> dict:
         with torch.no_grad(), autocast():
             for b in val_batches:
                 batch = {k: v.to(device) for k, v in collate_fn([val_set[j] for j in b]).items()}
-                total += float(model(batch)[1]) * len(b)
+                total += model(batch).answer_loss.item() * len(b)
                 n += len(b)
         model.train()
         return total / max(n, 1)
@@ -286,7 +287,8 @@ def _run(cfg: TrainConfig, resume: bool, progress: bool) -> dict:
                     for g in opt.param_groups:
                         g["lr"] = lr
                     with autocast():
-                        _, loss = net(batch)
+                        output = net(batch)
+                    loss = output.loss
                     if not torch.isfinite(loss):
                         where = f"checkpoints/{last_good}" if last_good else "none (no checkpoint was saved yet)"
                         raise TrainingDiverged(f"loss became {loss.item()} at step {step + 1}; stopped. Last good "
@@ -299,8 +301,10 @@ def _run(cfg: TrainConfig, resume: bool, progress: bool) -> dict:
                         ema.update(model, step)
                     step += 1
                     position += 1
-                    rec = {"step": step, "loss": loss.item(), "lr": lr, "grad_norm": grad, "data_s": t0 - t_data,
+                    rec = {"step": step, "loss": loss.item(), "answer_loss": output.answer_loss.item(), "lr": lr, "grad_norm": grad, "data_s": t0 - t_data,
                            "update_s": time.time() - t0, "elapsed_s": time.time() - start_time, "epoch": epoch}
+                    if output.depth_loss is not None:
+                        rec["depth_loss"] = output.depth_loss.item()
                     history.append(rec)
                     out_of_time = bool(cfg.max_minutes) and rec["elapsed_s"] >= cfg.max_minutes * 60
                     done = step >= cfg.steps or out_of_time
@@ -311,7 +315,9 @@ def _run(cfg: TrainConfig, resume: bool, progress: bool) -> dict:
                         logf.write(json.dumps(rec) + "\n")
                         logf.flush()
                         if step % cfg.log_every == 0 or step == 1 or "val_loss" in rec:
-                            line = (f"step {step}/{cfg.steps} | loss {rec['loss']:.4f} | lr {lr:.2e} | "
+                            line = (f"step {step}/{cfg.steps} | loss {rec['loss']:.4f}"
+                                    + (f" (answer {rec['answer_loss']:.4f}, depth {rec['depth_loss']:.4f})"
+                                       if "depth_loss" in rec else "") + f" | lr {lr:.2e} | "
                                     f"grad {grad:.2f} | data {rec['data_s']:.3f} s | update {rec['update_s']:.3f} s"
                                     f" | {rec['elapsed_s'] / 60:.1f} min"
                                     + (f" | val loss {rec['val_loss']:.4f}" if "val_loss" in rec else ""))

@@ -33,6 +33,7 @@ import torch.nn.functional as F
 from dataengine.errors import UserError
 from schemas import gesture as G
 from schemas.answer import AnswerTarget, format_answer
+from schemas.scene import Intrinsics
 from schemas.tokens import CoordinateBins
 from trainer.intent.configuration_intent import IntentConfig
 from trainer.intent.processor_intent import IntentProcessor, letterbox
@@ -69,8 +70,17 @@ class ConvStage(nn.Module):
         return x + self.res(x)
 
 
+def quadratic(p: torch.Tensor) -> torch.Tensor:
+    """[x, y, x², xy, y²] of centred coordinates (..., 2): with these in the keys, one attention
+    head's score can be any 2D quadratic of the patch position, e.g. a ridge along the pointing
+    ray that peaks at the distance the fingertip suggests."""
+    x, y = (p - 0.5).unbind(-1)
+    return torch.stack([x, y, x * x, x * y, y * y], dim=-1)
+
+
 class ImageEncoder(nn.Module):
-    """A small CNN over a keyframe -> a grid of tokens, each with its patch centre's position."""
+    """A small CNN over a keyframe -> a grid of tokens, each with its patch centre's position
+    (γ of the centre and its quadratic terms, through one linear map)."""
 
     def __init__(self, cfg: IntentConfig, fourier: FourierFeatures):
         super().__init__()
@@ -78,7 +88,7 @@ class ImageEncoder(nn.Module):
         self.stages = nn.Sequential(*[ConvStage(a, b) for a, b in zip(chans[:-1], chans[1:])])
         self.proj = nn.Linear(chans[-1], cfg.d_model)
         self.fourier = fourier
-        self.pos = nn.Linear(2 * fourier.dim, cfg.d_model)
+        self.pos = nn.Linear(2 * fourier.dim + 5, cfg.d_model)
         W, H = cfg.input_size
         s = cfg.patch_stride
         gy, gx = torch.meshgrid(torch.arange(math.ceil(H / s)), torch.arange(math.ceil(W / s)), indexing="ij")
@@ -87,27 +97,29 @@ class ImageEncoder(nn.Module):
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:            # (N, 3, H, W) in [-1, 1]
         f = self.stages(images).flatten(2).transpose(1, 2)             # (N, T, C)
-        pos = self.pos(self.fourier(self.centres).flatten(-2))
+        pos = self.pos(torch.cat([self.fourier(self.centres).flatten(-2), quadratic(self.centres)], dim=-1))
         return self.proj(f) + pos
 
 
 class GestureEncoder(nn.Module):
     """φ (paper, "Gesture Embedding"): z_i^g = φ(h_i), an MLP from the 12-vector to one token.
 
-    φ reads h_i together with γ of its four keypoints' image positions, so that its output can
-    speak the positional language of the image tokens and coordinate bins.
+    φ reads h_i with the points of its index ray at a few distances beyond the tip (the
+    processor computes them from h_i and the camera), and γ of all these points' image
+    positions, so that its output speaks the positional language of the image tokens and bins.
     """
 
     def __init__(self, cfg: IntentConfig, d_out: int, fourier: FourierFeatures):
         super().__init__()
         self.fourier = fourier
-        n_in = G.DIM + 2 * len(G.KEYPOINTS) * fourier.dim
+        n_points = len(G.KEYPOINTS) + len(cfg.ray_samples)
+        n_in = 3 * n_points + 2 * n_points * fourier.dim
         self.mlp = nn.Sequential(nn.Linear(n_in, cfg.gesture_hidden), nn.GELU(),
                                  nn.Linear(cfg.gesture_hidden, cfg.gesture_hidden), nn.GELU(),
                                  nn.Linear(cfg.gesture_hidden, d_out))
 
-    def forward(self, h: torch.Tensor) -> torch.Tensor:                 # (B, n, 12), normalised
-        k = h.unflatten(-1, (len(G.KEYPOINTS), 3))
+    def forward(self, h: torch.Tensor) -> torch.Tensor:                 # (B, n, 3 points), normalised
+        k = h.unflatten(-1, (-1, 3))
         xy01 = (k[..., :2] + 1) / 2                                     # back to [0, 1] of the input
         return self.mlp(torch.cat([h, self.fourier(xy01).flatten(-3)], dim=-1))
 
@@ -162,8 +174,7 @@ class SmallBackbone(nn.Module):
 
     def __init__(self, cfg: IntentConfig, tok: Tokenizer, fourier: FourierFeatures):
         super().__init__()
-        self.cfg, self.d_model = cfg, cfg.d_model
-        self.n_words = tok.loc_base
+        self.cfg, self.d_model, self.patch = cfg, cfg.d_model, cfg.patch_stride
         self.words = nn.Embedding(tok.loc_base, cfg.d_model)
         self.fourier = fourier
         self.loc_proj = nn.Linear(fourier.dim, cfg.d_model)
@@ -209,6 +220,14 @@ class SmallBackbone(nn.Module):
 # --- VLM_int ---------------------------------------------------------------------------------
 
 @dataclass
+class IntentOutput:
+    logits: torch.Tensor                    # (B, A-1, V) at the answer positions
+    loss: torch.Tensor                      # what training minimises
+    answer_loss: torch.Tensor               # L_int: cross-entropy on answer tokens
+    depth_loss: torch.Tensor | None = None  # auxiliary per-patch depth error (Huber), when on
+
+
+@dataclass
 class IntentPrediction:
     """One sample's answer: text, targets in original-image pixels, and the KV cache over the
     prefix and the answer, which stage 2's VLM_per attends to."""
@@ -226,7 +245,8 @@ class IntentModel(nn.Module):
             raise UserError(f"tokenizer has {tokenizer.num_bins} bins, config {config.num_bins}")
         self.config, self.tokenizer = config, tokenizer
         self.bins = CoordinateBins(config.num_bins, tuple(config.input_size))
-        self.processor = IntentProcessor(tokenizer, self.bins, config.max_keyframes, config.max_targets)
+        self.processor = IntentProcessor(tokenizer, self.bins, config.max_keyframes, config.max_targets,
+                                         tuple(config.ray_samples))
         fourier = FourierFeatures(config.fourier_freqs)
         if backbone is None:
             if config.backbone == "paligemma":
@@ -240,6 +260,10 @@ class IntentModel(nn.Module):
         # Which keyframe an image or gesture token belongs to; zero at the start, so a pretrained
         # backbone first sees its own embeddings unchanged.
         self.keyframe = nn.Parameter(torch.zeros(config.max_targets, d))
+        # Training only: the scene depth under each image token, from that token's output. The
+        # answer needs where the ray meets the surface, and the surface's depth is what RGB
+        # alone hides; dense depth targets teach it far faster than the sparse answer tokens.
+        self.depth_head = nn.Linear(d, 1) if config.depth_loss > 0 else None
 
     # The prefix and its mask -----------------------------------------------------------------
 
@@ -279,20 +303,38 @@ class IntentModel(nn.Module):
         its own prefix whatever the batch's padding."""
         return (valid.long().cumsum(1) - 1).clamp(min=0)
 
+    def clause_index(self, inputs: torch.Tensor) -> torch.Tensor:
+        """Which target the next token belongs to: the separators read so far."""
+        return (inputs == self.tokenizer.sep_id).long().cumsum(1).clamp(max=self.config.max_targets - 1)
+
+    def embed_answer(self, ids: torch.Tensor, clause: torch.Tensor) -> torch.Tensor:
+        """Answer tokens carry the keyframe embedding of the target they describe, the one its
+        image and gesture tokens carry, so clause i finds keyframe i's tokens by a dot product."""
+        return self.backbone.embed_tokens(ids) + self.keyframe[clause]
+
     # Training ------------------------------------------------------------------------------
 
-    def forward(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
-        """Teacher forcing: (logits at answer positions (B, A-1, V), loss on answer tokens only)."""
+    def forward(self, batch: dict) -> IntentOutput:
+        """Teacher forcing: logits at answer positions (B, A-1, V) and L_int, the cross-entropy
+        on answer tokens only (plus `depth_loss` times the depth error when that is on)."""
         prefix, pvalid = self.embed_prefix(batch)
         ans = batch["answer"]
-        x = torch.cat([prefix, self.backbone.embed_tokens(ans[:, :-1])], dim=1)
+        x = torch.cat([prefix, self.embed_answer(ans[:, :-1], self.clause_index(ans[:, :-1]))], dim=1)
         valid = torch.cat([pvalid, batch["answer_mask"][:, :-1]], dim=1)
         P = prefix.shape[1]
         h, _ = self.backbone(x, self.positions(valid), self.attention_mask(valid, P))
         logits = self.backbone.logits(h[:, P:]).float()
         target = ans[:, 1:].masked_fill(~batch["answer_mask"][:, 1:], -100)
-        loss = F.cross_entropy(logits.flatten(0, 1), target.flatten(), ignore_index=-100)
-        return logits, loss
+        answer_loss = F.cross_entropy(logits.flatten(0, 1), target.flatten(), ignore_index=-100)
+        if self.depth_head is None or "depth" not in batch:
+            return IntentOutput(logits, answer_loss, answer_loss)
+        B, K = batch["images"].shape[:2]
+        T = batch["depth"].shape[1]
+        pred = self.depth_head(h[:, :K * T]).float().view(B, K, T)
+        m = batch["depth_mask"][:, None].expand(B, K, T)
+        # Huber: the floor far behind the table is a few metres deep and must not outweigh it.
+        depth_loss = F.smooth_l1_loss(pred[m], batch["depth"][:, None].expand(B, K, T)[m], beta=0.5)
+        return IntentOutput(logits, answer_loss + self.config.depth_loss * depth_loss, answer_loss, depth_loss)
 
     # Inference -----------------------------------------------------------------------------
 
@@ -310,11 +352,13 @@ class IntentModel(nn.Module):
         n_prefix = valid.sum(1)
         grammar = AnswerGrammar(self.tokenizer, B, self.config.max_targets, device=dev)
         tok = torch.full((B,), self.tokenizer.bos_id, dtype=torch.long, device=dev)
+        clause = torch.zeros(B, dtype=torch.long, device=dev)
         out = []
         for t in range(self.config.max_answer - 1):
             valid = torch.cat([valid, torch.ones(B, 1, dtype=torch.bool, device=dev)], dim=1)
             mask = valid[:, None, None, :]                               # a new token sees all valid keys
-            h, cache = self.backbone(self.backbone.embed_tokens(tok[:, None]), (n_prefix + t)[:, None], mask, cache)
+            clause = (clause + (tok == self.tokenizer.sep_id).long()).clamp(max=self.config.max_targets - 1)
+            h, cache = self.backbone(self.embed_answer(tok[:, None], clause[:, None]), (n_prefix + t)[:, None], mask, cache)
             logits = self.backbone.logits(h[:, -1]).float().masked_fill(~grammar.mask(), float("-inf"))
             tok = logits.argmax(-1)
             out.append(tok)
@@ -324,15 +368,18 @@ class IntentModel(nn.Module):
         return torch.stack(out, dim=1), self.backbone.kv_pairs(cache), P
 
     @torch.no_grad()
-    def predict(self, keyframes: list[np.ndarray], gesture: np.ndarray, instruction: str) -> IntentPrediction:
+    def predict(self, keyframes: list[np.ndarray], gesture: np.ndarray, instruction: str,
+                intrinsics: Intrinsics | None = None) -> IntentPrediction:
         """The answer for one sample: RGB keyframes (any size, one per gesture vector), their
-        12-vectors (schemas/gesture.py, of the same image size) and the instruction."""
+        12-vectors (schemas/gesture.py, of the same image size), the instruction, and the
+        camera's intrinsics (a nominal pinhole when not given)."""
         if len(keyframes) == 0:
             raise UserError("predict needs at least one keyframe")
         h, w = keyframes[0].shape[:2]
         images = np.stack([letterbox(np.asarray(k), self.bins.input_size) for k in keyframes])
         from trainer.data import collate
-        ex = self.processor.example(images, np.asarray(gesture, dtype=np.float32).reshape(-1, G.DIM), instruction, (w, h))
+        ex = self.processor.example(images, np.asarray(gesture, dtype=np.float32).reshape(-1, G.DIM), instruction, (w, h),
+                                    intrinsics=intrinsics)
         dev = self.keyframe.device
         batch = {k: v.to(dev) for k, v in collate([ex], self.tokenizer.pad_id).items()}
         was = self.training

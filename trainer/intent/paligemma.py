@@ -93,6 +93,7 @@ class PaliGemmaBackbone(nn.Module):
             self.pg = PaliGemmaForConditionalGeneration(pg_cfg)
         text = self.pg.config.text_config
         self.d_model = text.hidden_size
+        self.patch = self.pg.config.vision_config.patch_size
         hf_tok = None
         if weights is not None and any((Path(weights) / f).exists() for f in ("tokenizer.json", "tokenizer.model")):
             from transformers import AutoTokenizer

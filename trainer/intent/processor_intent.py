@@ -17,8 +17,18 @@ import numpy as np
 
 from schemas import gesture as G
 from schemas.answer import AnswerTarget
+from schemas.scene import Intrinsics
 from schemas.tokens import CoordinateBins, Letterbox
 from trainer.tokenizer import Tokenizer
+
+
+NOMINAL_FOCAL = 0.72   # focal length / image width of a typical RGB-D camera (RealSense D435: 0.71)
+
+
+def nominal_intrinsics(image_size: tuple[int, int]) -> Intrinsics:
+    """A centred pinhole for images whose camera is unknown (e.g. `predict` on a frames folder)."""
+    w, h = image_size
+    return Intrinsics(NOMINAL_FOCAL * w, NOMINAL_FOCAL * w, (w - 1) / 2, (h - 1) / 2, w, h)
 
 
 @dataclass(frozen=True)
@@ -36,19 +46,20 @@ class Augment:
     saturation: float = 0.2
 
 
-def letterbox(image: np.ndarray, input_size: tuple[int, int]) -> np.ndarray:
-    """An RGB image of any size into the model input (aspect kept, centred, black bars).
+def letterbox(image: np.ndarray, input_size: tuple[int, int], interpolation: int = cv2.INTER_AREA) -> np.ndarray:
+    """An image of any size into the model input (aspect kept, centred, zero bars).
 
     `image` may be a decoded-at-reduced-size version of the original: the letterbox of the
-    original image size is what labels use, and a reduced image maps onto the same frame.
+    original image size is what labels use, and a reduced image maps onto the same frame. Depth
+    maps pass with INTER_NEAREST, so that holes (0) are not blended into valid depths.
     """
     h, w = image.shape[:2]
     lb = Letterbox.fit((w, h), input_size)
     W, H = input_size
-    out = np.zeros((H, W, 3), np.uint8)
+    out = np.zeros((H, W, *image.shape[2:]), image.dtype)
     cw, ch = round(w * lb.scale), round(h * lb.scale)
     x0, y0 = round(lb.offset_x), round(lb.offset_y)
-    out[y0:y0 + ch, x0:x0 + cw] = cv2.resize(image, (cw, ch), interpolation=cv2.INTER_AREA)
+    out[y0:y0 + ch, x0:x0 + cw] = cv2.resize(image, (cw, ch), interpolation=interpolation)
     return out
 
 
@@ -70,6 +81,27 @@ def warp(images: np.ndarray, M: np.ndarray) -> np.ndarray:
     """(k, H, W, 3) model-input images through the affine M; uncovered pixels are black."""
     H, W = images.shape[1:3]
     return np.stack([cv2.warpAffine(im, M, (W, H), flags=cv2.INTER_LINEAR, borderValue=(0, 0, 0)) for im in images])
+
+
+def warp_depth(depth: np.ndarray, M: np.ndarray) -> np.ndarray:
+    """The scene depth through the same affine as the images (nearest: no depths are invented
+    across object edges); uncovered pixels are 0 = missing."""
+    H, W = depth.shape
+    return cv2.warpAffine(depth.astype(np.float32), M, (W, H), flags=cv2.INTER_NEAREST, borderValue=0)
+
+
+def patch_depth(depth: np.ndarray, patch: int) -> tuple[np.ndarray, np.ndarray]:
+    """Mean valid depth of each `patch`-pixel square (raster order, like the image tokens),
+    normalised like the gesture depths, and whether at least half the square has depth."""
+    H, W = depth.shape
+    ph, pw = -(-H // patch), -(-W // patch)
+    d = np.zeros((ph * patch, pw * patch), np.float32)
+    d[:H, :W] = depth
+    blocks = d.reshape(ph, patch, pw, patch).transpose(0, 2, 1, 3).reshape(ph * pw, -1)
+    valid = blocks > 0
+    n = valid.sum(1)
+    mean = np.where(n > 0, (blocks * valid).sum(1) / np.maximum(n, 1), 0)
+    return ((mean - G.DEPTH_CENTRE_M) / G.DEPTH_SCALE_M).astype(np.float32), n >= valid.shape[1] / 2
 
 
 def colour_jitter(images: np.ndarray, rng: np.random.Generator, aug: Augment) -> np.ndarray:
@@ -97,21 +129,40 @@ class IntentProcessor:
     bins: CoordinateBins
     max_keyframes: int      # images per sample
     max_targets: int        # gesture tokens per sample (one per keyframe)
+    ray_samples: tuple[float, ...] = ()     # metres along the index ray beyond the tip, for φ
 
     @property
     def input_size(self) -> tuple[int, int]:
         return self.bins.input_size
 
-    def gesture_to_model(self, gesture: np.ndarray, image_size: tuple[int, int], M: np.ndarray | None) -> np.ndarray:
-        """(n, 12) vectors of the original image -> the same layout in the model-input frame, normalised."""
+    def gesture_to_model(self, gesture: np.ndarray, image_size: tuple[int, int], M: np.ndarray | None,
+                         intrinsics: Intrinsics | None = None) -> np.ndarray:
+        """(n, 12) vectors of the original image -> φ's input: the same layout in the model-input
+        frame, then the index ray's points at `ray_samples` metres beyond the tip (u/W, v/H,
+        depth each), all normalised. The ray comes from the keypoints back-projected with the
+        camera's intrinsics (a nominal pinhole when none are known)."""
         w, h = image_size
-        W, H = self.input_size
-        k = np.asarray(gesture, dtype=np.float64).reshape(len(gesture), len(G.KEYPOINTS), 3).copy()
-        xy = Letterbox.fit(image_size, self.input_size).to_model(k[..., :2] * np.array([w, h]))
+        k = np.asarray(gesture, dtype=np.float64).reshape(len(gesture), len(G.KEYPOINTS), 3)
+        pts = np.concatenate([k, self.ray_points(k, image_size, intrinsics)], axis=1)
+        xy = Letterbox.fit(image_size, self.input_size).to_model(pts[..., :2] * np.array([w, h]))
         if M is not None:
             xy = apply_affine(M, xy)
-        k[..., :2] = xy / np.array([W, H])
-        return G.normalize(k.reshape(len(gesture), G.DIM))
+        pts = np.concatenate([xy / np.array(self.input_size), pts[..., 2:]], axis=-1)
+        return G.normalize(pts.reshape(len(gesture), -1))
+
+    def ray_points(self, k: np.ndarray, image_size: tuple[int, int], K: Intrinsics | None) -> np.ndarray:
+        """(n, S, 3): for each keyframe, tip + s d (d the unit MCP -> tip direction in 3D) for s in
+        `ray_samples`, projected back to (u/W, v/H, depth)."""
+        w, h = image_size
+        K = K or nominal_intrinsics(image_size)
+        uv, z = k[..., :2] * np.array([w, h]), k[..., 2:]
+        P = np.concatenate([(uv - [K.cx, K.cy]) * z / [K.fx, K.fy], z], axis=-1)      # (n, 4, 3) camera frame
+        d = P[:, 3] - P[:, 1]
+        d /= np.maximum(np.linalg.norm(d, axis=-1, keepdims=True), 1e-9)
+        q = P[:, 3:4] + np.asarray(self.ray_samples)[None, :, None] * d[:, None]           # (n, S, 3)
+        zq = np.maximum(q[..., 2:], 1e-3)
+        uvq = q[..., :2] / zq * [K.fx, K.fy] + [K.cx, K.cy]
+        return np.concatenate([uvq / [w, h], zq], axis=-1)
 
     def targets_to_model(self, targets: list[AnswerTarget], image_size: tuple[int, int], M: np.ndarray | None) -> np.ndarray:
         xy = Letterbox.fit(image_size, self.input_size).to_model(np.array([[t.u, t.v] for t in targets]))
@@ -132,11 +183,14 @@ class IntentProcessor:
 
     def example(self, images: np.ndarray, gesture: np.ndarray, instruction: str, image_size: tuple[int, int],
                 targets: list[AnswerTarget] | None = None, rng: np.random.Generator | None = None,
-                aug: Augment | None = None) -> dict:
+                aug: Augment | None = None, intrinsics: Intrinsics | None = None,
+                depth: np.ndarray | None = None, patch: int = 16) -> dict:
         """One model example. `images`: (n, H, W, 3) letterboxed keyframes, one per gesture vector.
 
         With `rng` and `aug` the example is augmented; `targets` (original-image pixels) give the
-        answer tokens for training, and are left out at inference.
+        answer tokens for training, and are left out at inference. `depth` (H, W), the scene
+        depth letterboxed like the images, gives per-patch depth targets (`patch` pixels square)
+        for the auxiliary depth loss.
         """
         n = len(gesture)
         if n == 0 or len(images) != n:
@@ -151,9 +205,11 @@ class IntentProcessor:
             images = colour_jitter(images if M is None else warp(images, M), rng, aug)
         ex = {"images": np.ascontiguousarray(images.transpose(0, 3, 1, 2)),    # (k, 3, H, W) uint8
               "image_keyframe": keep.astype(np.int64),
-              "gesture": self.gesture_to_model(gesture, image_size, M),
+              "gesture": self.gesture_to_model(gesture, image_size, M, intrinsics),
               "text": np.array(self.tokenizer.encode_text(instruction), dtype=np.int64)}
         if targets is not None:
             xy = self.targets_to_model(targets, image_size, M)
             ex["answer"] = np.array(self.tokenizer.encode_answer(targets, self.bins, xy), dtype=np.int64)
+        if depth is not None:
+            ex["depth"], ex["depth_mask"] = patch_depth(depth if M is None else warp_depth(depth, M), patch)
         return ex
