@@ -238,3 +238,16 @@ def test_letterbox_of_a_reduced_decode_matches_the_full_image():
     full = letterbox(img, (192, 112)).astype(float)
     reduced = letterbox(img[::4, ::4], (192, 112)).astype(float)
     assert np.abs(full - reduced).mean() < 3.0
+
+
+def test_ray_points_are_the_projections_of_the_index_ray_beyond_the_tip():
+    scene = table_scene()
+    K = scene.intrinsics
+    target = (400.0, 200.0)
+    h = _pointing_vector(scene, target, hand_offset_m=(0.1, -0.1, -0.1), K=K)
+    proc = IntentProcessor(tokenizer(), CoordinateBins(256, (640, 360)), 3, 4, ray_samples=(0.0, 0.12))
+    k = h.reshape(1, 4, 3).astype(np.float64)
+    pts = proc.ray_points(k, (K.width, K.height), K)[0]                 # (2, 3): u/W, v/H, depth
+    np.testing.assert_allclose(pts[0], k[0, 3], atol=1e-6)             # s = 0 is the tip itself
+    # the tip is 0.12 m before the target along the ray (see _pointing_vector)
+    np.testing.assert_allclose(pts[1, :2] * (K.width, K.height), target, atol=0.05)

@@ -223,6 +223,9 @@ def collate(examples: list[dict], pad_id: int) -> dict:
     if "depth" in examples[0]:
         batch["depth"] = torch.from_numpy(np.stack([e["depth"] for e in examples]))
         batch["depth_mask"] = torch.from_numpy(np.stack([e["depth_mask"] for e in examples]))
+    if "ray_depth" in examples[0]:
+        batch["ray_depth"], _ = pad("ray_depth")
+        batch["ray_depth_mask"], _ = pad("ray_depth_mask")
     batch["text"], batch["text_mask"] = pad("text", pad_id)
     if "answer" in examples[0]:
         batch["answer"], batch["answer_mask"] = pad("answer", pad_id)

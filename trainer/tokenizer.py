@@ -6,7 +6,10 @@ what makes a from-scratch model trainable on a CPU. The vocabulary is built from
 and saved with the model. Coordinates use the `<locNNNN>` bins of `schemas/tokens.py`.
 
 An answer `pick red block (612, 334) ; place blue plate (880, 402)` becomes
-    pick red block <loc0122> <loc0118> ; place blue plate <loc0176> <loc0142> <eos>
+    pick <loc0122> <loc0118> red block ; place <loc0176> <loc0142> blue plate <eos>
+Coordinates come before the label, as in PaliGemma's detection answers: the label is then read
+off the image where the coordinates point, and the coordinates follow from the gesture alone,
+instead of both having to find the target at once.
 """
 from __future__ import annotations
 
@@ -69,7 +72,7 @@ class Tokenizer:
         for j, (t, b) in enumerate(zip(targets, bins.model_to_bins(model_xy))):
             if j:
                 out.append(self.sep_id)
-            out += [self.ids[t.verb]] + self.encode_text(t.label) + [self.loc_base + int(b[0]), self.loc_base + int(b[1])]
+            out += [self.ids[t.verb], self.loc_base + int(b[0]), self.loc_base + int(b[1])] + self.encode_text(t.label)
         return out + [self.eos_id]
 
     def decode_answer(self, ids, bins: CoordinateBins, image_size: tuple[int, int]) -> list[AnswerTarget]:
@@ -78,21 +81,25 @@ class Tokenizer:
         Well-formed input is what `AnswerGrammar` lets a decoder emit; a clause cut short (no
         second coordinate) is dropped.
         """
-        targets, verb, label, locs = [], None, [], []
+        targets, clause = [], []
+
+        def close():
+            verb = self.tokens[clause[0]] if clause and clause[0] in self.verb_ids else None
+            locs = [i - self.loc_base for i in clause[1:3] if self.is_loc(i)]
+            if verb is not None and len(locs) == 2:
+                u, v = bins.to_pixels(np.array(locs), image_size)
+                label = " ".join(self.tokens[i] for i in clause[3:] if not self.is_loc(i))
+                targets.append(AnswerTarget(verb, label, float(u), float(v)))
+
         for i in [int(i) for i in ids]:
             if i in (self.eos_id, self.pad_id):
                 break
             if i == self.sep_id:
-                verb, label, locs = None, [], []
-            elif self.is_loc(i):
-                locs.append(i - self.loc_base)
-                if len(locs) == 2 and verb is not None:
-                    u, v = bins.to_pixels(np.array(locs), image_size)
-                    targets.append(AnswerTarget(verb, " ".join(label), float(u), float(v)))
-            elif verb is None and i in self.verb_ids:
-                verb = self.tokens[i]
+                close()
+                clause = []
             elif i != self.bos_id:
-                label.append(self.tokens[i])
+                clause.append(i)
+        close()
         return targets
 
     def save(self, path: str | Path) -> None:
@@ -106,13 +113,13 @@ class Tokenizer:
 
 
 class AnswerGrammar:
-    """Which token may come next so that the answer parses: `verb label+ loc loc (; ...)* <eos>`.
+    """Which token may come next so that the answer parses: `verb loc loc label+ (; ...)* <eos>`.
 
     Tracks one state per sequence of a batch; `mask()` gives the allowed next tokens, `step(ids)`
     advances. Labels are 1..max_label_words label words; at most max_targets clauses.
     """
 
-    VERB, LABEL1, LABEL_OR_X, Y, SEP_OR_EOS, DONE = range(6)
+    VERB, X, Y, LABEL1, LABEL_OR_END, DONE = range(6)
 
     def __init__(self, tok: Tokenizer, batch: int, max_targets: int, max_label_words: int = 4,
                  device: torch.device | str = "cpu"):
@@ -120,15 +127,13 @@ class AnswerGrammar:
         V = tok.size
         m = torch.zeros(6, V, dtype=torch.bool)
         m[self.VERB, tok.verb_ids] = True
-        m[self.LABEL1, tok.label_ids] = True
-        m[self.LABEL_OR_X, tok.label_ids] = True
-        m[self.LABEL_OR_X, tok.loc_base:] = True
+        m[self.X, tok.loc_base:] = True
         m[self.Y, tok.loc_base:] = True
-        m[self.SEP_OR_EOS, [tok.sep_id, tok.eos_id]] = True
+        m[self.LABEL1, tok.label_ids] = True
+        m[self.LABEL_OR_END, tok.label_ids] = True
+        m[self.LABEL_OR_END, [tok.sep_id, tok.eos_id]] = True
         m[self.DONE, tok.pad_id] = True
         self._masks = m.to(device)
-        self._loc_only = torch.zeros(V, dtype=torch.bool, device=device)
-        self._loc_only[tok.loc_base:] = True
         self.state = torch.full((batch,), self.VERB, dtype=torch.long, device=device)
         self.label_len = torch.zeros(batch, dtype=torch.long, device=device)
         self.clauses = torch.zeros(batch, dtype=torch.long, device=device)
@@ -139,22 +144,23 @@ class AnswerGrammar:
 
     def mask(self) -> torch.Tensor:
         m = self._masks[self.state].clone()
-        full = (self.state == self.LABEL_OR_X) & (self.label_len >= self.max_label_words)
-        m[full] = self._loc_only
-        last = (self.state == self.SEP_OR_EOS) & (self.clauses >= self.max_targets)
-        m[last, self.tok.sep_id] = False
+        end = self.state == self.LABEL_OR_END
+        m[end & (self.label_len >= self.max_label_words), :] = False        # label full: end the clause
+        m[end & (self.label_len >= self.max_label_words), self.tok.eos_id] = True
+        m[end & (self.label_len >= self.max_label_words) & (self.clauses + 1 < self.max_targets), self.tok.sep_id] = True
+        m[end & (self.clauses + 1 >= self.max_targets), self.tok.sep_id] = False   # the last clause allowed
         return m
 
     def step(self, ids: torch.Tensor) -> None:
         t, s = self.tok, self.state
-        is_loc = ids >= t.loc_base
         new = s.clone()
-        new[s == self.VERB] = self.LABEL1
-        new[s == self.LABEL1] = self.LABEL_OR_X
-        new[(s == self.LABEL_OR_X) & is_loc] = self.Y
-        new[s == self.Y] = self.SEP_OR_EOS
-        new[(s == self.SEP_OR_EOS) & (ids == t.sep_id)] = self.VERB
-        new[(s == self.SEP_OR_EOS) & (ids == t.eos_id)] = self.DONE
-        self.label_len = torch.where(s == self.VERB, 0, self.label_len + ((s == self.LABEL1) | ((s == self.LABEL_OR_X) & ~is_loc)).long())
-        self.clauses = self.clauses + (s == self.Y).long()
+        new[s == self.VERB] = self.X
+        new[s == self.X] = self.Y
+        new[s == self.Y] = self.LABEL1
+        new[s == self.LABEL1] = self.LABEL_OR_END
+        new[(s == self.LABEL_OR_END) & (ids == t.sep_id)] = self.VERB
+        new[(s == self.LABEL_OR_END) & (ids == t.eos_id)] = self.DONE
+        word = (s == self.LABEL1) | ((s == self.LABEL_OR_END) & (ids != t.sep_id) & (ids != t.eos_id))
+        self.label_len = torch.where(s == self.VERB, 0, self.label_len + word.long())
+        self.clauses = self.clauses + ((s == self.LABEL_OR_END) & (ids == t.sep_id)).long()
         self.state = new

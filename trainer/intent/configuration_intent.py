@@ -21,8 +21,10 @@ class IntentConfig:
     max_targets: int = 4                    # gesture tokens per sample: one per keyframe
     gesture_tokens: bool = True             # the φ tokens; False is the paper's "w/o gesture MLP"
     gesture_hidden: int = 256               # φ's hidden width
-    ray_samples: tuple[float, ...] = (0.06, 0.1, 0.14, 0.18, 0.22, 0.26)   # φ also reads the index ray
-                                            # at these distances beyond the tip (metres); () = the 12-vector only
+    # Points of the index ray beyond the fingertip (metres): φ reads them, and each becomes a ray
+    # token with the image feature under it. () = φ reads the 12-vector only.
+    ray_samples: tuple[float, ...] = tuple(round(0.03 + 0.02 * i, 2) for i in range(16))
+    ray_tokens: bool = True
     depth_loss: float = 0.0                 # weight of the auxiliary per-patch scene-depth loss (0 = off)
     fourier_freqs: int = 8                  # sin/cos frequencies for positions in [0, 1]
     max_answer: int = 32                    # answer tokens, <bos> and <eos> included

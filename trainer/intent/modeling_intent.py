@@ -86,6 +86,7 @@ class ImageEncoder(nn.Module):
         super().__init__()
         chans = (3, *cfg.cnn_channels)
         self.stages = nn.Sequential(*[ConvStage(a, b) for a, b in zip(chans[:-1], chans[1:])])
+        self.fmap_channels = chans[-2]
         self.proj = nn.Linear(chans[-1], cfg.d_model)
         self.fourier = fourier
         self.pos = nn.Linear(2 * fourier.dim + 5, cfg.d_model)
@@ -95,10 +96,12 @@ class ImageEncoder(nn.Module):
         centres = torch.stack([(gx.flatten() + 0.5) * s / W, (gy.flatten() + 0.5) * s / H], dim=-1)
         self.register_buffer("centres", centres, persistent=False)      # (T, 2) in [0, 1]
 
-    def forward(self, images: torch.Tensor) -> torch.Tensor:            # (N, 3, H, W) in [-1, 1]
-        f = self.stages(images).flatten(2).transpose(1, 2)             # (N, T, C)
+    def forward(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:   # (N, 3, H, W) in [-1, 1]
+        """(tokens (N, T, d), the stride-s/2 feature map (N, C, H', W') that ray tokens sample)."""
+        fmap = self.stages[:-1](images)
+        f = self.stages[-1](fmap).flatten(2).transpose(1, 2)           # (N, T, C)
         pos = self.pos(torch.cat([self.fourier(self.centres).flatten(-2), quadratic(self.centres)], dim=-1))
-        return self.proj(f) + pos
+        return self.proj(f) + pos, fmap
 
 
 class GestureEncoder(nn.Module):
@@ -122,6 +125,35 @@ class GestureEncoder(nn.Module):
         k = h.unflatten(-1, (-1, 3))
         xy01 = (k[..., :2] + 1) / 2                                     # back to [0, 1] of the input
         return self.mlp(torch.cat([h, self.fourier(xy01).flatten(-3)], dim=-1))
+
+
+class RayEncoder(nn.Module):
+    """Tokens at points along each keyframe's index ray, `ray_samples` metres beyond the tip.
+
+    Each carries the image feature under the point (bilinear, from the image encoder's feature
+    map), where the point is (γ and the quadratic terms) and how deep the ray is there. Where the
+    ray meets the surface is where its depth reaches the surface's depth, so the answer is a choice
+    among these tokens, and its coordinates are the chosen token's position.
+    """
+
+    def __init__(self, cfg: IntentConfig, channels: int, d: int, fourier: FourierFeatures):
+        super().__init__()
+        self.fourier, self.n = fourier, len(cfg.ray_samples)
+        W, H = cfg.input_size
+        self.register_buffer("half_pixel", torch.tensor([1.0 / W, 1.0 / H]), persistent=False)
+        self.feat = nn.Linear(channels, d)
+        self.pos = nn.Linear(2 * fourier.dim + 5 + 1, d)
+        self.sample = nn.Parameter(torch.zeros(self.n, d))             # which distance along the ray
+
+    def forward(self, fmap: torch.Tensor, gesture: torch.Tensor) -> torch.Tensor:
+        """fmap (B, n, C, h, w): each keyframe's feature map; gesture (B, n, 3 (4 + S)) -> (B, n S, d)."""
+        B, n = gesture.shape[:2]
+        pts = gesture.unflatten(-1, (-1, 3))[:, :, -self.n:]           # (B, n, S, 3), xy in [-1, 1]
+        grid = (pts[..., :2] + self.half_pixel).flatten(0, 1).unsqueeze(2)   # pixel centres, grid_sample's way
+        f = F.grid_sample(fmap.flatten(0, 1), grid, align_corners=False).squeeze(-1).transpose(1, 2)
+        xy01 = (pts[..., :2] + 1) / 2
+        where = torch.cat([self.fourier(xy01).flatten(-2), quadratic(xy01), pts[..., 2:]], dim=-1)
+        return (self.feat(f).unflatten(0, (B, n)) + self.pos(where) + self.sample).flatten(1, 2)
 
 
 # --- the small backbone: a pre-norm transformer with rotary positions -------------------------
@@ -175,6 +207,7 @@ class SmallBackbone(nn.Module):
     def __init__(self, cfg: IntentConfig, tok: Tokenizer, fourier: FourierFeatures):
         super().__init__()
         self.cfg, self.d_model, self.patch = cfg, cfg.d_model, cfg.patch_stride
+        self.fmap_channels = cfg.cnn_channels[-2]
         self.words = nn.Embedding(tok.loc_base, cfg.d_model)
         self.fourier = fourier
         self.loc_proj = nn.Linear(fourier.dim, cfg.d_model)
@@ -257,6 +290,8 @@ class IntentModel(nn.Module):
         self.backbone = backbone
         d = backbone.d_model
         self.gesture_encoder = GestureEncoder(config, d, fourier) if config.gesture_tokens else None
+        self.ray_encoder = RayEncoder(config, backbone.fmap_channels, d, fourier) \
+            if config.gesture_tokens and config.ray_tokens and config.ray_samples else None
         # Which keyframe an image or gesture token belongs to; zero at the start, so a pretrained
         # backbone first sees its own embeddings unchanged.
         self.keyframe = nn.Parameter(torch.zeros(config.max_targets, d))
@@ -272,15 +307,23 @@ class IntentModel(nn.Module):
         images = batch["images"]
         B, K = images.shape[:2]
         px = images.flatten(0, 1).float() / 127.5 - 1.0                # uint8 -> [-1, 1] (SigLIP's range)
-        img = self.backbone.embed_images(px.to(self.keyframe.dtype)).unflatten(0, (B, K))   # (B, K, T, d)
-        img = img + self.keyframe[batch["image_keyframe"]].unsqueeze(2)
+        img, fmap = self.backbone.embed_images(px.to(self.keyframe.dtype))
+        img = img.unflatten(0, (B, K)) + self.keyframe[batch["image_keyframe"]].unsqueeze(2)     # (B, K, T, d)
         parts = [img.flatten(1, 2)]
         valid = [torch.ones(B, img.shape[1] * img.shape[2], dtype=torch.bool, device=images.device)]
         if self.gesture_encoder is not None:
-            n = batch["gesture"].shape[1]
-            z = self.gesture_encoder(batch["gesture"].to(self.keyframe.dtype)) + self.keyframe[:n]
-            parts.append(z)
+            g = batch["gesture"].to(self.keyframe.dtype)
+            n = g.shape[1]
+            parts.append(self.gesture_encoder(g) + self.keyframe[:n])
             valid.append(batch["gesture_mask"])
+            if self.ray_encoder is not None:
+                # A keyframe without an image of its own reads the nearest one that has one: the
+                # scene is the same, only the hand moved.
+                slot = (torch.arange(n, device=g.device)[None, :, None] - batch["image_keyframe"][:, None, :]).abs().argmin(-1)
+                fm = fmap.unflatten(0, (B, K))[torch.arange(B, device=g.device)[:, None], slot]   # (B, n, C, h, w)
+                rays = self.ray_encoder(fm, g) + self.keyframe[:n].repeat_interleave(self.ray_encoder.n, 0)
+                parts.append(rays)
+                valid.append(batch["gesture_mask"].repeat_interleave(self.ray_encoder.n, 1))
         parts.append(self.backbone.embed_tokens(batch["text"]))
         valid.append(batch["text_mask"])
         return torch.cat(parts, dim=1), torch.cat(valid, dim=1)
@@ -330,10 +373,15 @@ class IntentModel(nn.Module):
             return IntentOutput(logits, answer_loss, answer_loss)
         B, K = batch["images"].shape[:2]
         T = batch["depth"].shape[1]
-        pred = self.depth_head(h[:, :K * T]).float().view(B, K, T)
-        m = batch["depth_mask"][:, None].expand(B, K, T)
+        pred = [self.depth_head(h[:, :K * T]).float().view(B, K, T)[batch["depth_mask"][:, None].expand(B, K, T)]]
+        true = [batch["depth"][:, None].expand(B, K, T)[batch["depth_mask"][:, None].expand(B, K, T)]]
+        if self.ray_encoder is not None:
+            n, S = batch["gesture"].shape[1], self.ray_encoder.n
+            start = K * T + n                                              # ray tokens follow the gesture tokens
+            pred.append(self.depth_head(h[:, start:start + n * S]).float().squeeze(-1)[batch["ray_depth_mask"].flatten(1)])
+            true.append(batch["ray_depth"].flatten(1)[batch["ray_depth_mask"].flatten(1)])
         # Huber: the floor far behind the table is a few metres deep and must not outweigh it.
-        depth_loss = F.smooth_l1_loss(pred[m], batch["depth"][:, None].expand(B, K, T)[m], beta=0.5)
+        depth_loss = F.smooth_l1_loss(torch.cat(pred), torch.cat(true), beta=0.5)
         return IntentOutput(logits, answer_loss + self.config.depth_loss * depth_loss, answer_loss, depth_loss)
 
     # Inference -----------------------------------------------------------------------------

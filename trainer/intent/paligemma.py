@@ -94,14 +94,18 @@ class PaliGemmaBackbone(nn.Module):
         text = self.pg.config.text_config
         self.d_model = text.hidden_size
         self.patch = self.pg.config.vision_config.patch_size
+        self.fmap_channels = text.hidden_size
         hf_tok = None
         if weights is not None and any((Path(weights) / f).exists() for f in ("tokenizer.json", "tokenizer.model")):
             from transformers import AutoTokenizer
             hf_tok = AutoTokenizer.from_pretrained(weights, local_files_only=True)
         self.register_buffer("id_map", _id_map(tok, text.vocab_size, hf_tok))
 
-    def embed_images(self, images: torch.Tensor) -> torch.Tensor:
-        return self.pg.model.get_image_features(images).pooler_output
+    def embed_images(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(SigLIP + projector tokens (N, T, d), the same as a (N, d, g, g) map for ray tokens)."""
+        tokens = self.pg.model.get_image_features(images).pooler_output
+        g = int(round(tokens.shape[1] ** 0.5))
+        return tokens, tokens.transpose(1, 2).unflatten(-1, (g, g))
 
     def embed_tokens(self, ids: torch.Tensor) -> torch.Tensor:
         return self.pg.model.language_model.embed_tokens(self.id_map[ids])

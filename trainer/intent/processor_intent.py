@@ -104,6 +104,15 @@ def patch_depth(depth: np.ndarray, patch: int) -> tuple[np.ndarray, np.ndarray]:
     return ((mean - G.DEPTH_CENTRE_M) / G.DEPTH_SCALE_M).astype(np.float32), n >= valid.shape[1] / 2
 
 
+def depth_at(depth: np.ndarray, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The depth under model-input pixels xy (..., 2), normalised, and where it is known."""
+    H, W = depth.shape
+    j, i = np.round(xy[..., 0]).astype(int), np.round(xy[..., 1]).astype(int)
+    inside = (j >= 0) & (j < W) & (i >= 0) & (i < H)
+    z = np.where(inside, depth[i.clip(0, H - 1), j.clip(0, W - 1)], 0)
+    return ((z - G.DEPTH_CENTRE_M) / G.DEPTH_SCALE_M).astype(np.float32), inside & (z > 0)
+
+
 def colour_jitter(images: np.ndarray, rng: np.random.Generator, aug: Augment) -> np.ndarray:
     """One brightness, contrast and saturation change for all keyframes of a sample (one camera)."""
     x = images.astype(np.float32)
@@ -211,5 +220,9 @@ class IntentProcessor:
             xy = self.targets_to_model(targets, image_size, M)
             ex["answer"] = np.array(self.tokenizer.encode_answer(targets, self.bins, xy), dtype=np.int64)
         if depth is not None:
-            ex["depth"], ex["depth_mask"] = patch_depth(depth if M is None else warp_depth(depth, M), patch)
+            d = depth if M is None else warp_depth(depth, M)
+            ex["depth"], ex["depth_mask"] = patch_depth(d, patch)
+            if self.ray_samples:
+                ray = ex["gesture"].reshape(n, -1, 3)[:, -len(self.ray_samples):]
+                ex["ray_depth"], ex["ray_depth_mask"] = depth_at(d, (ray[..., :2] + 1) / 2 * np.array(self.input_size))
         return ex
