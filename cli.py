@@ -279,6 +279,8 @@ def predict(
     gesture: Optional[Path] = typer.Option(None, "--gesture", help="...a JSON list of their 12-vectors "
                                            "(schemas/gesture.py)..."),
     instruction: Optional[str] = typer.Option(None, "--instruction", help="...and the instruction."),
+    intrinsics: Optional[str] = typer.Option(None, "--intrinsics", help="With --frames: the camera's fx,fy,cx,cy "
+                                             "(default: a nominal pinhole)."),
     keypoints: str = typer.Option("gt", "--keypoints", help="With --sample: gesture keypoint source."),
     out: Path = typer.Option(Path("prediction.png"), "--out", help="PNG with predicted (red rings) and true targets."),
 ):
@@ -287,7 +289,7 @@ def predict(
     if sample is not None:
         result = P.predict_sample(ckpt, sample, out, keypoints=keypoints)
     else:
-        result = P.predict_frames(ckpt, frames, gesture, instruction, out)
+        result = P.predict_frames(ckpt, frames, gesture, instruction, out, _parse_intrinsics(intrinsics))
     typer.echo(f"instruction: {result['instruction']}")
     typer.echo(f"answer:      {result['answer']}")
     if result.get("true"):

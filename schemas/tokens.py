@@ -10,24 +10,16 @@ Pixels follow `schemas/scene.py`: pixel centres at integer coordinates, so the i
 """
 from __future__ import annotations
 
-import re
 from dataclasses import dataclass
 
 import numpy as np
 
 DEFAULT_BINS = 256
 MAX_BINS = 1024           # PaliGemma's <loc0000> .. <loc1023>
-_LOC = re.compile(r"^<loc(\d{4})>$")
 
 
 def loc_token(b: int) -> str:
     return f"<loc{b:04d}>"
-
-
-def parse_loc_token(token: str) -> int | None:
-    """The bin of a `<locNNNN>` token, None for any other token."""
-    m = _LOC.match(token)
-    return int(m.group(1)) if m else None
 
 
 @dataclass(frozen=True)
@@ -46,11 +38,6 @@ class Letterbox:
         (w, h), (W, H) = image_size, input_size
         s = min(W / w, H / h)
         return cls(s, (W - w * s) / 2, (H - h * s) / 2)
-
-    def matrix(self) -> np.ndarray:
-        """2x3 affine from original pixels to model-input pixels (for cv2.warpAffine)."""
-        s = self.scale
-        return np.array([[s, 0, self.offset_x + 0.5 * s - 0.5], [0, s, self.offset_y + 0.5 * s - 0.5]])
 
     def to_model(self, uv: np.ndarray) -> np.ndarray:
         uv = np.asarray(uv, dtype=np.float64)

@@ -10,7 +10,7 @@ import torch
 from dataengine.geometry import backproject, project
 from schemas import gesture as G
 from schemas.answer import AnswerTarget, format_answer, parse_answer
-from schemas.tokens import CoordinateBins, Letterbox, parse_loc_token
+from schemas.tokens import CoordinateBins, Letterbox
 from synthetic import table_scene
 from trainer.baseline import candidate_centres, pointed_candidate
 from trainer.data import collate
@@ -55,7 +55,7 @@ def test_answer_tokens_round_trip_to_the_answer_text():
     xy = Letterbox.fit((1280, 720), bins.input_size).to_model(np.array([[t.u, t.v] for t in targets]))
     ids = tok.encode_answer(targets, bins, xy)
     assert tok.token(ids[0]) == "<bos>" and tok.token(ids[-1]) == "<eos>"
-    assert [parse_loc_token(tok.token(i)) is not None for i in ids].count(True) == 4
+    assert [tok.token(i) for i in ids if tok.is_loc(i)] == [f"<loc{b:04d}>" for b in bins.model_to_bins(xy).flatten()]
     back = tok.decode_answer(ids[1:], bins, (1280, 720))
     assert [(t.verb, t.label) for t in back] == [(t.verb, t.label) for t in targets]
     half = bins.half_bin_pixels((1280, 720))

@@ -8,6 +8,7 @@ from __future__ import annotations
 import json
 import shutil
 
+import cv2
 import numpy as np
 import pytest
 import torch
@@ -36,11 +37,11 @@ def tiny(data, out, **kw):
 
 
 def test_a_few_steps_lower_the_loss(data, tmp_path):
-    r = T.train(tiny(data, tmp_path / "run", steps=25), progress=False)
+    r = T.train(tiny(data, tmp_path / "run", steps=30), progress=False)
     loss = [h["loss"] for h in r["history"]]
     assert np.mean(loss[-5:]) < 0.75 * np.mean(loss[:5])
     ck = tmp_path / "run" / "checkpoints"
-    assert (ck / "last").resolve().name == "000025"
+    assert (ck / "last").resolve().name == "000030"
     for f in ("pretrained_model/config.json", "pretrained_model/model.safetensors", "training_state/state.pt"):
         assert (ck / "last" / f).exists()
     assert (tmp_path / "run" / "loss.png").stat().st_size > 0
@@ -121,6 +122,17 @@ def test_cli_trains_evaluates_and_predicts(data, tmp_path):
                                      "--out", str(tmp_path / "p.png")])
     assert r.exit_code == 0, r.output
     assert "answer:" in r.output and (tmp_path / "p.png").stat().st_size > 0
+    # the same sample as a frames folder, its gesture vectors and instruction
+    s = dataengine.read_sample(data, 1)
+    (tmp_path / "frames").mkdir()
+    for j, im in enumerate(s.keyframe_images()):
+        cv2.imwrite(str(tmp_path / "frames" / f"{j:02d}.png"), im[:, :, ::-1])
+    (tmp_path / "g.json").write_text(json.dumps(s.label["gesture"]["features"]))
+    r2 = runner.invoke(cli.gestrain, ["predict", "--ckpt", str(tmp_path / "run"), "--frames", str(tmp_path / "frames"),
+                                      "--gesture", str(tmp_path / "g.json"), "--instruction", s.label["instruction"],
+                                      "--out", str(tmp_path / "p2.png")])
+    assert r2.exit_code == 0, r2.output
+    assert (tmp_path / "p2.png").stat().st_size > 0 and "answer:" in r2.output
 
 
 def _rewrite_with_version(shard, version, monkeypatch):

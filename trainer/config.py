@@ -50,9 +50,10 @@ class TrainConfig:
 
 
 PRESETS: dict[str, dict] = {
-    # Trained in about an hour on 2 CPU cores (README, "Stage 1"): 192x112 inputs, stride-16 CNN,
-    # 4 layers of width 192.
-    "sim-cpu": {},
+    # An hour on 2 CPU cores (README, "Stage 1"): 192x112 inputs, stride-16 CNN, 4 layers of
+    # width 192, ray tokens and the depth loss; about 1.8 s per step on an idle machine.
+    "sim-cpu": {"steps": 1900, "warmup": 150, "save_every": 190, "val_every": 190, "max_minutes": 60.0,
+                "model": {"depth_loss": 1.0}},
     # A GPU: bigger model and batch, bf16.
     "sim-gpu": {"batch_size": 128, "lr": 1e-3, "steps": 20000, "workers": 8, "threads": 8,
                 "model": {"input_size": (256, 144), "d_model": 384, "n_layers": 8, "n_heads": 6,
@@ -61,7 +62,8 @@ PRESETS: dict[str, dict] = {
     "tiny": {"batch_size": 8, "steps": 30, "warmup": 5, "lr": 3e-3, "ema": 0.0, "workers": 0, "log_every": 5,
              "save_every": 1000, "val_every": 0, "val_samples": 16,
              "model": {"input_size": (96, 56), "d_model": 64, "n_layers": 2, "n_heads": 2,
-                       "gesture_hidden": 64, "cnn_channels": (16, 32, 64)}},
+                       "gesture_hidden": 64, "cnn_channels": (16, 32, 64),
+                       "ray_samples": tuple(round(0.03 + 0.04 * i, 2) for i in range(8))}},
 }
 
 

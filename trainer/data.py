@@ -176,7 +176,7 @@ class IntentDataset(torch.utils.data.Dataset):
         ex = self.processor.example(np.asarray(self.cache.keyframes(i)), gesture_vectors(rec, self.keypoints, self.seed),
                                     rec["instruction"], tuple(rec["image_size"]), answer_targets(rec), rng,
                                     self.augment, Intrinsics.from_dict(rec["intrinsics"]),
-                                    self.cache.depth(i) if self.depth_patch else None, self.depth_patch or 16)
+                                    self.cache.depth(i) if self.depth_patch else None, self.depth_patch)
         ex["index"] = j
         return ex
 
@@ -204,10 +204,10 @@ def batches(dataset: IntentDataset, batch_size: int, seed: int, epoch: int, shuf
 def collate(examples: list[dict], pad_id: int) -> dict:
     """Pad to the batch: gesture tokens, instruction and answer tokens get masks; images have the
     same count in a batch (see `batches`)."""
-    def pad(key, value=0, dtype=None):
+    def pad(key, value=0):
         L = max(len(e[key]) for e in examples)
         first = np.asarray(examples[0][key])
-        out = np.full((len(examples), L, *first.shape[1:]), value, dtype=dtype or first.dtype)
+        out = np.full((len(examples), L, *first.shape[1:]), value, dtype=first.dtype)
         mask = np.zeros((len(examples), L), bool)
         for b, e in enumerate(examples):
             out[b, :len(e[key])] = e[key]

@@ -28,6 +28,9 @@ from trainer.keypoints import gesture_vectors
 from trainer.train import checkpoint_model_dir
 
 
+VERB_ROLE = {"pick": OBJECT, "place": PLACE}
+
+
 def assign(point: tuple[float, float], boxes: np.ndarray, roles: list[str] | None = None, verb: str = "point") -> int:
     """The candidate a pointed pixel names: smallest box containing it, else the nearest box.
 
@@ -48,9 +51,6 @@ def assign(point: tuple[float, float], boxes: np.ndarray, roles: list[str] | Non
     du = np.maximum(np.maximum(b[:, 0] - u, 0), u - b[:, 2])
     dv = np.maximum(np.maximum(b[:, 1] - v, 0), v - b[:, 3])
     return int(np.argmin(np.where(eligible, du ** 2 + dv ** 2, np.inf)))
-
-
-VERB_ROLE = {"pick": OBJECT, "place": PLACE}
 
 
 def score(predicted: list[int], true: list[int]) -> tuple[bool, float]:

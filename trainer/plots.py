@@ -14,6 +14,14 @@ def _pyplot():
     return plt
 
 
+def _ema(x: np.ndarray, a: float = 0.05) -> np.ndarray:
+    out, acc = np.empty_like(x), x[0]
+    for i, v in enumerate(x):
+        acc = (1 - a) * acc + a * v
+        out[i] = acc
+    return out
+
+
 def _save(plt, fig, ax, out, xlabel: str, ylabel: str) -> Path:
     ax.set_xlabel(xlabel)
     ax.set_ylabel(ylabel)
@@ -26,25 +34,24 @@ def _save(plt, fig, ax, out, xlabel: str, ylabel: str) -> Path:
 
 
 def loss_curves(log_jsonl: str | Path, out: str | Path) -> Path:
-    """Train loss per step (raw and an exponential moving average) and val loss, log scale."""
+    """The answer cross-entropy per step (raw and an exponential moving average), on held-out
+    samples, and the auxiliary depth loss when it is on; log scale."""
     recs = [json.loads(line) for line in Path(log_jsonl).read_text().splitlines() if line.strip()]
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(7, 4), dpi=110)
     if recs:
         steps = np.array([r["step"] for r in recs])
-        loss = np.array([r["loss"] for r in recs])
-        smooth = np.empty_like(loss)
-        acc = loss[0]
-        for i, v in enumerate(loss):
-            acc = 0.95 * acc + 0.05 * v
-            smooth[i] = acc
-        ax.plot(steps, loss, color="tab:blue", alpha=0.25, lw=0.8, label="train")
-        ax.plot(steps, smooth, color="tab:blue", lw=1.6, label="train (smoothed)")
+        loss = np.array([r.get("answer_loss", r["loss"]) for r in recs])
+        ax.plot(steps, loss, color="tab:blue", alpha=0.25, lw=0.8, label="train (answer)")
+        ax.plot(steps, _ema(loss), color="tab:blue", lw=1.6, label="train (smoothed)")
+        if "depth_loss" in recs[-1]:
+            depth = np.array([r.get("depth_loss", np.nan) for r in recs])
+            ax.plot(steps, _ema(depth), color="tab:green", lw=1.2, ls="--", label="depth loss (train, smoothed)")
         val = [(r["step"], r["val_loss"]) for r in recs if "val_loss" in r]
         if val:
-            ax.plot(*zip(*val), "o-", color="tab:orange", lw=1.4, ms=3, label="val")
+            ax.plot(*zip(*val), "o-", color="tab:orange", lw=1.4, ms=3, label="val (answer)")
         ax.set_yscale("log")
-    return _save(plt, fig, ax, out, "step", "cross-entropy on answer tokens")
+    return _save(plt, fig, ax, out, "step", "loss")
 
 
 def learning_curve(points: list[dict], out: str | Path, key: str = "accuracy") -> Path:

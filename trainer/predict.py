@@ -12,6 +12,7 @@ from dataengine.errors import UserError
 from dataengine.inspect import write_png
 from dataengine.shards import Dataset
 from schemas import gesture as G
+from schemas.scene import Intrinsics
 from trainer.data import stage1_record
 from trainer.evaluate import draw_prediction
 from trainer.intent.modeling_intent import IntentModel
@@ -40,7 +41,7 @@ def predict_sample(ckpt, spec: str, out: str | Path, keypoints: str = "gt") -> d
         ds.close()
     rec = stage1_record(s.label)
     images = s.keyframe_images()
-    pred = model.predict(images, gesture_vectors(rec, keypoints), rec["instruction"])
+    pred = model.predict(images, gesture_vectors(rec, keypoints), rec["instruction"], s.intrinsics)
     k = s.label["keyframes"][-1]
     rows = [[t.verb, t.label, t.u, t.v] for t in pred.targets]
     png = write_png(out, draw_prediction(images[-1], s.label, rows, s.landmarks_px[k], s.visible[k]))
@@ -48,7 +49,10 @@ def predict_sample(ckpt, spec: str, out: str | Path, keypoints: str = "gt") -> d
             "targets": rows}
 
 
-def predict_frames(ckpt, frames: Path | None, gesture: Path | None, instruction: str | None, out) -> dict:
+def predict_frames(ckpt, frames: Path | None, gesture: Path | None, instruction: str | None, out,
+                   intrinsics: dict | None = None) -> dict:
+    """Keyframe images (sorted by name), their 12-vectors (a JSON list), the instruction, and
+    optionally the camera's fx, fy, cx, cy (a nominal pinhole otherwise)."""
     if frames is None or gesture is None or instruction is None:
         raise UserError("give --sample SHARD:INDEX, or all of --frames DIR, --gesture FILE and --instruction TEXT")
     files = sorted(p for p in Path(frames).glob("*") if p.suffix.lower() in (".png", ".jpg", ".jpeg"))
@@ -66,7 +70,11 @@ def predict_frames(ckpt, frames: Path | None, gesture: Path | None, instruction:
         raise UserError(f"{gesture}: not a JSON list of 12-vectors ({e})") from None
     if h.ndim != 2 or h.shape != (len(images), G.DIM):
         raise UserError(f"{gesture}: need {len(images)} vectors of {G.DIM} numbers (one per keyframe), got {h.shape}")
-    pred = _load(ckpt).predict(images, h, instruction)
+    K = None
+    if intrinsics is not None:
+        hgt, w = images[0].shape[:2]
+        K = Intrinsics(**intrinsics, width=w, height=hgt)
+    pred = _load(ckpt).predict(images, h, instruction, K)
     rows = [[t.verb, t.label, t.u, t.v] for t in pred.targets]
     png = write_png(out, draw_prediction(images[-1], {"targets": []}, rows))
     return {"instruction": instruction, "answer": pred.text, "png": str(png), "targets": rows}

@@ -204,7 +204,11 @@ def _run(cfg: TrainConfig, resume: bool, progress: bool) -> dict:
 
     if not resume:
         cfg = replace(cfg, model=_model_config(cfg))
+    if world > 1 and not main:
+        torch.distributed.barrier()          # rank 0 builds the cache first; the others then read it
     cache = KeyframeCache.open(cfg.data, tuple(cfg.model.input_size), cfg.cache_workers, progress and main)
+    if world > 1 and main:
+        torch.distributed.barrier()
     if resume:
         tok = Tokenizer.load(last / "pretrained_model" / "tokenizer.json")
     elif cfg.init:
@@ -289,7 +293,10 @@ def _run(cfg: TrainConfig, resume: bool, progress: bool) -> dict:
                     with autocast():
                         output = net(batch)
                     loss = output.loss
-                    if not torch.isfinite(loss):
+                    finite = torch.isfinite(loss.detach()).float()
+                    if world > 1:                    # every rank stops together, none waits forever
+                        torch.distributed.all_reduce(finite, op=torch.distributed.ReduceOp.MIN)
+                    if not finite:
                         where = f"checkpoints/{last_good}" if last_good else "none (no checkpoint was saved yet)"
                         raise TrainingDiverged(f"loss became {loss.item()} at step {step + 1}; stopped. Last good "
                                                f"checkpoint: {where}. Lower --lr or raise --warmup.")

@@ -7,6 +7,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from dataengine.errors import UserError
+from schemas.tokens import DEFAULT_BINS
 
 MODEL_TYPE = "gesvla-intent"
 BACKBONES = ("small", "paligemma")
@@ -16,7 +17,7 @@ BACKBONES = ("small", "paligemma")
 class IntentConfig:
     backbone: str = "small"                 # "small": from scratch (below); "paligemma": transformers
     input_size: tuple[int, int] = (192, 112)  # model input (width, height); images are letterboxed into it
-    num_bins: int = 256                     # coordinate bins per axis (schemas/tokens.py)
+    num_bins: int = DEFAULT_BINS            # coordinate bins per axis (schemas/tokens.py)
     max_keyframes: int = 3                  # keyframe images per sample (K)
     max_targets: int = 4                    # gesture tokens per sample: one per keyframe
     gesture_tokens: bool = True             # the φ tokens; False is the paper's "w/o gesture MLP"

@@ -3,12 +3,16 @@
     (y, K_int, V_int) = VLM_int(G, T)
 
 A prefix LM in the way of PaliGemma. The prefix is, in order: the tokens of each keyframe image
-g_i, one gesture token z_i^g = φ(h_i) per keyframe (h_i the 12-vector of schemas/gesture.py), and
+g_i, one gesture token z_i^g = φ(h_i) per keyframe (h_i the 12-vector of schemas/gesture.py),
+the ray tokens of each keyframe (the image sampled along h_i's index ray, see `RayEncoder`), and
 the instruction T. The answer y (schemas/answer.py; coordinates as `<locNNNN>` bins of
 schemas/tokens.py) follows. Attention is bidirectional over the prefix and causal over the
 answer; the loss is teacher-forced cross-entropy on the answer tokens only:
 
     L_int = -1/M sum_i log P(a_i | a_<i, G, T)
+
+(plus, when `depth_loss` > 0, an auxiliary loss on the scene depth under image and ray tokens,
+a training signal only: inference is the same model without its depth head's output).
 
 Positions speak one language throughout: image patches, gesture keypoints and coordinate bins
 are all points of the model input in [0, 1], embedded through the same sin/cos features, so the
@@ -292,9 +296,10 @@ class IntentModel(nn.Module):
         self.gesture_encoder = GestureEncoder(config, d, fourier) if config.gesture_tokens else None
         self.ray_encoder = RayEncoder(config, backbone.fmap_channels, d, fourier) \
             if config.gesture_tokens and config.ray_tokens and config.ray_samples else None
-        # Which keyframe an image or gesture token belongs to; zero at the start, so a pretrained
-        # backbone first sees its own embeddings unchanged.
-        self.keyframe = nn.Parameter(torch.zeros(config.max_targets, d))
+        # Which keyframe an image, gesture or ray token belongs to, and which target an answer
+        # token describes. Distinct from the start (small, like token embeddings): with zeros,
+        # the 3rd and 4th keyframes, rare in training, stayed confused with the others.
+        self.keyframe = nn.Parameter(0.02 * torch.randn(config.max_targets, d))
         # Training only: the scene depth under each image token, from that token's output. The
         # answer needs where the ray meets the surface, and the surface's depth is what RGB
         # alone hides; dense depth targets teach it far faster than the sparse answer tokens.
@@ -303,7 +308,7 @@ class IntentModel(nn.Module):
     # The prefix and its mask -----------------------------------------------------------------
 
     def embed_prefix(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
-        """(B, P, d) prefix embeddings and (B, P) validity; P = images + gestures + instruction."""
+        """(B, P, d) prefix embeddings and (B, P) validity; P = images + gestures + rays + instruction."""
         images = batch["images"]
         B, K = images.shape[:2]
         px = images.flatten(0, 1).float() / 127.5 - 1.0                # uint8 -> [-1, 1] (SigLIP's range)

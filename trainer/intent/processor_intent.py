@@ -193,7 +193,7 @@ class IntentProcessor:
     def example(self, images: np.ndarray, gesture: np.ndarray, instruction: str, image_size: tuple[int, int],
                 targets: list[AnswerTarget] | None = None, rng: np.random.Generator | None = None,
                 aug: Augment | None = None, intrinsics: Intrinsics | None = None,
-                depth: np.ndarray | None = None, patch: int = 16) -> dict:
+                depth: np.ndarray | None = None, patch: int = 0) -> dict:
         """One model example. `images`: (n, H, W, 3) letterboxed keyframes, one per gesture vector.
 
         With `rng` and `aug` the example is augmented; `targets` (original-image pixels) give the
