@@ -12,9 +12,11 @@ os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
 
 
 def __getattr__(name):
-    # Lazy, so `import dataengine` stays cheap for code that needs only one part.
+    # Lazy, so `import dataengine` stays cheap for code that needs only one part. (The module is
+    # `generation`, not `generate`: importing a submodule binds its name on the package, which
+    # would hide this function once anything imported it.)
     if name == "generate":
-        from dataengine.generate import generate
+        from dataengine.generation import generate
         return generate
     if name in ("read_sample", "Dataset", "Sample"):
         from dataengine import shards

@@ -60,7 +60,7 @@ def bare_region_render_ms(width: int, height: int, repeats: int = 200) -> float:
 def memory_run(samples: int, every: int) -> list[tuple[int, float]]:
     """One engine making `samples` samples in turn over the built-in scenes; RSS every `every`."""
     from dataengine.config import load_config
-    from dataengine.generate import SimSceneRef, load_source
+    from dataengine.generation import SimSceneRef, load_source
     from dataengine.worker import Engine, SampleFailure, sample_seed
     cfg = load_config(None, tasks=("grab_and_move",))
     engine = Engine(cfg)
@@ -87,7 +87,7 @@ def main(argv=None) -> int:
 
     import dataengine  # noqa: F401  (EGL before mujoco)
     from dataengine.config import load_config
-    from dataengine.generate import generate
+    from dataengine.generation import generate
 
     out = Path(args.out)
     shutil.rmtree(out, ignore_errors=True)

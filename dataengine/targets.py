@@ -12,7 +12,7 @@ import numpy as np
 
 from dataengine.geometry import backproject, project, robust_depth
 from dataengine.tasks import VERB, task_roles
-from schemas.answer import AnswerTarget
+from schemas.answer import AnswerTarget, assign
 from schemas.scene import OBJECT, PLACE, Candidate, Scene
 
 
@@ -31,7 +31,7 @@ class Target:
     pixel: tuple[float, float]      # jittered pixel (u, v)
     jitter: tuple[float, float]     # (du, dv) as fractions of the box size
     point: np.ndarray               # 3D target in the camera frame
-    depth_resamples: int            # how often the jitter was redrawn for want of depth
+    depth_resamples: int            # how often the jitter was redrawn (no depth, off the mask, ambiguous)
 
     def to_dict(self) -> dict:
         return {"order": self.order, "role": self.role, "verb": self.verb, "candidate": self.candidate,
@@ -52,23 +52,30 @@ def jittered_pixel(box, jitter: float, rng: np.random.Generator) -> tuple[tuple[
     return ((x0 + x1) / 2 + fu * (x1 - x0), (y0 + y1) / 2 + fv * (y1 - y0)), (float(fu), float(fv))
 
 
-def ground_target(scene: Scene, cand: Candidate, rng: np.random.Generator, cfg
-                  ) -> tuple[tuple[float, float], tuple[float, float], np.ndarray, int]:
+def ground_target(scene: Scene, cand: Candidate, rng: np.random.Generator, cfg, index: int | None = None,
+                  verb: str = "point") -> tuple[tuple[float, float], tuple[float, float], np.ndarray, int]:
     """A jittered pixel on the candidate with valid depth, and its back-projected 3D point.
 
-    A pixel without depth (a hole) or off the candidate's mask is redrawn, up to cfg.depth_retries
-    times; the count of redraws is returned so the dataset can report how often it happened.
+    A pixel without depth (a hole), off the candidate's mask, or (given the candidate's `index`
+    and the clause's `verb`) one that `schemas.answer.assign` would give to another candidate (a
+    plate's pixel inside the box of the cup on it) is redrawn, up to cfg.depth_retries times; the
+    count of redraws is returned so the dataset can report how often it happened.
     """
     h, w = scene.depth.shape
+    boxes = np.array([c.box for c in scene.candidates], dtype=np.float64) if index is not None else None
+    roles = [c.role for c in scene.candidates] if index is not None else None
     for attempt in range(cfg.depth_retries + 1):
         (u, v), frac = jittered_pixel(cand.box, cfg.jitter, rng)
         u, v = float(np.clip(u, 0, w - 1)), float(np.clip(v, 0, h - 1))
         if cand.mask is not None and not cand.mask[int(round(v)), int(round(u))]:
             continue
+        if boxes is not None and assign((u, v), boxes, roles, verb) != index:
+            continue
         z = robust_depth(scene.depth, u, v, cfg.depth_window)
         if z > 0:
             return (u, v), frac, backproject(u, v, z, scene.intrinsics), attempt
-    raise TargetError(f"no valid depth on {cand.label!r} after {cfg.depth_retries} tries")
+    raise TargetError(f"no pixel of {cand.label!r} with valid depth that names it alone after "
+                      f"{cfg.depth_retries} tries")
 
 
 TABLE_SPOT = "table spot"
@@ -131,7 +138,7 @@ def select_targets(scene: Scene, task: str, rng: np.random.Generator, cfg, spot=
     targets = []
     for order, idx in enumerate(chosen):
         cand = scene.candidates[idx]
-        pixel, frac, point, resamples = ground_target(scene, cand, rng, cfg)
+        pixel, frac, point, resamples = ground_target(scene, cand, rng, cfg, idx, VERB[task][cand.role])
         targets.append(Target(order, cand.role, VERB[task][cand.role], idx, cand.label, tuple(cand.box),
                               pixel, frac, point, resamples))
     return targets

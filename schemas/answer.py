@@ -12,6 +12,10 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass
 
+import numpy as np
+
+from schemas.scene import OBJECT, PLACE
+
 VERBS = ("pick", "place", "point")
 SEPARATOR = " ; "
 _CLAUSE = re.compile(r"^\s*(pick|place|point)\s+(.+?)\s*\(\s*(-?\d+(?:\.\d+)?)\s*,\s*(-?\d+(?:\.\d+)?)\s*\)\s*$")
@@ -40,3 +44,28 @@ def parse_answer(text: str) -> list[AnswerTarget]:
             raise ValueError(f"malformed answer clause: {clause.strip()!r}")
         out.append(AnswerTarget(m.group(1), m.group(2), float(m.group(3)), float(m.group(4))))
     return out
+
+
+VERB_ROLE = {"pick": OBJECT, "place": PLACE}
+
+
+def assign(point: tuple[float, float], boxes: np.ndarray, roles: list[str] | None = None, verb: str = "point") -> int:
+    """The candidate a pointed pixel names: smallest box containing it, else the nearest box.
+
+    Only candidates of the role the clause's verb names take part (pick: objects, place: places,
+    point: all): a cup standing on a plate has a smaller box inside the plate's, and "place" at
+    a pixel of the plate must still name the plate.
+    """
+    b = np.asarray(boxes, dtype=np.float64)
+    role = VERB_ROLE.get(verb)
+    eligible = np.ones(len(b), bool)
+    if roles is not None and role is not None and role in roles:
+        eligible = np.array([r == role for r in roles])
+    u, v = point
+    inside = eligible & (b[:, 0] <= u) & (u <= b[:, 2]) & (b[:, 1] <= v) & (v <= b[:, 3])
+    if inside.any():
+        area = (b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1])
+        return int(np.argmin(np.where(inside, area, np.inf)))
+    du = np.maximum(np.maximum(b[:, 0] - u, 0), u - b[:, 2])
+    dv = np.maximum(np.maximum(b[:, 1] - v, 0), v - b[:, 3])
+    return int(np.argmin(np.where(eligible, du ** 2 + dv ** 2, np.inf)))

@@ -33,6 +33,12 @@ DIM = 3 * len(KEYPOINTS)
 SOURCES = ("gt", "gt+noise", "mediapipe")
 HAND_RADIUS_M = 0.012   # a pixel this near a bone (in 3D, projected) is on the hand
 
+# A model's input scale: image coordinates to [-1, 1], depth centred on a tabletop working
+# distance. Fixed numbers rather than dataset statistics, so that one model reads every dataset's
+# vectors (sim, real captures, MediaPipe at inference) on the same scale.
+DEPTH_CENTRE_M = 1.0
+DEPTH_SCALE_M = 0.5
+
 
 def gesture_vector(pixels: np.ndarray, depths: np.ndarray, width: int, height: int) -> np.ndarray:
     """The 12-vector from 21 landmark pixels (21, 2) and their depths (21,)."""
@@ -72,3 +78,11 @@ class NoiseModel:
         px = px + size * (self.shift * rng.standard_normal(2) + self.jitter * rng.standard_normal(px.shape))
         d = d + (self.depth_floor + self.depth_quadratic * d ** 2) * rng.standard_normal(d.shape)
         return px, d
+
+
+def normalize(h: np.ndarray) -> np.ndarray:
+    """(..., 3k) points laid out like h (x/W, y/H, depth each) to a model's input scale:
+    2x - 1, 2y - 1, (d - DEPTH_CENTRE_M) / DEPTH_SCALE_M."""
+    k = np.asarray(h, dtype=np.float32).reshape(*np.shape(h)[:-1], -1, 3)
+    out = np.concatenate([2 * k[..., :2] - 1, (k[..., 2:] - DEPTH_CENTRE_M) / DEPTH_SCALE_M], axis=-1)
+    return out.reshape(np.shape(h)).astype(np.float32)

@@ -14,7 +14,7 @@ from dataengine.annotations import (CocoIndex, _coco_mask, _rle_string, load_ann
                                     read_labelme)
 from dataengine.config import GenConfig, load_config
 from dataengine.detect import Counts, box_iou, detect, detect_folder, evaluate
-from dataengine.generate import generate, scene_sources
+from dataengine.generation import generate, scene_sources
 from dataengine.errors import SceneError
 from dataengine.geometry import estimate_table_plane
 from dataengine.scenes import discover, load_scene, read_candidates, write_scene

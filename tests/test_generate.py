@@ -14,7 +14,7 @@ import pytest
 
 import dataengine
 from dataengine.config import GenConfig, load_config
-from dataengine.generate import generate, split_of
+from dataengine.generation import generate, split_of
 from dataengine.inspect import check
 from dataengine.scenes import write_scene
 from dataengine.shards import Dataset, ShardReader
@@ -159,7 +159,7 @@ def test_resume_after_a_killed_run_gives_the_clean_result(scenes, tmp_path):
     generate(n, clean, scenes=scenes, workers=1, seed=5, config=small_config(**shard), progress=False)
     killed = tmp_path / "killed"
     code = (f"import sys; sys.path.insert(0, {str(ROOT)!r}); sys.path.insert(0, {str(ROOT / 'tests')!r})\n"
-            "from test_generate import small_config\nfrom dataengine.generate import generate\n"
+            "from test_generate import small_config\nfrom dataengine.generation import generate\n"
             f"generate({n}, {str(killed)!r}, scenes={str(scenes)!r}, workers=1, seed=5, "
             f"config=small_config(**{shard!r}), progress=False)\n")
     proc = subprocess.Popen([sys.executable, "-c", code], env={**os.environ, "PYTHONPATH": str(ROOT)})
@@ -243,3 +243,9 @@ def test_keypoint_source_changes_only_the_gesture_vectors(scenes, dataset, tmp_p
         fa, fb = np.array(a["gesture"]["features"]), np.array(b["gesture"]["features"])
         assert fa.shape == fb.shape and not np.allclose(fa, fb)
         assert np.abs(fa - fb).max() < 0.1        # noise, not nonsense
+
+
+def test_the_package_api_stays_a_function_after_its_module_is_imported():
+    import dataengine
+    import dataengine.generation  # noqa: F401  (binds the submodule's name on the package)
+    assert dataengine.generate is generate and callable(dataengine.read_sample)

@@ -70,3 +70,28 @@ def test_rotation_between_maps_a_to_b():
         R = rotation_between(a, b)
         assert np.allclose(R @ (a / np.linalg.norm(a)), b / np.linalg.norm(b))
         assert np.allclose(R @ R.T, np.eye(3)) and np.linalg.det(R) == pytest.approx(1.0)
+
+
+def test_a_target_pixel_names_its_own_candidate_under_the_evaluation_rule():
+    """A cup on a plate: "point at the plate" never lands in the cup's box (evaluation would read
+    it as the cup), while "place on the plate" may (only places are read for a place clause)."""
+    from dataengine.config import TargetConfig
+    from dataengine.targets import ground_target
+    from schemas.answer import assign
+    from schemas.scene import OBJECT, PLACE
+    scene = table_scene(objects=[("green plate", PLACE, (0.5, 0.4), (0.2, 0.14), 0.01),
+                                 ("blue cup", OBJECT, (0.5, 0.4), (0.05, 0.05), 0.06)])
+    plate, cup = scene.candidates
+    boxes = np.array([c.box for c in scene.candidates], float)
+    roles = [c.role for c in scene.candidates]
+    rng = np.random.default_rng(0)
+    cfg = TargetConfig()
+
+    def in_cup(p):
+        return cup.box[0] <= p[0] <= cup.box[2] and cup.box[1] <= p[1] <= cup.box[3]
+    pointed = [ground_target(scene, plate, rng, cfg, 0, "point")[0] for _ in range(300)]
+    placed = [ground_target(scene, plate, rng, cfg, 0, "place")[0] for _ in range(300)]
+    assert not any(in_cup(p) for p in pointed)
+    assert all(assign(p, boxes, roles, "point") == 0 for p in pointed)
+    assert sum(in_cup(p) for p in placed) > 10
+    assert all(assign(p, boxes, roles, "place") == 0 for p in placed)
