@@ -26,7 +26,8 @@ gesdata = typer.Typer(
          "`gesdata inspect ./data --check --sheet sheet.png`.",
     no_args_is_help=True, pretty_exceptions_enable=False, add_completion=False)
 gestrain = typer.Typer(
-    help="GesVLA trainer: stage 1 intent model (VLM_int), stage 2 policy, evaluation.",
+    help="GesVLA trainer: the stage-1 intent model VLM_int (train, evaluate, predict). Stage 2, the policy, "
+         "is not built yet.",
     no_args_is_help=True, pretty_exceptions_enable=False, add_completion=False)
 
 

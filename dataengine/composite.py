@@ -52,14 +52,15 @@ def visibility_mask(hand_depth: np.ndarray, scene_depth: np.ndarray, margin: flo
 
 
 def _noise(rng: np.random.Generator, tile: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
-    """Unit noise of `shape` read from a tile at a random offset (tiled when the window is larger):
+    """Unit noise of `shape` read from a tile at a random offset, wrapping around its edges:
     per-pixel noise that changes every frame, without drawing a normal per pixel per frame."""
     t = tile.shape[0]
     h, w = shape[:2]
-    if h > t // 2 or w > t // 2:
-        tile = np.tile(tile, (-(-h // t) + 1, -(-w // t) + 1, 1))
-    oy, ox = rng.integers(t // 2, size=2)
-    return tile[oy:oy + h, ox:ox + w, : shape[-1]]
+    oy, ox = (int(o) for o in rng.integers(t, size=2))
+    if oy + h <= t and ox + w <= t:
+        return tile[oy:oy + h, ox:ox + w, : shape[-1]]
+    rows, cols = np.arange(oy, oy + h) % t, np.arange(ox, ox + w) % t
+    return tile[rows[:, None], cols[None, :], : shape[-1]]
 
 
 MAX_BLUR = 25  # pixels: longer streaks only happen for hands faster than any pointing motion
