@@ -104,6 +104,8 @@ def table_spot(scene: Scene, table: np.ndarray, up: np.ndarray, rng: np.random.G
     u, v = float(us[j] * 4), float(vs[j] * 4)
     p = backproject(u, v, float(scene.depth[int(v), int(u)]), scene.intrinsics)
     e1 = np.cross(up, [0.0, 0.0, 1.0])
+    if np.linalg.norm(e1) < 1e-6:          # a camera looking straight down the table normal
+        e1 = np.cross(up, [1.0, 0.0, 0.0])
     e1 /= np.linalg.norm(e1)
     e2 = np.cross(up, e1)
     corners = np.array([p + a * e1 + b * e2 for a in (-size / 2, size / 2) for b in (-size / 2, size / 2)])

@@ -187,3 +187,35 @@ def test_a_new_run_refuses_a_folder_that_holds_one(data, tmp_path):
     T.train(tiny(data, tmp_path / "run", steps=1), progress=False)
     with pytest.raises(UserError, match="--resume"):
         T.train(tiny(data, tmp_path / "run", steps=1), progress=False)
+
+
+@pytest.mark.parametrize("settings,expect", [({"augment": {"foo": 1}}, "unexpected keyword"),
+                                             ({"tasks": "grab_and_move"}, "tasks must be a list"),
+                                             ({"tasks": ["grab", "juggle"]}, "unknown task(s) juggle"),
+                                             ({"save_every": 0}, "save_every must be a whole number >= 1"),
+                                             ({"steps": "abc"}, "steps must be a whole number >= 1")])
+def test_a_bad_config_file_is_one_line_naming_it(settings, expect, data, tmp_path):
+    f = tmp_path / "s1.json"
+    f.write_text(json.dumps(settings))
+    r = CliRunner().invoke(cli.gestrain, ["stage1", "--preset", "tiny", "--config", str(f), "--data", str(data),
+                                          "--out", str(tmp_path / "run"), "--quiet"])
+    assert r.exit_code == 2, r.output
+    lines = [ln for ln in r.output.splitlines() if ln.startswith("error:")]
+    assert len(lines) == 1 and str(f) in lines[0] and expect in lines[0], r.output
+
+
+def test_resume_after_the_time_limit_asks_for_more_time_and_drops_rerun_log_rows(data, tmp_path):
+    run = tmp_path / "run"
+    T.train(tiny(data, run, steps=6, save_every=4), progress=False)
+    # as if it had crashed after step 6 without saving: rows 5 and 6 will be run again
+    shutil.rmtree(run / "checkpoints" / "000006")
+    (run / "checkpoints" / "last").unlink()
+    (run / "checkpoints" / "last").symlink_to("000004")
+    T.resume(run, steps=8)
+    steps = [json.loads(r)["step"] for r in (run / "log.jsonl").read_text().splitlines()]
+    assert steps == list(range(1, 9))
+    cfg = json.loads((run / "train_config.json").read_text())
+    cfg["max_minutes"] = 1e-6
+    (run / "train_config.json").write_text(json.dumps(cfg))
+    with pytest.raises(UserError, match="time limit"):
+        T.resume(run, steps=12)

@@ -112,10 +112,33 @@ def build(d: dict, where: str = "settings") -> TrainConfig:
     if unknown:
         raise UserError(f"{where}: unknown model setting(s) {', '.join(sorted(unknown))}")
     kw = dict(d)
-    kw["model"] = IntentConfig(**m)
     aug = d.get("augment", {})
-    kw["augment"] = None if aug in (None, False) else Augment(**({} if aug is True else aug))
-    return TrainConfig(**kw)
+    try:
+        kw["model"] = IntentConfig(**m)
+        kw["augment"] = None if aug in (None, False) else Augment(**({} if aug is True else aug))
+        cfg = TrainConfig(**kw)
+    except TypeError as e:                 # e.g. `augment: {foo: 1}` or `augment: yes please`
+        raise UserError(f"{where}: {e}") from None
+    _validate(cfg, where)
+    return cfg
+
+
+def _validate(cfg: TrainConfig, where: str) -> None:
+    from dataengine.config import TASKS
+    for name in ("steps", "batch_size", "save_every", "log_every"):
+        v = getattr(cfg, name)
+        if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+            raise UserError(f"{where}: {name} must be a whole number >= 1, got {v!r}")
+    for name in ("warmup", "val_every", "workers", "train_samples"):
+        v = getattr(cfg, name)
+        if not isinstance(v, int) or isinstance(v, bool) or v < 0:
+            raise UserError(f"{where}: {name} must be a whole number >= 0, got {v!r}")
+    if cfg.tasks is not None:
+        if not isinstance(cfg.tasks, (tuple, list)) or not all(isinstance(t, str) for t in cfg.tasks):
+            raise UserError(f"{where}: tasks must be a list of task names, got {cfg.tasks!r}")
+        unknown = [t for t in cfg.tasks if t not in TASKS]
+        if unknown:
+            raise UserError(f"{where}: unknown task(s) {', '.join(unknown)}; tasks: {', '.join(TASKS)}")
 
 
 def stage1_config(preset: str = "sim-cpu", file: str | Path | None = None, **overrides) -> TrainConfig:

@@ -267,7 +267,14 @@ def _run(cfg: TrainConfig, resume: bool, progress: bool) -> dict:
         model.train()
         return total / max(n, 1)
 
+    if resume and cfg.max_minutes and elapsed >= cfg.max_minutes * 60 and step < cfg.steps:
+        raise UserError(f"{out}: the run stopped at its time limit ({cfg.max_minutes:g} min, step {step}); "
+                        f"pass a larger --max-minutes to continue it")
     history, last_good = [], last.resolve().name if resume else None
+    if main and resume and (out / "log.jsonl").exists():
+        # Steps after the checkpoint (a crash between saves) are run again: drop their old rows.
+        rows = (out / "log.jsonl").read_text().splitlines()
+        (out / "log.jsonl").write_text("".join(r + "\n" for r in rows if r.strip() and json.loads(r)["step"] <= step))
     logf = open(out / "log.jsonl", "a") if main else None
     start_time = time.time() - elapsed
     done = False
@@ -277,6 +284,9 @@ def _run(cfg: TrainConfig, resume: bool, progress: bool) -> dict:
             while not done and step < cfg.steps:
                 train_set.epoch = epoch
                 epoch_batches = batches(train_set, cfg.batch_size, cfg.seed, epoch, rank=rank, world=world)
+                if not epoch_batches:
+                    raise UserError(f"{cfg.data}: {len(train_set)} training samples make no batch of "
+                                    f"{cfg.batch_size} for each of {world} process(es); lower --batch-size")
                 # The loader gets its own generator: drawing worker seeds from the global one would
                 # shift the dropout masks of a resumed run.
                 loader = torch.utils.data.DataLoader(train_set, batch_sampler=epoch_batches[position:],
@@ -314,6 +324,10 @@ def _run(cfg: TrainConfig, resume: bool, progress: bool) -> dict:
                         rec["depth_loss"] = output.depth_loss.item()
                     history.append(rec)
                     out_of_time = bool(cfg.max_minutes) and rec["elapsed_s"] >= cfg.max_minutes * 60
+                    if world > 1:                    # rank 0's clock decides, so all ranks stop at one step
+                        flag = torch.tensor([float(out_of_time)], device=device)
+                        torch.distributed.broadcast(flag, src=0)
+                        out_of_time = bool(flag.item())
                     done = step >= cfg.steps or out_of_time
                     if main:
                         bar.advance(task)
