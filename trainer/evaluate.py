@@ -17,7 +17,7 @@ import numpy as np
 import torch
 
 from dataengine.errors import UserError
-from dataengine.inspect import write_png, draw_overlay
+from dataengine.inspect import caption, draw_overlay, put_label, tile_grid, write_png
 from dataengine.progress import progress_bar
 from dataengine.shards import ShardReader
 from schemas.answer import assign
@@ -130,8 +130,7 @@ def draw_prediction(image: np.ndarray, label: dict, predicted: list, landmarks=N
     s = max(1, round(out.shape[1] / 640))
     for j, (verb, lab, u, v) in enumerate(predicted):
         cv2.circle(out, (int(u), int(v)), 9 * s, (255, 30, 30), 2 * s, cv2.LINE_AA)
-        cv2.putText(out, f"{j + 1}: {verb} {lab}", (int(u) + 10 * s, int(v) + 4 * s), cv2.FONT_HERSHEY_SIMPLEX,
-                    0.45 * s, (255, 30, 30), s, cv2.LINE_AA)
+        put_label(out, f"{j + 1}: {verb} {lab}", (int(u) + 10 * s, int(v) + 4 * s), (255, 90, 90), 0.45 * s, s)
     return out
 
 
@@ -145,18 +144,11 @@ def failure_sheet(rows: list[dict], root: Path, out: Path, tile_width: int = 480
         img = draw_prediction(s.keyframe_images()[-1], s.label, r["predicted"], s.landmarks_px[k], s.visible[k])
         h = round(img.shape[0] * tile_width / img.shape[1])
         tile = cv2.resize(img, (tile_width, h), interpolation=cv2.INTER_AREA)
-        text = f"#{r['sample_index']} {r['task']} ({r['objects']} objects)"
-        for y, t in ((16, text), (34, "true: " + " ; ".join(f"{v} {lab}" for v, lab, *_ in r["true"]))):
-            cv2.putText(tile, t, (6, y), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 3, cv2.LINE_AA)
-            cv2.putText(tile, t, (6, y), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA)
-        tiles.append(tile)
+        tiles.append(caption(tile, [f"#{r['sample_index']} {r['task']} ({r['objects']} objects)",
+                                    "true: " + " ; ".join(f"{v} {lab}" for v, lab, *_ in r["true"])]))
     if not tiles:
         raise UserError("no failures to draw")
-    h = max(t.shape[0] for t in tiles)
-    tiles = [np.pad(t, ((0, h - t.shape[0]), (0, 0), (0, 0))) for t in tiles]
-    while len(tiles) % columns:
-        tiles.append(np.zeros_like(tiles[0]))
-    return write_png(out, np.vstack([np.hstack(tiles[i:i + columns]) for i in range(0, len(tiles), columns)]))
+    return write_png(out, tile_grid(tiles, columns))
 
 
 def format_figures(result: dict) -> str:
