@@ -60,9 +60,14 @@ def figures(rows: list[dict], min_objects: int) -> dict:
 
 def evaluate(ckpt: str | Path, data: str | Path, split: str = "val", keypoints: str | None = None,
              batch_size: int = 32, limit: int = 0, min_objects: int = 7, out: str | Path | None = None,
-             sheet_failures: int = 16, device: str = "cpu", threads: int = 2, progress: bool = True) -> dict:
+             sheet_failures: int = 16, device: str = "cpu", threads: int = 2, progress: bool = True,
+             baseline: dict | None = None) -> dict:
     """Evaluate a checkpoint on a split of a dataset folder; writes `out`/{intent_eval.json,
-    failures.png} when `out` is given. Returns the figures (and the per-sample rows)."""
+    failures.png} when `out` is given. Returns the figures (and the per-sample rows).
+
+    `baseline` keeps the geometric baseline's candidates per sample between calls on the same
+    data (they do not depend on the model, and each needs the sample's depth from its shard)."""
+    baseline = {} if baseline is None else baseline
     torch.set_num_threads(max(1, threads))
     model = IntentModel.from_pretrained(checkpoint_model_dir(ckpt), device=device)
     cache = KeyframeCache.open(data, tuple(model.config.input_size), progress=progress)
@@ -80,7 +85,11 @@ def evaluate(ckpt: str | Path, data: str | Path, split: str = "val", keypoints: 
                 batch = {k: v.to(device) for k, v in collate([ds[j] for j in b], model.tokenizer.pad_id).items()}
                 ids, _, _ = model.generate(batch)
                 for j, seq in zip(b, ids.tolist()):
-                    rows.append(_row(model, ds.record(j), seq, readers, Path(data)))
+                    rec = ds.record(j)
+                    key = (rec["shard"], rec["sample_index"])
+                    if key not in baseline:
+                        baseline[key] = _baseline_candidates(rec, readers, Path(data))
+                    rows.append(_row(model, rec, seq, baseline[key]))
                 bar.advance(task, len(b))
     finally:
         for r in readers.values():
@@ -98,7 +107,17 @@ def evaluate(ckpt: str | Path, data: str | Path, split: str = "val", keypoints: 
     return result
 
 
-def _row(model: IntentModel, rec: dict, seq: list[int], readers: dict, root: Path) -> dict:
+def _baseline_candidates(rec: dict, readers: dict, root: Path) -> list[int]:
+    """The geometric baseline's pick per target, from the sample's depth and gesture vectors."""
+    if rec["shard"] not in readers:
+        readers[rec["shard"]] = ShardReader(root / rec["shard"])
+    depth = readers[rec["shard"]].read_index(rec["sample_index"]).depth()
+    K = Intrinsics.from_dict(rec["intrinsics"])
+    centres = candidate_centres(np.array([c["box"] for c in rec["candidates"]]), depth, K)
+    return [pointed_candidate(h, centres, K) for h in gesture_vectors(rec)]
+
+
+def _row(model: IntentModel, rec: dict, seq: list[int], base_c: list[int]) -> dict:
     size = tuple(rec["image_size"])
     pred = model.tokenizer.decode_answer(seq, model.bins, size)
     boxes = np.array([c["box"] for c in rec["candidates"]])
@@ -106,12 +125,6 @@ def _row(model: IntentModel, rec: dict, seq: list[int], readers: dict, root: Pat
     roles = [c["role"] for c in rec["candidates"]]
     pred_c = [assign((p.u, p.v), boxes, roles, p.verb) for p in pred]
     ok, prog = score(pred_c, true)
-    if rec["shard"] not in readers:
-        readers[rec["shard"]] = ShardReader(root / rec["shard"])
-    depth = readers[rec["shard"]].read_index(rec["sample_index"]).depth()
-    K = Intrinsics.from_dict(rec["intrinsics"])
-    centres = candidate_centres(boxes, depth, K)
-    base_c = [pointed_candidate(h, centres, K) for h in gesture_vectors(rec)]
     b_ok, b_prog = score(base_c, true)
     labels_ok = [(p.verb, p.label) for p in pred] == [(t["verb"], t["label"]) for t in rec["targets"]]
     return {"sample_index": rec["sample_index"], "shard": rec["shard"], "task": rec["task"],
@@ -168,10 +181,10 @@ def learning_curve(run: str | Path, data: str | Path, out: str | Path | None = N
     cks = sorted(p for p in (run / "checkpoints").glob("[0-9]*") if (p / "pretrained_model").is_dir())
     if not cks:
         raise UserError(f"{run}: no checkpoints (expected {run}/checkpoints/<step>/pretrained_model)")
-    points = []
+    points, baseline = [], {}
     for ck in cks:
         st = json.loads((ck / "training_state" / "training_step.json").read_text())
-        res = evaluate(ck, data, out=None, **kw)
+        res = evaluate(ck, data, out=None, baseline=baseline, **kw)
         minutes = st["elapsed_s"] / 60
         for group, f in res["figures"].items():
             if group == "all" or "task" not in group:

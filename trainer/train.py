@@ -144,8 +144,10 @@ def save_checkpoint(out: Path, step: int, model: IntentModel, ema: EMA | None, o
     else:
         raw = {k: v.clone() for k, v in model.state_dict().items()}
         model.load_state_dict(ema.shadow)
-        model.save_pretrained(tmp / "pretrained_model")
-        model.load_state_dict(raw)
+        try:                                  # the live model must get its own weights back
+            model.save_pretrained(tmp / "pretrained_model")
+        finally:
+            model.load_state_dict(raw)
     torch.save({"optimizer": opt.state_dict(), "ema": None if ema is None else ema.shadow, "rng": _rng_state()},
                ts / "state.pt")
     (ts / "training_step.json").write_text(json.dumps(state, indent=1))

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from dataengine.geometry import backproject_pixels, project
 from schemas import gesture as G
 from schemas.answer import AnswerTarget
 from schemas.scene import Intrinsics
@@ -164,14 +165,12 @@ class IntentProcessor:
         `ray_samples`, projected back to (u/W, v/H, depth)."""
         w, h = image_size
         K = K or nominal_intrinsics(image_size)
-        uv, z = k[..., :2] * np.array([w, h]), k[..., 2:]
-        P = np.concatenate([(uv - [K.cx, K.cy]) * z / [K.fx, K.fy], z], axis=-1)      # (n, 4, 3) camera frame
+        P = backproject_pixels(k[..., 0] * w, k[..., 1] * h, k[..., 2], K)             # (n, 4, 3) camera frame
         d = P[:, 3] - P[:, 1]
         d /= np.maximum(np.linalg.norm(d, axis=-1, keepdims=True), 1e-9)
         q = P[:, 3:4] + np.asarray(self.ray_samples)[None, :, None] * d[:, None]           # (n, S, 3)
-        zq = np.maximum(q[..., 2:], 1e-3)
-        uvq = q[..., :2] / zq * [K.fx, K.fy] + [K.cx, K.cy]
-        return np.concatenate([uvq / [w, h], zq], axis=-1)
+        q[..., 2] = np.maximum(q[..., 2], 1e-3)       # a ray toward the camera stays just in front of it
+        return np.concatenate([project(q, K) / [w, h], q[..., 2:]], axis=-1)
 
     def targets_to_model(self, targets: list[AnswerTarget], image_size: tuple[int, int], M: np.ndarray | None) -> np.ndarray:
         xy = Letterbox.fit(image_size, self.input_size).to_model(np.array([[t.u, t.v] for t in targets]))
