@@ -25,12 +25,40 @@ class Look:
     noise_sigma: float = 0.0      # sensor noise of the scene (grey levels)
     shutter: float = 0.0          # exposure as a fraction of the frame time (motion blur length)
     shadow: float = 0.0           # contact shadow opacity when the hand touches the table
-    # Unit Gaussian noise drawn once per sample; each frame reads it at a random offset.
-    noise_tile: np.ndarray | None = field(default=None, compare=False, repr=False)
+    # Gaussian noise (a `NoiseTile`); each frame reads it at a random offset.
+    noise_tile: "NoiseTile | None" = field(default=None, compare=False, repr=False)
 
-    @staticmethod
-    def noise_for(rng: np.random.Generator, size: int = 512) -> np.ndarray:
-        return rng.standard_normal((size, size, 3), dtype=np.float32)
+
+NOISE_ONE = 256   # fixed-point scale of the noise tile: values are sigma units times this
+
+
+class NoiseTile:
+    """Unit Gaussian noise, periodic with `period` pixels, stored as 16-bit fixed point (NOISE_ONE
+    = 1 sigma, for OpenCV's integer arithmetic) and already extended by `reach` pixels past one
+    period, so a window up to `reach` in size at any offset is a slice, not a gather.
+
+    Drawn once per engine from a fixed seed: which noise a frame gets is decided by the sample's
+    generator through the offset, so samples stay a function of their seed alone.
+    """
+
+    def __init__(self, rng: np.random.Generator, period: int = 512, reach: tuple[int, int] = (720, 1280)):
+        unit = rng.standard_normal((period, period, 3), dtype=np.float32)
+        base = np.clip(np.round(unit * NOISE_ONE), -32767, 32767).astype(np.int16)
+        ry, rx = -(-(period + reach[0]) // period), -(-(period + reach[1]) // period)
+        self.period = period
+        self.array = np.tile(base, (ry, rx, 1))[:period + reach[0], :period + reach[1]]
+
+    def window(self, rng: np.random.Generator, shape: tuple[int, ...]) -> np.ndarray:
+        """Noise of `shape` (h, w[, c]) at a random offset, wrapping around the period."""
+        t = self.period
+        h, w = shape[:2]
+        c = shape[2] if len(shape) > 2 else 1
+        oy, ox = (int(o) for o in rng.integers(t, size=2))
+        a = self.array
+        if oy + h <= a.shape[0] and ox + w <= a.shape[1]:
+            return a[oy:oy + h, ox:ox + w, :c]
+        rows, cols = np.arange(oy, oy + h) % t, np.arange(ox, ox + w) % t
+        return a[rows[:, None], cols[None, :], :c]
 
 
 _LAPLACE_DIFF = np.array([[1, -2, 1], [-2, 4, -2], [1, -2, 1]], np.float32)
@@ -51,18 +79,6 @@ def visibility_mask(hand_depth: np.ndarray, scene_depth: np.ndarray, margin: flo
     return drawn & ~occluded
 
 
-def _noise(rng: np.random.Generator, tile: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
-    """Unit noise of `shape` read from a tile at a random offset, wrapping around its edges:
-    per-pixel noise that changes every frame, without drawing a normal per pixel per frame."""
-    t = tile.shape[0]
-    h, w = shape[:2]
-    oy, ox = (int(o) for o in rng.integers(t, size=2))
-    if oy + h <= t and ox + w <= t:
-        return tile[oy:oy + h, ox:ox + w, : shape[-1]]
-    rows, cols = np.arange(oy, oy + h) % t, np.arange(ox, ox + w) % t
-    return tile[rows[:, None], cols[None, :], : shape[-1]]
-
-
 MAX_BLUR = 25  # pixels: longer streaks only happen for hands faster than any pointing motion
 
 
@@ -70,9 +86,6 @@ def _line_kernel(dx: float, dy: float) -> np.ndarray | None:
     length = float(np.hypot(dx, dy))
     if length < 2.0:
         return None
-    if length > MAX_BLUR:
-        dx, dy = dx * MAX_BLUR / length, dy * MAX_BLUR / length
-        length = MAX_BLUR
     n = int(np.ceil(length)) | 1
     k = np.zeros((n, n), np.float32)
     c = n // 2
@@ -83,6 +96,46 @@ def _line_kernel(dx: float, dy: float) -> np.ndarray | None:
     return k / k.sum()
 
 
+SHORT_BLUR = 8  # pixels: the longest streak drawn with one dense kernel (OpenCV is fast up to 9x9)
+
+
+def motion_streak(dx: float, dy: float) -> tuple[np.ndarray, list[tuple[int, int]]] | None:
+    """A streak of (dx, dy) pixels as a short dense line kernel and the integer offsets of the
+    copies of it that tile the whole length: a 25-pixel line costs a 9x9 filter and 4 shifted
+    adds instead of a 25x25 filter, which OpenCV runs ten times slower. None below 2 pixels."""
+    length = float(np.hypot(dx, dy))
+    if length < 2.0:
+        return None
+    if length > MAX_BLUR:
+        dx, dy = dx * MAX_BLUR / length, dy * MAX_BLUR / length
+        length = MAX_BLUR
+    m = int(np.ceil(length / SHORT_BLUR))
+    offsets = [(int(round((j - (m - 1) / 2) * dx / m)), int(round((j - (m - 1) / 2) * dy / m))) for j in range(m)]
+    return _line_kernel(dx / m, dy / m), offsets
+
+
+def streak_radius(streak) -> int:
+    """How far (pixels) a streak reaches from the pixel it blurs."""
+    if streak is None:
+        return 0
+    kernel, offsets = streak
+    return kernel.shape[0] // 2 + max(max(abs(ox), abs(oy)) for ox, oy in offsets)
+
+
+def apply_streak(image: np.ndarray, streak) -> np.ndarray:
+    """`image` (uint8, any channels) blurred along the streak, zero outside (BORDER_CONSTANT)."""
+    kernel, offsets = streak
+    f = cv2.filter2D(image.astype(np.float32), -1, kernel, borderType=cv2.BORDER_CONSTANT)
+    if len(offsets) > 1:
+        h, w = f.shape[:2]
+        acc = np.zeros_like(f)
+        for ox, oy in offsets:          # acc(p) += f(p - o): the copy shifted by o
+            acc[max(oy, 0):h + min(oy, 0), max(ox, 0):w + min(ox, 0)] += \
+                f[max(-oy, 0):h - max(oy, 0), max(-ox, 0):w - max(ox, 0)]
+        f = acc * np.float32(1 / len(offsets))
+    return cv2.convertScaleAbs(f)      # rounds; the values are >= 0
+
+
 def composite(background: np.ndarray, scene_depth: np.ndarray, hand_rgb: np.ndarray,
               hand_depth: np.ndarray, margin: float = 0.005, feather: bool = True, look: Look = Look(),
               motion: tuple[float, float] = (0.0, 0.0), rng: np.random.Generator | None = None
@@ -91,6 +144,12 @@ def composite(background: np.ndarray, scene_depth: np.ndarray, hand_rgb: np.ndar
 
     `motion` is the hand's image displacement since the previous frame (pixels), blurred over
     look.shutter of it. Returns (composited uint8 window, boolean mask of visible hand pixels).
+
+    The blend is premultiplied, out = P + (1 - a) background + a noise, with P the hand colour
+    times its coverage a, both filtered together (camera blur, motion blur), so edges soften
+    without dark fringes. It runs in 8-bit (16-bit for the noise) with OpenCV's saturating
+    arithmetic: a grey level of rounding, far below the sensor noise, for a third of the time of
+    the same in float32 (`make bench`).
     """
     mask = visibility_mask(hand_depth, scene_depth, margin)
     out = background.copy()
@@ -102,30 +161,31 @@ def composite(background: np.ndarray, scene_depth: np.ndarray, hand_rgb: np.ndar
         win = (slice(y, y + h), slice(x, x + w))
         out[win][mask[win]] = hand_rgb[win][mask[win]]
         return out, mask
-    kernel = _line_kernel(motion[0] * look.shutter, motion[1] * look.shutter)
-    pad = 1 + (kernel.shape[0] // 2 if kernel is not None else 0) + int(np.ceil(2 * look.blur_sigma))
+    streak = motion_streak(motion[0] * look.shutter, motion[1] * look.shutter)
+    pad = 1 + streak_radius(streak) + int(np.ceil(2 * look.blur_sigma))
     y0, x0 = max(y - pad, 0), max(x - pad, 0)
     y1, x1 = min(y + h + pad, mask.shape[0]), min(x + w + pad, mask.shape[1])
     win = (slice(y0, y1), slice(x0, x1))
-    m = m8[win].astype(np.float32)
-    alpha = cv2.GaussianBlur(m, (3, 3), 0.65, borderType=cv2.BORDER_CONSTANT) * m
-    colour = hand_rgb[win].astype(np.float32)
-    if look.blur_sigma > 0 or kernel is not None:
-        # Blur premultiplied colour and coverage together (one RGBA image, one pass per filter),
-        # so edges soften without dark fringes.
-        rgba = np.dstack([colour * alpha[..., None], alpha])
+    cover = m8[win] * np.uint8(255)
+    # Feathered coverage, kept inside the mask: 0/255 coverage blurred, then ANDed with itself.
+    alpha = cv2.bitwise_and(cv2.GaussianBlur(cover, (3, 3), 0.65, borderType=cv2.BORDER_CONSTANT), cover)
+    premult = cv2.multiply(hand_rgb[win], cv2.merge([alpha] * 3), scale=1 / 255)
+    if look.blur_sigma > 0 or streak is not None:
+        rgba = cv2.merge([premult, alpha])
         if look.blur_sigma > 0:
             rgba = cv2.GaussianBlur(rgba, (0, 0), look.blur_sigma)
-        if kernel is not None:
-            rgba = cv2.filter2D(rgba, -1, kernel, borderType=cv2.BORDER_CONSTANT)
-        alpha = rgba[..., 3]
-        colour = rgba[..., :3] / np.maximum(alpha, 1e-6)[..., None]
+        if streak is not None:
+            rgba = apply_streak(rgba, streak)
+        premult, alpha = rgba[..., :3].copy(), rgba[..., 3].copy()
+    alpha3 = cv2.merge([alpha] * 3)
+    res = cv2.add(premult, cv2.multiply(background[win], cv2.bitwise_not(alpha3), scale=1 / 255))
     if look.noise_sigma > 0 and rng is not None:
-        tile = look.noise_tile if look.noise_tile is not None else Look.noise_for(rng)
-        colour += look.noise_sigma * _noise(rng, tile, colour.shape)
-    bg = background[win].astype(np.float32)
-    a = np.clip(alpha, 0.0, 1.0)[..., None]
-    out[win] = np.clip(bg + a * (colour - bg) + 0.5, 0, 255).astype(np.uint8)
+        tile = look.noise_tile if look.noise_tile is not None else NoiseTile(rng, 64, res.shape[:2])
+        noise = tile.window(rng, res.shape)
+        shade = cv2.multiply(noise, alpha3.astype(np.int16), scale=look.noise_sigma / (255 * NOISE_ONE),
+                             dtype=cv2.CV_16S)
+        res = cv2.add(res, shade, dtype=cv2.CV_8U)
+    out[win] = res
     return out, mask
 
 

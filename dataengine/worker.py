@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from dataengine.composite import Look, composite, scene_noise_sigma, shadow_window
+from dataengine.composite import Look, NoiseTile, composite, scene_noise_sigma, shadow_window
 from dataengine.config import GenConfig
 from dataengine.geometry import angle_between, backproject_depth, estimate_table_plane, project
 from dataengine.hand import HandModel, sample_hand
@@ -58,6 +58,9 @@ def encode_depth_png(depth: np.ndarray) -> bytes:
     return buf.tobytes()
 
 
+NOISE_SEED = 20240607
+
+
 class Engine:
     """Per-process state for making samples: the hand model, its renderer, a scene cache."""
 
@@ -67,6 +70,8 @@ class Engine:
         self.renderer = RegionRenderer(self.hand.model, self.hand.camera_id)
         self._scenes: OrderedDict[str, PreparedScene] = OrderedDict()
         self._cache_size = cache_size
+        # Sensor noise for the hand layer, the same in every engine (see NoiseTile).
+        self.noise = NoiseTile(np.random.default_rng(NOISE_SEED))
 
     def close(self) -> None:
         self.renderer.close()
@@ -122,7 +127,7 @@ class Engine:
         self.renderer.set_groups(*self.hand.render_groups)
         rc = cfg.render
         look = Look(blur_sigma=rng.uniform(*rc.camera_blur), noise_sigma=prep.noise_sigma if rc.match_noise else 0.0,
-                    shutter=rng.uniform(*rc.shutter), shadow=rng.uniform(*rc.shadow), noise_tile=Look.noise_for(rng))
+                    shutter=rng.uniform(*rc.shutter), shadow=rng.uniform(*rc.shadow), noise_tile=self.noise)
 
         failures = {"targets": 0, "placement": 0}
         for _ in range(cfg.motion.retries):
@@ -342,7 +347,7 @@ class Engine:
                         back = back.copy()
                         oy, ox = sy.start - window_region.y0, sx.start - window_region.x0
                         sub = back[oy:oy + shade.shape[0], ox:ox + shade.shape[1]]
-                        sub[:] = (sub * shade[..., None]).astype(np.uint8)
+                        sub[:] = cv2.multiply(sub, cv2.merge([shade] * 3), dtype=cv2.CV_8U)
                     if window_region != region:  # the render sits inside a larger window
                         hand_rgb = np.zeros((window_region.h, window_region.w, 3), np.uint8)
                         hand_depth = np.zeros((window_region.h, window_region.w), np.float32)

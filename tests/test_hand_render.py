@@ -235,14 +235,16 @@ def test_contact_shadow_darkens_only_the_table_and_fades_with_height():
 
 
 def test_hand_noise_windows_of_any_size_come_from_the_tile_and_vary():
-    from dataengine.composite import Look, _noise
+    from dataengine.composite import NOISE_ONE, NoiseTile
     rng = np.random.default_rng(0)
-    tile = Look.noise_for(rng, size=64)
-    for shape in [(10, 20, 3), (64, 64, 3), (150, 90, 3)]:
-        a, b = _noise(rng, tile, shape), _noise(rng, tile, shape)
+    tile = NoiseTile(rng, period=64, reach=(100, 100))
+    base = tile.array[:64, :64]
+    for shape in [(10, 20, 3), (64, 64, 3), (150, 90, 3)]:        # the last one is past the reach
+        a, b = tile.window(rng, shape), tile.window(rng, shape)
         assert a.shape == shape and not np.array_equal(a, b)
-        assert np.isin(a[:, :, 0], tile[:, :, 0]).all()          # values read from the tile
-        assert abs(float(a.std()) - 1.0) < 0.2
-    # wrapping: the window continues the tile periodically
-    big = _noise(np.random.default_rng(1), tile, (130, 130, 3))
-    assert np.array_equal(big[:64], big[64:128]) and np.array_equal(big[:, :64], big[:, 64:128])
+        assert np.isin(a[:, :, 0], base[:, :, 0]).all()          # values read from the tile
+        assert abs(float(a.std()) / NOISE_ONE - 1.0) < 0.2
+    # wrapping: the window continues the tile periodically, sliced or gathered
+    for size in (100, 130):
+        big = tile.window(np.random.default_rng(1), (size, size, 3))
+        assert np.array_equal(big[:size - 64], big[64:]) and np.array_equal(big[:, :size - 64], big[:, 64:])
