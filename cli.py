@@ -346,6 +346,8 @@ def stage1(
     bins: Optional[int] = typer.Option(None, "--bins", help="Coordinate bins per axis (2..1024)."),
     no_gesture_mlp: bool = typer.Option(False, "--no-gesture-mlp", help="No φ gesture tokens (ablation)."),
     no_augment: bool = typer.Option(False, "--no-augment", help="No colour jitter, crop or translation (ablation)."),
+    no_depth_input: bool = typer.Option(False, "--no-depth-input", help="Ray tokens read RGB only, not the scene "
+                                        "depth under them (an RGB-only model; predict then needs no depth)."),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar; log lines only."),
 ):
     """Train the intent model VLM_int (stage 1) on data-engine shards."""
@@ -358,7 +360,8 @@ def stage1(
         if data is None:
             raise UserError("--data is required for a new run")
         model = {"backbone": backbone, "input_size": _input_size(input_size), "max_keyframes": keyframes,
-                 "num_bins": bins, "gesture_tokens": False if no_gesture_mlp else None}
+                 "num_bins": bins, "gesture_tokens": False if no_gesture_mlp else None,
+                 "depth_input": False if no_depth_input else None}
         cfg = stage1_config(preset, config, data=str(data), out=str(out), steps=steps, batch_size=batch_size, lr=lr,
                             warmup=warmup, seed=seed, workers=workers, device=device, precision=precision,
                             max_minutes=max_minutes, save_every=save_every, val_every=val_every,
@@ -420,6 +423,10 @@ def predict(
     instruction: Optional[str] = typer.Option(None, "--instruction", help="...and the instruction."),
     intrinsics: Optional[str] = typer.Option(None, "--intrinsics", help="With --frames: the camera's fx,fy,cx,cy "
                                              "(default: a nominal pinhole)."),
+    depth: Optional[Path] = typer.Option(None, "--depth", help="With --frames: the scene depth at the keyframes' "
+                                         "size (16-bit PNG mm, .npy or .exr m), for a model trained with depth input."),
+    depth_scale: Optional[float] = typer.Option(None, "--depth-scale", help="With --depth: metres per unit of "
+                                                "integer depth (default 0.001)."),
     keypoints: Optional[str] = typer.Option(None, "--keypoints", help="With --sample: the keypoint source you "
                                             "expect the sample to carry (checked; default: whatever it has)."),
     out: Path = typer.Option(Path("prediction.png"), "--out", help="PNG with predicted (red rings) and true targets."),
@@ -429,7 +436,8 @@ def predict(
     if sample is not None:
         result = P.predict_sample(ckpt, sample, out, keypoints=keypoints)
     else:
-        result = P.predict_frames(ckpt, frames, gesture, instruction, out, _parse_intrinsics(intrinsics))
+        result = P.predict_frames(ckpt, frames, gesture, instruction, out, _parse_intrinsics(intrinsics), depth,
+                                  depth_scale)
     typer.echo(f"instruction: {result['instruction']}")
     typer.echo(f"answer:      {result['answer']}")
     if result.get("true"):

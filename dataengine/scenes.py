@@ -336,7 +336,7 @@ def load_scene(ref: SceneRef) -> Scene:
     if ref.depth_scale is not None:
         _check_depth_scale(ref.depth_scale, show_path(ref.intrinsics_file) if ref.intrinsics_file
                            else "depth_scale argument")
-    depth, metric = _read_depth(Path(ref.depth), ref.depth_scale)
+    depth, metric = read_depth(Path(ref.depth), ref.depth_scale)
     if depth.shape != (height, width):
         raise SceneError(f"{show_path(ref.depth)}: depth is {depth.shape[1]}x{depth.shape[0]} but "
                          f"{Path(ref.color).name} is {width}x{height}")
@@ -365,7 +365,7 @@ def _read_color(path: Path) -> np.ndarray:
     return cv2.cvtColor(img, cv2.COLOR_BGRA2RGB if img.shape[2] == 4 else cv2.COLOR_BGR2RGB)
 
 
-def _read_depth(path: Path, depth_scale: float | None) -> tuple[np.ndarray, bool]:
+def read_depth(path: Path, depth_scale: float | None) -> tuple[np.ndarray, bool]:
     """Depth as float32 with 0 = missing, and whether it is metric.
 
     Float depth is metres. Integer depth is units of depth_scale metres, millimetres when none is

@@ -219,3 +219,47 @@ def test_resume_after_the_time_limit_asks_for_more_time_and_drops_rerun_log_rows
     (run / "train_config.json").write_text(json.dumps(cfg))
     with pytest.raises(UserError, match="time limit"):
         T.resume(run, steps=12)
+
+
+def test_a_depth_input_model_reads_the_depth_and_refuses_frames_without_it(data, tmp_path):
+    """`depth_input`: the ray tokens read the scene depth; training, evaluation and predict give it
+    (a sample carries it, a frames folder needs --depth), and the depth does change the answer's
+    logits."""
+    cfg = tiny(data, tmp_path / "run", steps=4, model={"depth_input": True})
+    T.train(cfg, progress=False)
+    res = evaluate(tmp_path / "run", data, limit=4, progress=False)
+    assert res["figures"]["all"]["model"]["samples"] == 4
+    model = IntentModel.from_pretrained(tmp_path / "run" / "checkpoints" / "last")
+    assert model.config.depth_input
+    s = dataengine.read_sample(data, 1)
+    h = np.asarray(s.label["gesture"]["features"], np.float32)
+    a = model.predict(s.keyframe_images(), h, s.label["instruction"], s.intrinsics, s.depth())
+    b = model.predict(s.keyframe_images(), h, s.label["instruction"], s.intrinsics, 1.3 * s.depth())
+    assert not torch.equal(a.kv_cache[0][0], b.kv_cache[0][0])
+    with pytest.raises(UserError, match="reads the scene depth"):
+        model.predict(s.keyframe_images(), h, s.label["instruction"], s.intrinsics)
+    runner = CliRunner()
+    r = runner.invoke(cli.gestrain, ["predict", "--ckpt", str(tmp_path / "run"), "--sample", f"{data}:1",
+                                     "--out", str(tmp_path / "s.png")])
+    assert r.exit_code == 0 and "answer:" in r.output, r.output          # the shard gives the depth
+    (tmp_path / "frames").mkdir()
+    for j, im in enumerate(s.keyframe_images()):
+        cv2.imwrite(str(tmp_path / "frames" / f"{j:02d}.png"), im[:, :, ::-1])
+    (tmp_path / "g.json").write_text(json.dumps(s.label["gesture"]["features"]))
+    args = ["predict", "--ckpt", str(tmp_path / "run"), "--frames", str(tmp_path / "frames"), "--gesture",
+            str(tmp_path / "g.json"), "--instruction", s.label["instruction"], "--out", str(tmp_path / "p.png")]
+    r = runner.invoke(cli.gestrain, args)
+    assert r.exit_code != 0 and "give --depth FILE" in r.output and "Traceback" not in r.output
+    np.save(tmp_path / "depth.npy", s.depth())
+    r = runner.invoke(cli.gestrain, args + ["--depth", str(tmp_path / "depth.npy")])
+    assert r.exit_code == 0, r.output
+    # the preset's depth input can be switched off from the command line
+    (tmp_path / "d.yaml").write_text("model:\n  depth_input: true\n")
+    r = runner.invoke(cli.gestrain, ["stage1", "--preset", "tiny", "--config", str(tmp_path / "d.yaml"), "--data",
+                                     str(data), "--out", str(tmp_path / "rgb"), "--steps", "1", "--quiet",
+                                     "--no-depth-input"])
+    assert r.exit_code == 0, r.output
+    assert json.loads((tmp_path / "rgb" / "train_config.json").read_text())["model"]["depth_input"] is False
+    np.save(tmp_path / "small.npy", s.depth()[::2, ::2])
+    r = runner.invoke(cli.gestrain, args + ["--depth", str(tmp_path / "small.npy")])
+    assert r.exit_code != 0 and "small.npy" in r.output and "Traceback" not in r.output

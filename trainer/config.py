@@ -51,13 +51,14 @@ class TrainConfig:
 
 PRESETS: dict[str, dict] = {
     # An hour on 2 CPU cores (README, "Stage 1"): 192x112 inputs, stride-16 CNN, 4 layers of
-    # width 192, ray tokens and the depth loss; about 1.8 s per step on an idle machine.
+    # width 192, ray tokens reading the scene depth, and the depth loss; about 1.8 s per step on
+    # an idle machine.
     "sim-cpu": {"steps": 1900, "warmup": 150, "save_every": 190, "val_every": 190, "max_minutes": 60.0,
-                "model": {"depth_loss": 1.0}},
+                "model": {"depth_loss": 1.0, "depth_input": True}},
     # A GPU: bigger model and batch, bf16.
     "sim-gpu": {"batch_size": 128, "lr": 1e-3, "steps": 20000, "workers": 8, "threads": 8,
                 "model": {"input_size": (256, 144), "d_model": 384, "n_layers": 8, "n_heads": 6,
-                          "cnn_channels": (48, 96, 192, 384)}},
+                          "cnn_channels": (48, 96, 192, 384), "depth_loss": 1.0, "depth_input": True}},
     # Seconds on a CPU: for tests and smoke runs.
     "tiny": {"batch_size": 8, "steps": 30, "warmup": 5, "lr": 3e-3, "ema": 0.0, "workers": 0, "log_every": 5,
              "save_every": 1000, "val_every": 0, "val_samples": 16,

@@ -180,7 +180,8 @@ class IntentDataset(torch.utils.data.Dataset):
         ex = self.processor.example(np.asarray(self.cache.keyframes(i)), gesture_vectors(rec),
                                     rec["instruction"], tuple(rec["image_size"]), answer_targets(rec), rng,
                                     self.augment, Intrinsics.from_dict(rec["intrinsics"]),
-                                    self.cache.depth(i) if self.depth_patch else None, self.depth_patch)
+                                    self.cache.depth(i) if self.depth_patch or self.processor.depth_input else None,
+                                    self.depth_patch)
         ex["index"] = j
         return ex
 

@@ -10,6 +10,7 @@ import numpy as np
 
 from dataengine.errors import UserError
 from dataengine.inspect import write_png
+from dataengine.scenes import read_depth
 from dataengine.shards import Dataset
 from schemas import gesture as G
 from schemas.scene import Intrinsics
@@ -42,7 +43,8 @@ def predict_sample(ckpt, spec: str, out: str | Path, keypoints: str | None = Non
     check_source(keypoints, s.label["gesture"].get("source", "gt"), path)
     rec = stage1_record(s.label)
     images = s.keyframe_images()
-    pred = model.predict(images, gesture_vectors(rec), rec["instruction"], s.intrinsics)
+    depth = s.depth() if model.config.depth_input else None
+    pred = model.predict(images, gesture_vectors(rec), rec["instruction"], s.intrinsics, depth)
     k = s.label["keyframes"][-1]
     rows = [[t.verb, t.label, t.u, t.v] for t in pred.targets]
     png = write_png(out, draw_prediction(images[-1], s.label, rows, s.landmarks_px[k], s.visible[k]))
@@ -51,9 +53,12 @@ def predict_sample(ckpt, spec: str, out: str | Path, keypoints: str | None = Non
 
 
 def predict_frames(ckpt, frames: Path | None, gesture: Path | None, instruction: str | None, out,
-                   intrinsics: dict | None = None) -> dict:
-    """Keyframe images (sorted by name), their 12-vectors (a JSON list), the instruction, and
-    optionally the camera's fx, fy, cx, cy (a nominal pinhole otherwise)."""
+                   intrinsics: dict | None = None, depth: Path | None = None,
+                   depth_scale: float | None = None) -> dict:
+    """Keyframe images (sorted by name), their 12-vectors (a JSON list), the instruction,
+    optionally the camera's fx, fy, cx, cy (a nominal pinhole otherwise) and the scene depth
+    (read as `gesdata` reads a scene's depth: 16-bit PNG millimetres, .npy or .exr metres), which
+    a model trained with `depth_input` needs."""
     if frames is None or gesture is None or instruction is None:
         raise UserError("give --sample SHARD:INDEX, or all of --frames DIR, --gesture FILE and --instruction TEXT")
     files = sorted(p for p in Path(frames).glob("*") if p.suffix.lower() in (".png", ".jpg", ".jpeg"))
@@ -75,7 +80,16 @@ def predict_frames(ckpt, frames: Path | None, gesture: Path | None, instruction:
     if intrinsics is not None:
         hgt, w = images[0].shape[:2]
         K = Intrinsics(**intrinsics, width=w, height=hgt)
-    pred = _load(ckpt).predict(images, h, instruction, K)
+    model = _load(ckpt)
+    z = None
+    if depth is not None:
+        z, _ = read_depth(Path(depth), depth_scale)
+        if z.shape != images[0].shape[:2]:
+            raise UserError(f"{depth}: depth is {z.shape[1]}x{z.shape[0]}, the keyframes "
+                            f"{images[0].shape[1]}x{images[0].shape[0]}")
+    elif model.config.depth_input:
+        raise UserError(f"{ckpt}: this model reads the scene depth; give --depth FILE")
+    pred = model.predict(images, h, instruction, K, z)
     rows = [[t.verb, t.label, t.u, t.v] for t in pred.targets]
     png = write_png(out, draw_prediction(images[-1], {"targets": []}, rows))
     return {"instruction": instruction, "answer": pred.text, "png": str(png), "targets": rows}

@@ -26,6 +26,10 @@ class IntentConfig:
     # token with the image feature under it. () = φ reads the 12-vector only.
     ray_samples: tuple[float, ...] = tuple(round(0.03 + 0.02 * i, 2) for i in range(16))
     ray_tokens: bool = True
+    # Ray tokens also read the scene depth under their point (and how far the ray is above or
+    # below it), so where the ray meets the surface is read, not guessed from RGB. The model then
+    # needs the depth image at inference, as an RGB-D camera gives it.
+    depth_input: bool = False
     depth_loss: float = 0.0                 # weight of the auxiliary per-patch scene-depth loss (0 = off)
     fourier_freqs: int = 8                  # sin/cos frequencies for positions in [0, 1]
     max_answer: int = 32                    # answer tokens, <bos> and <eos> included

@@ -29,6 +29,7 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
 import torch
 import torch.nn as nn
@@ -137,27 +138,37 @@ class RayEncoder(nn.Module):
     Each carries the image feature under the point (bilinear, from the image encoder's feature
     map), where the point is (γ and the quadratic terms) and how deep the ray is there. Where the
     ray meets the surface is where its depth reaches the surface's depth, so the answer is a choice
-    among these tokens, and its coordinates are the chosen token's position.
+    among these tokens, and its coordinates are the chosen token's position. With `depth_input`
+    a token also reads the measured surface depth under it, the ray's height over it (ray depth
+    minus surface depth, which changes sign where the ray meets the surface) and whether the
+    depth is known there; from RGB alone the model has to infer that crossing.
     """
 
     def __init__(self, cfg: IntentConfig, channels: int, d: int, fourier: FourierFeatures):
         super().__init__()
-        self.fourier, self.n = fourier, len(cfg.ray_samples)
+        self.fourier, self.n, self.depth_input = fourier, len(cfg.ray_samples), cfg.depth_input
         W, H = cfg.input_size
         self.register_buffer("half_pixel", torch.tensor([1.0 / W, 1.0 / H]), persistent=False)
         self.feat = nn.Linear(channels, d)
-        self.pos = nn.Linear(2 * fourier.dim + 5 + 1, d)
+        self.pos = nn.Linear(2 * fourier.dim + 5 + 1 + 3 * cfg.depth_input, d)
         self.sample = nn.Parameter(torch.zeros(self.n, d))             # which distance along the ray
 
-    def forward(self, fmap: torch.Tensor, gesture: torch.Tensor) -> torch.Tensor:
-        """fmap (B, n, C, h, w): each keyframe's feature map; gesture (B, n, 3 (4 + S)) -> (B, n S, d)."""
+    def forward(self, fmap: torch.Tensor, gesture: torch.Tensor, surface: torch.Tensor | None = None,
+                known: torch.Tensor | None = None) -> torch.Tensor:
+        """fmap (B, n, C, h, w): each keyframe's feature map; gesture (B, n, 3 (4 + S)); with
+        `depth_input`, surface (B, n, S) the normalised scene depth under each ray point and
+        known (B, n, S) where it was measured -> (B, n S, d)."""
         B, n = gesture.shape[:2]
         pts = gesture.unflatten(-1, (-1, 3))[:, :, -self.n:]           # (B, n, S, 3), xy in [-1, 1]
         grid = (pts[..., :2] + self.half_pixel).flatten(0, 1).unsqueeze(2)   # pixel centres, grid_sample's way
         f = F.grid_sample(fmap.flatten(0, 1), grid, align_corners=False).squeeze(-1).transpose(1, 2)
         xy01 = (pts[..., :2] + 1) / 2
-        where = torch.cat([self.fourier(xy01).flatten(-2), quadratic(xy01), pts[..., 2:]], dim=-1)
-        return (self.feat(f).unflatten(0, (B, n)) + self.pos(where) + self.sample).flatten(1, 2)
+        where = [self.fourier(xy01).flatten(-2), quadratic(xy01), pts[..., 2:]]
+        if self.depth_input:
+            k = known.to(pts.dtype)
+            z = surface.to(pts.dtype) * k
+            where += [z[..., None], ((pts[..., 2] - z) * k)[..., None], k[..., None]]
+        return (self.feat(f).unflatten(0, (B, n)) + self.pos(torch.cat(where, dim=-1)) + self.sample).flatten(1, 2)
 
 
 # --- the small backbone: a pre-norm transformer with rotary positions -------------------------
@@ -283,7 +294,7 @@ class IntentModel(nn.Module):
         self.config, self.tokenizer = config, tokenizer
         self.bins = CoordinateBins(config.num_bins, tuple(config.input_size))
         self.processor = IntentProcessor(tokenizer, self.bins, config.max_keyframes, config.max_targets,
-                                         tuple(config.ray_samples))
+                                         tuple(config.ray_samples), config.depth_input)
         fourier = FourierFeatures(config.fourier_freqs)
         if backbone is None:
             if config.backbone == "paligemma":
@@ -326,7 +337,12 @@ class IntentModel(nn.Module):
                 # scene is the same, only the hand moved.
                 slot = (torch.arange(n, device=g.device)[None, :, None] - batch["image_keyframe"][:, None, :]).abs().argmin(-1)
                 fm = fmap.unflatten(0, (B, K))[torch.arange(B, device=g.device)[:, None], slot]   # (B, n, C, h, w)
-                rays = self.ray_encoder(fm, g) + self.keyframe[:n].repeat_interleave(self.ray_encoder.n, 0)
+                surface = known = None
+                if self.config.depth_input:
+                    if "ray_depth" not in batch:
+                        raise UserError("this model reads the scene depth under its ray tokens: the batch has no depth")
+                    surface, known = batch["ray_depth"], batch["ray_depth_mask"]
+                rays = self.ray_encoder(fm, g, surface, known) + self.keyframe[:n].repeat_interleave(self.ray_encoder.n, 0)
                 parts.append(rays)
                 valid.append(batch["gesture_mask"].repeat_interleave(self.ray_encoder.n, 1))
         parts.append(self.backbone.embed_tokens(batch["text"]))
@@ -422,17 +438,22 @@ class IntentModel(nn.Module):
 
     @torch.no_grad()
     def predict(self, keyframes: list[np.ndarray], gesture: np.ndarray, instruction: str,
-                intrinsics: Intrinsics | None = None) -> IntentPrediction:
+                intrinsics: Intrinsics | None = None, depth: np.ndarray | None = None) -> IntentPrediction:
         """The answer for one sample: RGB keyframes (any size, one per gesture vector), their
-        12-vectors (schemas/gesture.py, of the same image size), the instruction, and the
-        camera's intrinsics (a nominal pinhole when not given)."""
+        12-vectors (schemas/gesture.py, of the same image size), the instruction, the camera's
+        intrinsics (a nominal pinhole when not given) and, for a model with `depth_input`, the
+        scene depth (metres, 0 = missing) at the keyframes' size."""
         if len(keyframes) == 0:
             raise UserError("predict needs at least one keyframe")
         h, w = keyframes[0].shape[:2]
         images = np.stack([letterbox(np.asarray(k), self.bins.input_size) for k in keyframes])
+        if depth is not None:
+            if np.shape(depth) != (h, w):
+                raise UserError(f"depth is {np.shape(depth)[1::-1]} pixels, the keyframes {w}x{h}")
+            depth = letterbox(np.asarray(depth, dtype=np.float32), self.bins.input_size, cv2.INTER_NEAREST)
         from trainer.data import collate
         ex = self.processor.example(images, np.asarray(gesture, dtype=np.float32).reshape(-1, G.DIM), instruction, (w, h),
-                                    intrinsics=intrinsics)
+                                    intrinsics=intrinsics, depth=depth)
         dev = self.keyframe.device
         batch = {k: v.to(dev) for k, v in collate([ex], self.tokenizer.pad_id).items()}
         was = self.training

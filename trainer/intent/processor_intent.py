@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from dataengine.errors import UserError
 from dataengine.geometry import backproject_pixels, project
 from schemas import gesture as G
 from schemas.answer import AnswerTarget
@@ -140,6 +141,7 @@ class IntentProcessor:
     max_keyframes: int      # images per sample
     max_targets: int        # gesture tokens per sample (one per keyframe)
     ray_samples: tuple[float, ...] = ()     # metres along the index ray beyond the tip, for φ
+    depth_input: bool = False               # the model reads the scene depth under the ray points
 
     @property
     def input_size(self) -> tuple[int, int]:
@@ -197,8 +199,9 @@ class IntentProcessor:
 
         With `rng` and `aug` the example is augmented; `targets` (original-image pixels) give the
         answer tokens for training, and are left out at inference. `depth` (H, W), the scene
-        depth letterboxed like the images, gives per-patch depth targets (`patch` pixels square)
-        for the auxiliary depth loss.
+        depth letterboxed like the images, gives the depth under each ray point (`ray_depth`, an
+        input when `depth_input`, a target of the auxiliary depth loss otherwise) and, when
+        `patch` > 0, per-patch depth targets (`patch` pixels square) for that loss.
         """
         n = len(gesture)
         if n == 0 or len(images) != n:
@@ -218,9 +221,12 @@ class IntentProcessor:
         if targets is not None:
             xy = self.targets_to_model(targets, image_size, M)
             ex["answer"] = np.array(self.tokenizer.encode_answer(targets, self.bins, xy), dtype=np.int64)
+        if self.depth_input and depth is None:
+            raise UserError("this model reads the scene depth under its ray tokens: give the depth image")
         if depth is not None:
             d = depth if M is None else warp_depth(depth, M)
-            ex["depth"], ex["depth_mask"] = patch_depth(d, patch)
+            if patch:
+                ex["depth"], ex["depth_mask"] = patch_depth(d, patch)
             if self.ray_samples:
                 ray = ex["gesture"].reshape(n, -1, 3)[:, -len(self.ray_samples):]
                 ex["ray_depth"], ex["ray_depth_mask"] = depth_at(d, (ray[..., :2] + 1) / 2 * np.array(self.input_size))
