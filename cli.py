@@ -223,10 +223,12 @@ def keypoints(
     out: Path = typer.Option(..., "--out", help="Where to write the keypoints (JSON)."),
     static: Optional[bool] = typer.Option(None, "--static/--video", help="Detect on every frame on its own, or track "
                                           "across frames. Default: track for videos and folders, static for an image."),
+    no_zoom: bool = typer.Option(False, "--no-zoom", help="MediaPipe on the whole frame only, without looking "
+                                 "closer at crops where it finds no hand."),
 ):
     """Hand keypoints with MediaPipe (optional extra `handpose`): 21 landmarks per frame, handedness, score."""
     from dataengine.keypoints import keypoints_from_path
-    track = keypoints_from_path(source, static=static)
+    track = keypoints_from_path(source, static=static, zoom=not no_zoom)
     track.save(out)
     typer.echo(f"{out}: {int(track.detected.sum())} of {len(track)} frame(s) with a hand "
                f"({track.width}x{track.height}, {track.fps:g} fps)")
@@ -245,12 +247,14 @@ def keyframes(
                                                 "targets). With --eval: the sample's targets."),
     max_samples: Optional[int] = typer.Option(None, "--max-samples", help="With --eval: only the first N samples."),
     as_json: bool = typer.Option(False, "--json", help="Print the result as JSON (with --eval: every sample)."),
+    no_zoom: bool = typer.Option(False, "--no-zoom", help="MediaPipe on the whole frame only, without looking "
+                                 "closer at crops where it finds no hand."),
 ):
     """Keyframes where the hand pauses (the paper's S), or their accuracy on a dataset with --eval."""
     from dataengine import keyframes as KF
     from dataengine.errors import UserError
     if evaluate is not None:
-        report = KF.evaluate_keyframes(evaluate, keypoint_source, max_samples)
+        report = KF.evaluate_keyframes(evaluate, keypoint_source, max_samples, zoom=not no_zoom)
         sm = report["summary"]
         if as_json:
             typer.echo(json.dumps(report, indent=1))
@@ -264,7 +268,8 @@ def keyframes(
     if source is None:
         raise UserError("give keypoints (.json) or a video to select keyframes from, or --eval DATASET")
     from dataengine.keypoints import KeypointTrack, keypoints_from_path
-    track = KeypointTrack.load(source) if source.suffix.lower() == ".json" else keypoints_from_path(source)
+    track = KeypointTrack.load(source) if source.suffix.lower() == ".json" else \
+        keypoints_from_path(source, zoom=not no_zoom)
     frames = KF.select_keyframes(track, max_keyframes)
     if not frames:
         raise UserError(f"{source}: the hand never pauses (no keyframe in {len(track)} frame(s))")
@@ -281,10 +286,12 @@ def realism(
                                          "(exact skeleton green, MediaPipe magenta)."),
     worst: int = typer.Option(12, "--worst", help="How many keyframes the sheet shows."),
     as_json: bool = typer.Option(False, "--json", help="Print the report as JSON (summary and every keyframe)."),
+    no_zoom: bool = typer.Option(False, "--no-zoom", help="MediaPipe on the whole frame only, without looking "
+                                 "closer at crops where it finds no hand."),
 ):
     """How real the rendered hand looks to MediaPipe: detection, landmark error, handedness."""
     from dataengine import realism as R
-    report = R.realism_score(path, max_samples)
+    report = R.realism_score(path, max_samples, zoom=not no_zoom)
     if as_json:
         rows = [{k: v for k, v in r.items() if k != "mediapipe"} for r in report["keyframes"]]
         typer.echo(json.dumps({"summary": report["summary"], "keyframes": rows}, indent=1))

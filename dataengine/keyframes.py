@@ -157,7 +157,7 @@ def score_keyframes(keyframes: list[int], pauses: list[list[int]]) -> str:
 
 
 def evaluate_keyframes(path, keypoints: str = "gt", max_samples: int | None = None,
-                       cfg: KeyframeConfig = KeyframeConfig()) -> dict:
+                       cfg: KeyframeConfig = KeyframeConfig(), zoom: bool = True) -> dict:
     """`select_keyframes` on each sample (as many keyframes as targets) against its labelled pauses.
 
     keypoints: `gt` (the exact landmarks) or `mediapipe` (MediaPipe in video mode on the decoded
@@ -176,7 +176,8 @@ def evaluate_keyframes(path, keypoints: str = "gt", max_samples: int | None = No
             else:
                 video = s.frames()
                 t0 = time.perf_counter()
-                track = extract_keypoints(video, fps=s.label["fps"], origin=f"sample {s.label['sample_index']}")
+                track = extract_keypoints(video, fps=s.label["fps"], zoom=zoom,
+                                          origin=f"sample {s.label['sample_index']}")
                 t_mp += time.perf_counter() - t0
                 frames += len(video)
             kf = select_keyframes(track, len(s.label["targets"]), cfg)
@@ -191,5 +192,5 @@ def evaluate_keyframes(path, keypoints: str = "gt", max_samples: int | None = No
                "failures": {k: results.count(k) for k in ("too few", "too many", "outside its pause") if k in results},
                "detected_frames": round(float(np.mean([r["detected_frames"] for r in rows])), 4) if rows else None,
                "mediapipe_ms_per_frame": round(1000 * t_mp / frames, 1) if frames else None,
-               "config": cfg.__dict__}
+               "zoom": zoom if keypoints == "mediapipe" else None, "config": cfg.__dict__}
     return {"summary": summary, "samples": rows}

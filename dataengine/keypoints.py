@@ -169,42 +169,82 @@ _SWAP = {"Left": "right", "Right": "left"}
 _SAME = {"Left": "left", "Right": "right"}
 
 
+def zoom_boxes(width: int, height: int, last: np.ndarray | None = None) -> list[tuple[int, int, int]]:
+    """Square crops (x0, y0, side) to look closer at when the whole frame shows no hand: around
+    where the hand was last seen (three hand sizes, at least 160 px), then tiles of the short
+    side across the frame (three for 16:9), overlapping."""
+    short = min(width, height)
+    boxes = []
+    if last is not None and np.isfinite(last).all():
+        side = int(np.clip(3 * LM.hand_size(last), 160, short))
+        cx, cy = last.mean(axis=0)
+        boxes.append((int(np.clip(cx - side / 2, 0, width - side)), int(np.clip(cy - side / 2, 0, height - side)), side))
+    n = int(np.ceil(max(width, height) / short)) + 1 if width != height else 1
+    for t in np.linspace(0, max(width, height) - short, n).round().astype(int):
+        boxes.append((int(t), 0, short) if width >= height else (0, int(t), short))
+    return boxes
+
+
+def _first_hand(result):
+    return (result.multi_hand_landmarks[0].landmark, result.multi_handedness[0].classification[0]) \
+        if result.multi_hand_landmarks else None
+
+
 def extract_keypoints(frames: Iterable[np.ndarray | None], *, static: bool = False, fps: float = 30.0,
                       mirrored: bool = False, model_complexity: int = 1, min_detection: float = 0.5,
-                      min_tracking: float = 0.5, origin: str = "") -> KeypointTrack:
+                      min_tracking: float = 0.5, zoom: bool = True, origin: str = "") -> KeypointTrack:
     """MediaPipe's 21 landmarks on each RGB frame (uint8, H x W x 3).
 
     Frames are consumed one at a time, so a long video never sits in memory. `None` stands for a
     frame that could not be decoded: it keeps its index and counts as no hand. Video mode
     (`static=False`) tracks the hand across frames; static mode treats each frame on its own.
+
+    `zoom`: MediaPipe's palm detector sees the whole frame letterboxed to 192x192, where a hand at
+    arm's length from a table camera is some 25 pixels and often missed. When the whole frame
+    gives no hand, the detector looks again at square crops (`zoom_boxes`: around the last hand,
+    then tiles of the short side), and the first crop with a hand gives the frame's landmarks.
+    Measured on 68 rendered keyframes (README, "Hand pose"): 60 % found without zoom, 90 % with.
     """
     hands = _hands(static, model_complexity, min_detection, min_tracking)
+    closer = _hands(True, model_complexity, min_detection, min_tracking) if zoom else None
     if not static:
         with _quiet_native_stderr():
             hands.reset()  # a new video: no track carried over from the last one (restarts the graph)
     names = _SAME if mirrored else _SWAP
     px, z, det, side, score = [], [], [], [], []
     width = height = None
+    last = None
     for k, img in enumerate(frames):
+        found = None
         if img is not None:
             if width is None:
                 height, width = img.shape[:2]
             if img.ndim != 3 or img.shape[2] != 3 or img.shape[:2] != (height, width):
                 raise UserError(f"{origin or 'frames'}: frame {k} is {img.shape}, expected {height}x{width}x3 "
                                 "(frames of one video share one size; run images of other sizes on their own)")
+            img = np.ascontiguousarray(img, dtype=np.uint8)
             with _quiet_native_stderr():
-                result = hands.process(np.ascontiguousarray(img, dtype=np.uint8))
-        if img is None or not result.multi_hand_landmarks:
+                found = _first_hand(hands.process(img))
+            box = (0, 0, width, height)
+            if found is None and closer is not None:
+                for x0, y0, s in zoom_boxes(width, height, last):
+                    with _quiet_native_stderr():
+                        found = _first_hand(closer.process(np.ascontiguousarray(img[y0:y0 + s, x0:x0 + s])))
+                    if found is not None:
+                        box = (x0, y0, s, s)
+                        break
+        if found is None:
             px.append(np.full((LM.COUNT, 2), np.nan))
             z.append(np.full(LM.COUNT, np.nan))
             det.append(False)
             side.append("")
             score.append(0.0)
             continue
-        lm = result.multi_hand_landmarks[0].landmark
-        cls = result.multi_handedness[0].classification[0]
-        px.append([(p.x * width, p.y * height) for p in lm])
-        z.append([p.z for p in lm])
+        lm, cls = found
+        x0, y0, bw, bh = box
+        px.append([(x0 + p.x * bw, y0 + p.y * bh) for p in lm])
+        z.append([p.z * bw / width for p in lm])          # MediaPipe's z is in units of its image's width
+        last = np.array(px[-1], np.float64)
         det.append(True)
         side.append(names.get(cls.label, ""))
         score.append(cls.score)

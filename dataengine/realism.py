@@ -24,8 +24,9 @@ GOALS = {"detection_rate": 0.90, "median_error_px_at_1280x720": 8.0}
 _MEDIAPIPE_COLOUR = (255, 60, 255)
 
 
-def realism_score(path: str | Path, max_samples: int | None = None) -> dict:
-    """MediaPipe against the exact landmarks on every keyframe of the first `max_samples` samples.
+def realism_score(path: str | Path, max_samples: int | None = None, zoom: bool = True) -> dict:
+    """MediaPipe against the exact landmarks on every keyframe of the first `max_samples` samples
+    (`zoom`: as `extract_keypoints`, looking closer at crops where the whole frame shows no hand).
 
     Returns {"summary": {...}, "keyframes": [one record per keyframe]}; a record's "mediapipe" holds
     MediaPipe's 21 pixels (for the worst-case sheet) and is not meant for JSON.
@@ -39,14 +40,15 @@ def realism_score(path: str | Path, max_samples: int | None = None) -> dict:
             side = s.label["hand"]["side"]
             kfs = [k for k, _ in s.keyframes]
             t0 = time.perf_counter()
-            track = extract_keypoints(s.keyframe_images(), static=True, origin=f"sample {s.label['sample_index']}")
+            track = extract_keypoints(s.keyframe_images(), static=True, zoom=zoom,
+                                      origin=f"sample {s.label['sample_index']}")
             t_mp += time.perf_counter() - t0
             size = (track.width, track.height)
             for j, k in enumerate(kfs):
                 records.append(_record(i, s.label["sample_index"], k, side, s.landmarks_px[k], track, j))
     finally:
         ds.close()
-    return {"summary": _summary(records, size, t_mp, path), "keyframes": records}
+    return {"summary": {**_summary(records, size, t_mp, path), "zoom": zoom}, "keyframes": records}
 
 
 def _record(position: int, index: int, k: int, side: str, gt: np.ndarray, track, j: int) -> dict:

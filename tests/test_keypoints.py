@@ -13,7 +13,7 @@ from typer.testing import CliRunner
 
 from cli import gesdata
 from dataengine.errors import UserError
-from dataengine.keypoints import KeypointTrack, extract_keypoints, keypoints_from_path
+from dataengine.keypoints import KeypointTrack, extract_keypoints, keypoints_from_path, zoom_boxes
 from schemas import landmarks as LM
 from shared_data import needs_mediapipe, shared_path
 from test_cli import one_error_line
@@ -60,6 +60,43 @@ def test_mediapipe_finds_the_hands_on_the_shared_photos(photos):
         assert abs(track.rel_z[0, LM.WRIST]) < 1e-3     # MediaPipe's depth is relative to the wrist
         assert LM.hand_size(px) > 20             # not collapsed to a point
     assert found >= 10, f"MediaPipe found hands on {found} of {len(photos)} photos (11 expected)"
+
+
+def test_zoom_finds_small_hands_in_a_large_frame_at_the_right_pixels(photos):
+    """A hand of ~90 px in a 1280x720 frame (a person at arm's length from a table camera) is
+    mostly missed by the palm detector on the whole frame; the zoomed crops find it, and their
+    landmarks land where the photo's own landmarks, scaled and moved, say they are."""
+    full = zoomed = 0
+    for p in photos:
+        img = rgb(p)
+        base = extract_keypoints([img], static=True, zoom=False)
+        if not base.detected[0]:
+            continue
+        f = min(90 / LM.hand_size(base.pixels[0]), 500 / max(img.shape[:2]))
+        small = cv2.resize(img, None, fx=f, fy=f, interpolation=cv2.INTER_AREA)
+        h, w = small.shape[:2]
+        canvas = np.full((720, 1280, 3), 128, np.uint8)
+        x0, y0 = 1000 - w // 2, 720 - h
+        canvas[y0:, x0:x0 + w] = small
+        full += extract_keypoints([canvas], static=True, zoom=False).detected[0]
+        track = extract_keypoints([canvas], static=True)
+        if track.detected[0]:
+            zoomed += 1
+            err = np.linalg.norm(track.pixels[0] - (base.pixels[0] * f + [x0, y0]), axis=1)
+            assert np.median(err) < 4, p.name
+            assert abs(track.rel_z[0, LM.WRIST]) < 1e-3
+    assert zoomed >= full + 4, f"zoom found {zoomed} hands, the whole frame {full}"
+
+
+def test_zoom_boxes_cover_the_frame_and_start_at_the_last_hand():
+    boxes = zoom_boxes(1280, 720)
+    assert [b[2] for b in boxes] == [720] * 3 and boxes[0][0] == 0 and boxes[-1][0] + 720 == 1280
+    hand = np.array([[1200.0, 700.0], [1260.0, 640.0]])            # near the bottom-right corner
+    first = zoom_boxes(1280, 720, hand)[0]
+    x0, y0, s = first
+    assert 160 <= s < 720 and x0 + s <= 1280 and y0 + s <= 720
+    assert (x0 <= hand[:, 0]).all() and (hand[:, 0] <= x0 + s).all() and (y0 <= hand[:, 1]).all()
+    assert [b[2] for b in zoom_boxes(480, 640)] == [480] * 3 and zoom_boxes(480, 640)[-1][1] == 160
 
 
 def test_handedness_is_the_persons_hand_on_unmirrored_images(photos):
