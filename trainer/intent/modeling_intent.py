@@ -448,8 +448,8 @@ class IntentModel(nn.Module):
         h, w = keyframes[0].shape[:2]
         images = np.stack([letterbox(np.asarray(k), self.bins.input_size) for k in keyframes])
         if depth is not None:
-            if np.shape(depth) != (h, w):
-                raise UserError(f"depth is {np.shape(depth)[1::-1]} pixels, the keyframes {w}x{h}")
+            if np.ndim(depth) != 2 or np.shape(depth) != (h, w):
+                raise UserError(f"depth is {'x'.join(map(str, np.shape(depth)[::-1]))} pixels, the keyframes {w}x{h}")
             depth = letterbox(np.asarray(depth, dtype=np.float32), self.bins.input_size, cv2.INTER_NEAREST)
         from trainer.data import collate
         ex = self.processor.example(images, np.asarray(gesture, dtype=np.float32).reshape(-1, G.DIM), instruction, (w, h),
