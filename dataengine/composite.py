@@ -148,8 +148,8 @@ def composite(background: np.ndarray, scene_depth: np.ndarray, hand_rgb: np.ndar
     The blend is premultiplied, out = P + (1 - a) background + a noise, with P the hand colour
     times its coverage a, both filtered together (camera blur, motion blur), so edges soften
     without dark fringes. It runs in 8-bit (16-bit for the noise) with OpenCV's saturating
-    arithmetic: a grey level of rounding, far below the sensor noise, for a third of the time of
-    the same in float32 (`make bench`).
+    arithmetic: a grey level of rounding, far below the sensor noise, for less than half the
+    time of the same in float32 (2.2-2.9x faster on a 220x360 window, with and without streaks).
     """
     mask = visibility_mask(hand_depth, scene_depth, margin)
     out = background.copy()
