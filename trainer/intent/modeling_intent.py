@@ -337,11 +337,8 @@ class IntentModel(nn.Module):
                 # scene is the same, only the hand moved.
                 slot = (torch.arange(n, device=g.device)[None, :, None] - batch["image_keyframe"][:, None, :]).abs().argmin(-1)
                 fm = fmap.unflatten(0, (B, K))[torch.arange(B, device=g.device)[:, None], slot]   # (B, n, C, h, w)
-                surface = known = None
-                if self.config.depth_input:
-                    if "ray_depth" not in batch:
-                        raise UserError("this model reads the scene depth under its ray tokens: the batch has no depth")
-                    surface, known = batch["ray_depth"], batch["ray_depth_mask"]
+                # With depth_input the processor has refused any example without depth.
+                surface, known = (batch["ray_depth"], batch["ray_depth_mask"]) if self.config.depth_input else (None, None)
                 rays = self.ray_encoder(fm, g, surface, known) + self.keyframe[:n].repeat_interleave(self.ray_encoder.n, 0)
                 parts.append(rays)
                 valid.append(batch["gesture_mask"].repeat_interleave(self.ray_encoder.n, 1))
