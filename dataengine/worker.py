@@ -386,7 +386,7 @@ def _even_sized(scene: Scene) -> Scene:
     h, w = H - H % 2, W - W % 2
     if (h, w) == (H, W):
         return scene
-        K = scene.intrinsics
+    K = scene.intrinsics
     return dataclasses.replace(scene, rgb=scene.rgb[:h, :w], depth=scene.depth[:h, :w],
                                intrinsics=Intrinsics(K.fx, K.fy, K.cx, K.cy, w, h),
                                candidates=[dataclasses.replace(c, mask=None if c.mask is None else c.mask[:h, :w])

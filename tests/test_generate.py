@@ -249,3 +249,18 @@ def test_the_package_api_stays_a_function_after_its_module_is_imported():
     import dataengine
     import dataengine.generation  # noqa: F401  (binds the submodule's name on the package)
     assert dataengine.generate is generate and callable(dataengine.read_sample)
+
+
+def test_a_scene_of_odd_size_loses_its_last_row_and_column(tmp_path):
+    # H.264 needs even sizes: a 481x271 capture is cut to 480x270 with its intrinsics unchanged.
+    objects = [("red block", OBJECT, (0.35, 0.6), (0.08, 0.12), 0.04), ("blue block", OBJECT, (0.62, 0.62), (0.08, 0.12), 0.04),
+               ("green plate", PLACE, (0.5, 0.38), (0.18, 0.12), 0.01)]
+    scene = table_scene(481, 271, objects=objects, scene_id="odd")
+    write_scene(scene, tmp_path / "rgbd" / "odd")
+    cfg = load_config(None, tasks=("grab_and_move",), samples_per_scene_block=2)
+    generate(2, tmp_path / "out", scenes=tmp_path / "rgbd", workers=1, seed=1, config=cfg, progress=False)
+    s = dataengine.read_sample(tmp_path / "out", 0)
+    assert s.label["image"] == {"width": 480, "height": 270}
+    assert s.label["intrinsics"]["cx"] == pytest.approx(scene.intrinsics.cx)
+    assert s.keyframe_images()[0].shape == (270, 480, 3)
+    assert check(tmp_path / "out") == []
