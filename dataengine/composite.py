@@ -87,12 +87,11 @@ def _line_kernel(dx: float, dy: float) -> np.ndarray | None:
     if length < 2.0:
         return None
     n = int(np.ceil(length)) | 1
-    k = np.zeros((n, n), np.float32)
     c = n // 2
     t = np.linspace(-0.5, 0.5, 4 * n)
     xs = np.clip(np.round(c + t * dx).astype(int), 0, n - 1)
     ys = np.clip(np.round(c + t * dy).astype(int), 0, n - 1)
-    np.add.at(k, (ys, xs), 1.0)
+    k = np.bincount(ys * n + xs, minlength=n * n).astype(np.float32).reshape(n, n)
     return k / k.sum()
 
 
@@ -125,15 +124,16 @@ def streak_radius(streak) -> int:
 def apply_streak(image: np.ndarray, streak) -> np.ndarray:
     """`image` (uint8, any channels) blurred along the streak, zero outside (BORDER_CONSTANT)."""
     kernel, offsets = streak
-    f = cv2.filter2D(image.astype(np.float32), -1, kernel, borderType=cv2.BORDER_CONSTANT)
-    if len(offsets) > 1:
-        h, w = f.shape[:2]
-        acc = np.zeros_like(f)
-        for ox, oy in offsets:          # acc(p) += f(p - o): the copy shifted by o
-            acc[max(oy, 0):h + min(oy, 0), max(ox, 0):w + min(ox, 0)] += \
-                f[max(-oy, 0):h - max(oy, 0), max(-ox, 0):w - max(ox, 0)]
-        f = acc * np.float32(1 / len(offsets))
-    return cv2.convertScaleAbs(f)      # rounds; the values are >= 0
+    # 8-bit in and out (rounded): six times faster than filtering in float32.
+    f = cv2.filter2D(image, -1, kernel, borderType=cv2.BORDER_CONSTANT)
+    if len(offsets) == 1:
+        return f
+    h, w = f.shape[:2]
+    acc = np.zeros(f.shape, np.uint16)
+    for ox, oy in offsets:              # acc(p) += f(p - o): the copy shifted by o
+        acc[max(oy, 0):h + min(oy, 0), max(ox, 0):w + min(ox, 0)] += \
+            f[max(-oy, 0):h - max(oy, 0), max(-ox, 0):w - max(ox, 0)]
+    return cv2.convertScaleAbs(acc, alpha=1 / len(offsets))   # a second rounding: <= 1 grey level
 
 
 def composite(background: np.ndarray, scene_depth: np.ndarray, hand_rgb: np.ndarray,
@@ -176,7 +176,7 @@ def composite(background: np.ndarray, scene_depth: np.ndarray, hand_rgb: np.ndar
             rgba = cv2.GaussianBlur(rgba, (0, 0), look.blur_sigma)
         if streak is not None:
             rgba = apply_streak(rgba, streak)
-        premult, alpha = rgba[..., :3].copy(), rgba[..., 3].copy()
+        premult, alpha = cv2.cvtColor(rgba, cv2.COLOR_RGBA2RGB), cv2.extractChannel(rgba, 3)
     alpha3 = cv2.merge([alpha] * 3)
     res = cv2.add(premult, cv2.multiply(background[win], cv2.bitwise_not(alpha3), scale=1 / 255))
     if look.noise_sigma > 0 and rng is not None:
@@ -197,14 +197,14 @@ def shadow_window(points_px: np.ndarray, radii_px: np.ndarray, heights: np.ndarr
 
     points_px: the parts' feet on the table, projected to pixels; radii_px their image radii;
     heights their heights above the table; on_table: H×W bool of pixels that are table.
-    Returns (window slices, multiplicative shade in (0, 1]) or None when there is no shadow.
+    Returns (window slices, light kept as uint8, 255 = unshaded) or None when there is no shadow.
     """
     H, W = image_size
     near = heights < reach
     if strength <= 0 or not near.any():
         return None
     pts, rad, hgt = points_px[near], radii_px[near], heights[near]
-    sigma = float(4 + 40 * np.median(hgt) / reach)      # softer the higher the hand
+    sigma = float(4 + 40 * np.partition(hgt, len(hgt) // 2)[len(hgt) // 2] / reach)  # softer the higher the hand
     lo = np.floor((pts - rad[:, None]).min(axis=0) - 2.5 * sigma).astype(int)
     hi = np.ceil((pts + rad[:, None]).max(axis=0) + 2.5 * sigma).astype(int)
     x0, y0 = max(lo[0], 0), max(lo[1], 0)
@@ -217,7 +217,9 @@ def shadow_window(points_px: np.ndarray, radii_px: np.ndarray, heights: np.ndarr
     for (u, v), r, h in zip(pts, rad, hgt):
         cv2.circle(small, (int((u - x0) / s), int((v - y0) / s)), max(1, int(r / s)), float(1.0 - h / reach), -1)
     small = cv2.GaussianBlur(small, (0, 0), sigma / s)
-    dark = cv2.resize(small, (x1 - x0, y1 - y0), interpolation=cv2.INTER_LINEAR)
+    # The rest in 8-bit: darkness 0..255·strength (circles overwrite, so small <= 1), masked to
+    # the table, inverted into the fraction of light kept.
+    dark = cv2.resize(cv2.convertScaleAbs(small, alpha=255.0 * strength), (x1 - x0, y1 - y0),
+                      interpolation=cv2.INTER_LINEAR)
     win = (slice(y0, y1), slice(x0, x1))
-    shade = 1.0 - strength * np.clip(dark, 0, 1) * on_table[win]
-    return win, shade
+    return win, cv2.bitwise_not(cv2.multiply(dark, on_table[win].view(np.uint8)))

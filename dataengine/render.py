@@ -156,11 +156,12 @@ class RegionRenderer:
         c = -(f + n) / (f - n)
         d = -(2.0 * f * n) / (f - n)
         c, d = -0.5 * c - 0.5, -0.5 * d
-        z = zbuf.astype(np.float64)
-        with np.errstate(divide="ignore"):
-            depth = d / (z + c)
+        # float32 throughout: the buffer is float32 already, and c > 0 keeps the sum from
+        # cancelling (relative error ~1e-7, a tenth of a micrometre at a metre).
+        depth = zbuf + np.float32(c)
+        np.divide(np.float32(d), depth, out=depth)
         depth[zbuf <= 0] = 0  # cleared to "far" in reverse-Z
-        return depth.astype(np.float32)
+        return depth
 
     def close(self) -> None:
         if self._ctx is not None:

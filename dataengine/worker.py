@@ -44,6 +44,7 @@ class PreparedScene:
     brightness: float
     noise_sigma: float        # the camera's sensor noise, estimated from the image
     on_table: np.ndarray      # H×W bool: pixels that see the table plane (for shadows)
+    bgr: np.ndarray           # the image in OpenCV's channel order (keyframe JPEGs)
 
 
 def sample_seed(dataset_seed: int, index: int) -> int:
@@ -99,7 +100,7 @@ class Engine:
         on_table = np.zeros(scene.depth.shape, bool)
         on_table[vu[:, 0], vu[:, 1]] = np.abs(pts @ up + d) < 0.012 * max(1.0, d)
         prep = PreparedScene(scene, up, d, encode_depth_png(scene.depth), float(scene.rgb.mean() / 255.0),
-                             scene_noise_sigma(scene.rgb), on_table)
+                             scene_noise_sigma(scene.rgb), on_table, cv2.cvtColor(scene.rgb, cv2.COLOR_RGB2BGR))
         self._scenes[key] = prep
         while len(self._scenes) > self._cache_size:
             self._scenes.popitem(last=False)
@@ -347,7 +348,7 @@ class Engine:
                         back = back.copy()
                         oy, ox = sy.start - window_region.y0, sx.start - window_region.x0
                         sub = back[oy:oy + shade.shape[0], ox:ox + shade.shape[1]]
-                        sub[:] = cv2.multiply(sub, cv2.merge([shade] * 3), dtype=cv2.CV_8U)
+                        sub[:] = cv2.multiply(sub, cv2.merge([shade] * 3), scale=1 / 255)
                     if window_region != region:  # the render sits inside a larger window
                         hand_rgb = np.zeros((window_region.h, window_region.w, 3), np.uint8)
                         hand_depth = np.zeros((window_region.h, window_region.w), np.float32)
@@ -366,11 +367,11 @@ class Engine:
                     video += enc.encode(frame.av_frame, k)
             lm_px[k], lm_cam[k], visible[k] = uv, lm, vis
             if k in keyset:
-                full = bg.copy()
+                full = prep.bgr.copy()
                 if last_window is not None:
                     region, window = last_window
-                    full[region.slices] = window
-                ok, jpg = cv2.imencode(".jpg", full[:, :, ::-1],
+                    full[region.slices] = cv2.cvtColor(window, cv2.COLOR_RGB2BGR)
+                ok, jpg = cv2.imencode(".jpg", full,
                                        [cv2.IMWRITE_JPEG_QUALITY, cfg.render.keyframe_jpeg_quality])
                 keyframes.append((k, jpg.tobytes()))
         if enc is not None:

@@ -225,11 +225,12 @@ def test_contact_shadow_darkens_only_the_table_and_fades_with_height():
     high = shadow_window(pts, np.array([8.0]), np.array([0.12]), on_table, 0.5, (100, 100))
     assert shadow_window(pts, np.array([8.0]), np.array([0.3]), on_table, 0.5, (100, 100)) is None
     (ys, xs), shade = low
-    full = np.ones((100, 100))
+    assert shade.dtype == np.uint8                      # light kept, 255 = none taken
+    full = np.full((100, 100), 255)
     full[ys, xs] = shade
-    assert full[50, 50] < 0.85 and np.all(full[:, 60:] == 1.0)
+    assert full[50, 50] < 0.85 * 255 and full[50, 50] >= 0.5 * 255 - 1 and np.all(full[:, 60:] == 255)
     (ys2, xs2), shade2 = high
-    full2 = np.ones((100, 100))
+    full2 = np.full((100, 100), 255)
     full2[ys2, xs2] = shade2
     assert full2[50, 50] > full[50, 50]
 
@@ -248,3 +249,22 @@ def test_hand_noise_windows_of_any_size_come_from_the_tile_and_vary():
     for size in (100, 130):
         big = tile.window(np.random.default_rng(1), (size, size, 3))
         assert np.array_equal(big[:size - 64], big[64:]) and np.array_equal(big[:, :size - 64], big[:, 64:])
+
+
+@pytest.mark.parametrize("motion", [(3.0, 1.0), (7.0, 5.0), (24.0, -6.0)])
+def test_8bit_streak_is_within_a_grey_level_of_the_float_sum_of_its_copies(motion):
+    import cv2
+    from dataengine.composite import apply_streak, motion_streak
+    rng = np.random.default_rng(0)
+    image = cv2.GaussianBlur(rng.integers(0, 255, (90, 120, 4), dtype=np.uint8), (0, 0), 2)
+    image[30:60, 40:90] = 230
+    streak = motion_streak(*motion)
+    kernel, offsets = streak
+    f = cv2.filter2D(image.astype(np.float32), -1, kernel, borderType=cv2.BORDER_CONSTANT)
+    acc = np.zeros_like(f)
+    h, w = f.shape[:2]
+    for ox, oy in offsets:
+        acc[max(oy, 0):h + min(oy, 0), max(ox, 0):w + min(ox, 0)] += \
+            f[max(-oy, 0):h - max(oy, 0), max(-ox, 0):w - max(ox, 0)]
+    reference = acc / len(offsets)
+    assert np.abs(apply_streak(image, streak).astype(float) - reference).max() <= 1.0
