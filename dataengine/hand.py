@@ -54,7 +54,12 @@ THUMB_NAIL = (-0.2, 0.70, 0.70)      # roughly where the thumbnail faces
 # normal), abduction lifts it out of the palm plane.
 THUMB_CMC_AXES = ((0.0, 0.0, -1.0), (-0.55, 0.83, 0.0))
 FOREARM_LEN = 0.30
-WRIST_LANDMARK = (0.016, 0.0, 0.0)
+# Where MediaPipe puts two landmarks that are not joint centres, in the hand frame. Fitted as
+# fixed palm-frame offsets to MediaPipe's landmarks on 326 rendered keyframes (/work/exp/bias3d.py):
+# the wrist is the heel of the palm, ~1 cm distal of where it was; the thumb CMC sits
+# distal of and a little palmar to the joint's centre of rotation.
+WRIST_LANDMARK = (0.026, 0.0, -0.002)
+THUMB_CMC_LANDMARK = (0.046, 0.0197, -0.0144)   # THUMB_BASE + (8.2, 0.7, -4.4) mm
 
 # Joint order inside a finger: MCP flexion, MCP abduction, PIP flexion, DIP flexion.
 FINGER_JOINTS = ("mcp_flex", "mcp_abd", "pip", "dip")
@@ -154,13 +159,13 @@ class _Builder:
     def site(self, i, p=(0, 0, 0)):
         return f'<site name="{self.side}_lm{i}" pos="{self.pos(p)}" size="0.002" group="5"/>'
 
-    def finger(self, name: str, base_pos, R_base, joint_axes, lm_ids) -> list[str]:
+    def finger(self, name: str, base_pos, R_base, joint_axes, lm_ids, base_site: bool = True) -> list[str]:
         lens, radii = PHALANX_LEN[name], PHALANX_RADIUS[name]
         j = THUMB_JOINTS if name == "thumb" else FINGER_JOINTS
         out = [f'<body name="{self.side}_{name}_0" pos="{self.pos(base_pos)}" quat="{self.quat(R_base)}">',
                f'<joint name="{self.side}_{name}_{j[0]}" axis="{self.axis(joint_axes[0])}"/>',
                f'<joint name="{self.side}_{name}_{j[1]}" axis="{self.axis(joint_axes[1])}"/>',
-               self.site(lm_ids[0]),
+               *([self.site(lm_ids[0])] if base_site else []),
                self.capsule(f"{name}_0", (0, 0, 0), (lens[0], 0, 0), radii[0]),
                f'<body name="{self.side}_{name}_1" pos="{self.pos((lens[0], 0, 0))}">',
                f'<joint name="{self.side}_{name}_{j[2]}" axis="{self.axis((0, 1, 0))}"/>',
@@ -204,7 +209,8 @@ class _Builder:
             L += b.finger(f, MCP_POS[f], R, ((0, 1, 0), (0, 0, 1)), LM.FINGERS[f])
         R_thumb = _thumb_frame()
         L += b.finger("thumb", THUMB_BASE, R_thumb, tuple(R_thumb.T @ np.array(a) for a in THUMB_CMC_AXES),
-                      LM.FINGERS["thumb"])
+                      LM.FINGERS["thumb"], base_site=False)
+        L.append(b.site(LM.FINGERS["thumb"][0], THUMB_CMC_LANDMARK))   # on the palm, not the metacarpal
         L += b.forearm()
         L.append("</body>")
         return "\n".join(L)
