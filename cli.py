@@ -249,12 +249,15 @@ def keyframes(
     as_json: bool = typer.Option(False, "--json", help="Print the result as JSON (with --eval: every sample)."),
     no_zoom: bool = typer.Option(False, "--no-zoom", help="MediaPipe on the whole frame only, without looking "
                                  "closer at crops where it finds no hand."),
+    no_image_motion: bool = typer.Option(False, "--no-image-motion", help="Pauses from the keypoints alone, not "
+                                         "also from frame differences where MediaPipe lost the hand (video input)."),
 ):
     """Keyframes where the hand pauses (the paper's S), or their accuracy on a dataset with --eval."""
     from dataengine import keyframes as KF
     from dataengine.errors import UserError
     if evaluate is not None:
-        report = KF.evaluate_keyframes(evaluate, keypoint_source, max_samples, zoom=not no_zoom)
+        report = KF.evaluate_keyframes(evaluate, keypoint_source, max_samples, zoom=not no_zoom,
+                                       image_motion=not no_image_motion)
         sm = report["summary"]
         if as_json:
             typer.echo(json.dumps(report, indent=1))
@@ -267,13 +270,16 @@ def keyframes(
         return
     if source is None:
         raise UserError("give keypoints (.json) or a video to select keyframes from, or --eval DATASET")
-    from dataengine.keypoints import KeypointTrack, keypoints_from_path
-    track = KeypointTrack.load(source) if source.suffix.lower() == ".json" else \
-        keypoints_from_path(source, zoom=not no_zoom)
-    frames = KF.select_keyframes(track, max_keyframes)
+    from dataengine.keypoints import KeypointTrack, keypoints_from_path, read_frames
+    is_track = source.suffix.lower() == ".json"
+    track = KeypointTrack.load(source) if is_track else keypoints_from_path(source, zoom=not no_zoom)
+
+    def video():  # a second, streaming pass over the frames for their motion
+        return None if is_track or no_image_motion else read_frames(source)[0]
+    frames = KF.select_keyframes(track, max_keyframes, frames=video())
     if not frames:
         raise UserError(f"{source}: the hand never pauses (no keyframe in {len(track)} frame(s))")
-    typer.echo(json.dumps({"keyframes": frames, "pauses": KF.find_pauses(track)}) if as_json
+    typer.echo(json.dumps({"keyframes": frames, "pauses": KF.find_pauses(track, frames=video())}) if as_json
                else f"{source}: keyframes {frames} (at {track.fps:g} fps)")
 
 

@@ -11,8 +11,14 @@ rendered video and on a real video, so nothing here knows where the keypoints ca
      hold for near and far hands and any resolution;
   4. hysteresis: a pause starts below `enter` and ends above `leave`; pauses shorter than
      `min_pause_s` are dropped;
-  5. the keyframe of a pause is its detected frame nearest the middle, past the slow tails
-     of stopping and starting.
+  5. the keyframe of a pause is its detected frame nearest the middle, in the middle half of
+     the pause (past the slow tails of stopping and starting), else the middle frame.
+
+Given the video's frames too, stretches where the keypoints say nothing (MediaPipe lost the hand
+for longer than `max_gap_s`) take their speed from the frames themselves (`image_speed`): the
+camera is still, so a hand that holds still changes no pixel, and a pause MediaPipe never saw is
+still found (its keyframe is then the pause's middle frame, with no keypoints of its own), and a
+detector's landmark jitter on a hand that does not move is not taken for motion.
 """
 from __future__ import annotations
 
@@ -21,6 +27,7 @@ import warnings
 from contextlib import contextmanager
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
 
@@ -87,8 +94,64 @@ def _gaussian(x: np.ndarray, ok: np.ndarray, sigma: float) -> np.ndarray:
         return np.where(ok.reshape(m.shape), num / den, np.nan)
 
 
-def hand_speed(track: KeypointTrack, cfg: KeyframeConfig = KeyframeConfig()) -> np.ndarray:
-    """Smoothed speed of the gesture keypoints per frame in hand sizes per second; NaN = unknown."""
+# Image motion: a pixel of the 4x-reduced grey frame "changed" when it differs from the previous
+# frame by more than MOTION_LEVEL grey levels (sensor noise averages far below that). A hand
+# moving d pixels a frame changes about MOTION_GAIN x (hand size) x d of them; the gain is the
+# median over the moving frames (exact speed > 1 hand size / s) of 20 generated videos
+# (/work/exp/calib.py: 3.6, quartiles 1.7-6.2: blur and sleeves widen what a hand sweeps).
+MOTION_REDUCE = 4
+MOTION_LEVEL = 10
+MOTION_GAIN = 3.6
+# The hand size assumed when the detector never found the hand: the median of generated videos
+# (171 px at 1280x720, 0.117 of the diagonal; 10-90 % 116-287 px). A hand at rest changes no
+# pixel whatever its size, so only the speed of a moving hand is off by the size's error.
+NOMINAL_HAND_DIAGONALS = 0.12
+
+
+def image_speed(frames, track: KeypointTrack) -> np.ndarray:
+    """The hand's speed (hand sizes / s) estimated from frame differences, from the area that
+    changes between consecutive frames. The hand's size is the median over the frames where it
+    was found, else `NOMINAL_HAND_DIAGONALS` of the image diagonal."""
+    F = len(track)
+    sizes = LM.hand_size(track.pixels[track.detected]) if track.detected.any() else np.array([])
+    sizes = sizes[np.isfinite(sizes) & (sizes > 0)]
+    if F < 2:
+        return np.full(F, np.nan)
+    size = float(np.median(sizes)) if len(sizes) else NOMINAL_HAND_DIAGONALS * float(np.hypot(track.width, track.height))
+    hs = size / MOTION_REDUCE
+    f = 1 / MOTION_REDUCE
+    prev, changed, n = None, np.full(F, np.nan), 0
+    for k, frame in enumerate(frames):        # any iterable: a long video is never held whole
+        n = k + 1
+        if k >= F:
+            continue
+        grey = None
+        if frame is not None:                 # an undecodable frame (None) is unknown motion
+            grey = frame if frame.ndim == 2 else cv2.cvtColor(frame, cv2.COLOR_RGB2GRAY)
+            grey = cv2.resize(grey, None, fx=f, fy=f, interpolation=cv2.INTER_AREA)
+            if prev is not None:
+                changed[k] = np.count_nonzero(cv2.absdiff(grey, prev) > MOTION_LEVEL)
+        prev = grey
+    if n != F:
+        raise ValueError(f"{n} frames for a track of {F}")
+    changed[0] = changed[1]
+    return changed / (MOTION_GAIN * hs) / hs * track.fps
+
+
+def hand_speed(track: KeypointTrack, cfg: KeyframeConfig = KeyframeConfig(), frames=None) -> np.ndarray:
+    """Smoothed speed of the gesture keypoints per frame in hand sizes per second; NaN = unknown.
+    With the video's `frames`, unknown stretches take the `image_speed` there instead."""
+    speed = _keypoint_speed(track, cfg)
+    if frames is not None:
+        window = max(1, int(round(cfg.median_s * track.fps)) | 1)
+        img = _running_median(image_speed(frames, track), window)
+        # Either still is still: pixels that do not change rule out a moving hand, whatever a
+        # detector's landmarks jitter; where the keypoints are unknown the image decides alone.
+        speed = np.where(np.isfinite(speed), np.fmin(speed, img), img)
+    return speed
+
+
+def _keypoint_speed(track: KeypointTrack, cfg: KeyframeConfig) -> np.ndarray:
     fps = track.fps
     if len(track) < 2:
         return np.full(len(track), np.nan)
@@ -106,9 +169,11 @@ def hand_speed(track: KeypointTrack, cfg: KeyframeConfig = KeyframeConfig()) -> 
     return np.linalg.norm(v, axis=2).mean(axis=1) * fps / size
 
 
-def find_pauses(track: KeypointTrack, cfg: KeyframeConfig = KeyframeConfig()) -> list[tuple[int, int]]:
-    """[start, end) frame ranges where the hand holds still, in time order."""
-    speed = hand_speed(track, cfg)
+def find_pauses(track: KeypointTrack, cfg: KeyframeConfig = KeyframeConfig(), frames=None
+                ) -> list[tuple[int, int]]:
+    """[start, end) frame ranges where the hand holds still, in time order (`frames`: see
+    `hand_speed`)."""
+    speed = hand_speed(track, cfg, frames)
     pauses, start = [], None
     for k, s in enumerate(speed):
         if start is None and s < cfg.enter:
@@ -123,21 +188,24 @@ def find_pauses(track: KeypointTrack, cfg: KeyframeConfig = KeyframeConfig()) ->
 
 
 def select_keyframes(track: KeypointTrack, max_keyframes: int | None = None,
-                     cfg: KeyframeConfig = KeyframeConfig()) -> list[int]:
+                     cfg: KeyframeConfig = KeyframeConfig(), frames=None) -> list[int]:
     """S(·): one keyframe per pause, in time order, at most `max_keyframes` (the longest pauses).
+    `frames` (the video, optional) finds pauses where the keypoints are missing (`hand_speed`).
 
     An empty list means the hand never paused (or was never seen).
     """
-    pauses = find_pauses(track, cfg)
+    pauses = find_pauses(track, cfg, frames)
     if max_keyframes is not None and len(pauses) > max_keyframes:
         longest = sorted(range(len(pauses)), key=lambda i: (-(pauses[i][1] - pauses[i][0]), i))[:max_keyframes]
         pauses = [pauses[i] for i in sorted(longest)]
     keyframes = []
     for a, b in pauses:
-        frames = np.arange(a, b)
-        seen = frames[track.detected[a:b]]
+        # A frame where the hand was found, in the middle half of the pause (away from the slow
+        # tails, where a pause found from the frames alone may overshoot); else the middle frame.
+        core = np.arange(a + (b - a) // 4, b - (b - a) // 4)
+        seen = core[track.detected[core]]
         mid = (a + b - 1) / 2
-        pick = seen if len(seen) else frames
+        pick = seen if len(seen) else core
         keyframes.append(int(pick[np.argmin(np.abs(pick - mid))]))
     return keyframes
 
@@ -157,11 +225,13 @@ def score_keyframes(keyframes: list[int], pauses: list[list[int]]) -> str:
 
 
 def evaluate_keyframes(path, keypoints: str = "gt", max_samples: int | None = None,
-                       cfg: KeyframeConfig = KeyframeConfig(), zoom: bool = True) -> dict:
+                       cfg: KeyframeConfig = KeyframeConfig(), zoom: bool = True,
+                       image_motion: bool = True) -> dict:
     """`select_keyframes` on each sample (as many keyframes as targets) against its labelled pauses.
 
     keypoints: `gt` (the exact landmarks) or `mediapipe` (MediaPipe in video mode on the decoded
-    video, as on a real one). A sample counts only if every keyframe falls in its own target's pause.
+    video, as on a real one; `image_motion`: the frames fill in where MediaPipe lost the hand).
+    A sample counts only if every keyframe falls in its own target's pause.
     """
     if keypoints not in KEYPOINT_SOURCES:
         raise UserError(f"--keypoints must be one of {', '.join(KEYPOINT_SOURCES)}, got {keypoints!r}")
@@ -180,7 +250,8 @@ def evaluate_keyframes(path, keypoints: str = "gt", max_samples: int | None = No
                                           origin=f"sample {s.label['sample_index']}")
                 t_mp += time.perf_counter() - t0
                 frames += len(video)
-            kf = select_keyframes(track, len(s.label["targets"]), cfg)
+            kf = select_keyframes(track, len(s.label["targets"]), cfg,
+                                  frames=video if keypoints == "mediapipe" and image_motion else None)
             rows.append({"sample": s.label["sample_index"], "pauses": s.label["pauses"], "keyframes": kf,
                          "result": score_keyframes(kf, s.label["pauses"]),
                          "detected_frames": round(float(track.detected.mean()), 4)})
@@ -192,5 +263,6 @@ def evaluate_keyframes(path, keypoints: str = "gt", max_samples: int | None = No
                "failures": {k: results.count(k) for k in ("too few", "too many", "outside its pause") if k in results},
                "detected_frames": round(float(np.mean([r["detected_frames"] for r in rows])), 4) if rows else None,
                "mediapipe_ms_per_frame": round(1000 * t_mp / frames, 1) if frames else None,
-               "zoom": zoom if keypoints == "mediapipe" else None, "config": cfg.__dict__}
+               "zoom": zoom if keypoints == "mediapipe" else None,
+               "image_motion": image_motion if keypoints == "mediapipe" else None, "config": cfg.__dict__}
     return {"summary": summary, "samples": rows}

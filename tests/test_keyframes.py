@@ -91,6 +91,63 @@ def test_a_pause_the_detector_never_saw_is_not_invented():
     assert in_order(select_keyframes(track, 3), [truth[0], truth[2]])
 
 
+def video_of(track, seed=0):
+    """Frames of a still, textured scene with the track's hand drawn as its bones (a camera that
+    does not move: only the hand changes pixels), with a little sensor noise on every frame."""
+    import cv2
+    rng = np.random.default_rng(seed)
+    scene = cv2.GaussianBlur(rng.integers(60, 200, (track.height, track.width, 3), dtype=np.uint8), (0, 0), 3)
+    frames, width = [], max(2, 14 * track.width // 1280)
+    for k in range(len(track)):
+        f = scene.copy()
+        p = np.nan_to_num(track.pixels[k]).astype(int)   # the hand is drawn whether or not detected
+        for a, b in LM.EDGES:
+            cv2.line(f, tuple(int(x) for x in p[a]), tuple(int(x) for x in p[b]), (230, 180, 150), width)
+        noise = rng.integers(-3, 4, f.shape, dtype=np.int16)
+        frames.append(np.clip(f + noise, 0, 255).astype(np.uint8))
+    return frames
+
+
+def test_frames_find_a_pause_the_detector_never_saw():
+    from dataengine.keyframes import image_speed
+    track, truth = gesture_track(**THREE, scale=0.5)
+    frames = video_of(track)
+    a, b = truth[1]
+    track.detected[a - 4:b + 4] = False              # as in the test above: lost for the whole pause
+    track.pixels[a - 4:b + 4] = np.nan
+    assert in_order(select_keyframes(track, 3), [truth[0], truth[2]])      # keypoints alone miss it
+    keyframes = select_keyframes(track, 3, frames=frames)
+    assert in_order(keyframes, truth)
+    assert a + 2 <= keyframes[1] < b - 2             # the found pause's middle, not a slow tail
+    speed = image_speed(frames, track)               # the frames' own speed: ~0 at rest, high in motion
+    assert np.nanmax(speed[a + 2:b - 2]) < 0.35 and np.nanmedian(speed[truth[0][1] + 3:a - 3]) > 1.0
+    # A generator of frames works too (a long video is never held whole), a wrong count does not.
+    assert select_keyframes(track, 3, frames=iter(frames)) == keyframes
+    with pytest.raises(ValueError, match="frames for a track of"):
+        image_speed(frames[:-1], track)
+
+
+def test_frames_that_do_not_change_overrule_landmark_jitter_on_a_still_hand():
+    track, truth = gesture_track(**THREE, scale=0.5)
+    frames = video_of(track)
+    a, b = truth[0]
+    # A detector whose landmarks sway by a tenth of a hand at 2 Hz while the hand holds still
+    # (as MediaPipe's tracker can on a frozen frame): too smooth for the median to remove.
+    t = np.arange(b - a) / FPS
+    track.pixels[a:b, :, 0] += (0.1 * 0.5 * 155 * np.sin(2 * np.pi * 2 * t))[:, None].astype(np.float32)
+    assert not in_order(select_keyframes(track, 3), truth)
+    assert in_order(select_keyframes(track, 3, frames=frames), truth)
+
+
+def test_without_any_detection_the_frames_alone_find_the_pauses():
+    track, truth = gesture_track(**THREE, scale=0.5)
+    frames = video_of(track)
+    track.detected[:] = False
+    track.pixels[:] = np.nan
+    assert select_keyframes(track, 3) == []
+    assert in_order(select_keyframes(track, 3, frames=frames), truth)   # at a nominal hand size
+
+
 def test_a_hand_that_never_pauses_gives_no_keyframe():
     t = np.arange(90) / FPS
     centre = np.stack([640 + 250 * np.cos(2 * t), 360 + 150 * np.sin(2 * t)], axis=1)   # ~2 hand sizes / s
