@@ -1,7 +1,8 @@
 """Compositing the rendered hand onto the real scene with a per-pixel depth test.
 
 The hand is drawn where it was rendered and is nearer than the scene (a hand behind an object is
-hidden by it); missing scene depth (0) counts as far, so holes never cut the hand. Edges are
+hidden by it); missing scene depth (0) counts as far, so holes never cut the hand (the engine
+first fills a sensor's small holes from the far side around them: `worker.occlusion_depth`). Edges are
 anti-aliased by feathering the coverage mask inward (a 3x3 blur kept inside the mask), so every
 blended pixel mixes real hand colour with the scene, never the render's black background.
 

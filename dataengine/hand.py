@@ -573,6 +573,16 @@ class HandModel:
         self.set_root(np.eye(3), np.zeros(3))
         return self.landmarks()
 
+    def forearm_points(self, per_capsule: int = 6) -> np.ndarray:
+        """Points along the forearm's axis (camera frame), for checking where the arm runs."""
+        m, d = self.model, self.data
+        ids = self.__dict__.setdefault("_forearm_ids", {})
+        if self.side not in ids:
+            ids[self.side] = [m.geom(f"{self.side}_forearm_{i}").id for i in (0, 1)]
+        t = np.linspace(-1.0, 1.0, per_capsule)[:, None]
+        return np.concatenate([d.geom_xpos[g] + t * m.geom_size[g, 1] * d.geom_xmat[g].reshape(3, 3)[:, 2]
+                               for g in ids[self.side]])
+
     def bounding_spheres(self) -> tuple[np.ndarray, np.ndarray]:
         """Centres (camera frame) and radii of spheres that together enclose every drawn geom.
 

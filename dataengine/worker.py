@@ -45,6 +45,7 @@ class PreparedScene:
     noise_sigma: float        # the camera's sensor noise, estimated from the image
     on_table: np.ndarray      # H×W bool: pixels that see the table plane (for shadows)
     bgr: np.ndarray           # the image in OpenCV's channel order (keyframe JPEGs)
+    occlusion: np.ndarray     # H×W float32: the depth the hand is tested against (`occlusion_depth`)
 
 
 def sample_seed(dataset_seed: int, index: int) -> int:
@@ -100,7 +101,8 @@ class Engine:
         on_table = np.zeros(scene.depth.shape, bool)
         on_table[vu[:, 0], vu[:, 1]] = np.abs(pts @ up + d) < 0.012 * max(1.0, d)
         prep = PreparedScene(scene, up, d, encode_depth_png(scene.depth), float(scene.rgb.mean() / 255.0),
-                             scene_noise_sigma(scene.rgb), on_table, cv2.cvtColor(scene.rgb, cv2.COLOR_RGB2BGR))
+                             scene_noise_sigma(scene.rgb), on_table, cv2.cvtColor(scene.rgb, cv2.COLOR_RGB2BGR),
+                             occlusion_depth(scene.depth))
         self._scenes[key] = prep
         while len(self._scenes) > self._cache_size:
             self._scenes.popitem(last=False)
@@ -268,7 +270,24 @@ class Engine:
         if not np.all((uv[:, 0] > margin) & (uv[:, 0] < K.width - margin)
                       & (uv[:, 1] > margin) & (uv[:, 1] < K.height - margin)):
             return False
-        return bool(np.count_nonzero(self._landmarks_visible(prep, lm[key[1:]], uv[1:])) >= 3)
+        if np.count_nonzero(self._landmarks_visible(prep, lm[key[1:]], uv[1:])) < 3:
+            return False
+        return not self._arm_through_scene(prep)
+
+    def _arm_through_scene(self, prep: PreparedScene) -> bool:
+        """Whether most of the forearm that is in the picture lies behind a scene surface (3 cm or
+        more): the arm would run through a wall or the furniture, where no person can stand."""
+        K = prep.scene.intrinsics
+        arm = self.hand.forearm_points()
+        uv = project(arm, K)
+        inside = np.all(np.isfinite(uv), axis=1) & (uv[:, 0] >= 0) & (uv[:, 0] <= K.width - 1) \
+            & (uv[:, 1] >= 0) & (uv[:, 1] <= K.height - 1)
+        if np.count_nonzero(inside) < 3:
+            return False
+        iu, iv = np.round(uv[inside]).astype(int).T
+        z = prep.occlusion[iv, iu]
+        behind = (z > 0) & (z < arm[inside, 2] - 0.03)
+        return bool(np.count_nonzero(behind) > 0.5 * np.count_nonzero(inside))
 
     def _landmarks_visible(self, prep: PreparedScene, lm: np.ndarray, uv: np.ndarray) -> np.ndarray:
         K = prep.scene.intrinsics
@@ -277,7 +296,7 @@ class Engine:
         vis = finite & (uv[:, 0] >= 0) & (uv[:, 0] <= K.width - 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= K.height - 1)
         iu = np.clip(np.round(uv[:, 0]).astype(int), 0, K.width - 1)
         iv = np.clip(np.round(uv[:, 1]).astype(int), 0, K.height - 1)
-        z = prep.scene.depth[iv, iu]
+        z = prep.occlusion[iv, iu]
         vis &= ~((z > 0) & (z < lm[:, 2] - self.cfg.render.occlusion_margin - 0.01))
         return vis
 
@@ -356,7 +375,7 @@ class Engine:
                         hand_rgb[oy:oy + region.h, ox:ox + region.w] = rgb
                         hand_depth[oy:oy + region.h, ox:ox + region.w] = depth
                         rgb, depth = hand_rgb, hand_depth
-                    window, _ = composite(back, scene.depth[ys, xs], rgb, depth, cfg.render.occlusion_margin,
+                    window, _ = composite(back, prep.occlusion[ys, xs], rgb, depth, cfg.render.occlusion_margin,
                                           cfg.render.feather, look, motion, rng)
                     if with_video:
                         frame.paste(window_region.x0, window_region.y0, window)
@@ -379,6 +398,19 @@ class Engine:
         stats = {"frames": F, "rendered_frames": rendered, "time_hand_render": t_render,
                  "mean_region_pixels": region_pixels / max(rendered, 1)}
         return Sample({}, video, keyframes, prep.depth_png, lm_px, lm_cam, visible, stats)
+
+
+# Holes in a sensor's depth up to about this wide (pixels) are filled for the depth test.
+HOLE_FILL_PX = 31
+
+
+def occlusion_depth(depth: np.ndarray, size: int = HOLE_FILL_PX) -> np.ndarray:
+    """The scene depth the hand is depth-tested against. A hole (0) up to about `size` pixels across
+    takes the farthest valid depth around it, so a hand behind a surface is hidden whole instead
+    of showing through the surface's holes in speckles; a hole at an object's edge takes the far
+    side's depth, so it still never cuts the hand; larger holes stay 0 (far)."""
+    around = cv2.dilate(depth, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (size, size)))
+    return np.where(depth > 0, depth, around).astype(np.float32)
 
 
 def _even_sized(scene: Scene) -> Scene:

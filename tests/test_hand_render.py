@@ -133,6 +133,55 @@ def test_shape_scale_scales_the_landmarks(rig):
         1.2 * np.linalg.norm(base[index[3]] - base[index[0]]), rel=1e-6)
 
 
+def test_depth_holes_are_filled_for_the_depth_test_so_a_hidden_hand_stays_hidden():
+    from dataengine.worker import occlusion_depth
+    h, w = 120, 160
+    depth = np.full((h, w), 1.0, np.float32)
+    depth[:, :80] = 0.5                            # a near wall on the left, table behind on the right
+    rng = np.random.default_rng(0)
+    holes = np.zeros((h, w), bool)
+    for _ in range(25):                            # the sensor's blob-shaped dropouts, on the wall
+        y, x = rng.integers(10, h - 10), rng.integers(5, 55)
+        holes[max(0, y - 5):y + 5, max(0, x - 5):x + 5] = True
+    depth[holes] = 0
+    depth[:, 78:84] = 0                            # a dropout along the wall's edge
+    depth[100:, 100:] = 0                          # a hole far larger than HOLE_FILL_PX
+    occ = occlusion_depth(depth)
+    assert np.all(occ[holes] == 0.5)              # holes in the wall take the wall's depth
+    assert np.all(occ[:, 80:84] == 1.0)            # edge holes take the far side: never cut the hand
+    assert np.all(occ[117:, 117:] == 0)            # a big hole stays unknown (far) past 15 px in
+    # A hand at 0.7 m across both: hidden behind the wall as a whole, not in speckles.
+    hand_depth = np.zeros((h, w), np.float32)
+    hand_depth[20:100, 20:140] = 0.7
+    hand_rgb = np.full((h, w, 3), 220, np.uint8)
+    background = np.full((h, w, 3), 100, np.uint8)
+    _, raw = composite(background, depth, hand_rgb, hand_depth, feather=False)
+    _, filled = composite(background, occ, hand_rgb, hand_depth, feather=False)
+    assert raw[20:100, 20:60].any()                # the raw depth lets it show through the holes
+    assert not filled[20:100, 20:78].any() and filled[20:100, 84:140].all()
+
+
+def test_a_pose_whose_forearm_runs_behind_a_wall_is_refused():
+    from types import SimpleNamespace
+    from dataengine.config import GenConfig
+    from dataengine.worker import Engine
+    engine = Engine(GenConfig())
+    try:
+        hand = engine.hand
+        hand.set_hand("right", HandShape(), HandAppearance())
+        hand.point(HandPose(), TARGET, DIRECTION, 0.12, 0.3, UP)
+        arm = hand.forearm_points()
+        assert arm.shape == (12, 3) and np.all(arm[:, 2] > 0)
+        far = SimpleNamespace(scene=SimpleNamespace(intrinsics=K), occlusion=np.full((720, 1280), 3.0, np.float32))
+        wall = SimpleNamespace(scene=SimpleNamespace(intrinsics=K), occlusion=np.full((720, 1280), 0.3, np.float32))
+        holes = SimpleNamespace(scene=SimpleNamespace(intrinsics=K), occlusion=np.zeros((720, 1280), np.float32))
+        assert not engine._arm_through_scene(far)
+        assert engine._arm_through_scene(wall)
+        assert not engine._arm_through_scene(holes)     # no depth: nothing to run through
+    finally:
+        engine.close()
+
+
 def test_hand_behind_an_object_is_hidden():
     h, w = 40, 60
     background = np.full((h, w, 3), 100, np.uint8)
