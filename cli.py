@@ -274,12 +274,13 @@ def keyframes(
     is_track = source.suffix.lower() == ".json"
     track = KeypointTrack.load(source) if is_track else keypoints_from_path(source, zoom=not no_zoom)
 
-    def video():  # a second, streaming pass over the frames for their motion
-        return None if is_track or no_image_motion else read_frames(source)[0]
-    frames = KF.select_keyframes(track, max_keyframes, frames=video())
+    # A second, streaming pass over the video for its motion (see select_keyframes).
+    video = None if is_track or no_image_motion else read_frames(source)[0]
+    pauses = KF.find_pauses(track, frames=video)
+    frames = KF.keyframes_in(track, pauses, max_keyframes)
     if not frames:
         raise UserError(f"{source}: the hand never pauses (no keyframe in {len(track)} frame(s))")
-    typer.echo(json.dumps({"keyframes": frames, "pauses": KF.find_pauses(track, frames=video())}) if as_json
+    typer.echo(json.dumps({"keyframes": frames, "pauses": pauses}) if as_json
                else f"{source}: keyframes {frames} (at {track.fps:g} fps)")
 
 

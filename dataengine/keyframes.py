@@ -194,7 +194,12 @@ def select_keyframes(track: KeypointTrack, max_keyframes: int | None = None,
 
     An empty list means the hand never paused (or was never seen).
     """
-    pauses = find_pauses(track, cfg, frames)
+    return keyframes_in(track, find_pauses(track, cfg, frames), max_keyframes)
+
+
+def keyframes_in(track: KeypointTrack, pauses: list[tuple[int, int]], max_keyframes: int | None = None
+                 ) -> list[int]:
+    """The keyframe of each of `find_pauses`' pauses, the longest `max_keyframes` in time order."""
     if max_keyframes is not None and len(pauses) > max_keyframes:
         longest = sorted(range(len(pauses)), key=lambda i: (-(pauses[i][1] - pauses[i][0]), i))[:max_keyframes]
         pauses = [pauses[i] for i in sorted(longest)]

@@ -277,28 +277,13 @@ class Engine:
     def _arm_through_scene(self, prep: PreparedScene) -> bool:
         """Whether most of the forearm that is in the picture lies behind a scene surface (3 cm or
         more): the arm would run through a wall or the furniture, where no person can stand."""
-        K = prep.scene.intrinsics
         arm = self.hand.forearm_points()
-        uv = project(arm, K)
-        inside = np.all(np.isfinite(uv), axis=1) & (uv[:, 0] >= 0) & (uv[:, 0] <= K.width - 1) \
-            & (uv[:, 1] >= 0) & (uv[:, 1] <= K.height - 1)
-        if np.count_nonzero(inside) < 3:
-            return False
-        iu, iv = np.round(uv[inside]).astype(int).T
-        z = prep.occlusion[iv, iu]
-        behind = (z > 0) & (z < arm[inside, 2] - 0.03)
-        return bool(np.count_nonzero(behind) > 0.5 * np.count_nonzero(inside))
+        inside, hidden = _in_view_and_hidden(prep, arm, project(arm, prep.scene.intrinsics), 0.03)
+        return np.count_nonzero(inside) >= 3 and np.count_nonzero(hidden) > 0.5 * np.count_nonzero(inside)
 
     def _landmarks_visible(self, prep: PreparedScene, lm: np.ndarray, uv: np.ndarray) -> np.ndarray:
-        K = prep.scene.intrinsics
-        finite = np.all(np.isfinite(uv), axis=1)
-        uv = np.where(finite[:, None], uv, -1.0)
-        vis = finite & (uv[:, 0] >= 0) & (uv[:, 0] <= K.width - 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= K.height - 1)
-        iu = np.clip(np.round(uv[:, 0]).astype(int), 0, K.width - 1)
-        iv = np.clip(np.round(uv[:, 1]).astype(int), 0, K.height - 1)
-        z = prep.occlusion[iv, iu]
-        vis &= ~((z > 0) & (z < lm[:, 2] - self.cfg.render.occlusion_margin - 0.01))
-        return vis
+        inside, hidden = _in_view_and_hidden(prep, lm, uv, self.cfg.render.occlusion_margin + 0.01)
+        return inside & ~hidden
 
     def _shadow(self, prep: PreparedScene, look: Look, spheres):
         """The hand's soft contact shadow on the table for the current pose (or None)."""
@@ -398,6 +383,20 @@ class Engine:
         stats = {"frames": F, "rendered_frames": rendered, "time_hand_render": t_render,
                  "mean_region_pixels": region_pixels / max(rendered, 1)}
         return Sample({}, video, keyframes, prep.depth_png, lm_px, lm_cam, visible, stats)
+
+
+def _in_view_and_hidden(prep: PreparedScene, points: np.ndarray, uv: np.ndarray, margin: float
+                        ) -> tuple[np.ndarray, np.ndarray]:
+    """Per camera-frame point with pixel uv: whether the pixel is in the image, and whether a scene
+    surface lies more than `margin` metres in front of the point there."""
+    K = prep.scene.intrinsics
+    finite = np.all(np.isfinite(uv), axis=1)
+    uv = np.where(finite[:, None], uv, -1.0)
+    inside = finite & (uv[:, 0] >= 0) & (uv[:, 0] <= K.width - 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= K.height - 1)
+    iu = np.clip(np.round(uv[:, 0]).astype(int), 0, K.width - 1)
+    iv = np.clip(np.round(uv[:, 1]).astype(int), 0, K.height - 1)
+    z = prep.occlusion[iv, iu]
+    return inside, inside & (z > 0) & (z < points[:, 2] - margin)
 
 
 # Holes in a sensor's depth up to about this wide (pixels) are filled for the depth test.
