@@ -448,6 +448,7 @@ class HandModel:
                                 "vert0": m.skin_vert[v0:v0 + nv].copy(),
                                 "bind0": m.skin_bonebindpos[b0:b0 + nb].copy()}
         self._part_cache: dict = {}
+        self._forearm_ids: dict = {}
         self._local = np.zeros((LM.COUNT, 3))
         self.set_hand("right", HandShape(), HandAppearance())
 
@@ -576,12 +577,11 @@ class HandModel:
     def forearm_points(self, per_capsule: int = 6) -> np.ndarray:
         """Points along the forearm's axis (camera frame), for checking where the arm runs."""
         m, d = self.model, self.data
-        ids = self.__dict__.setdefault("_forearm_ids", {})
-        if self.side not in ids:
-            ids[self.side] = [m.geom(f"{self.side}_forearm_{i}").id for i in (0, 1)]
+        if self.side not in self._forearm_ids:
+            self._forearm_ids[self.side] = [m.geom(f"{self.side}_forearm_{i}").id for i in (0, 1)]
         t = np.linspace(-1.0, 1.0, per_capsule)[:, None]
         return np.concatenate([d.geom_xpos[g] + t * m.geom_size[g, 1] * d.geom_xmat[g].reshape(3, 3)[:, 2]
-                               for g in ids[self.side]])
+                               for g in self._forearm_ids[self.side]])
 
     def bounding_spheres(self) -> tuple[np.ndarray, np.ndarray]:
         """Centres (camera frame) and radii of spheres that together enclose every drawn geom.
