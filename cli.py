@@ -72,6 +72,9 @@ def _parse_intrinsics(text: str | None):
 
 # --- gesdata -----------------------------------------------------------------------------------
 
+_NO_ZOOM_HELP = "MediaPipe on the whole frame only, without looking closer at crops where it finds no hand."
+
+
 @gesdata.command()
 @_user_errors
 def generate(
@@ -223,8 +226,7 @@ def keypoints(
     out: Path = typer.Option(..., "--out", help="Where to write the keypoints (JSON)."),
     static: Optional[bool] = typer.Option(None, "--static/--video", help="Detect on every frame on its own, or track "
                                           "across frames. Default: track for videos and folders, static for an image."),
-    no_zoom: bool = typer.Option(False, "--no-zoom", help="MediaPipe on the whole frame only, without looking "
-                                 "closer at crops where it finds no hand."),
+    no_zoom: bool = typer.Option(False, "--no-zoom", help=_NO_ZOOM_HELP),
 ):
     """Hand keypoints with MediaPipe (optional extra `handpose`): 21 landmarks per frame, handedness, score."""
     from dataengine.keypoints import keypoints_from_path
@@ -247,8 +249,7 @@ def keyframes(
                                                 "targets). With --eval: the sample's targets."),
     max_samples: Optional[int] = typer.Option(None, "--max-samples", help="With --eval: only the first N samples."),
     as_json: bool = typer.Option(False, "--json", help="Print the result as JSON (with --eval: every sample)."),
-    no_zoom: bool = typer.Option(False, "--no-zoom", help="MediaPipe on the whole frame only, without looking "
-                                 "closer at crops where it finds no hand."),
+    no_zoom: bool = typer.Option(False, "--no-zoom", help=_NO_ZOOM_HELP),
     no_image_motion: bool = typer.Option(False, "--no-image-motion", help="Pauses from the keypoints alone, not "
                                          "also from frame differences where MediaPipe lost the hand (video input)."),
 ):
@@ -293,8 +294,7 @@ def realism(
                                          "(exact skeleton green, MediaPipe magenta)."),
     worst: int = typer.Option(12, "--worst", help="How many keyframes the sheet shows."),
     as_json: bool = typer.Option(False, "--json", help="Print the report as JSON (summary and every keyframe)."),
-    no_zoom: bool = typer.Option(False, "--no-zoom", help="MediaPipe on the whole frame only, without looking "
-                                 "closer at crops where it finds no hand."),
+    no_zoom: bool = typer.Option(False, "--no-zoom", help=_NO_ZOOM_HELP),
 ):
     """How real the rendered hand looks to MediaPipe: detection, landmark error, handedness."""
     from dataengine import realism as R

@@ -98,7 +98,7 @@ def _gaussian(x: np.ndarray, ok: np.ndarray, sigma: float) -> np.ndarray:
 # frame by more than MOTION_LEVEL grey levels (sensor noise averages far below that). A hand
 # moving d pixels a frame changes about MOTION_GAIN x (hand size) x d of them; the gain is the
 # median over the moving frames (exact speed > 1 hand size / s) of 20 generated videos
-# (/work/exp/calib.py: 3.6, quartiles 1.7-6.2: blur and sleeves widen what a hand sweeps).
+# (3.6, quartiles 1.7-6.2: blur and sleeves widen what a hand sweeps).
 MOTION_REDUCE = 4
 MOTION_LEVEL = 10
 MOTION_GAIN = 3.6

@@ -203,7 +203,7 @@ def extract_keypoints(frames: Iterable[np.ndarray | None], *, static: bool = Fal
     arm's length from a table camera is some 25 pixels and often missed. When the whole frame
     gives no hand, the detector looks again at square crops (`zoom_boxes`: around the last hand,
     then tiles of the short side), and the first crop with a hand gives the frame's landmarks.
-    Measured on 68 rendered keyframes (README, "Hand pose"): 60 % found without zoom, 90 % with.
+    On 360 rendered keyframes (README, "Hand pose"): 69 % found without zoom, 91 % with.
     """
     hands = _hands(static, model_complexity, min_detection, min_tracking)
     closer = _hands(True, model_complexity, min_detection, min_tracking) if zoom else None
