@@ -108,9 +108,13 @@ def rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def angle_between(a: np.ndarray, b: np.ndarray) -> float:
-    """Angle in degrees between two vectors."""
-    c = float(np.dot(a, b) / (np.linalg.norm(a) * np.linalg.norm(b)))
-    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
+    """Angle in degrees between two vectors.
+
+    atan2(|a x b|, a . b) rather than arccos of the cosine: near 0 the cosine's last bit alone
+    is worth 1e-6 degrees, so arccos cannot tell an exact aim from rounding.
+    """
+    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    return float(np.degrees(np.arctan2(np.linalg.norm(np.cross(a, b)), np.dot(a, b))))
 
 
 def estimate_table_plane(depth: np.ndarray, K: Intrinsics, rng: np.random.Generator | None = None,

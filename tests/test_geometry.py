@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from dataengine.geometry import (backproject, estimate_table_plane, fit_plane_ransac, project, robust_depth,
-                                 rotation_between)
+from dataengine.geometry import (angle_between, backproject, estimate_table_plane, fit_plane_ransac, project,
+                                 robust_depth, rotation_between)
 from dataengine.targets import jittered_pixel
 from schemas.scene import Intrinsics
 from synthetic import table_scene
@@ -61,6 +61,19 @@ def test_plane_fit_normal_points_toward_the_camera():
     pts = np.c_[rng.uniform(-1, 1, (500, 2)), np.full(500, 2.0)]
     n, d, inliers = fit_plane_ransac(pts, 0.01, rng=rng)
     assert inliers.all() and d > 0 and n[2] < 0
+
+
+def test_angle_between_is_exact_near_zero_and_right_elsewhere():
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        a = rng.normal(size=3)
+        # Parallel vectors of different lengths: arccos of the rounded cosine gives up to ~1e-6 degrees.
+        assert angle_between(a, 3.7 * a) < 1e-9
+        tiny = 1e-7 * np.cross(a, rng.normal(size=3)) / np.linalg.norm(a)  # a tilt of about 1e-7 rad
+        assert angle_between(a, a + tiny) == pytest.approx(np.degrees(np.linalg.norm(tiny) / np.linalg.norm(a)),
+                                                           rel=1e-3)
+    assert angle_between([1, 0, 0], [0, 2, 0]) == pytest.approx(90.0)
+    assert angle_between([1, 0, 0], [-1, 0, 0]) == pytest.approx(180.0)
 
 
 def test_rotation_between_maps_a_to_b():
