@@ -686,15 +686,19 @@ def sample_hand(rng: np.random.Generator, cfg) -> tuple[str, HandShape, HandAppe
                                                  * u(0.8, 1.2, size=3), 0, 1))
     appearance = HandAppearance(skin_rgb=tuple(float(c) for c in tone), sleeve_rgb=sleeve,
                                 sleeve_start=u(0.06, 0.2), specular=u(0.05, 0.3), shininess=u(0.1, 0.5))
-    curl = u(0.85, 1.1)
+    # A fist looser than a clenched one, the thumb resting along the middle finger rather than
+    # across it: where MediaPipe, trained on real hands, puts the hidden fingers. Against curl
+    # 0.85-1.1 and thumb flexion 0.45-0.8 on 200 held-out samples (seed 6): median landmark error
+    # 12.4 -> 9.8 px, thumb tip 20.5 -> 11.3 px, detection 89.5 -> 88.5 % (seed 5: 87.9 -> 90.5 %).
+    curl = u(0.7, 0.95)
     fingers = {
         "index": (u(-0.08, 0.15), u(-0.08, 0.08), u(0.0, 0.2), u(0.0, 0.15)),
         "middle": (u(1.0, 1.5) * curl, u(-0.05, 0.05), u(1.2, 1.7) * curl, u(0.4, 0.8)),
         "ring": (u(1.05, 1.55) * curl, u(-0.08, 0.02), u(1.2, 1.7) * curl, u(0.4, 0.8)),
         "pinky": (u(1.1, 1.6) * curl, u(-0.15, 0.0), u(1.1, 1.6) * curl, u(0.4, 0.8)),
     }
-    if rng.random() < 0.75:  # thumb tucked against the middle finger
-        fingers["thumb"] = (u(0.45, 0.8), u(-0.15, 0.05), u(0.35, 0.7), u(0.3, 0.7))
+    if rng.random() < 0.75:  # thumb tucked in, along the middle finger
+        fingers["thumb"] = (u(0.135, 0.24), u(-0.15, 0.05), u(0.35, 0.7), u(0.3, 0.7))
     else:                    # thumb out, as in a "finger gun"
         fingers["thumb"] = (u(-0.35, 0.0), u(-0.1, 0.1), u(0.0, 0.25), u(0.0, 0.25))
     pose = HandPose(fingers=fingers, wrist_flex=u(0.0, 0.45), wrist_dev=u(-0.15, 0.15))
