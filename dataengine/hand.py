@@ -56,7 +56,7 @@ THUMB_CMC_AXES = ((0.0, 0.0, -1.0), (-0.55, 0.83, 0.0))
 FOREARM_LEN = 0.30
 # Where MediaPipe puts two landmarks that are not joint centres, in the hand frame. Fitted as
 # fixed palm-frame offsets to MediaPipe's landmarks on 326 rendered keyframes (least squares through
-# the projection; the stop-9 note on issue 4 has the figures):
+# the projection; median error of the wrist 9.2 -> 7.8 px, of the thumb CMC 12.3 -> 8.7 px):
 # the wrist is the heel of the palm, ~1 cm distal of where it was; the thumb CMC sits
 # distal of and a little palmar to the joint's centre of rotation.
 WRIST_LANDMARK = (0.026, 0.0, -0.002)
