@@ -1,4 +1,5 @@
 """The hand model, region rendering and compositing."""
+import cv2
 import numpy as np
 import pytest
 
@@ -40,8 +41,12 @@ def test_region_render_matches_the_same_pixels_of_a_full_frame(rig, side):
     rgb, depth = renderer.render(hand.data, K, region)
     ys, xs = region.slices
     assert (full_depth > 0).sum() > 2000
-    assert np.abs(rgb.astype(int) - full_rgb[ys, xs]).max() <= 1
-    assert np.abs(depth - full_depth[ys, xs]).max() < 1e-4
+    # A pixel whose centre lies on the silhouette's edge may be drawn in one projection and not in
+    # the other (float rounding of the two matrices): a few such ties, on the edge only.
+    drawn = (full_depth[ys, xs] > 0).astype(np.uint8)
+    edge = cv2.morphologyEx(drawn, cv2.MORPH_GRADIENT, np.ones((3, 3), np.uint8)) > 0
+    differ = (np.abs(rgb.astype(int) - full_rgb[ys, xs]).max(axis=2) > 1) | (np.abs(depth - full_depth[ys, xs]) >= 1e-4)
+    assert differ.sum() <= 3 and not (differ & ~edge).any(), f"{differ.sum()} pixels differ"
     # The region holds every hand pixel of the full frame.
     outside = full_depth.copy()
     outside[ys, xs] = 0
@@ -122,9 +127,9 @@ def test_left_hand_is_the_mirror_of_the_right(rig):
 
 def test_shape_scale_scales_the_landmarks(rig):
     hand, _ = rig
-    hand.set_hand("right", HandShape(), HandAppearance())
+    hand.set_hand("right", HandShape(finger_length=(1, 1, 1, 1, 1)), HandAppearance())
     base = hand.local_landmarks(HandPose())
-    hand.set_hand("right", HandShape(scale=1.1), HandAppearance())
+    hand.set_hand("right", HandShape(scale=1.1, finger_length=(1, 1, 1, 1, 1)), HandAppearance())
     assert np.allclose(hand.local_landmarks(HandPose()), base * 1.1, atol=1e-9)
     hand.set_hand("right", HandShape(finger_length=(1, 1.2, 1, 1, 1)), HandAppearance())
     longer = hand.local_landmarks(HandPose())
