@@ -67,12 +67,20 @@ FINGER_JOINTS = ("mcp_flex", "mcp_abd", "pip", "dip")
 THUMB_JOINTS = ("cmc_flex", "cmc_abd", "mcp", "ip")
 
 
+# Per-finger length factors (thumb..pinky) of the nominal hand over the built geometry. The index
+# is 0.85 of the middle finger: at 0.92 of it, MediaPipe put the index joints 4-5 % closer to the
+# wrist than ours on every view. Shortened here, at run time, rather than in PHALANX_LEN: the skin
+# built from a shorter index measured worse (index tip error 6.1-6.8 px against 5.0-5.1 px, 300
+# samples each of seeds 5 and 6).
+NOMINAL_FINGER_LENGTH = (1.0, 0.92, 1.0, 1.0, 1.0)
+
+
 @dataclass(frozen=True)
 class HandShape:
     """Shape variation: overall size, per-finger length and width factors."""
 
     scale: float = 1.0
-    finger_length: tuple[float, float, float, float, float] = (1.0, 1.0, 1.0, 1.0, 1.0)  # thumb..pinky
+    finger_length: tuple[float, float, float, float, float] = NOMINAL_FINGER_LENGTH  # thumb..pinky
     finger_width: float = 1.0
     palm_width: float = 1.0
     forearm_width: float = 1.0
@@ -673,7 +681,8 @@ def sample_hand(rng: np.random.Generator, cfg) -> tuple[str, HandShape, HandAppe
     side = "right" if rng.random() < cfg.right_fraction else "left"
     u = rng.uniform
     shape = HandShape(scale=u(*cfg.scale),
-                      finger_length=tuple(float(x) for x in u(*cfg.finger_length, size=5)),
+                      finger_length=tuple(float(n * x) for n, x in zip(NOMINAL_FINGER_LENGTH,
+                                                                        u(*cfg.finger_length, size=5))),
                       finger_width=u(*cfg.finger_width), palm_width=u(*cfg.palm_width),
                       forearm_width=u(0.9, 1.15))
     t = u(0, len(SKIN_TONES) - 1)
@@ -686,16 +695,18 @@ def sample_hand(rng: np.random.Generator, cfg) -> tuple[str, HandShape, HandAppe
                                                  * u(0.8, 1.2, size=3), 0, 1))
     appearance = HandAppearance(skin_rgb=tuple(float(c) for c in tone), sleeve_rgb=sleeve,
                                 sleeve_start=u(0.06, 0.2), specular=u(0.05, 0.3), shininess=u(0.1, 0.5))
-    # A fist looser than a clenched one, the thumb resting along the middle finger rather than
-    # across it: where MediaPipe, trained on real hands, puts the hidden fingers. Against curl
-    # 0.85-1.1 and thumb flexion 0.45-0.8 on 200 held-out samples (seed 6): median landmark error
-    # 12.4 -> 9.8 px, thumb tip 20.5 -> 11.3 px, detection 89.5 -> 88.5 % (seed 5: 87.9 -> 90.5 %).
+    # A fist looser than a clenched one, bent more at the middle joints than at the knuckles, the
+    # thumb resting along the middle finger rather than across it: where MediaPipe, trained on
+    # real hands, puts the hidden fingers. Against curl 0.85-1.1 and thumb flexion 0.45-0.8 on
+    # 200 held-out samples (seed 6): median landmark error 12.4 -> 9.8 px, thumb tip 20.5 -> 11.3
+    # px. Then knuckles x0.75 (were 1.0-1.6) with the shorter index (NOMINAL_FINGER_LENGTH), 300
+    # held-out samples: 10.2 -> 9.9 px, gesture keypoints 7.6 -> 6.2 px, detection 89.0 -> 90.9 %.
     curl = u(0.7, 0.95)
     fingers = {
         "index": (u(-0.08, 0.15), u(-0.08, 0.08), u(0.0, 0.2), u(0.0, 0.15)),
-        "middle": (u(1.0, 1.5) * curl, u(-0.05, 0.05), u(1.2, 1.7) * curl, u(0.4, 0.8)),
-        "ring": (u(1.05, 1.55) * curl, u(-0.08, 0.02), u(1.2, 1.7) * curl, u(0.4, 0.8)),
-        "pinky": (u(1.1, 1.6) * curl, u(-0.15, 0.0), u(1.1, 1.6) * curl, u(0.4, 0.8)),
+        "middle": (u(0.75, 1.125) * curl, u(-0.05, 0.05), u(1.2, 1.7) * curl, u(0.4, 0.8)),
+        "ring": (u(0.7875, 1.1625) * curl, u(-0.08, 0.02), u(1.2, 1.7) * curl, u(0.4, 0.8)),
+        "pinky": (u(0.825, 1.2) * curl, u(-0.15, 0.0), u(1.1, 1.6) * curl, u(0.4, 0.8)),
     }
     if rng.random() < 0.75:  # thumb tucked in, along the middle finger
         fingers["thumb"] = (u(0.135, 0.24), u(-0.15, 0.05), u(0.35, 0.7), u(0.3, 0.7))
