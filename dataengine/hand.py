@@ -701,12 +701,13 @@ def sample_hand(rng: np.random.Generator, cfg) -> tuple[str, HandShape, HandAppe
     # 200 held-out samples (seed 6): median landmark error 12.4 -> 9.8 px, thumb tip 20.5 -> 11.3
     # px. Then knuckles x0.75 (were 1.0-1.6) with the shorter index (NOMINAL_FINGER_LENGTH), 300
     # held-out samples: 10.2 -> 9.9 px, gesture keypoints 7.6 -> 6.2 px, detection 89.0 -> 90.9 %.
+    # Then middle joints x0.85 (were 1.1-1.7): 9.9 -> 9.5 px, detection 90.9 -> 91.0 %.
     curl = u(0.7, 0.95)
     fingers = {
         "index": (u(-0.08, 0.15), u(-0.08, 0.08), u(0.0, 0.2), u(0.0, 0.15)),
-        "middle": (u(0.75, 1.125) * curl, u(-0.05, 0.05), u(1.2, 1.7) * curl, u(0.4, 0.8)),
-        "ring": (u(0.7875, 1.1625) * curl, u(-0.08, 0.02), u(1.2, 1.7) * curl, u(0.4, 0.8)),
-        "pinky": (u(0.825, 1.2) * curl, u(-0.15, 0.0), u(1.1, 1.6) * curl, u(0.4, 0.8)),
+        "middle": (u(0.75, 1.125) * curl, u(-0.05, 0.05), u(1.02, 1.445) * curl, u(0.4, 0.8)),
+        "ring": (u(0.7875, 1.1625) * curl, u(-0.08, 0.02), u(1.02, 1.445) * curl, u(0.4, 0.8)),
+        "pinky": (u(0.825, 1.2) * curl, u(-0.15, 0.0), u(0.935, 1.36) * curl, u(0.4, 0.8)),
     }
     if rng.random() < 0.75:  # thumb tucked in, along the middle finger
         fingers["thumb"] = (u(0.135, 0.24), u(-0.15, 0.05), u(0.35, 0.7), u(0.3, 0.7))
