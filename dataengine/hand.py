@@ -68,7 +68,7 @@ THUMB_JOINTS = ("cmc_flex", "cmc_abd", "mcp", "ip")
 
 
 # Per-finger length factors (thumb..pinky) of the nominal hand over the built geometry. The index
-# is 0.85 of the middle finger: at 0.92 of it, MediaPipe put the index joints 4-5 % closer to the
+# is 0.84 of the middle finger: at 0.91 of it, MediaPipe put the index joints 4-5 % closer to the
 # wrist than ours on every view. Shortened here, at run time, rather than in PHALANX_LEN: the skin
 # built from a shorter index measured worse (index tip error 6.1-6.8 px against 5.0-5.1 px, 300
 # samples each of seeds 5 and 6).
