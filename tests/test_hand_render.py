@@ -45,7 +45,8 @@ def test_region_render_matches_the_same_pixels_of_a_full_frame(rig, side):
     # the other (float rounding of the two matrices): a few such ties, on the edge only.
     drawn = (full_depth[ys, xs] > 0).astype(np.uint8)
     edge = cv2.morphologyEx(drawn, cv2.MORPH_GRADIENT, np.ones((3, 3), np.uint8)) > 0
-    differ = (np.abs(rgb.astype(int) - full_rgb[ys, xs]).max(axis=2) > 1) | (np.abs(depth - full_depth[ys, xs]) >= 1e-4)
+    colour_differs = np.abs(rgb.astype(int) - full_rgb[ys, xs]).max(axis=2) > 1
+    differ = colour_differs | (np.abs(depth - full_depth[ys, xs]) >= 1e-4)
     assert differ.sum() <= 3 and not (differ & ~edge).any(), f"{differ.sum()} pixels differ"
     # The region holds every hand pixel of the full frame.
     outside = full_depth.copy()
