@@ -49,7 +49,7 @@ bench: install
 # the exact landmarks, MediaPipe with the frames, and MediaPipe alone. About 7 minutes on 2 cores.
 REALISM_DIR ?= realism-out
 realism: handpose
-	rm -rf $(REALISM_DIR) && mkdir -p $(REALISM_DIR)
+	rm -rf $(REALISM_DIR)/keyframes $(REALISM_DIR)/videos && mkdir -p $(REALISM_DIR)
 	printf 'samples_per_scene_block: 4  # many scenes in a small set\n' > $(REALISM_DIR)/gen.yaml
 	$(BIN)/gesdata generate --n 200 --out $(REALISM_DIR)/keyframes --sim-scenes 60 --seed 6 --no-video --workers $(WORKERS) --config $(REALISM_DIR)/gen.yaml
 	$(BIN)/gesdata realism $(REALISM_DIR)/keyframes --sheet $(REALISM_DIR)/worst.png
