@@ -45,14 +45,16 @@ bench: install
 	$(PY) -m dataengine.bench
 
 # The hand-realism and keyframe figures (README "Hand pose"), from scratch on built-in scenes:
-# MediaPipe on the keyframes of 200 held-out samples, then keyframe selection on 100 videos with
-# the exact landmarks, MediaPipe with the frames, and MediaPipe alone. About 7 minutes on 2 cores.
+# MediaPipe on the keyframes of 200 held-out samples (refined, then not), then keyframe selection
+# on 100 videos with the exact landmarks, MediaPipe with the frames, and MediaPipe alone.
+# About 8 minutes on 2 cores.
 REALISM_DIR ?= realism-out
 realism: handpose
 	rm -rf $(REALISM_DIR)/keyframes $(REALISM_DIR)/videos && mkdir -p $(REALISM_DIR)
 	printf 'samples_per_scene_block: 4  # many scenes in a small set\n' > $(REALISM_DIR)/gen.yaml
 	$(BIN)/gesdata generate --n 200 --out $(REALISM_DIR)/keyframes --sim-scenes 60 --seed 6 --no-video --workers $(WORKERS) --config $(REALISM_DIR)/gen.yaml
 	$(BIN)/gesdata realism $(REALISM_DIR)/keyframes --sheet $(REALISM_DIR)/worst.png
+	$(BIN)/gesdata realism $(REALISM_DIR)/keyframes --no-refine
 	$(BIN)/gesdata generate --n 100 --out $(REALISM_DIR)/videos --sim-scenes 40 --seed 12 --workers $(WORKERS) --config $(REALISM_DIR)/gen.yaml
 	$(BIN)/gesdata keyframes --eval $(REALISM_DIR)/videos --keypoints gt
 	$(BIN)/gesdata keyframes --eval $(REALISM_DIR)/videos --keypoints mediapipe

@@ -73,6 +73,8 @@ def _parse_intrinsics(text: str | None):
 # --- gesdata -----------------------------------------------------------------------------------
 
 _NO_ZOOM_HELP = "MediaPipe on the whole frame only, without looking closer at crops where it finds no hand."
+_REFINE_HELP = ("Look again at a crop of three hand sizes around each hand found and keep those landmarks "
+                "(a second MediaPipe pass per frame; sharper than the palm detector's box on the whole frame).")
 
 
 @gesdata.command()
@@ -227,10 +229,13 @@ def keypoints(
     static: Optional[bool] = typer.Option(None, "--static/--video", help="Detect on every frame on its own, or track "
                                           "across frames. Default: track for videos and folders, static for an image."),
     no_zoom: bool = typer.Option(False, "--no-zoom", help=_NO_ZOOM_HELP),
+    refine: Optional[bool] = typer.Option(None, "--refine/--no-refine", help=_REFINE_HELP + " Default: on in "
+                                          "static mode, off when tracking (tracking already crops around the "
+                                          "last frame's landmarks)."),
 ):
     """Hand keypoints with MediaPipe (optional extra `handpose`): 21 landmarks per frame, handedness, score."""
     from dataengine.keypoints import keypoints_from_path
-    track = keypoints_from_path(source, static=static, zoom=not no_zoom)
+    track = keypoints_from_path(source, static=static, zoom=not no_zoom, refine=refine)
     track.save(out)
     typer.echo(f"{out}: {int(track.detected.sum())} of {len(track)} frame(s) with a hand "
                f"({track.width}x{track.height}, {track.fps:g} fps)")
@@ -295,10 +300,12 @@ def realism(
     worst: int = typer.Option(12, "--worst", help="How many keyframes the sheet shows."),
     as_json: bool = typer.Option(False, "--json", help="Print the report as JSON (summary and every keyframe)."),
     no_zoom: bool = typer.Option(False, "--no-zoom", help=_NO_ZOOM_HELP),
+    no_refine: bool = typer.Option(False, "--no-refine", help="Keep MediaPipe's first landmarks, without the "
+                                   "second look at a crop around each hand found."),
 ):
     """How real the rendered hand looks to MediaPipe: detection, landmark error, handedness."""
     from dataengine import realism as R
-    report = R.realism_score(path, max_samples, zoom=not no_zoom)
+    report = R.realism_score(path, max_samples, zoom=not no_zoom, refine=not no_refine)
     if as_json:
         rows = [{k: v for k, v in r.items() if k != "mediapipe"} for r in report["keyframes"]]
         typer.echo(json.dumps({"summary": report["summary"], "keyframes": rows}, indent=1))

@@ -185,6 +185,14 @@ def zoom_boxes(width: int, height: int, last: np.ndarray | None = None) -> list[
     return boxes
 
 
+def refine_box(width: int, height: int, hand: np.ndarray) -> tuple[int, int, int]:
+    """The square crop (x0, y0, side) to look again at a detected hand: three hand sizes (at
+    least 160 px, at most the short side) around the middle of its landmarks, inside the image."""
+    side = int(np.clip(3 * LM.hand_size(hand), 160, min(width, height)))
+    cx, cy = (hand.min(axis=0) + hand.max(axis=0)) / 2
+    return int(np.clip(cx - side / 2, 0, width - side)), int(np.clip(cy - side / 2, 0, height - side)), side
+
+
 def _first_hand(result):
     return (result.multi_hand_landmarks[0].landmark, result.multi_handedness[0].classification[0]) \
         if result.multi_hand_landmarks else None
@@ -192,7 +200,8 @@ def _first_hand(result):
 
 def extract_keypoints(frames: Iterable[np.ndarray | None], *, static: bool = False, fps: float = 30.0,
                       mirrored: bool = False, model_complexity: int = 1, min_detection: float = 0.5,
-                      min_tracking: float = 0.5, zoom: bool = True, origin: str = "") -> KeypointTrack:
+                      min_tracking: float = 0.5, zoom: bool = True, refine: bool | None = None,
+                      origin: str = "") -> KeypointTrack:
     """MediaPipe's 21 landmarks on each RGB frame (uint8, H x W x 3).
 
     Frames are consumed one at a time, so a long video never sits in memory. `None` stands for a
@@ -204,9 +213,17 @@ def extract_keypoints(frames: Iterable[np.ndarray | None], *, static: bool = Fal
     gives no hand, the detector looks again at square crops (`zoom_boxes`: around the last hand,
     then tiles of the short side), and the first crop with a hand gives the frame's landmarks.
     On 360 rendered keyframes (README, "Hand pose"): 69 % found without zoom, 91 % with.
+
+    `refine`: the landmark model reads the hand from a box the palm detector drew on that same
+    192x192 view, so a hand found on the whole frame gets a coarse box. Refining looks again at a
+    crop of three hand sizes around the landmarks found (`refine_box`) and keeps what it finds
+    there. It costs a second MediaPipe pass per detected frame. On by default in static mode; off
+    by default in video mode, where tracking already draws the box from the last frame's landmarks
+    (on 12 generated videos: 11.3 -> 10.9 px for twice the time).
     """
     hands = _hands(static, model_complexity, min_detection, min_tracking)
-    closer = _hands(True, model_complexity, min_detection, min_tracking) if zoom else None
+    refine = static if refine is None else refine
+    closer = _hands(True, model_complexity, min_detection, min_tracking) if zoom or refine else None
     if not static:
         with _quiet_native_stderr():
             hands.reset()  # a new video: no track carried over from the last one (restarts the graph)
@@ -226,13 +243,20 @@ def extract_keypoints(frames: Iterable[np.ndarray | None], *, static: bool = Fal
             with _quiet_native_stderr():
                 found = _first_hand(hands.process(img))
             box = (0, 0, width, height)
-            if found is None and closer is not None:
+            if found is None and zoom:
                 for x0, y0, s in zoom_boxes(width, height, last):
                     with _quiet_native_stderr():
                         found = _first_hand(closer.process(np.ascontiguousarray(img[y0:y0 + s, x0:x0 + s])))
                     if found is not None:
                         box = (x0, y0, s, s)
                         break
+            if found is not None and refine:
+                x0, y0, bw, bh = box
+                rx0, ry0, s = refine_box(width, height, np.array([(x0 + p.x * bw, y0 + p.y * bh) for p in found[0]]))
+                with _quiet_native_stderr():
+                    again = _first_hand(closer.process(np.ascontiguousarray(img[ry0:ry0 + s, rx0:rx0 + s])))
+                if again is not None:
+                    found, box = again, (rx0, ry0, s, s)
         if found is None:
             px.append(np.full((LM.COUNT, 2), np.nan))
             z.append(np.full(LM.COUNT, np.nan))

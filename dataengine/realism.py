@@ -24,9 +24,11 @@ GOALS = {"detection_rate": 0.90, "median_error_px_at_1280x720": 8.0}
 _MEDIAPIPE_COLOUR = (255, 60, 255)
 
 
-def realism_score(path: str | Path, max_samples: int | None = None, zoom: bool = True) -> dict:
+def realism_score(path: str | Path, max_samples: int | None = None, zoom: bool = True, refine: bool = True) -> dict:
     """MediaPipe against the exact landmarks on every keyframe of the first `max_samples` samples
-    (`zoom`: as `extract_keypoints`, looking closer at crops where the whole frame shows no hand).
+    (`zoom` and `refine` as in `extract_keypoints`: looking closer at crops where the whole frame
+    shows no hand, and again at a crop around each hand found). Keypoints from MediaPipe in the
+    data engine (`--keypoints mediapipe`) are extracted the same way, refined.
 
     Returns {"summary": {...}, "keyframes": [one record per keyframe]}; a record's "mediapipe" holds
     MediaPipe's 21 pixels (for the worst-case sheet) and is not meant for JSON.
@@ -40,7 +42,7 @@ def realism_score(path: str | Path, max_samples: int | None = None, zoom: bool =
             side = s.label["hand"]["side"]
             kfs = [k for k, _ in s.keyframes]
             t0 = time.perf_counter()
-            track = extract_keypoints(s.keyframe_images(), static=True, zoom=zoom,
+            track = extract_keypoints(s.keyframe_images(), static=True, zoom=zoom, refine=refine,
                                       origin=f"sample {s.label['sample_index']}")
             t_mp += time.perf_counter() - t0
             size = (track.width, track.height)
@@ -48,7 +50,7 @@ def realism_score(path: str | Path, max_samples: int | None = None, zoom: bool =
                 records.append(_record(i, s.label["sample_index"], k, side, s.landmarks_px[k], track, j))
     finally:
         ds.close()
-    return {"summary": {**_summary(records, size, t_mp, path), "zoom": zoom}, "keyframes": records}
+    return {"summary": {**_summary(records, size, t_mp, path), "zoom": zoom, "refine": refine}, "keyframes": records}
 
 
 def _record(position: int, index: int, k: int, side: str, gt: np.ndarray, track, j: int) -> dict:
@@ -144,6 +146,7 @@ def format_report(summary: dict) -> str:
              f"(goal <= {GOALS['median_error_px_at_1280x720']:g})",
              f"  gesture keypoints (wrist, index MCP/PIP/tip): median {summary['median_gesture_error_px']} px",
              f"  handedness agreement: {pct(summary['handedness_agreement'])} of detected",
-             f"  MediaPipe: {summary['mediapipe_ms_per_frame']} ms per keyframe",
+             f"  MediaPipe: {summary['mediapipe_ms_per_frame']} ms per keyframe"
+             + "".join(f", {k} off" for k in ("zoom", "refine") if summary.get(k) is False),
              f"  goals {'met' if summary['meets_goals'] else 'not met'}"]
     return "\n".join(lines)

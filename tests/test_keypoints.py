@@ -13,7 +13,7 @@ from typer.testing import CliRunner
 
 from cli import gesdata
 from dataengine.errors import UserError
-from dataengine.keypoints import KeypointTrack, extract_keypoints, keypoints_from_path, zoom_boxes
+from dataengine.keypoints import KeypointTrack, extract_keypoints, keypoints_from_path, refine_box, zoom_boxes
 from schemas import landmarks as LM
 from shared_data import needs_mediapipe, shared_path
 from test_cli import one_error_line
@@ -86,6 +86,40 @@ def test_zoom_finds_small_hands_in_a_large_frame_at_the_right_pixels(photos):
             assert np.median(err) < 4, p.name
             assert abs(track.rel_z[0, LM.WRIST]) < 1e-3
     assert zoomed >= full + 4, f"zoom found {zoomed} hands, the whole frame {full}"
+
+
+def test_refining_brings_a_small_hand_closer_to_its_landmarks_at_full_size(photos):
+    """A photo's hand pasted at ~150 px into a 1280x720 frame is found on the whole frame, but
+    from a coarse palm box; the second look at a crop around it lands nearer to the landmarks
+    MediaPipe finds on the photo at full size (scaled and moved)."""
+    plain, refined = [], []
+    for p in photos:
+        img = rgb(p)
+        base = extract_keypoints([img], static=True, zoom=False, refine=False)
+        if not base.detected[0]:
+            continue
+        f = min(150 / LM.hand_size(base.pixels[0]), 700 / img.shape[0], 1200 / img.shape[1])
+        small = cv2.resize(img, None, fx=f, fy=f, interpolation=cv2.INTER_AREA)
+        h, w = small.shape[:2]
+        canvas = np.full((720, 1280, 3), 128, np.uint8)
+        x0, y0 = (1280 - w) // 2, 720 - h
+        canvas[y0:, x0:x0 + w] = small
+        truth = base.pixels[0] * f + [x0, y0]
+        for refine, errors in ((False, plain), (True, refined)):
+            track = extract_keypoints([canvas], static=True, refine=refine)
+            if track.detected[0]:
+                errors.append(np.median(np.linalg.norm(track.pixels[0] - truth, axis=1)))
+    assert len(refined) >= len(plain) >= 8
+    assert np.median(refined) <= 0.75 * np.median(plain), (np.round(plain, 1), np.round(refined, 1))
+
+
+def test_refine_box_is_three_hand_sizes_around_the_hand_and_inside_the_image():
+    hand = np.array([[600.0, 300.0], [700.0, 380.0]])                  # 100 px across
+    x0, y0, s = refine_box(1280, 720, hand)
+    assert s == 300 and (x0 + s / 2, y0 + s / 2) == (650, 340)
+    x0, y0, s = refine_box(1280, 720, np.array([[1250.0, 700.0], [1270.0, 715.0]]))   # small, in a corner
+    assert s == 160 and (x0, y0) == (1120, 560)
+    assert refine_box(640, 480, np.array([[0.0, 0.0], [400.0, 400.0]])) == (0, 0, 480)
 
 
 def test_zoom_boxes_cover_the_frame_and_start_at_the_last_hand():
