@@ -1,8 +1,11 @@
 # Two commands on a fresh machine: `make demo` and `make test`.
 PYTHON ?= python3
 VENV ?= .venv
-# CPU build by default; a GPU user overrides it, e.g. make TORCH_SPEC='torch==2.13.0' TORCH_INDEX=...
+# torch==2.13.0 (a local CPU wheel on the project's CPU machines). A GPU user picks the build with
+# TORCH_INDEX, a PyTorch wheel index used for torch alone, e.g.
+# make install TORCH_INDEX=https://download.pytorch.org/whl/cu128 (PIP_EXTRA goes to every pip call).
 TORCH_SPEC ?= torch==2.13.0
+TORCH_INDEX ?=
 PIP_EXTRA ?=
 BIN := $(VENV)/bin
 PY := $(BIN)/python
@@ -20,7 +23,7 @@ install: $(VENV)/.installed
 $(VENV)/.installed: pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q $(PIP_EXTRA) "$(TORCH_SPEC)"
+	$(PY) -m pip install -q $(PIP_EXTRA) $(if $(TORCH_INDEX),--index-url $(TORCH_INDEX)) "$(TORCH_SPEC)"
 	$(PY) -m pip install -q $(PIP_EXTRA) -e ".[dev,hf]"
 	touch $@
 
