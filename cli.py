@@ -389,6 +389,8 @@ def stage1(
                             tasks=tuple(tasks) if tasks else None, weights=str(weights) if weights else None,
                             init=str(init) if init else None, augment=False if no_augment else None, model=model)
         result = T.train(cfg, progress=not quiet)
+    if not result["main"]:   # under torchrun rank 0 saves and reports; the other ranks save nothing
+        return
     typer.echo(f"trained {result['steps']} steps in {result['minutes']:.1f} min; checkpoint "
                f"{Path(result['out']) / 'checkpoints' / str(result['last_checkpoint'])}; loss curve "
                f"{Path(result['out']) / 'loss.png'}")

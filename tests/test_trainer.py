@@ -186,6 +186,14 @@ def test_saved_model_loads_with_identical_outputs(tmp_path):
         torch.testing.assert_close(va, vb, atol=0, rtol=0)
 
 
+def test_predict_names_the_type_it_wants_for_intrinsics():
+    model = IntentModel(TINY, tokenizer()).eval()
+    frames = [np.zeros((400, 640, 3), np.uint8)]
+    h = np.full((1, G.DIM), 0.5, np.float32)
+    with pytest.raises(TypeError, match="Intrinsics.from_dict"):
+        model.predict(frames, h, "Pick this up.", intrinsics={"fx": 900.0, "fy": 900.0, "cx": 320.0, "cy": 200.0})
+
+
 def test_a_checkpoint_of_another_model_type_is_refused(tmp_path):
     from dataengine.errors import UserError
     (tmp_path / "config.json").write_text('{"model_type": "paligemma", "hidden_size": 8}')

@@ -361,7 +361,7 @@ def _run(cfg: TrainConfig, resume: bool, progress: bool) -> dict:
         if world > 1:
             torch.distributed.destroy_process_group()
     return {"out": str(out), "steps": step, "minutes": (time.time() - start_time) / 60,
-            "last_checkpoint": last_good, "history": history}
+            "last_checkpoint": last_good, "history": history, "main": main}
 
 
 def checkpoint_model_dir(path: str | Path) -> Path:

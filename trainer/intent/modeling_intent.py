@@ -442,6 +442,9 @@ class IntentModel(nn.Module):
         scene depth (metres, 0 = missing) at the keyframes' size."""
         if len(keyframes) == 0:
             raise UserError("predict needs at least one keyframe")
+        if intrinsics is not None and not isinstance(intrinsics, Intrinsics):
+            raise TypeError(f"intrinsics must be a schemas.scene.Intrinsics, got {type(intrinsics).__name__} "
+                            "(a label's dict: Intrinsics.from_dict(label['intrinsics']))")
         h, w = keyframes[0].shape[:2]
         images = np.stack([letterbox(np.asarray(k), self.bins.input_size) for k in keyframes])
         if depth is not None:
