@@ -176,21 +176,26 @@ def zoom_boxes(width: int, height: int, last: np.ndarray | None = None) -> list[
     short = min(width, height)
     boxes = []
     if last is not None and np.isfinite(last).all():
-        side = int(np.clip(3 * LM.hand_size(last), 160, short))
-        cx, cy = last.mean(axis=0)
-        boxes.append((int(np.clip(cx - side / 2, 0, width - side)), int(np.clip(cy - side / 2, 0, height - side)), side))
+        boxes.append(refine_box(width, height, last, centre=last.mean(axis=0)))
     n = int(np.ceil(max(width, height) / short)) + 1 if width != height else 1
     for t in np.linspace(0, max(width, height) - short, n).round().astype(int):
         boxes.append((int(t), 0, short) if width >= height else (0, int(t), short))
     return boxes
 
 
-def refine_box(width: int, height: int, hand: np.ndarray) -> tuple[int, int, int]:
-    """The square crop (x0, y0, side) to look again at a detected hand: three hand sizes (at
-    least 160 px, at most the short side) around the middle of its landmarks, inside the image."""
+def refine_box(width: int, height: int, hand: np.ndarray, centre=None) -> tuple[int, int, int]:
+    """The square crop (x0, y0, side) to look again at a hand: three hand sizes (at least 160 px,
+    at most the short side) around `centre` (default: the middle of its landmarks' box), inside
+    the image. Also the first of the `zoom_boxes`, around the last hand seen."""
     side = int(np.clip(3 * LM.hand_size(hand), 160, min(width, height)))
-    cx, cy = (hand.min(axis=0) + hand.max(axis=0)) / 2
+    cx, cy = (hand.min(axis=0) + hand.max(axis=0)) / 2 if centre is None else centre
     return int(np.clip(cx - side / 2, 0, width - side)), int(np.clip(cy - side / 2, 0, height - side)), side
+
+
+def _frame_pixels(landmarks, box) -> np.ndarray:
+    """MediaPipe's normalised landmarks of a crop box (x0, y0, w, h) as (21, 2) frame pixels."""
+    x0, y0, bw, bh = box
+    return np.array([(x0 + p.x * bw, y0 + p.y * bh) for p in landmarks], np.float64)
 
 
 def _first_hand(result):
@@ -251,8 +256,7 @@ def extract_keypoints(frames: Iterable[np.ndarray | None], *, static: bool = Fal
                         box = (x0, y0, s, s)
                         break
             if found is not None and refine:
-                x0, y0, bw, bh = box
-                rx0, ry0, s = refine_box(width, height, np.array([(x0 + p.x * bw, y0 + p.y * bh) for p in found[0]]))
+                rx0, ry0, s = refine_box(width, height, _frame_pixels(found[0], box))
                 with _quiet_native_stderr():
                     again = _first_hand(closer.process(np.ascontiguousarray(img[ry0:ry0 + s, rx0:rx0 + s])))
                 if again is not None:
@@ -265,10 +269,9 @@ def extract_keypoints(frames: Iterable[np.ndarray | None], *, static: bool = Fal
             score.append(0.0)
             continue
         lm, cls = found
-        x0, y0, bw, bh = box
-        px.append([(x0 + p.x * bw, y0 + p.y * bh) for p in lm])
-        z.append([p.z * bw / width for p in lm])          # MediaPipe's z is in units of its image's width
-        last = np.array(px[-1], np.float64)
+        last = _frame_pixels(lm, box)
+        px.append(last)
+        z.append([p.z * box[2] / width for p in lm])      # MediaPipe's z is in units of its image's width
         det.append(True)
         side.append(names.get(cls.label, ""))
         score.append(cls.score)
