@@ -15,6 +15,8 @@ export PYOPENGL_PLATFORM ?= egl
 DEMO_DIR ?= demo
 DEMO_N ?= 48
 WORKERS ?= 2
+# A small dataset still shows many scenes: four samples per scene before the next (demo, realism).
+WRITE_SMALL_SET_CONFIG = printf 'samples_per_scene_block: 4\n' >
 
 .PHONY: install handpose test demo bench realism clean
 
@@ -39,7 +41,7 @@ test: install
 	$(PY) -m pytest -q tests
 
 demo: install
-	@mkdir -p $(DEMO_DIR) && printf 'samples_per_scene_block: 4  # a small demo still shows many scenes\n' > $(DEMO_DIR)/gen.yaml
+	@mkdir -p $(DEMO_DIR) && $(WRITE_SMALL_SET_CONFIG) $(DEMO_DIR)/gen.yaml
 	$(BIN)/gesdata generate --n $(DEMO_N) --out $(DEMO_DIR)/data --workers $(WORKERS) --seed 0 --config $(DEMO_DIR)/gen.yaml
 	$(BIN)/gesdata inspect $(DEMO_DIR)/data --check --sheet $(DEMO_DIR)/sheet.png --video $(DEMO_DIR)/sample0.mp4
 	@echo "demo: dataset in $(DEMO_DIR)/data (open the .mcap files in Foxglove), contact sheet $(DEMO_DIR)/sheet.png, video $(DEMO_DIR)/sample0.mp4"
@@ -54,7 +56,7 @@ bench: install
 REALISM_DIR ?= realism-out
 realism: handpose
 	rm -rf $(REALISM_DIR)/keyframes $(REALISM_DIR)/videos && mkdir -p $(REALISM_DIR)
-	printf 'samples_per_scene_block: 4  # many scenes in a small set\n' > $(REALISM_DIR)/gen.yaml
+	$(WRITE_SMALL_SET_CONFIG) $(REALISM_DIR)/gen.yaml
 	$(BIN)/gesdata generate --n 200 --out $(REALISM_DIR)/keyframes --sim-scenes 60 --seed 6 --no-video --workers $(WORKERS) --config $(REALISM_DIR)/gen.yaml
 	$(BIN)/gesdata realism $(REALISM_DIR)/keyframes --sheet $(REALISM_DIR)/worst.png
 	$(BIN)/gesdata realism $(REALISM_DIR)/keyframes --no-refine
