@@ -291,6 +291,11 @@ class Engine:
         for a, _ in plan.pauses:
             if not self._pose_ok(prep, plan.tips[a], plan.directions[a], plan.rolls[a]):
                 return None
+        # The model's arm ends at about the elbow: in no frame may its end be seen.
+        for k in np.flatnonzero(plan.moving):
+            self.hand.place(plan.tips[k], plan.directions[k], plan.rolls[k], up)
+            if self._arm_end_in_view(prep):
+                return None
         return plan
 
     def _pose_ok(self, prep: PreparedScene, tip, direction, roll) -> bool:
@@ -324,6 +329,14 @@ class Engine:
         arm = self.hand.forearm_points()
         inside, hidden = _in_view_and_hidden(prep, arm, project(arm, prep.scene.intrinsics), 0.03)
         return np.count_nonzero(inside) >= 3 and np.count_nonzero(hidden) > 0.5 * np.count_nonzero(inside)
+
+    def _arm_end_in_view(self, prep: PreparedScene) -> bool:
+        """Whether the far end of the drawn arm (`HandModel.arm_end`) is in the picture and not behind
+        a scene surface. There a person's arm goes on past the elbow to the body, which the model
+        does not have: the end would float in the air (it did in about 1 sample in 10)."""
+        end = self.hand.arm_end()[None]
+        inside, hidden = _in_view_and_hidden(prep, end, project(end, prep.scene.intrinsics), 0.03)
+        return bool(inside[0] and not hidden[0])
 
     def _landmarks_visible(self, prep: PreparedScene, lm: np.ndarray, uv: np.ndarray) -> np.ndarray:
         inside, hidden = _in_view_and_hidden(prep, lm, uv, self.cfg.render.occlusion_margin + 0.01)

@@ -167,25 +167,95 @@ def test_depth_holes_are_filled_for_the_depth_test_so_a_hidden_hand_stays_hidden
     assert not filled[20:100, 20:78].any() and filled[20:100, 84:140].all()
 
 
-def test_a_pose_whose_forearm_runs_behind_a_wall_is_refused():
-    from types import SimpleNamespace
+@pytest.fixture(scope="module")
+def engine():
+    """A generation engine whose right hand points at TARGET from DIRECTION (with a sleeve)."""
     from dataengine.config import GenConfig
     from dataengine.worker import Engine
     engine = Engine(GenConfig())
-    try:
-        hand = engine.hand
-        hand.set_hand("right", HandShape(), HandAppearance())
+    engine.hand.set_hand("right", HandShape(), HandAppearance())
+    engine.hand.point(HandPose(), TARGET, DIRECTION, 0.12, 0.3, UP)
+    yield engine
+    engine.close()
+
+
+def scene_at(k: Intrinsics, depth: float):
+    """The parts of a prepared scene the placement checks read: intrinsics and a flat occlusion depth."""
+    from types import SimpleNamespace
+    return SimpleNamespace(scene=SimpleNamespace(intrinsics=k), occlusion=np.full((720, 1280), depth, np.float32))
+
+
+def test_a_pose_whose_forearm_runs_behind_a_wall_is_refused(engine):
+    arm = engine.hand.forearm_points()
+    assert arm.shape == (12, 3) and np.all(arm[:, 2] > 0)
+    assert not engine._arm_through_scene(scene_at(K, 3.0))
+    assert engine._arm_through_scene(scene_at(K, 0.3))      # a wall at 0.3 m
+    assert not engine._arm_through_scene(scene_at(K, 0.0))  # no depth: nothing to run through
+
+
+@pytest.mark.parametrize("sleeve", [None, (0.2, 0.3, 0.5)])
+def test_the_arm_ends_where_the_forearm_or_its_sleeve_stops(sleeve):
+    from dataengine.hand import FOREARM_LEN
+    hand = HandModel()
+    for side in ("right", "left"):
+        hand.set_hand(side, HandShape(scale=1.1, forearm_width=1.1), HandAppearance(sleeve_rgb=sleeve))
         hand.point(HandPose(), TARGET, DIRECTION, 0.12, 0.3, UP)
         arm = hand.forearm_points()
-        assert arm.shape == (12, 3) and np.all(arm[:, 2] > 0)
-        far = SimpleNamespace(scene=SimpleNamespace(intrinsics=K), occlusion=np.full((720, 1280), 3.0, np.float32))
-        wall = SimpleNamespace(scene=SimpleNamespace(intrinsics=K), occlusion=np.full((720, 1280), 0.3, np.float32))
-        holes = SimpleNamespace(scene=SimpleNamespace(intrinsics=K), occlusion=np.zeros((720, 1280), np.float32))
-        assert not engine._arm_through_scene(far)
-        assert engine._arm_through_scene(wall)
-        assert not engine._arm_through_scene(holes)     # no depth: nothing to run through
+        axis = (arm[6] - arm[11]) / np.linalg.norm(arm[6] - arm[11])   # toward the forearm's far end
+        wrist = hand.data.xpos[hand.model.body(f"{side}_forearm").id]
+        end = hand.arm_end()
+        # The capsule's far cap (radius 0.0295 times scale and width), or the sleeve 4 cm past it.
+        reach = (FOREARM_LEN + 0.0295 * 1.1) * 1.1 if sleeve is None else (FOREARM_LEN + 0.04) * 1.1
+        assert (end - wrist) @ axis == pytest.approx(reach, abs=1e-6)
+        assert np.linalg.norm(np.cross(end - wrist, axis)) < 2e-3      # on the axis (1 mm below the joint)
+
+
+def test_a_pose_whose_arm_ends_in_the_picture_is_refused(engine):
+    """The arm ends at about the elbow, so its end must lie outside the picture or behind the scene."""
+    end = engine.hand.arm_end()
+    wide = Intrinsics(300.0, 300.0, 640.0, 360.0, 1280, 720)
+    u, v = project(end, wide)
+    assert 0 < u < 1280 and 0 < v < 720               # a wide view sees where the arm ends
+    assert not 0 < project(end, K)[0] < 1280            # the test camera does not
+    assert engine._arm_end_in_view(scene_at(wide, 3.0))
+    assert not engine._arm_end_in_view(scene_at(wide, end[2] - 0.1))  # a surface in front hides the end
+    assert engine._arm_end_in_view(scene_at(wide, 0.0))               # no depth there: nothing hides it
+    assert not engine._arm_end_in_view(scene_at(K, 3.0))
+
+
+def test_no_frame_of_a_generated_gesture_shows_the_end_of_the_arm():
+    """Sample 8 on built-in scene 0 showed the arm ending in mid-air before the check (a tenth of
+    samples did); every moving frame of samples 6-9 there is checked."""
+    import dataclasses
+    from dataengine.config import GenConfig
+    from dataengine.generation import SimSceneRef, load_source
+    from dataengine.worker import Engine, sample_seed
+    cfg = GenConfig()
+    engine = Engine(dataclasses.replace(cfg, render=dataclasses.replace(cfg.render, video=False)))
+    seen, frames = [], {"on": False, "n": 0}
+    place, render_video = engine.hand.place, engine._render_video
+
+    def placed(*args):
+        place(*args)
+        if frames["on"]:
+            frames["n"] += 1
+            seen.append(engine._arm_end_in_view(frames["prep"]))
+
+    def rendering(prep, *args):
+        frames.update(on=True, prep=prep)
+        try:
+            return render_video(prep, *args)
+        finally:
+            frames["on"] = False
+
+    engine.hand.place, engine._render_video = placed, rendering
+    try:
+        scene = load_source(SimSceneRef(0))
+        for i in range(6, 10):
+            engine.make_sample(scene, i, sample_seed(0, i))
     finally:
         engine.close()
+    assert frames["n"] > 40 and not any(seen)
 
 
 def test_hand_behind_an_object_is_hidden():
