@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import os
+import struct
 from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
@@ -22,10 +23,12 @@ from foxglove_schemas_protobuf.CompressedVideo_pb2 import CompressedVideo
 from foxglove_schemas_protobuf.ImageAnnotations_pb2 import ImageAnnotations
 from foxglove_schemas_protobuf.Point2_pb2 import Point2
 from foxglove_schemas_protobuf.PointsAnnotation_pb2 import PointsAnnotation
+from google.protobuf.message import DecodeError
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 from mcap_protobuf.schema import build_file_descriptor_set
+from zstandard import ZstdError
 
 from dataengine.errors import UserError
 from schemas import landmarks as LM
@@ -263,12 +266,15 @@ class ShardReader:
         except OSError as e:
             raise UserError(f"{self.path}: cannot open ({e.strerror})") from None
         try:
-            self._r = make_reader(self._f)
+            # Chunk CRCs are checked as chunks are read (no measurable cost), so a shard corrupted
+            # inside a chunk fails loudly instead of decoding to wrong bytes.
+            self._r = make_reader(self._f, validate_crcs=True)
             summary = self._r.get_summary()
             meta = {m.name: m.metadata for m in self._r.iter_metadata()}
-        except (McapError, ValueError, EOFError, AssertionError, KeyError, OSError) as e:
+        except (McapError, ValueError, EOFError, AssertionError, KeyError, OSError, struct.error) as e:
             self._f.close()
-            raise UserError(f"{self.path}: not a complete MCAP shard (truncated or corrupt: {e})") from None
+            why = "empty file" if self.path.stat().st_size == 0 else (str(e) or type(e).__name__)
+            raise UserError(f"{self.path}: not a complete MCAP shard (truncated or corrupt: {why})") from None
         if summary is None or S.META_FORMAT not in meta or S.META_SAMPLES not in meta:
             self._f.close()
             raise UserError(f"{self.path}: not a gesvla shard (no summary or no {S.META_SAMPLES} record; "
@@ -328,8 +334,8 @@ class ShardReader:
                         img = CompressedImage()
                         img.ParseFromString(msg.data)
                         keyframes.append((msg.log_time, img.data))
-        except (McapError, ValueError, EOFError, OSError) as e:
-            raise UserError(f"{self.path}: sample {sample_index} cannot be read ({e})") from None
+        except (McapError, ValueError, EOFError, OSError, struct.error, DecodeError, ZstdError) as e:
+            raise UserError(f"{self.path}: sample {sample_index} cannot be read ({e or type(e).__name__})") from None
         if label is None:
             raise UserError(f"{self.path}: sample {sample_index} has no label message")
         fps, t0 = label["fps"], label["start_ns"]

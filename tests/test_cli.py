@@ -118,6 +118,15 @@ def test_inspect_on_a_truncated_shard_is_one_line(tmp_path):
     assert result.exit_code == 2 and "cut.mcap" in one_error_line(result) and "truncated" in result.stderr
 
 
+@pytest.mark.parametrize("content", [b"", b"garbage", b"\x89MCAP0\r\n" + bytes(range(256)) * 4])
+def test_inspect_on_a_file_that_is_not_a_shard_is_one_line(tmp_path, content):
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(content)
+    for args in ((), ("--check",)):
+        result = run("inspect", bad, *args)
+        assert result.exit_code == 2 and "bad.mcap: not a complete MCAP shard" in one_error_line(result)
+
+
 def test_inspect_check_exits_non_zero_on_a_damaged_dataset(tmp_path):
     scenes = make_scenes(tmp_path / "rgbd", n=1)
     out = tmp_path / "out"

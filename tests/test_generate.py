@@ -218,6 +218,22 @@ def test_check_finds_a_truncated_shard(dataset, tmp_path):
     assert len(problems) == 1 and "truncated" in problems[0] and str(broken) in problems[0]
 
 
+def test_check_finds_a_shard_corrupted_inside_a_chunk(dataset, tmp_path):
+    """Bytes changed inside a chunk (size and indexes intact) fail its CRC: the sample is named."""
+    from mcap.reader import make_reader
+    out, _ = dataset
+    shard = sorted(out.glob("*.mcap"))[0]
+    with open(shard, "rb") as f:
+        chunk = make_reader(f).get_summary().chunk_indexes[0]
+    data = bytearray(shard.read_bytes())
+    middle = chunk.chunk_start_offset + chunk.chunk_length // 2
+    data[middle:middle + 64] = bytes(b ^ 0x5A for b in data[middle:middle + 64])
+    broken = tmp_path / shard.name
+    broken.write_bytes(bytes(data))
+    problems = check(broken)
+    assert problems and all("cannot be read" in p and str(broken) in p for p in problems), problems
+
+
 def test_builtin_sim_scenes_generate(tmp_path):
     report = generate(2, tmp_path / "sim", workers=1, seed=0, config=load_config(None, sim_scenes=2), progress=False)
     assert report["samples"] == 2
