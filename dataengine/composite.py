@@ -8,11 +8,15 @@ blended pixel mixes real hand colour with the scene, never the render's black ba
 
 A renderer's hand is sharper, cleaner and stiller than a camera's; `Look` carries what makes it
 match the scene: the camera's blur, its sensor noise (estimated from the scene itself), motion
-blur along the hand's image motion during the exposure, and a soft contact shadow on the table.
+blur along the hand's image motion during the exposure, a soft contact shadow on the table, and
+the scene's own JPEG compression (`jpeg_settings`, `match_compression`) where its image is a JPEG.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import lru_cache
+from io import BytesIO
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -26,6 +30,7 @@ class Look:
     noise_sigma: float = 0.0      # sensor noise of the scene (grey levels)
     shutter: float = 0.0          # exposure as a fraction of the frame time (motion blur length)
     shadow: float = 0.0           # contact shadow opacity when the hand touches the table
+    jpeg: "JpegSettings | None" = None   # the scene's JPEG compression, applied to the hand's blocks
     # Gaussian noise (a `NoiseTile`); each frame reads it at a random offset.
     noise_tile: "NoiseTile | None" = field(default=None, compare=False, repr=False)
 
@@ -71,6 +76,96 @@ def scene_noise_sigma(rgb: np.ndarray) -> float:
     grey = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY).astype(np.float32)
     response = cv2.filter2D(grey, -1, _LAPLACE_DIFF)[1:-1, 1:-1]
     return float(np.sqrt(np.pi / 2) * np.abs(response).mean() / 6.0)
+
+
+@dataclass(frozen=True)
+class JpegSettings:
+    """How a JPEG image was most likely written: IJG quality and chroma subsampling."""
+
+    quality: int            # 1..100, the IJG quality whose quantisation tables are nearest
+    subsampling: str        # "4:2:0", "4:2:2" or "4:4:4"
+
+    def to_dict(self) -> dict:
+        return {"quality": self.quality, "subsampling": self.subsampling}
+
+
+_PILLOW_SAMPLING = {0: "4:4:4", 1: "4:2:2", 2: "4:2:0"}
+_CV_SAMPLING = {"4:4:4": cv2.IMWRITE_JPEG_SAMPLING_FACTOR_444, "4:2:2": cv2.IMWRITE_JPEG_SAMPLING_FACTOR_422,
+                "4:2:0": cv2.IMWRITE_JPEG_SAMPLING_FACTOR_420}
+
+
+@lru_cache(maxsize=1)
+def _ijg_tables() -> np.ndarray:
+    """(100, 2, 64) luma and chroma quantisation tables of IJG qualities 1..100 (libjpeg's scaling
+    of the standard tables, which libjpeg-turbo, OpenCV, Pillow and most cameras use)."""
+    from PIL import Image
+    out = np.zeros((100, 2, 64))
+    for q in range(1, 101):
+        buf = BytesIO()
+        Image.new("RGB", (16, 16)).save(buf, "JPEG", quality=q)
+        tables = Image.open(buf).quantization
+        out[q - 1] = [tables[0], tables[1]]
+    return out
+
+
+def jpeg_settings(path: str | Path) -> JpegSettings | None:
+    """The quality and subsampling a JPEG file was written with, estimated from its quantisation
+    tables and sampling factors (Pillow reads them from the header); None for any other format."""
+    from PIL import Image, JpegImagePlugin, UnidentifiedImageError
+    try:
+        with Image.open(path) as im:
+            if im.format != "JPEG" or not im.quantization:
+                return None
+            tables = [np.asarray(t, dtype=float) for _, t in sorted(im.quantization.items())]
+            grey = im.mode == "L"
+            sampling = "4:4:4" if grey else _PILLOW_SAMPLING.get(JpegImagePlugin.get_sampling(im), "4:2:0")
+    except (OSError, UnidentifiedImageError, SyntaxError):
+        return None
+    ref = _ijg_tables()
+    # Log distance: a table is the standard one scaled, and the scale is what the quality sets.
+    dist = np.abs(np.log(ref[:, 0]) - np.log(np.maximum(tables[0], 1))).sum(axis=1)
+    if len(tables) > 1 and not grey:
+        dist += np.abs(np.log(ref[:, 1]) - np.log(np.maximum(tables[1], 1))).sum(axis=1)
+    return JpegSettings(int(np.argmin(dist)) + 1, sampling)
+
+
+JPEG_GRID = 16   # pixels: a 4:2:0 JPEG's block (MCU) grid; windows are aligned to it to recompress
+
+
+def match_compression(window: np.ndarray, original: np.ndarray, jpeg: JpegSettings) -> np.ndarray:
+    """The blocks of a frame window that the hand changed, compressed as the scene's JPEG was.
+
+    `window` is composited over `original` (the scene's own decoded pixels there) and starts on
+    the JPEG_GRID of the frame, so its blocks are the blocks the camera compressed: each block with
+    a changed pixel is replaced by its JPEG round trip at the scene's quality and subsampling, the
+    rest keep the scene's pixels exactly. A camera compresses the hand with its surroundings, so
+    a hand as clean as the render would stand out of a compressed picture.
+    """
+    g = JPEG_GRID
+    h, w = window.shape[:2]
+    H, W = -(-h // g) * g, -(-w // g) * g
+
+    def on_grid(a):   # padded to whole blocks as a JPEG encoder pads the image's last blocks
+        return a if (H, W) == (h, w) else cv2.copyMakeBorder(a, 0, H - h, 0, W - w, cv2.BORDER_REPLICATE)
+
+    diff = on_grid(cv2.absdiff(window, original))
+    blocks = diff.reshape(H // g, g, W // g, g * 3).max(axis=(1, 3)) > 0
+    rows, cols = np.flatnonzero(blocks.any(axis=1)), np.flatnonzero(blocks.any(axis=0))
+    if not len(rows):
+        return window
+    # Only the blocks' bounding box is coded, with one block around it: a block's coefficients
+    # are its own, and the decoder's chroma upsampling reads one block further.
+    (r0, r1), (c0, c1) = (max(rows[0] - 1, 0), min(rows[-1] + 2, H // g)), (max(cols[0] - 1, 0), min(cols[-1] + 2, W // g))
+    full = on_grid(window).copy()
+    box = full[r0 * g:r1 * g, c0 * g:c1 * g]
+    ok, buf = cv2.imencode(".jpg", cv2.cvtColor(box, cv2.COLOR_RGB2BGR),
+                           [cv2.IMWRITE_JPEG_QUALITY, jpeg.quality,
+                            cv2.IMWRITE_JPEG_SAMPLING_FACTOR, _CV_SAMPLING[jpeg.subsampling]])
+    assert ok
+    coded = cv2.cvtColor(cv2.imdecode(buf, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+    shape = (r1 - r0, g, c1 - c0, g, 3)
+    box[:] = np.where(blocks[r0:r1, None, c0:c1, None, None], coded.reshape(shape), box.reshape(shape)).reshape(box.shape)
+    return full[:h, :w]
 
 
 def visibility_mask(hand_depth: np.ndarray, scene_depth: np.ndarray, margin: float) -> np.ndarray:

@@ -82,6 +82,8 @@ class RenderConfig:
     # from the scene, motion blur over this fraction of the frame time, contact shadow opacity.
     camera_blur: tuple[float, float] = (0.3, 0.8)
     match_noise: bool = True
+    # A JPEG scene's own quality and chroma subsampling on the blocks the hand changes.
+    match_compression: bool = True
     shutter: tuple[float, float] = (0.3, 0.7)
     shadow: tuple[float, float] = (0.15, 0.45)
 

@@ -31,6 +31,7 @@ import jsonschema
 import numpy as np
 import yaml
 
+from dataengine.composite import jpeg_settings
 from dataengine.errors import SceneError, UserError
 from schemas.scene import Candidate, Intrinsics, Scene, default_role
 
@@ -350,6 +351,9 @@ def load_scene(ref: SceneRef) -> Scene:
         raise SceneError(f"{show_path(ref.extra['meta'])}: expected a JSON object")
     if "mask" in ref.extra:
         meta["mask"] = ref.extra["mask"]
+    jpeg = jpeg_settings(ref.color)
+    if jpeg is not None:     # the hand is compressed as the scene was (composite.match_compression)
+        meta["jpeg"] = jpeg.to_dict()
     return Scene(scene_id=ref.scene_id, rgb=rgb, depth=depth, intrinsics=intrinsics,
                  candidates=candidates, depth_metric=metric and ref.extra.get("depth_metric", True),
                  source=ref.color, meta=meta)

@@ -14,7 +14,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from dataengine.composite import Look, NoiseTile, composite, scene_noise_sigma, shadow_window
+from dataengine.composite import (JPEG_GRID, JpegSettings, Look, NoiseTile, composite, match_compression,
+                                  scene_noise_sigma, shadow_window)
 from dataengine.config import GenConfig
 from dataengine.geometry import angle_between, backproject_depth, estimate_table_plane, project
 from dataengine.hand import HandModel, sample_hand
@@ -54,6 +55,7 @@ class PreparedScene:
     on_table: np.ndarray      # H×W bool: pixels that see the table plane (for shadows)
     bgr: np.ndarray           # the image in OpenCV's channel order (keyframe JPEGs)
     occlusion: np.ndarray     # H×W float32: the depth the hand is tested against (`occlusion_depth`)
+    jpeg: JpegSettings | None  # the scene image's own JPEG compression, if it is a JPEG
 
 
 def sample_seed(dataset_seed: int, index: int) -> int:
@@ -110,7 +112,8 @@ class Engine:
         on_table[vu[:, 0], vu[:, 1]] = np.abs(pts @ up + d) < 0.012 * max(1.0, d)
         prep = PreparedScene(scene, up, d, encode_depth_png(scene.depth), float(scene.rgb.mean() / 255.0),
                              scene_noise_sigma(scene.rgb), on_table, cv2.cvtColor(scene.rgb, cv2.COLOR_RGB2BGR),
-                             occlusion_depth(scene.depth))
+                             occlusion_depth(scene.depth),
+                             JpegSettings(**scene.meta["jpeg"]) if "jpeg" in scene.meta else None)
         self._scenes[key] = prep
         while len(self._scenes) > self._cache_size:
             self._scenes.popitem(last=False)
@@ -137,7 +140,8 @@ class Engine:
         self.renderer.set_groups(*self.hand.render_groups)
         rc = cfg.render
         look = Look(blur_sigma=rng.uniform(*rc.camera_blur), noise_sigma=prep.noise_sigma if rc.match_noise else 0.0,
-                    shutter=rng.uniform(*rc.shutter), shadow=rng.uniform(*rc.shadow), noise_tile=self.noise)
+                    shutter=rng.uniform(*rc.shutter), shadow=rng.uniform(*rc.shadow), noise_tile=self.noise,
+                    jpeg=prep.jpeg if rc.match_compression else None)
 
         # With MediaPipe keypoints, a keyframe where it misses the hand gives a new gesture with
         # the same hand (cfg.keypoint_attempts in all), so the kept samples' hands are drawn as
@@ -402,6 +406,8 @@ class Engine:
                     region_pixels += region.w * region.h
                     shadow = self._shadow(prep, look, spheres)
                     window_region = region if shadow is None else region.union(_even_region(shadow[0]))
+                    if look.jpeg is not None:   # on the scene's JPEG block grid (match_compression)
+                        window_region = _grid_region(window_region, JPEG_GRID, K.width, K.height)
                     ys, xs = window_region.slices
                     back = bg[ys, xs]
                     if shadow is not None:
@@ -419,6 +425,8 @@ class Engine:
                         rgb, depth = hand_rgb, hand_depth
                     window, _ = composite(back, prep.occlusion[ys, xs], rgb, depth, cfg.render.occlusion_margin,
                                           cfg.render.feather, look, motion, rng)
+                    if look.jpeg is not None:
+                        window = match_compression(window, bg[ys, xs], look.jpeg)
                     if with_video:
                         frame.paste(window_region.x0, window_region.y0, window)
                     last_window = (window_region, window)
@@ -487,6 +495,13 @@ def _even_region(win: tuple[slice, slice]):
     ys, xs = win
     x0, y0 = xs.start - xs.start % 2, ys.start - ys.start % 2
     x1, y1 = xs.stop + xs.stop % 2, ys.stop + ys.stop % 2
+    return Region(x0, y0, x1 - x0, y1 - y0)
+
+
+def _grid_region(r: Region, grid: int, width: int, height: int) -> Region:
+    """The smallest region on a `grid`-pixel grid (clipped to the image) that holds `r`."""
+    x0, y0 = r.x0 - r.x0 % grid, r.y0 - r.y0 % grid
+    x1, y1 = min(-(-(r.x0 + r.w) // grid) * grid, width), min(-(-(r.y0 + r.h) // grid) * grid, height)
     return Region(x0, y0, x1 - x0, y1 - y0)
 
 

@@ -234,6 +234,53 @@ def test_check_finds_a_shard_corrupted_inside_a_chunk(dataset, tmp_path):
     assert problems and all("cannot be read" in p and str(broken) in p for p in problems), problems
 
 
+def _blockiness(img: np.ndarray) -> float:
+    """Mean grey step across the 8-pixel block edges of an image over the mean step elsewhere."""
+    grey = img.astype(np.float32).mean(axis=2)
+    steps = [np.abs(np.diff(grey, axis=a)).mean(axis=1 - a) for a in (1, 0)]
+    edge = np.concatenate([d[7::8] for d in steps])
+    inner = np.concatenate([np.delete(d, np.s_[7::8]) for d in steps])
+    return float(edge.mean() / inner.mean())
+
+
+def test_the_hand_in_a_jpeg_scene_is_compressed_as_the_scene_was(scenes, tmp_path):
+    """Over a quality-25 JPEG scene the hand gets the scene's blocking; without matching it stays
+    clean. The keyframes are compared with the same hand, gesture and everything else."""
+    import shutil
+
+    import cv2
+    from dataengine.generation import load_source
+    from dataengine.scenes import discover
+    from dataengine.worker import Engine, sample_seed
+    folder = tmp_path / "jpeg" / "s0"
+    folder.parent.mkdir()
+    shutil.copytree(scenes / "scene0", folder)
+    colour = cv2.imread(str(folder / "color.png"))
+    cv2.imwrite(str(folder / "color.jpg"), colour, [cv2.IMWRITE_JPEG_QUALITY, 25])
+    (folder / "color.png").unlink()
+    refs, _ = discover(folder.parent)
+    scene = load_source(refs[0])
+    assert scene.meta["jpeg"] == {"quality": 25, "subsampling": "4:2:0"}
+    images = {}
+    for match in (True, False):
+        cfg = load_config(None, render={"video": False, "match_compression": match, "keyframe_jpeg_quality": 100})
+        engine = Engine(cfg)
+        try:
+            sample = engine.make_sample(scene, 0, sample_seed(0, 0))
+        finally:
+            engine.close()
+        images[match] = sample.keyframe_images()[0]
+        uv = sample.landmarks_px[sample.keyframes[0][0]]
+    x0, y0 = np.floor(uv.min(axis=0)).astype(int) // 8 * 8
+    x1, y1 = np.ceil(uv.max(axis=0)).astype(int)
+    hand = (slice(max(y0, 0), y1), slice(max(x0, 0), x1))
+    # What the camera would have made of the clean composite: the whole frame at quality 25.
+    ok, buf = cv2.imencode(".jpg", images[False], [cv2.IMWRITE_JPEG_QUALITY, 25])
+    camera = _blockiness(cv2.imdecode(buf, cv2.IMREAD_UNCHANGED)[hand])
+    matched, clean = _blockiness(images[True][hand]), _blockiness(images[False][hand])
+    assert matched > 1.3 * clean and abs(matched - camera) < 0.15 * camera, (matched, clean, camera)
+
+
 def test_builtin_sim_scenes_generate(tmp_path):
     report = generate(2, tmp_path / "sim", workers=1, seed=0, config=load_config(None, sim_scenes=2), progress=False)
     assert report["samples"] == 2

@@ -322,6 +322,39 @@ def test_scene_noise_estimate_recovers_added_noise():
         assert abs(est - sigma) < 0.35 * sigma + 0.6
 
 
+@pytest.mark.parametrize("quality", [35, 75, 95])
+@pytest.mark.parametrize("subsampling", ["4:2:0", "4:4:4"])
+def test_a_jpeg_scene_s_quality_and_subsampling_are_read_from_its_file(tmp_path, quality, subsampling):
+    from dataengine.composite import _CV_SAMPLING, jpeg_settings
+    img = np.random.default_rng(0).integers(0, 255, (48, 64, 3), dtype=np.uint8)
+    ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, quality,
+                                         cv2.IMWRITE_JPEG_SAMPLING_FACTOR, _CV_SAMPLING[subsampling]])
+    (tmp_path / "a.jpg").write_bytes(buf.tobytes())
+    found = jpeg_settings(tmp_path / "a.jpg")
+    assert (found.quality, found.subsampling) == (quality, subsampling)
+    cv2.imwrite(str(tmp_path / "a.png"), img)
+    (tmp_path / "b.jpg").write_bytes(b"not an image")
+    assert jpeg_settings(tmp_path / "a.png") is None and jpeg_settings(tmp_path / "b.jpg") is None
+
+
+def test_only_the_blocks_the_hand_changed_are_compressed_as_the_scene_was():
+    from dataengine.composite import JPEG_GRID, JpegSettings, match_compression
+    rng = np.random.default_rng(1)
+    original = rng.integers(0, 255, (64, 96, 3), dtype=np.uint8)
+    window = original.copy()
+    window[20:30, 40:52] = (230, 180, 150)                     # the hand, within blocks (1, 2) and (1, 3)
+    out = match_compression(window, original, JpegSettings(40, "4:2:0"))
+    ok, buf = cv2.imencode(".jpg", cv2.cvtColor(window, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 40])
+    coded = cv2.cvtColor(cv2.imdecode(buf, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+    g = JPEG_GRID
+    touched = (slice(g, 2 * g), slice(2 * g, 4 * g))
+    assert np.array_equal(out[touched], coded[touched]) and not np.array_equal(out[touched], window[touched])
+    untouched = np.ones(out.shape[:2], bool)
+    untouched[touched] = False
+    assert np.array_equal(out[untouched], original[untouched])
+    assert match_compression(original, original, JpegSettings(40, "4:2:0")) is original
+
+
 def test_motion_blur_streaks_along_the_motion_only():
     from dataengine.composite import Look
     h, w = 60, 80
