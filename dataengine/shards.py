@@ -354,6 +354,8 @@ class ShardReader:
 
 
 def read_manifest(root: str | Path) -> dict:
+    if Path(root).is_file():
+        raise UserError(f"{root}: a file, not a dataset folder (give the folder `gesdata generate` wrote)")
     path = Path(root) / S.MANIFEST
     try:
         return json.loads(path.read_text())

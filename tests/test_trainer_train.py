@@ -154,7 +154,8 @@ def _rewrite_with_version(shard, version, monkeypatch):
                                          ("other version", "this reader reads gesvla-shard v1"),
                                          ("empty split", "split has no samples"),
                                          ("other model", "not a gesvla-intent checkpoint"),
-                                         ("other keypoints", "come from gt keypoints, not mediapipe")])
+                                         ("other keypoints", "come from gt keypoints, not mediapipe"),
+                                         ("a shard, not a folder", "a file, not a dataset folder")])
 def test_bad_input_gives_one_line_and_a_nonzero_exit(case, expect, data, tmp_path, monkeypatch):
     d = tmp_path / "data"
     shutil.copytree(data, d, ignore=shutil.ignore_patterns(".cache"))
@@ -177,6 +178,8 @@ def test_bad_input_gives_one_line_and_a_nonzero_exit(case, expect, data, tmp_pat
     elif case == "other keypoints":
         T.train(tiny(data, tmp_path / "ckpt", steps=1), progress=False)
         args = ["eval-intent", "--ckpt", str(tmp_path / "ckpt"), "--data", str(d), "--keypoints", "mediapipe", "--quiet"]
+    elif case == "a shard, not a folder":
+        args[args.index("--data") + 1] = str(shard)
     r = CliRunner().invoke(cli.gestrain, args)
     assert r.exit_code == 2, r.output
     lines = [ln for ln in r.output.splitlines() if ln.startswith("error:")]
