@@ -1,6 +1,7 @@
 """`make bench`: the data engine's speed, size and memory figures, measured in one run.
 
     python -m dataengine.bench [--n 240] [--workers 2] [--memory-samples 600]
+    python -m dataengine.bench --n 0 --memory-samples 10000    # the memory run alone (about 70 min)
 
 Prints samples/s and rendered frames/s for two-target samples (grab_and_move) at 1280x720 on the
 built-in scenes, the engine's time per rendered frame against a bare hand-region render (one
@@ -77,43 +78,48 @@ def memory_run(samples: int, every: int) -> list[tuple[int, float]]:
     return trace
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--n", type=int, default=240, help="samples in the throughput run")
-    ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument("--out", default="bench-out")
-    ap.add_argument("--memory-samples", type=int, default=600, help="samples in the memory run (0 = skip)")
-    args = ap.parse_args(argv)
-
-    import dataengine  # noqa: F401  (EGL before mujoco)
+def throughput_figures(n: int, workers: int, out: Path) -> dict:
+    """Two-target samples at 1280x720 with full videos: speed, the engine-to-bare-render ratio, size."""
     from dataengine.config import load_config
     from dataengine.generation import generate
-
-    out = Path(args.out)
     shutil.rmtree(out, ignore_errors=True)
     cfg = load_config(None, tasks=("grab_and_move",))
     t = time.perf_counter()
-    report = generate(args.n, out, workers=args.workers, seed=0, config=cfg, progress=sys.stderr.isatty())
+    report = generate(n, out, workers=workers, seed=0, config=cfg, progress=sys.stderr.isatty())
     wall = time.perf_counter() - t
     region = report["mean_region_pixels"]
     side = int(np.sqrt(region))
     bare = bare_region_render_ms(side, side)
     engine_ms = report["engine_ms_per_rendered_frame"]
-    per_sample = wall / args.n
-    figures = {
-        "samples": args.n, "workers": args.workers, "wall_s": round(wall, 1),
-        "samples_per_s": round(args.n / wall, 2),
+    return {
+        "samples": n, "workers": workers, "wall_s": round(wall, 1),
+        "samples_per_s": round(n / wall, 2),
         "rendered_frames_per_s": round(report["rendered_frames"] / wall, 1),
-        "frames_per_sample": round(report["frames"] / args.n, 1),
-        "rendered_frames_per_sample": round(report["rendered_frames"] / args.n, 1),
+        "frames_per_sample": round(report["frames"] / n, 1),
+        "rendered_frames_per_sample": round(report["rendered_frames"] / n, 1),
         "mean_region_px": int(region),
         "engine_ms_per_rendered_frame": round(engine_ms, 2),
         "hand_render_ms_in_engine": round(report["render_ms_per_rendered_frame"], 2),
         "bare_region_render_ms": round(bare, 2),
         "ratio_engine_to_bare_render": round(engine_ms / bare, 2),
         "mb_per_sample": round(report["mb_per_sample"], 3),
-        "projected_minutes_for_16000": round(16000 * per_sample / 60, 1),
+        "projected_minutes_for_16000": round(16000 * wall / n / 60, 1),
     }
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--n", type=int, default=240, help="samples in the throughput run (0 = skip)")
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--out", default="bench-out")
+    ap.add_argument("--memory-samples", type=int, default=600, help="samples in the memory run (0 = skip)")
+    args = ap.parse_args(argv)
+
+    import dataengine  # noqa: F401  (EGL before mujoco)
+
+    figures = {}
+    if args.n > 0:
+        figures.update(throughput_figures(args.n, args.workers, Path(args.out)))
     if args.memory_samples:
         every = max(1, args.memory_samples // 6)
         trace = memory_run(args.memory_samples, every)
@@ -121,10 +127,16 @@ def main(argv=None) -> int:
         later = [m for i, m in trace if i >= args.memory_samples // 3]
         figures["worker_rss_growth_mb_after_first_third"] = round(max(later) - min(later), 1) if later else None
     print(json.dumps(figures, indent=1))
-    print(f"\n{figures['samples_per_s']} samples/s, {figures['rendered_frames_per_s']} rendered frames/s with "
-          f"{args.workers} workers; engine {engine_ms:.1f} ms per rendered frame vs {bare:.1f} ms bare region "
-          f"render (ratio {figures['ratio_engine_to_bare_render']}); {figures['mb_per_sample']} MB/sample; "
-          f"16,000 samples would take {figures['projected_minutes_for_16000']} min")
+    f = figures
+    if args.n > 0:
+        print(f"\n{f['samples_per_s']} samples/s, {f['rendered_frames_per_s']} rendered frames/s with "
+              f"{args.workers} workers; engine {f['engine_ms_per_rendered_frame']:.1f} ms per rendered frame vs "
+              f"{f['bare_region_render_ms']:.1f} ms bare region render (ratio {f['ratio_engine_to_bare_render']}); "
+              f"{f['mb_per_sample']} MB/sample; 16,000 samples would take {f['projected_minutes_for_16000']} min")
+    if args.memory_samples:
+        print(f"worker memory: {f['worker_rss_mb'][0][1]} MB at the start, {f['worker_rss_mb'][-1][1]} MB after "
+              f"{args.memory_samples} samples; growth after the first third "
+              f"{f['worker_rss_growth_mb_after_first_third']} MB")
     return 0
 
 
