@@ -176,7 +176,7 @@ class Engine:
         side, shape, appearance, pose = hand
         # The sample's own candidate list: a table spot made for it must not leak into the cache.
         scene = dataclasses.replace(prep.scene, candidates=list(prep.scene.candidates))
-        failures = {"targets": 0, "placement": 0}
+        failures = {"targets": 0, "placement": 0, "arm end": 0}
         for _ in range(cfg.motion.retries):
             task = tasks[int(rng.choice(len(tasks), p=weights / weights.sum()))]
             try:
@@ -186,14 +186,20 @@ class Engine:
                 failures["targets"] += 1
                 continue
             points = np.array([t.point for t in targets])
-            plan = self._plan(prep, points, rng)
+            plan, why = self._plan(prep, points, rng)
             if plan is not None:
                 break
             failures["placement"] += 1
+            failures["arm end"] += why == "arm end"
         else:
+            kind = "no valid gesture (targets or hand placement) within the retries"
+            # Normally about 1 placement failure in 10 is the arm's end; 1 in 4 points at the camera.
+            if failures["arm end"] >= max(1, failures["placement"] // 4):
+                kind = ("no valid gesture within the retries, many with the drawn arm's end (at the elbow) in "
+                        "view: the camera sees much more than the table around the targets")
             raise SampleFailure(f"scene {scene.scene_id}: no valid gesture after {cfg.motion.retries} tries "
-                                f"({failures['targets']} target, {failures['placement']} placement failures)",
-                                kind="no valid gesture (targets or hand placement) within the retries")
+                                f"({failures['targets']} target, {failures['placement']} placement failures, "
+                                f"{failures['arm end']} of them with the arm's end in view)", kind=kind)
 
         instruction = phrase(task, len(targets), rng)
         self._set_lighting(prep, rng, targets[0].pixel)
@@ -275,8 +281,10 @@ class Engine:
         m.light_dir[0] = down / np.linalg.norm(down)
         m.light_diffuse[0] = rng.uniform(0.3, 0.6) * b * tint
 
-    def _plan(self, prep: PreparedScene, points: np.ndarray, rng: np.random.Generator) -> GesturePlan | None:
-        """A gesture whose pause poses are physically plausible and in view, or None."""
+    def _plan(self, prep: PreparedScene, points: np.ndarray, rng: np.random.Generator
+              ) -> tuple[GesturePlan | None, str]:
+        """A gesture whose pause poses are physically plausible and in view and whose arm never
+        ends in the picture, or None, with why: "ok", "pose" or "arm end"."""
         cfg = self.cfg.motion
         up = prep.up
         # Axes in the table plane: toward the image's right, and toward the camera.
@@ -294,13 +302,13 @@ class Engine:
         plan = plan_gesture(points, origin, up, rng, cfg)
         for a, _ in plan.pauses:
             if not self._pose_ok(prep, plan.tips[a], plan.directions[a], plan.rolls[a]):
-                return None
+                return None, "pose"
         # The model's arm ends at about the elbow: in no frame may its end be seen.
         for k in np.flatnonzero(plan.moving):
             self.hand.place(plan.tips[k], plan.directions[k], plan.rolls[k], up)
             if self._arm_end_in_view(prep):
-                return None
-        return plan
+                return None, "arm end"
+        return plan, "ok"
 
     def _pose_ok(self, prep: PreparedScene, tip, direction, roll) -> bool:
         cfg = self.cfg.motion

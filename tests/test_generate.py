@@ -159,11 +159,21 @@ def test_scenes_that_host_no_gesture_stop_the_run_with_the_reason(scenes, tmp_pa
     from dataengine.errors import UserError
     from dataengine.worker import Engine
     monkeypatch.setattr(generation, "GIVE_UP_AFTER", 6)
-    monkeypatch.setattr(Engine, "_plan", lambda self, prep, points, rng: None)
+    monkeypatch.setattr(Engine, "_plan", lambda self, prep, points, rng: (None, "pose"))
     with pytest.raises(UserError, match=r"last 6 sample indices gave no sample \(no valid gesture \(targets or "
                                         r"hand placement\) within the retries \(6\)\)"):
         generate(4, tmp_path, scenes=scenes, workers=1, seed=3, config=small_config(), progress=False)
     assert not list(tmp_path.glob("*.mcap")), "no shard may be left that looks valid"
+
+
+def test_a_camera_that_always_sees_the_arm_end_says_so(scenes, tmp_path, monkeypatch):
+    import dataengine.generation as generation
+    from dataengine.errors import UserError
+    from dataengine.worker import Engine
+    monkeypatch.setattr(generation, "GIVE_UP_AFTER", 4)
+    monkeypatch.setattr(Engine, "_arm_end_in_view", lambda self, prep: True)
+    with pytest.raises(UserError, match=r"many with the drawn arm's end \(at the elbow\) in view"):
+        generate(4, tmp_path, scenes=scenes, workers=1, seed=3, config=small_config(), progress=False)
 
 
 def test_a_scene_that_stops_loading_during_the_run_is_named_in_the_summary(scenes, tmp_path, monkeypatch):
