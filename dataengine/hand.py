@@ -592,21 +592,30 @@ class HandModel:
         return np.concatenate([d.geom_xpos[g] + t * m.geom_size[g, 1] * d.geom_xmat[g].reshape(3, 3)[:, 2]
                                for g in self._forearm_ids[self.side]])
 
-    def arm_end(self) -> np.ndarray:
-        """The far tip of the arm as drawn (camera frame): the forearm's rounded end, or the
-        sleeve's end where the sleeve runs past it. The model stops there, a person's arm does not,
-        so the engine keeps this point out of the picture."""
+    def arm_end(self, rim: int = 12) -> np.ndarray:
+        """The far end of the arm as drawn (camera frame), shape (1 + rim, 3): its tip on the axis,
+        then `rim` points round its full width there. The end is the forearm's rounded end, or the
+        sleeve's flat end where the sleeve runs past it. The model stops there, a person's arm does
+        not, so the engine keeps all of these out of the picture."""
         m, d = self.model, self.data
         g = m.geom(f"{self.side}_forearm_1").id
         axis = d.geom_xmat[g].reshape(3, 3)[:, 2]     # points toward the wrist (fromto's "from" is far)
-        far_end = d.geom_xpos[g] - (m.geom_size[g, 1] + m.geom_size[g, 0]) * axis
+        radius = m.geom_size[g, 0]
+        base = d.geom_xpos[g] - m.geom_size[g, 1] * axis   # where the rounded end starts
+        tip = base - radius * axis
         sleeve = self._ids[self.side]["sleeve_geom"]
-        if m.geom_group[sleeve] == HIDDEN_GROUP:
-            return far_end.copy()
-        s_axis = d.geom_xmat[sleeve].reshape(3, 3)[:, 2]
-        ends = d.geom_xpos[sleeve] + np.outer((1.0, -1.0), m.geom_size[sleeve, 1] * s_axis)
-        sleeve_end = ends[int(np.argmin(ends @ axis))]
-        return (sleeve_end if (sleeve_end - far_end) @ axis < 0 else far_end).copy()
+        if m.geom_group[sleeve] != HIDDEN_GROUP:
+            s_axis = d.geom_xmat[sleeve].reshape(3, 3)[:, 2]
+            ends = d.geom_xpos[sleeve] + np.outer((1.0, -1.0), m.geom_size[sleeve, 1] * s_axis)
+            sleeve_end = ends[int(np.argmin(ends @ axis))]
+            if (sleeve_end - tip) @ axis < 0:
+                tip = base = sleeve_end
+                radius = m.geom_size[sleeve, 0]
+        u = np.cross(axis, [1.0, 0, 0] if abs(axis[0]) < 0.9 else [0, 1.0, 0])
+        u /= np.linalg.norm(u)
+        v = np.cross(axis, u)
+        a = np.linspace(0, 2 * np.pi, rim, endpoint=False)[:, None]
+        return np.vstack([tip, base + radius * (np.cos(a) * u + np.sin(a) * v)])
 
     def bounding_spheres(self) -> tuple[np.ndarray, np.ndarray]:
         """Centres (camera frame) and radii of spheres that together enclose every drawn geom.

@@ -32,6 +32,15 @@ class Region:
     def slices(self) -> tuple[slice, slice]:
         return slice(self.y0, self.y0 + self.h), slice(self.x0, self.x0 + self.w)
 
+    def aligned(self, align: int, width: int, height: int, grow: int = 0) -> "Region":
+        """This region grown by `grow` pixels each side, corners moved out to multiples of
+        `align`, clipped to a width x height image."""
+        x0, y0 = max(self.x0 - grow, 0), max(self.y0 - grow, 0)
+        x1, y1 = min(self.x0 + self.w + grow, width), min(self.y0 + self.h + grow, height)
+        x0, y0 = x0 - x0 % align, y0 - y0 % align
+        x1, y1 = min(width, x1 + (-x1) % align), min(height, y1 + (-y1) % align)
+        return Region(x0, y0, x1 - x0, y1 - y0)
+
     def union(self, other: "Region | None") -> "Region":
         if other is None:
             return self
@@ -68,13 +77,10 @@ def hand_region(centres: np.ndarray, radii: np.ndarray, K: Intrinsics, margin: i
     y1 = np.ceil(np.max(uv[:, 1] + half_v)) + margin
     x0, y0 = max(0, int(x0)), max(0, int(y0))
     x1, y1 = min(K.width, int(x1)), min(K.height, int(y1))
-    x0 -= x0 % align
-    y0 -= y0 % align
-    x1 = min(K.width, x1 + (-x1) % align)
-    y1 = min(K.height, y1 + (-y1) % align)
-    if x1 - x0 < align or y1 - y0 < align:
+    if x1 <= x0 or y1 <= y0:
         return None
-    return Region(x0, y0, x1 - x0, y1 - y0)
+    r = Region(x0, y0, x1 - x0, y1 - y0).aligned(align, K.width, K.height)
+    return r if r.w >= align and r.h >= align else None
 
 
 class RegionRenderer:

@@ -351,8 +351,11 @@ def load_scene(ref: SceneRef) -> Scene:
         raise SceneError(f"{show_path(ref.extra['meta'])}: expected a JSON object")
     if "mask" in ref.extra:
         meta["mask"] = ref.extra["mask"]
+    # How the colour file was compressed (the hand is compressed the same: composite.match_compression).
+    # Read from the file alone; a "jpeg" key in the scene's own meta.json is not trusted.
+    meta.pop("jpeg", None)
     jpeg = jpeg_settings(ref.color)
-    if jpeg is not None:     # the hand is compressed as the scene was (composite.match_compression)
+    if jpeg is not None:
         meta["jpeg"] = jpeg.to_dict()
     return Scene(scene_id=ref.scene_id, rgb=rgb, depth=depth, intrinsics=intrinsics,
                  candidates=candidates, depth_metric=metric and ref.extra.get("depth_metric", True),

@@ -335,7 +335,7 @@ class ShardReader:
                         img.ParseFromString(msg.data)
                         keyframes.append((msg.log_time, img.data))
         except (McapError, ValueError, EOFError, OSError, struct.error, DecodeError, ZstdError) as e:
-            raise UserError(f"{self.path}: sample {sample_index} cannot be read ({e or type(e).__name__})") from None
+            raise UserError(f"{self.path}: sample {sample_index} cannot be read ({str(e) or type(e).__name__})") from None
         if label is None:
             raise UserError(f"{self.path}: sample {sample_index} has no label message")
         fps, t0 = label["fps"], label["start_ns"]

@@ -193,10 +193,11 @@ class Engine:
             failures["arm end"] += why == "arm end"
         else:
             kind = "no valid gesture (targets or hand placement) within the retries"
-            # Normally about 1 placement failure in 10 is the arm's end; 1 in 4 points at the camera.
-            if failures["arm end"] >= max(1, failures["placement"] // 4):
-                kind = ("no valid gesture within the retries, many with the drawn arm's end (at the elbow) in "
-                        "view: the camera sees much more than the table around the targets")
+            # Of the placements refused in a sample that succeeds, the arm's end is a quarter on the
+            # built-in scenes and a half on the 640x480 osd set; most of them points at the camera.
+            if failures["arm end"] >= max(3, failures["placement"] / 2):
+                kind = ("no valid gesture within the retries, most refused because the drawn arm's end (at "
+                        "the elbow) would be in view (a camera that sees much more than the table shows it)")
             raise SampleFailure(f"scene {scene.scene_id}: no valid gesture after {cfg.motion.retries} tries "
                                 f"({failures['targets']} target, {failures['placement']} placement failures, "
                                 f"{failures['arm end']} of them with the arm's end in view)", kind=kind)
@@ -343,12 +344,13 @@ class Engine:
         return np.count_nonzero(inside) >= 3 and np.count_nonzero(hidden) > 0.5 * np.count_nonzero(inside)
 
     def _arm_end_in_view(self, prep: PreparedScene) -> bool:
-        """Whether the far end of the drawn arm (`HandModel.arm_end`) is in the picture and not behind
-        a scene surface. There a person's arm goes on past the elbow to the body, which the model
-        does not have: the end would float in the air (it did in about 1 sample in 10)."""
-        end = self.hand.arm_end()[None]
+        """Whether any of the far end of the drawn arm (`HandModel.arm_end`: its tip and the rim of
+        its full width) is in the picture and not behind a scene surface. There a person's arm goes
+        on past the elbow to the body, which the model does not have: the end would float in the air
+        (part of it did in 1 sample in 5 on the built-in scenes)."""
+        end = self.hand.arm_end()
         inside, hidden = _in_view_and_hidden(prep, end, project(end, prep.scene.intrinsics), 0.03)
-        return bool(inside[0] and not hidden[0])
+        return bool(np.any(inside & ~hidden))
 
     def _landmarks_visible(self, prep: PreparedScene, lm: np.ndarray, uv: np.ndarray) -> np.ndarray:
         inside, hidden = _in_view_and_hidden(prep, lm, uv, self.cfg.render.occlusion_margin + 0.01)
@@ -413,9 +415,9 @@ class Engine:
                     rendered += 1
                     region_pixels += region.w * region.h
                     shadow = self._shadow(prep, look, spheres)
-                    window_region = region if shadow is None else region.union(_even_region(shadow[0]))
-                    if look.jpeg is not None:   # on the scene's JPEG block grid (match_compression)
-                        window_region = _grid_region(window_region, JPEG_GRID, K.width, K.height)
+                    window_region = region if shadow is None else region.union(_even_region(shadow[0], K.width, K.height))
+                    if look.jpeg is not None:   # on the scene's JPEG block grid, a block of scene around
+                        window_region = window_region.aligned(JPEG_GRID, K.width, K.height, grow=JPEG_GRID)
                     ys, xs = window_region.slices
                     back = bg[ys, xs]
                     if shadow is not None:
@@ -498,19 +500,10 @@ def _even_sized(scene: Scene) -> Scene:
                                            for c in scene.candidates])
 
 
-def _even_region(win: tuple[slice, slice]):
+def _even_region(win: tuple[slice, slice], width: int, height: int) -> Region:
     """A Region for a (rows, cols) window, grown to even corners (4:2:0 chroma alignment)."""
     ys, xs = win
-    x0, y0 = xs.start - xs.start % 2, ys.start - ys.start % 2
-    x1, y1 = xs.stop + xs.stop % 2, ys.stop + ys.stop % 2
-    return Region(x0, y0, x1 - x0, y1 - y0)
-
-
-def _grid_region(r: Region, grid: int, width: int, height: int) -> Region:
-    """The smallest region on a `grid`-pixel grid (clipped to the image) that holds `r`."""
-    x0, y0 = r.x0 - r.x0 % grid, r.y0 - r.y0 % grid
-    x1, y1 = min(-(-(r.x0 + r.w) // grid) * grid, width), min(-(-(r.y0 + r.h) // grid) * grid, height)
-    return Region(x0, y0, x1 - x0, y1 - y0)
+    return Region(xs.start, ys.start, xs.stop - xs.start, ys.stop - ys.start).aligned(2, width, height)
 
 
 def _rounded(d: dict) -> dict:

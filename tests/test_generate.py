@@ -172,7 +172,7 @@ def test_a_camera_that_always_sees_the_arm_end_says_so(scenes, tmp_path, monkeyp
     from dataengine.worker import Engine
     monkeypatch.setattr(generation, "GIVE_UP_AFTER", 4)
     monkeypatch.setattr(Engine, "_arm_end_in_view", lambda self, prep: True)
-    with pytest.raises(UserError, match=r"many with the drawn arm's end \(at the elbow\) in view"):
+    with pytest.raises(UserError, match=r"most refused because the drawn arm's end \(at the elbow\) would be in view"):
         generate(4, tmp_path, scenes=scenes, workers=1, seed=3, config=small_config(), progress=False)
 
 

@@ -203,29 +203,39 @@ def test_the_arm_ends_where_the_forearm_or_its_sleeve_stops(sleeve):
         arm = hand.forearm_points()
         axis = (arm[6] - arm[11]) / np.linalg.norm(arm[6] - arm[11])   # toward the forearm's far end
         wrist = hand.data.xpos[hand.model.body(f"{side}_forearm").id]
-        end = hand.arm_end()
+        tip, rim = hand.arm_end()[0], hand.arm_end()[1:]
         # The capsule's far cap (radius 0.0295 times scale and width), or the sleeve 4 cm past it.
-        reach = (FOREARM_LEN + 0.0295 * 1.1) * 1.1 if sleeve is None else (FOREARM_LEN + 0.04) * 1.1
-        assert (end - wrist) @ axis == pytest.approx(reach, abs=1e-6)
-        assert np.linalg.norm(np.cross(end - wrist, axis)) < 2e-3      # on the axis (1 mm below the joint)
+        radius = 0.0295 * 1.1 * 1.1 if sleeve is None else hand.model.geom_size[hand.model.geom(f"{side}_sleeve").id, 0]
+        reach = FOREARM_LEN * 1.1 + radius if sleeve is None else (FOREARM_LEN + 0.04) * 1.1
+        assert (tip - wrist) @ axis == pytest.approx(reach, abs=1e-6)
+        assert np.linalg.norm(np.cross(tip - wrist, axis)) < 2e-3      # on the axis (1 mm below the joint)
+        # The rim: the end's full width, round the axis where the cap starts (or at the flat end).
+        base = tip - (radius if sleeve is None else 0.0) * axis
+        assert len(rim) == 12 and np.allclose((rim - base) @ axis, 0, atol=1e-9)
+        assert np.allclose(np.linalg.norm(rim - base, axis=1), radius, atol=1e-9)
 
 
 def test_a_pose_whose_arm_ends_in_the_picture_is_refused(engine):
     """The arm ends at about the elbow, so its end must lie outside the picture or behind the scene."""
     end = engine.hand.arm_end()
     wide = Intrinsics(300.0, 300.0, 640.0, 360.0, 1280, 720)
-    u, v = project(end, wide)
+    u, v = project(end[0], wide)
     assert 0 < u < 1280 and 0 < v < 720               # a wide view sees where the arm ends
-    assert not 0 < project(end, K)[0] < 1280            # the test camera does not
+    assert np.all(project(end, K)[:, 0] > 1280)         # the test camera does not
     assert engine._arm_end_in_view(scene_at(wide, 3.0))
-    assert not engine._arm_end_in_view(scene_at(wide, end[2] - 0.1))  # a surface in front hides the end
-    assert engine._arm_end_in_view(scene_at(wide, 0.0))               # no depth there: nothing hides it
+    assert not engine._arm_end_in_view(scene_at(wide, end[:, 2].min() - 0.1))  # a surface in front hides it
+    assert engine._arm_end_in_view(scene_at(wide, 0.0))                        # no depth: nothing hides it
     assert not engine._arm_end_in_view(scene_at(K, 3.0))
+    # The tip just past the left border while the rim of the end is still in the picture.
+    shifted = Intrinsics(300.0, 300.0, 640.0 - u - 3.0, 360.0, 1280, 720)
+    rim_u = project(end[1:], shifted)[:, 0]
+    assert project(end[0], shifted)[0] < 0 and rim_u.max() > 2
+    assert engine._arm_end_in_view(scene_at(shifted, 3.0))
 
 
 def test_no_frame_of_a_generated_gesture_shows_the_end_of_the_arm():
-    """Sample 8 on built-in scene 0 showed the arm ending in mid-air before the check (a tenth of
-    samples did); every moving frame of samples 6-9 there is checked."""
+    """Sample 8 on built-in scene 0 showed the arm ending in mid-air before the check (part of the
+    end showed in a fifth of samples); every moving frame of samples 6-9 there is checked."""
     import dataclasses
     from dataengine.config import GenConfig
     from dataengine.generation import SimSceneRef, load_source

@@ -463,6 +463,18 @@ def test_write_scene_round_trips(tmp_path):
     assert scene.meta == {"seed": 3, "table_z": 0.7}
 
 
+def test_a_scene_s_jpeg_compression_comes_from_its_colour_file_alone(tmp_path):
+    """The settings the hand is compressed with are read from the colour file; a "jpeg" key in the
+    folder's own meta.json (hand-written, or kept from a JPEG the PNG was made from) is dropped."""
+    original = sim_like_scene()
+    original.meta["jpeg"] = {"quality": "high"}
+    folder = write_scene(original, tmp_path / "png")
+    assert "jpeg" not in only_scene(folder).meta
+    cv2.imwrite(str(folder / "color.jpg"), cv2.imread(str(folder / "color.png")), [cv2.IMWRITE_JPEG_QUALITY, 70])
+    (folder / "color.png").unlink()
+    assert only_scene(folder).meta["jpeg"] == {"quality": 70, "subsampling": "4:2:0"}
+
+
 def test_relative_depth_round_trips_as_npy_and_rewriting_leaves_one_depth(tmp_path):
     original = sim_like_scene(depth_metric=False)
     write_scene(original, tmp_path)
