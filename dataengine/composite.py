@@ -156,7 +156,8 @@ def match_compression(window: np.ndarray, original: np.ndarray, jpeg: JpegSettin
     # Only the blocks' bounding box is coded, with one block around it: a block's coefficients
     # are its own, and the decoder's chroma upsampling reads one block further.
     (r0, r1), (c0, c1) = (max(rows[0] - 1, 0), min(rows[-1] + 2, H // g)), (max(cols[0] - 1, 0), min(cols[-1] + 2, W // g))
-    full = on_grid(window).copy()
+    full = on_grid(window)
+    full = full.copy() if full is window else full   # never write into the caller's window
     box = full[r0 * g:r1 * g, c0 * g:c1 * g]
     ok, buf = cv2.imencode(".jpg", cv2.cvtColor(box, cv2.COLOR_RGB2BGR),
                            [cv2.IMWRITE_JPEG_QUALITY, jpeg.quality,

@@ -440,6 +440,7 @@ class HandModel:
                 "sleeve_mat": m.material(f"{side}_sleeve").id,
                 "nail_mat": m.material(f"{side}_nail").id,
                 "sleeve_geom": m.geom(f"{side}_sleeve").id,
+                "forearm_geoms": [m.geom(f"{side}_forearm_{i}").id for i in (0, 1)],   # wrist side first
                 "joints": {},
             }
             for f in ("thumb",) + FINGERS:
@@ -457,7 +458,6 @@ class HandModel:
                                 "vert0": m.skin_vert[v0:v0 + nv].copy(),
                                 "bind0": m.skin_bonebindpos[b0:b0 + nb].copy()}
         self._part_cache: dict = {}
-        self._forearm_ids: dict = {}
         self._local = np.zeros((LM.COUNT, 3))
         self.set_hand("right", HandShape(), HandAppearance())
 
@@ -586,11 +586,9 @@ class HandModel:
     def forearm_points(self, per_capsule: int = 6) -> np.ndarray:
         """Points along the forearm's axis (camera frame), for checking where the arm runs."""
         m, d = self.model, self.data
-        if self.side not in self._forearm_ids:
-            self._forearm_ids[self.side] = [m.geom(f"{self.side}_forearm_{i}").id for i in (0, 1)]
         t = np.linspace(-1.0, 1.0, per_capsule)[:, None]
         return np.concatenate([d.geom_xpos[g] + t * m.geom_size[g, 1] * d.geom_xmat[g].reshape(3, 3)[:, 2]
-                               for g in self._forearm_ids[self.side]])
+                               for g in self._ids[self.side]["forearm_geoms"]])
 
     def arm_end(self, rim: int = 12) -> np.ndarray:
         """The far end of the arm as drawn (camera frame), shape (1 + rim, 3): its tip on the axis,
@@ -598,7 +596,7 @@ class HandModel:
         sleeve's flat end where the sleeve runs past it. The model stops there, a person's arm does
         not, so the engine keeps all of these out of the picture."""
         m, d = self.model, self.data
-        g = m.geom(f"{self.side}_forearm_1").id
+        g = self._ids[self.side]["forearm_geoms"][1]
         axis = d.geom_xmat[g].reshape(3, 3)[:, 2]     # points toward the wrist (fromto's "from" is far)
         radius = m.geom_size[g, 0]
         base = d.geom_xpos[g] - m.geom_size[g, 1] * axis   # where the rounded end starts

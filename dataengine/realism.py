@@ -77,7 +77,7 @@ def _record(position: int, index: int, k: int, side: str, gt: np.ndarray, track,
                handedness=str(track.handedness[j]), handedness_score=round(float(track.score[j]), 4),
                handedness_ok=bool(track.handedness[j] == side), mediapipe=mp)
     rec["error_frac"] = None if rec["error_px"] is None else round(rec["error_px"] / rec["hand_size_px"], 4)
-    palm = float(np.linalg.norm(gt[LM.MIDDLE_MCP] - gt[LM.WRIST]))
+    palm = float(LM.palm_size(gt))
     rec["error_palm"] = None if rec["error_px"] is None or palm < 1.0 else round(rec["error_px"] / palm, 4)
     return rec
 

@@ -256,6 +256,14 @@ class ShardWriter:
 
 # --- reading -----------------------------------------------------------------------------------
 
+# What reading a damaged shard raises, from the MCAP reader and the decoders under it.
+_DAMAGED = (McapError, ValueError, EOFError, OSError, struct.error, DecodeError, ZstdError)
+
+
+def _why(e: Exception) -> str:
+    return str(e) or type(e).__name__     # some of them carry no message
+
+
 class ShardReader:
     """Random access to the samples of one shard through its summary and chunk indexes."""
 
@@ -271,9 +279,9 @@ class ShardReader:
             self._r = make_reader(self._f, validate_crcs=True)
             summary = self._r.get_summary()
             meta = {m.name: m.metadata for m in self._r.iter_metadata()}
-        except (McapError, ValueError, EOFError, AssertionError, KeyError, OSError, struct.error) as e:
+        except (*_DAMAGED, AssertionError, KeyError) as e:
             self._f.close()
-            why = "empty file" if self.path.stat().st_size == 0 else (str(e) or type(e).__name__)
+            why = "empty file" if self.path.stat().st_size == 0 else _why(e)
             raise UserError(f"{self.path}: not a complete MCAP shard (truncated or corrupt: {why})") from None
         if summary is None or S.META_FORMAT not in meta or S.META_SAMPLES not in meta:
             self._f.close()
@@ -334,8 +342,8 @@ class ShardReader:
                         img = CompressedImage()
                         img.ParseFromString(msg.data)
                         keyframes.append((msg.log_time, img.data))
-        except (McapError, ValueError, EOFError, OSError, struct.error, DecodeError, ZstdError) as e:
-            raise UserError(f"{self.path}: sample {sample_index} cannot be read ({str(e) or type(e).__name__})") from None
+        except _DAMAGED as e:
+            raise UserError(f"{self.path}: sample {sample_index} cannot be read ({_why(e)})") from None
         if label is None:
             raise UserError(f"{self.path}: sample {sample_index} has no label message")
         fps, t0 = label["fps"], label["start_ns"]

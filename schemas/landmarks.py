@@ -64,3 +64,10 @@ def hand_size(pixels: np.ndarray) -> np.ndarray:
     ok = np.isfinite(p).all(axis=-1, keepdims=True)
     side = np.max(np.max(np.where(ok, p, -np.inf), axis=-2) - np.min(np.where(ok, p, np.inf), axis=-2), axis=-1)
     return np.where(ok.any(axis=(-2, -1)), side, np.nan)
+
+
+def palm_size(pixels: np.ndarray) -> np.ndarray:
+    """Wrist to middle-finger knuckle in pixels, (..., N, 2) -> (...): the size the MediaPipe Hands
+    paper normalises its landmark error by (realism compares with it)."""
+    p = np.asarray(pixels, dtype=np.float64)
+    return np.linalg.norm(p[..., MIDDLE_MCP, :] - p[..., WRIST, :], axis=-1)
