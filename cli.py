@@ -102,8 +102,8 @@ def generate(
     no_hand_aug: bool = typer.Option(False, "--no-hand-aug", help="One fixed hand shape and appearance (ablation)."),
     hand_asset: Optional[Path] = typer.Option(None, "--hand-asset", help="A rigged glTF hand (.glb/.gltf, joints "
                                               "named as in the WebXR Hand Input spec) instead of the built-in hand."),
-    keypoints: str = typer.Option("gt", "--keypoints", help="Source of the label's gesture vectors: gt (exact "
-                                  "landmarks), gt+noise, or mediapipe (MediaPipe on the rendered keyframes; needs "
+    keypoints: Optional[str] = typer.Option(None, "--keypoints", help="Source of the label's gesture vectors: gt "
+                                  "(exact landmarks; the default, or the config's `keypoints`), gt+noise, or mediapipe (MediaPipe on the rendered keyframes; needs "
                                   "the [handpose] extra; where it misses the hand, the sample draws a new gesture with the same "
                                   "hand, up to keypoint_attempts times in all, then is skipped and counted)."),
     video: bool = typer.Option(True, "--video/--no-video", help="--no-video stores only the keyframe images "

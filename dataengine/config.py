@@ -124,33 +124,65 @@ class GenConfig:
         return self.task_weights[TASKS.index(task)] if task in TASKS else 0.0
 
 
-def _merge(obj, overrides: dict, where: str):
-    """A copy of dataclass `obj` with `overrides` applied, recursing into nested sections."""
+def _merge(obj, overrides: dict, where: str, path: str = ""):
+    """A copy of dataclass `obj` with `overrides` applied, recursing into nested sections.
+    Errors read "WHERE: section.key: problem"."""
     if not isinstance(overrides, dict):
-        raise UserError(f"{where}: expected a mapping, got {type(overrides).__name__}")
+        raise UserError(f"{where}: {path.rstrip('.') or 'settings'}: expected a mapping, "
+                        f"got {type(overrides).__name__}")
     fields = {f.name: f for f in dataclasses.fields(obj)}
     changes = {}
     for key, value in overrides.items():
+        at = f"{where}: {path}{key}"
         if key not in fields:
-            raise UserError(f"{where}: unknown setting {key!r} (known: {', '.join(sorted(fields))})")
+            raise UserError(f"{at}: unknown setting (known{' in ' + path.rstrip('.') if path else ''}: "
+                            f"{', '.join(sorted(fields))})")
         current = getattr(obj, key)
         if dataclasses.is_dataclass(current):
-            changes[key] = _merge(current, value, f"{where}.{key}")
+            changes[key] = _merge(current, value, where, f"{path}{key}.")
         elif isinstance(current, tuple):
-            if not isinstance(value, (list, tuple)):
-                raise UserError(f"{where}.{key}: expected a list, got {value!r}")
-            changes[key] = tuple(tuple(v) if isinstance(v, list) else v for v in value)
+            changes[key] = _list_like(current, value, at)
         elif isinstance(current, bool):
             if not isinstance(value, bool):
-                raise UserError(f"{where}.{key}: expected true or false, got {value!r}")
+                raise UserError(f"{at}: expected true or false, got {value!r}")
             changes[key] = value
         elif isinstance(current, (int, float)):
-            if not isinstance(value, (int, float)) or isinstance(value, bool):
-                raise UserError(f"{where}.{key}: expected a number, got {value!r}")
+            if not _is_number(value):
+                raise UserError(f"{at}: expected a number, got {value!r}")
             changes[key] = type(current)(value)
+        elif current is None or isinstance(current, str):   # text, or a path that may be unset
+            if not (isinstance(value, str) or (value is None and fields[key].type.endswith("None"))):
+                raise UserError(f"{at}: expected text, got {value!r}")
+            changes[key] = value
         else:
             changes[key] = value
     return dataclasses.replace(obj, **changes)
+
+
+def _is_number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _list_like(default: tuple, value, where: str) -> tuple:
+    """`value` as a tuple shaped like `default`: numbers where it has numbers (as many, and a
+    range's low end first), text where it has text, pairs where it has pairs."""
+    if not isinstance(value, (list, tuple)):
+        raise UserError(f"{where}: expected a list, got {value!r}")
+    if default and all(isinstance(d, tuple) for d in default):      # a list of ranges
+        if not value:
+            raise UserError(f"{where}: expected at least one [low, high] pair")
+        return tuple(_list_like(default[0], v, f"{where}[{i}]") for i, v in enumerate(value))
+    if default and all(isinstance(d, str) for d in default):         # a list of names
+        if not all(isinstance(v, str) for v in value):
+            raise UserError(f"{where}: expected a list of names, got {value!r}")
+        return tuple(value)
+    if len(value) != len(default) or not all(_is_number(v) for v in value):
+        what = "[low, high]" if len(default) == 2 else f"a list of {len(default)} numbers"
+        raise UserError(f"{where}: expected {what}, got {value!r}")
+    out = tuple(type(d)(v) for d, v in zip(default, value))
+    if len(out) == 2 and out[0] > out[1]:
+        raise UserError(f"{where}: the low end {out[0]} is above the high end {out[1]}")
+    return out
 
 
 def load_config(path: str | Path | None = None, **overrides) -> GenConfig:
@@ -162,9 +194,15 @@ def load_config(path: str | Path | None = None, **overrides) -> GenConfig:
             data = yaml.safe_load(p.read_text()) or {}
         except OSError as e:
             raise UserError(f"{p}: cannot read config ({e.strerror})") from None
+        except UnicodeDecodeError:
+            raise UserError(f"{p}: not a text file (a config is YAML or JSON)") from None
         except yaml.YAMLError as e:
             raise UserError(f"{p}: not valid YAML ({str(e).splitlines()[0]})") from None
         cfg = _merge(cfg, data, str(p))
+        try:
+            validate(cfg)
+        except UserError as e:
+            raise UserError(f"{p}: {e}") from None
     cfg = _merge(cfg, {k: v for k, v in overrides.items() if v is not None}, "options")
     validate(cfg)
     return cfg
@@ -184,7 +222,7 @@ def validate(cfg: GenConfig) -> None:
         raise UserError(f"shard.val_fraction must be in [0, 1), got {cfg.shard.val_fraction}")
     from schemas.gesture import SOURCES
     if cfg.keypoints not in SOURCES:
-        raise UserError(f"--keypoints must be one of {', '.join(SOURCES)}, got {cfg.keypoints!r}")
+        raise UserError(f"keypoints (--keypoints) must be one of {', '.join(SOURCES)}, got {cfg.keypoints!r}")
     if cfg.hand.asset is not None:
         from dataengine.hand_asset import load_hand_asset
         load_hand_asset(cfg.hand.asset)  # one clear line now, not a failure in every worker
@@ -196,3 +234,54 @@ def validate(cfg: GenConfig) -> None:
         raise UserError(f"motion.retries must be at least 1, got {cfg.motion.retries}")
     if cfg.motion.fps <= 0:
         raise UserError(f"motion.fps must be positive, got {cfg.motion.fps}")
+    if any(w < 0 for w in cfg.task_weights) or not any(cfg.task_weight(t) > 0 for t in cfg.tasks):
+        raise UserError(f"task_weights must be >= 0 and give a selected task a weight above 0, got {cfg.task_weights}")
+    _at_least(cfg, 1, "sim_scenes", "samples_per_scene_block", "target.depth_retries", "target.sequence_objects",
+              "target.point_targets")
+    _at_least(cfg, 0, "target.depth_window")
+    _at_least(cfg, 0.0, "motion.tau", "motion.table_clearance", "motion.min_camera_distance", "motion.lift_height",
+              "render.camera_blur", "render.shutter", "render.shadow")
+    _above(cfg, 0.0, "motion.approach_length", "motion.approach_speed", "motion.transfer_speed",
+           "motion.duration_limits", "motion.pause", "motion.origin_distance", "hand.scale", "hand.finger_length",
+           "hand.finger_width", "hand.palm_width")
+    for key in ("hand.right_fraction", "hand.sleeve_probability"):
+        if not 0 <= _get(cfg, key) <= 1:
+            raise UserError(f"{key} must be in [0, 1], got {_get(cfg, key)}")
+    r = cfg.render
+    if r.video_codec != "h264":
+        raise UserError(f"render.video_codec: only h264 is supported, got {r.video_codec!r}")
+    if r.preset not in X264_PRESETS:
+        raise UserError(f"render.preset must be one of {', '.join(X264_PRESETS)}, got {r.preset!r}")
+    if not 0 <= r.qp <= 51:
+        raise UserError(f"render.qp must be in 0..51 (x264's quantiser), got {r.qp}")
+    if not 1 <= r.keyframe_jpeg_quality <= 100:
+        raise UserError(f"render.keyframe_jpeg_quality must be in 1..100, got {r.keyframe_jpeg_quality}")
+    if not r.occlusion_margin >= 0:
+        raise UserError(f"render.occlusion_margin must be >= 0, got {r.occlusion_margin}")
+    if cfg.shard.max_bytes <= 0:
+        raise UserError(f"shard.max_bytes must be positive (a shard holds at least one sample), got {cfg.shard.max_bytes}")
+
+
+X264_PRESETS = ("ultrafast", "superfast", "veryfast", "faster", "fast", "medium", "slow", "slower", "veryslow",
+                "placebo")
+
+
+def _get(cfg: GenConfig, key: str):
+    obj = cfg
+    for part in key.split("."):
+        obj = getattr(obj, part)
+    return obj
+
+
+def _at_least(cfg: GenConfig, low, *keys: str) -> None:
+    for key in keys:
+        value = _get(cfg, key)
+        if any(v < low for v in (value if isinstance(value, tuple) else (value,))):
+            raise UserError(f"{key} must be at least {low}, got {value}")
+
+
+def _above(cfg: GenConfig, low, *keys: str) -> None:
+    for key in keys:
+        value = _get(cfg, key)
+        if any(not v > low for v in (value if isinstance(value, tuple) else (value,))):
+            raise UserError(f"{key} must be above {low}, got {value}")

@@ -162,3 +162,44 @@ def test_bad_config_file_is_named(tmp_path):
     cfg.write_text("nonsense_key: 1\n")
     result = run(*generate_args(tmp_path / "rgbd", tmp_path / "out"), "--config", cfg)
     assert result.exit_code == 2 and "nonsense_key" in one_error_line(result)
+
+
+@pytest.mark.parametrize("text, expected", [
+    (b"\xff\xfe\x00binary", "not a text file"),
+    (b"motion: {pause: [0.4]}\n", "motion.pause: expected [low, high]"),
+    (b"motion: {pause: [a, b]}\n", "motion.pause: expected [low, high]"),
+    (b"motion: {pause: [0.9, 0.4]}\n", "motion.pause: the low end 0.9 is above the high end 0.4"),
+    (b"motion: {person_azimuth_deg: [[10, 5]]}\n", "person_azimuth_deg[0]: the low end"),
+    (b"hand: {asset: 5}\n", "hand.asset: expected text"),
+    (b"hand: {right_fraction: 2}\n", "hand.right_fraction must be in [0, 1]"),
+    (b"render: {preset: bogus}\n", "render.preset must be one of"),
+    (b"render: {qp: 1000}\n", "render.qp must be in 0..51"),
+    (b"render: {keyframe_jpeg_quality: 500}\n", "keyframe_jpeg_quality must be in 1..100"),
+    (b"render: {video_codec: vp9}\n", "only h264"),
+    (b"sim_scenes: 0\n", "sim_scenes must be at least 1"),
+    (b"samples_per_scene_block: 0\n", "samples_per_scene_block must be at least 1"),
+    (b"task_weights: [0, 0, 0, 0]\n", "task_weights must be"),
+    (b"shard: {max_bytes: 0}\n", "shard.max_bytes must be positive"),
+    (b"keypoints: bogus\n", "keypoints (--keypoints) must be one of"),
+    (b"tasks: [grab, 3]\n", "tasks: expected a list of names"),
+])
+def test_each_bad_setting_in_a_config_file_is_one_line_naming_the_file(tmp_path, text, expected):
+    cfg = tmp_path / "gen.yaml"
+    cfg.write_bytes(text)
+    out = tmp_path / "out"
+    result = run("generate", "--n", 1, "--out", out, "--config", cfg, "--workers", 1, "--quiet")
+    line = one_error_line(result)
+    assert result.exit_code == 2 and line.startswith(f"error: {cfg}: ") and expected in line, line
+    assert not out.exists()
+
+
+def test_the_keypoint_source_of_a_config_file_is_used_unless_the_flag_is_given(tmp_path):
+    good_scene(tmp_path / "rgbd")
+    cfg = tmp_path / "gen.yaml"
+    cfg.write_text("keypoints: gt+noise\n")
+    result = run(*generate_args(tmp_path / "rgbd", tmp_path / "out"), "--config", cfg)
+    assert result.exit_code == 0, result.output
+    manifest = json.loads((tmp_path / "out" / "manifest.json").read_text())
+    assert manifest["config"]["keypoints"] == "gt+noise"
+    result = run(*generate_args(tmp_path / "rgbd", tmp_path / "out2"), "--config", cfg, "--keypoints", "gt")
+    assert json.loads((tmp_path / "out2" / "manifest.json").read_text())["config"]["keypoints"] == "gt"
