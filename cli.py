@@ -84,8 +84,9 @@ def generate(
     out: Path = typer.Option(..., "--out", help="Dataset folder (shards + manifest.json). Re-running resumes."),
     scenes: Optional[Path] = typer.Option(None, "--scenes", help="Folder of RGB-D scenes (one per sub-folder or "
                                           "file pair; see README 'Scene folders'). Default: built-in MuJoCo tabletops."),
-    workers: int = typer.Option(os.cpu_count() or 1, "--workers", help="Parallel worker processes."),
-    seed: int = typer.Option(0, "--seed", help="Dataset seed: same seed, scenes and config give the same samples "
+    workers: int = typer.Option(os.cpu_count() or 1, "--workers", help="Parallel worker processes "
+                                "(0: one per CPU core)."),
+    seed: int = typer.Option(0, "--seed", help="Dataset seed (0 or more): same seed, scenes and config give the same samples "
                              "whatever the worker count."),
     tasks: Optional[List[str]] = typer.Option(None, "--tasks", help="Restrict to these tasks (repeatable): grab, "
                                               "grab_and_move, grab_sequence, point."),
@@ -181,11 +182,13 @@ def scenes(
     n: int = typer.Option(..., "--n", help="How many built-in scenes to write."),
     out: Path = typer.Option(..., "--out", help="Folder to write them to, one generic-layout folder each."),
     seed: int = typer.Option(0, "--seed", help="Seed of the first scene; scene j uses seed + j."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace scene folders already in OUT (without it, "
+                                   "an existing one is an error: it may hold your edits)."),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
 ):
     """Write built-in MuJoCo tabletop scenes as RGB-D folders (colour, depth, intrinsics, boxes)."""
     from sim.tabletop import export_scenes
-    paths = export_scenes(n, out, seed=seed, progress=not quiet)
+    paths = export_scenes(n, out, seed=seed, progress=not quiet, overwrite=overwrite)
     typer.echo(f"wrote {len(paths)} scenes to {out}")
 
 

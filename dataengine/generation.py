@@ -13,8 +13,12 @@ import dataclasses
 import hashlib
 import json
 import logging
+import contextlib
+import fcntl
 import multiprocessing as mp
 import os
+import signal
+import threading
 import time
 from collections import deque
 from concurrent.futures import ProcessPoolExecutor
@@ -137,6 +141,12 @@ def _init_worker(cfg: GenConfig, sources: list) -> None:
     _SOURCES = sources
     _SCENE.clear()
     _ENGINE.forget_scenes()
+
+
+def _init_pool_worker(cfg: GenConfig, sources: list) -> None:
+    # Ctrl-C is the parent's to handle: it finishes the samples in hand and closes the shards.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    _init_worker(cfg, sources)
 
 
 def _load_cached(ref):
@@ -278,6 +288,61 @@ class _Run:
         for w in self.writers.values():
             w.abort()
         self.writers.clear()
+        self.open_first.clear()
+
+    def on_disk(self) -> int:
+        """Samples in closed shards: what a resumed run keeps."""
+        return sum(sh["count"] for sh in self.manifest["shards"])
+
+
+LOCK = ".gesdata.lock"
+
+
+@contextlib.contextmanager
+def _only_run_in(out: Path):
+    """Hold OUT/.gesdata.lock for the run: a second run into the same folder would write the
+    same shard files."""
+    f = open(out / LOCK, "a+")
+    try:
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            f.seek(0)
+            pid = f.read().strip()
+            raise UserError(f"{out}: another gesdata generate is writing here{f' (pid {pid})' if pid else ''}; "
+                            "wait for it or use another --out") from None
+        f.seek(0)
+        f.truncate()
+        f.write(str(os.getpid()))
+        f.flush()
+        yield
+    finally:
+        f.close()
+
+
+class _Interrupt:
+    """The first Ctrl-C asks the run to stop after the samples in hand and close its shards; a
+    second one stops at once (the open shards are dropped and made again on resume)."""
+
+    def __init__(self):
+        self.asked = False
+        self._old = None
+
+    def __enter__(self):
+        if threading.current_thread() is threading.main_thread():
+            self._old = signal.signal(signal.SIGINT, self._handle)
+        return self
+
+    def _handle(self, signum, frame):
+        if self.asked:
+            raise KeyboardInterrupt
+        self.asked = True
+        log.warning("interrupted: closing the shards (Ctrl-C again to stop at once and drop the open ones)")
+
+    def __exit__(self, *exc):
+        if self._old is not None:
+            signal.signal(signal.SIGINT, self._old)
+        return False
 
 
 # This many sample indices failing in a row means the scenes cannot host what the config asks for:
@@ -292,10 +357,14 @@ def generate(n: int, out: str | Path, scenes: str | Path | None = None, workers:
     cfg = config or GenConfig()
     if n <= 0:
         raise UserError(f"--n must be positive, got {n}")
+    if seed < 0:
+        raise UserError(f"--seed must be 0 or more, got {seed}")
     workers = workers or os.cpu_count() or 1
     if workers < 1:
-        raise UserError(f"--workers must be at least 1, got {workers}")
+        raise UserError(f"--workers must be at least 1 (or 0 for one per CPU core), got {workers}")
     out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise UserError(f"{out}: is a file, not a dataset folder")
     try:
         out.mkdir(parents=True, exist_ok=True)
         probe = out / ".write-test"
@@ -304,6 +373,11 @@ def generate(n: int, out: str | Path, scenes: str | Path | None = None, workers:
     except OSError as e:
         raise UserError(f"{out}: output folder is not writable ({e.strerror})") from None
 
+    with _only_run_in(out):
+        return _generate(n, out, scenes, workers, seed, cfg, progress, intrinsics, depth_scale, detect)
+
+
+def _generate(n, out, scenes, workers, seed, cfg, progress, intrinsics, depth_scale, detect) -> dict:
     sources = scene_sources(scenes, cfg, intrinsics, depth_scale, detect=detect, detected=out / DETECTED)
     splits = [split_of(r.scene_id, cfg.shard.val_fraction) if len(sources) > 1 else "train" for r in sources]
     run = _Run(out, cfg, seed, sources, scenes)
@@ -335,22 +409,26 @@ def generate(n: int, out: str | Path, scenes: str | Path | None = None, workers:
     pool = None
     if workers > 1:
         pool = ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"),
-                                   initializer=_init_worker, initargs=(cfg, sources))
+                                   initializer=_init_pool_worker, initargs=(cfg, sources))
     else:
         _init_worker(cfg, sources)
     pending: deque = deque()
     job_iter = jobs()
     next_index = start
+    gave_up = None
+    interrupt = _Interrupt()
     try:
-        with bar:
+        with bar, interrupt:
             task = bar.add_task("generating", total=n, completed=written)
-            while written < n:
+            while written < n and not interrupt.asked and gave_up is None:
                 while len(pending) < max(2, 2 * workers):
                     job = next(job_iter)
                     pending.append(pool.submit(_work, job) if pool else job)
                 head = pending.popleft()
                 results = head.result() if pool else _work(head)
                 for index, res in results:
+                    if interrupt.asked:
+                        break
                     next_index = index + 1
                     if index in run.done:
                         continue
@@ -361,9 +439,10 @@ def generate(n: int, out: str | Path, scenes: str | Path | None = None, workers:
                         log.debug(str(res))
                         failed_in_a_row += 1
                         if failed_in_a_row >= GIVE_UP_AFTER:
-                            raise UserError(f"{out}: the last {failed_in_a_row} sample indices gave no sample "
-                                            f"({top_reasons(reasons)}); these scenes cannot host the "
-                                            f"gestures this config asks for. {written} samples are on disk")
+                            gave_up = (f"{out}: the last {failed_in_a_row} sample indices gave no sample "
+                                       f"({top_reasons(reasons)}); these scenes cannot host the gestures this "
+                                       "config asks for")
+                            break
                         continue
                     failed_in_a_row = 0
                     split = res.label["split"]
@@ -380,13 +459,15 @@ def generate(n: int, out: str | Path, scenes: str | Path | None = None, workers:
                                description=f"generating ({stats['rendered_frames'] / max(elapsed, 1e-9):.0f} rendered frames/s)")
                     if written >= n:
                         break
+            # Every sample written is whole: close the shards even when stopping early.
             for split in list(run.writers):
                 run.close(split, next_index)
-            run.manifest["complete"] = True
+            run.manifest["complete"] = written >= n
             run.save(next_index)
     except KeyboardInterrupt:
         run.abort()
-        raise UserError(f"interrupted; {written} samples are on disk in {out}. Run the same command again to resume") from None
+        raise UserError(f"interrupted; {run.on_disk()} samples are on disk in {out} (the open shards were dropped). "
+                        "Run the same command again to resume") from None
     except BaseException:
         run.abort()
         raise
@@ -395,6 +476,11 @@ def generate(n: int, out: str | Path, scenes: str | Path | None = None, workers:
             for f in pending:
                 f.cancel()
             pool.shutdown(wait=True, cancel_futures=True)
+    if gave_up is not None:
+        raise UserError(f"{gave_up}. {run.on_disk()} samples are on disk")
+    if interrupt.asked:
+        raise UserError(f"interrupted; {run.on_disk()} samples are on disk in {out}. Run the same command again "
+                        "to resume")
     elapsed = time.perf_counter() - t0
     return _report(run, made, elapsed, stats)
 

@@ -492,14 +492,23 @@ def make_scene(seed: int, config: TabletopConfig = TabletopConfig()) -> Scene:
 
 
 def export_scenes(n: int, out: str | Path, seed: int = 0, config: TabletopConfig = TabletopConfig(),
-                  progress: bool = True) -> list[Path]:
+                  progress: bool = True, overwrite: bool = False) -> list[Path]:
     """Write scenes seed .. seed+n-1 in the generic folder layout, so they also go through the
-    real-folder path (`gesdata generate --scenes OUT`)."""
+    real-folder path (`gesdata generate --scenes OUT`). Scene folders already in OUT are kept
+    (an error) unless `overwrite`: they may hold a user's edits."""
     from dataengine.errors import UserError
     from dataengine.scenes import write_scene
     if n <= 0:
         raise UserError(f"--n must be positive, got {n}")
+    if seed < 0:
+        raise UserError(f"--seed must be 0 or more, got {seed}")
     out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise UserError(f"{out}: is a file, not a folder")
+    there = [out / f"sim-{seed + j:05d}" for j in range(n) if (out / f"sim-{seed + j:05d}").exists()]
+    if there and not overwrite:
+        raise UserError(f"{there[0]}: already exists ({len(there)} of the {n} scene folders do); "
+                        "pass --overwrite to replace them or choose another --out or --seed")
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as e:

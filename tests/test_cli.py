@@ -203,3 +203,32 @@ def test_the_keypoint_source_of_a_config_file_is_used_unless_the_flag_is_given(t
     assert manifest["config"]["keypoints"] == "gt+noise"
     result = run(*generate_args(tmp_path / "rgbd", tmp_path / "out2"), "--config", cfg, "--keypoints", "gt")
     assert json.loads((tmp_path / "out2" / "manifest.json").read_text())["config"]["keypoints"] == "gt"
+
+
+def test_scenes_keeps_scene_folders_that_are_already_there(tmp_path):
+    assert run("scenes", "--n", 1, "--out", tmp_path, "--quiet").exit_code == 0
+    boxes = tmp_path / "sim-00000" / "boxes.json"
+    boxes.write_text('{"edited": true}')
+    result = run("scenes", "--n", 2, "--out", tmp_path, "--quiet")
+    assert result.exit_code == 2 and "sim-00000: already exists" in one_error_line(result)
+    assert boxes.read_text() == '{"edited": true}' and not (tmp_path / "sim-00001").exists()
+    assert run("scenes", "--n", 1, "--out", tmp_path, "--quiet", "--overwrite").exit_code == 0
+    assert "edited" not in boxes.read_text()
+
+
+@pytest.mark.parametrize("command", ["generate", "scenes"])
+def test_a_negative_seed_is_one_line(tmp_path, command):
+    good_scene(tmp_path / "rgbd")
+    args = generate_args(tmp_path / "rgbd", tmp_path / "out") if command == "generate" else \
+        ["scenes", "--n", 1, "--out", tmp_path / "out", "--quiet"]
+    result = run(*args, "--seed", -1)
+    assert result.exit_code == 2 and "--seed must be 0 or more" in one_error_line(result)
+
+
+def test_an_output_that_is_a_file_is_named_as_such(tmp_path):
+    good_scene(tmp_path / "rgbd")
+    blocker = tmp_path / "data"
+    blocker.write_text("mine")
+    result = run(*generate_args(tmp_path / "rgbd", blocker))
+    assert result.exit_code == 2 and "is a file, not a dataset folder" in one_error_line(result)
+    assert blocker.read_text() == "mine"

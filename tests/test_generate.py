@@ -218,6 +218,65 @@ def test_resume_after_a_killed_run_gives_the_clean_result(scenes, tmp_path):
     assert check(killed) == []
 
 
+def _samples_by_index(out: Path) -> dict:
+    ds = Dataset(out)
+    try:
+        samples = [ds[i] for i in range(len(ds))]
+    finally:
+        ds.close()
+    # A sample's time range is its place in its shard, which depends on where shards were closed.
+    return {s.label["sample_index"]: (json.dumps({k: v for k, v in s.label.items() if k not in ("start_ns", "end_ns")},
+                                                 sort_keys=True),
+                                      hashlib.sha256(b"".join(j for _, j in s.keyframes)).hexdigest())
+            for s in samples}
+
+
+def test_ctrl_c_closes_the_shards_and_says_how_many_samples_are_kept(scenes, tmp_path):
+    """The first Ctrl-C stops after the samples in hand and closes the open shards: what the
+    message counts is on disk, whole, and the same command then finishes the same dataset."""
+    n = 16
+    cfg = tmp_path / "gen.yaml"
+    cfg.write_text("samples_per_scene_block: 2\nshard: {val_fraction: 0.34}\nrender: {video: false}\n")
+    out = tmp_path / "stopped"
+    args = ["generate", "--n", str(n), "--out", str(out), "--scenes", str(scenes), "--seed", "5", "--workers", "2",
+            "--config", str(cfg), "--quiet"]
+    code = f"import sys; sys.argv = ['gesdata'] + {args!r}; from cli import gesdata; gesdata()"
+    proc = subprocess.Popen([sys.executable, "-c", code], env={**os.environ, "PYTHONPATH": str(ROOT)},
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.time() + 120
+        while time.time() < deadline and proc.poll() is None and not list(out.glob("*.partial")):
+            time.sleep(0.01)
+        assert proc.poll() is None, "the run finished before it could be interrupted"
+        time.sleep(0.5)
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=120)
+    finally:
+        proc.kill()
+    assert proc.returncode == 2 and "Traceback" not in err, err
+    kept = int(err.split("interrupted; ")[1].split(" samples")[0])
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert kept > 0 and kept == sum(sh["count"] for sh in manifest["shards"]) and not manifest["complete"]
+    assert not list(out.glob("*.partial")) and check(out) == []
+    stopped = _samples_by_index(out)
+    config = load_config(cfg)
+    report = generate(n, out, scenes=scenes, workers=1, seed=5, config=config, progress=False)
+    assert report["samples"] == n and check(out) == []
+    clean = tmp_path / "clean"
+    generate(n, clean, scenes=scenes, workers=1, seed=5, config=config, progress=False)
+    resumed, expected = _samples_by_index(out), _samples_by_index(clean)
+    assert resumed == expected and all(stopped[i] == expected[i] for i in stopped)
+
+
+def test_a_second_run_into_the_same_folder_is_refused(scenes, tmp_path):
+    from dataengine.errors import UserError
+    from dataengine.generation import _only_run_in
+    with _only_run_in(tmp_path):
+        with pytest.raises(UserError, match="another gesdata generate is writing here"):
+            generate(1, tmp_path, scenes=scenes, workers=1, config=small_config(), progress=False)
+    assert not (tmp_path / "manifest.json").exists()
+
+
 def test_check_finds_a_truncated_shard(dataset, tmp_path):
     out, _ = dataset
     shard = sorted(out.glob("*.mcap"))[0]
