@@ -160,6 +160,9 @@ def inspect(
 ):
     """Summarise a dataset; optionally check it, draw a contact sheet, or render a video."""
     from dataengine import inspect as I
+    from dataengine.errors import UserError
+    if sample != 0 and video is None:
+        raise UserError("--sample chooses the sample --video shows; add --video out.mp4")
     summary = I.summarize(path)
     typer.echo(json.dumps(summary, indent=1) if as_json else I.format_summary(summary))
     if sheet is not None:

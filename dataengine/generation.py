@@ -30,7 +30,7 @@ import numpy as np
 from dataengine.config import GenConfig
 from dataengine.errors import SceneError, UserError
 from dataengine.progress import progress_bar
-from dataengine.shards import ShardReader, ShardWriter
+from dataengine.shards import ShardReader, ShardWriter, manifest_problem
 from schemas import shard as S
 
 log = logging.getLogger("gesdata")
@@ -211,8 +211,11 @@ class _Run:
     def _resume(self) -> dict:
         try:
             m = json.loads(self.manifest_path.read_text())
-        except (OSError, json.JSONDecodeError) as e:
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
             raise UserError(f"{self.manifest_path}: unreadable manifest ({e}); use a new --out") from None
+        problem = manifest_problem(m)
+        if problem:
+            raise UserError(f"{self.manifest_path}: not a gesdata manifest ({problem}); use a new --out")
         for key in ("config_hash", "seed", "scenes_hash", "version"):
             if m.get(key) != self.identity[key]:
                 raise UserError(f"{self.out}: holds a dataset made with a different {key.replace('_', ' ')} "

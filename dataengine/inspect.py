@@ -231,6 +231,9 @@ def put_label(img: np.ndarray, text: str, org: tuple[int, int], colour, scale: f
 def contact_sheet(path: str | Path, out: str | Path, max_samples: int = 12, tile_width: int = 480,
                   columns: int = 4) -> Path:
     """One tile per keyframe of the first samples, with landmarks and targets drawn."""
+    if max_samples < 1:
+        raise UserError(f"--max-samples must be at least 1, got {max_samples}")
+    _image_path(out)
     ds = open_dataset(path)
     tiles = []
     try:
@@ -259,8 +262,21 @@ def tile_grid(tiles: list[np.ndarray], columns: int) -> np.ndarray:
     return np.vstack(rows)
 
 
-def write_png(out: str | Path, rgb: np.ndarray) -> Path:
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
+
+
+def _image_path(out: str | Path) -> Path:
+    """`out` if a picture can be written there; else one clear error, before any work is done."""
     out = Path(out)
+    if out.is_dir():
+        raise UserError(f"{out}: is a folder; give an image file name (.png)")
+    if out.suffix.lower() not in IMAGE_SUFFIXES:
+        raise UserError(f"{out}: give an image file name ending in .png (or .jpg), not {out.suffix or 'no extension'}")
+    return out
+
+
+def write_png(out: str | Path, rgb: np.ndarray) -> Path:
+    out = _image_path(out)
     try:
         out.parent.mkdir(parents=True, exist_ok=True)
         ok = cv2.imwrite(str(out), rgb[:, :, ::-1])
@@ -271,20 +287,27 @@ def write_png(out: str | Path, rgb: np.ndarray) -> Path:
     return out
 
 
+VIDEO_SUFFIXES = (".mp4", ".mkv", ".mov")
+
+
 def write_video(path: str | Path, out: str | Path, index: int = 0, overlay: bool = True) -> Path:
     """One sample as an MP4 (H.264) at its own frame rate, with landmarks and targets drawn."""
     import av
+    out = Path(out)
+    if out.is_dir() or out.suffix.lower() not in VIDEO_SUFFIXES:
+        raise UserError(f"{out}: give a video file name ending in {' or '.join(VIDEO_SUFFIXES)}")
     ds = open_dataset(path)
     try:
+        if not 0 <= index < len(ds):
+            raise UserError(f"{path}: --sample {index} is not a sample position here (0..{len(ds) - 1})")
         s = ds[index]
     finally:
         ds.close()
     frames = s.frames()
-    out = Path(out)
     try:
         out.parent.mkdir(parents=True, exist_ok=True)
         container = av.open(str(out), "w")
-    except (OSError, av.error.FFmpegError) as e:
+    except (OSError, ValueError, av.error.FFmpegError) as e:
         raise UserError(f"{out}: cannot write ({e})") from None
     with container:
         stream = container.add_stream("libx264", rate=s.label["fps"])

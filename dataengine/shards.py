@@ -366,11 +366,30 @@ def read_manifest(root: str | Path) -> dict:
         raise UserError(f"{root}: a file, not a dataset folder (give the folder `gesdata generate` wrote)")
     path = Path(root) / S.MANIFEST
     try:
-        return json.loads(path.read_text())
+        m = json.loads(path.read_text())
     except FileNotFoundError:
         raise UserError(f"{path}: no manifest (not a dataset folder made by `gesdata generate`)") from None
-    except (OSError, json.JSONDecodeError) as e:
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
         raise UserError(f"{path}: unreadable manifest ({e})") from None
+    problem = manifest_problem(m)
+    if problem:
+        raise UserError(f"{path}: not a gesdata manifest ({problem})")
+    return m
+
+
+def manifest_problem(m) -> str | None:
+    """What keeps a parsed manifest.json from being one `gesdata generate` wrote, or None."""
+    if not isinstance(m, dict):
+        return f"a JSON {type(m).__name__}, not an object"
+    missing = [k for k in ("format", "version", "config_hash", "shards") if k not in m]
+    if missing:
+        return f"no {', '.join(missing)}"
+    if not isinstance(m["shards"], list) or not all(
+            isinstance(sh, dict) and isinstance(sh.get("file"), str) and isinstance(sh.get("split"), str)
+            and isinstance(sh.get("samples"), list) and isinstance(sh.get("count"), int)
+            and isinstance(sh.get("bytes"), int) for sh in m["shards"]):
+        return "its shard list is not a list of {file, split, samples, count, bytes}"
+    return None
 
 
 class Dataset:

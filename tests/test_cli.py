@@ -232,3 +232,40 @@ def test_an_output_that_is_a_file_is_named_as_such(tmp_path):
     result = run(*generate_args(tmp_path / "rgbd", blocker))
     assert result.exit_code == 2 and "is a file, not a dataset folder" in one_error_line(result)
     assert blocker.read_text() == "mine"
+
+
+@pytest.fixture(scope="module")
+def two_samples(tmp_path_factory):
+    root = tmp_path_factory.mktemp("two")
+    scenes = make_scenes(root / "rgbd", n=1)
+    assert run(*generate_args(scenes, root / "out", n=2)).exit_code == 0
+    return root / "out"
+
+
+@pytest.mark.parametrize("args, expected", [
+    (["--video", "{tmp}/v.mp4", "--sample", "99"], "--sample 99 is not a sample position here (0..1)"),
+    (["--video", "{tmp}/v.mp4", "--sample", "-1"], "--sample -1 is not a sample position here"),
+    (["--video", "{tmp}/noext"], "give a video file name ending in .mp4"),
+    (["--video", "{tmp}"], "give a video file name ending in .mp4"),
+    (["--sample", "1"], "--sample chooses the sample --video shows"),
+    (["--sheet", "{tmp}/sheet.txt"], "give an image file name ending in .png"),
+    (["--sheet", "{tmp}"], "is a folder"),
+    (["--sheet", "{tmp}/s.png", "--max-samples", "0"], "--max-samples must be at least 1"),
+])
+def test_inspect_outputs_with_bad_arguments_are_one_line(two_samples, tmp_path, args, expected):
+    result = run("inspect", two_samples, *[a.format(tmp=tmp_path) for a in args])
+    assert result.exit_code == 2 and expected in one_error_line(result)
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("text, expected", [("[1, 2]", "a JSON list, not an object"), ("{}", "no format"),
+                                            ('{"format": "x", "version": 1, "config_hash": "a", "shards": [1]}',
+                                             "shard list")])
+def test_a_manifest_of_the_wrong_shape_is_one_line_for_inspect_and_generate(tmp_path, text, expected):
+    (tmp_path / "manifest.json").write_text(text)
+    result = run("inspect", tmp_path)
+    assert result.exit_code == 2 and "not a gesdata manifest" in one_error_line(result) and expected in result.stderr
+    good_scene(tmp_path / "rgbd")
+    result = run(*generate_args(tmp_path / "rgbd", tmp_path))
+    assert result.exit_code == 2 and "not a gesdata manifest" in one_error_line(result)
+    assert (tmp_path / "manifest.json").read_text() == text
