@@ -272,6 +272,8 @@ def keyframes(
     """Keyframes where the hand pauses (the paper's S), or their accuracy on a dataset with --eval."""
     from dataengine import keyframes as KF
     from dataengine.errors import UserError
+    if evaluate is not None and source is not None:
+        raise UserError(f"give keypoints or a video ({source}) or --eval DATASET, not both")
     if evaluate is not None:
         report = KF.evaluate_keyframes(evaluate, keypoint_source, max_samples, zoom=not no_zoom,
                                        image_motion=not no_image_motion)
@@ -316,6 +318,8 @@ def realism(
 ):
     """How real the rendered hand looks to MediaPipe: detection, landmark error, handedness."""
     from dataengine import realism as R
+    if sheet is not None:
+        R.check_sheet_args(sheet, worst)
     report = R.realism_score(path, max_samples, zoom=not no_zoom, refine=not no_refine)
     if as_json:
         rows = [{k: v for k, v in r.items() if k != "mediapipe"} for r in report["keyframes"]]

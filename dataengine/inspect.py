@@ -233,7 +233,7 @@ def contact_sheet(path: str | Path, out: str | Path, max_samples: int = 12, tile
     """One tile per keyframe of the first samples, with landmarks and targets drawn."""
     if max_samples < 1:
         raise UserError(f"--max-samples must be at least 1, got {max_samples}")
-    _image_path(out)
+    image_path(out)
     ds = open_dataset(path)
     tiles = []
     try:
@@ -265,7 +265,7 @@ def tile_grid(tiles: list[np.ndarray], columns: int) -> np.ndarray:
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 
 
-def _image_path(out: str | Path) -> Path:
+def image_path(out: str | Path) -> Path:
     """`out` if a picture can be written there; else one clear error, before any work is done."""
     out = Path(out)
     if out.is_dir():
@@ -276,7 +276,7 @@ def _image_path(out: str | Path) -> Path:
 
 
 def write_png(out: str | Path, rgb: np.ndarray) -> Path:
-    out = _image_path(out)
+    out = image_path(out)
     try:
         out.parent.mkdir(parents=True, exist_ok=True)
         ok = cv2.imwrite(str(out), rgb[:, :, ::-1])

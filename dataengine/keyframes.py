@@ -240,6 +240,8 @@ def evaluate_keyframes(path, keypoints: str = "gt", max_samples: int | None = No
     """
     if keypoints not in KEYPOINT_SOURCES:
         raise UserError(f"--keypoints must be one of {', '.join(KEYPOINT_SOURCES)}, got {keypoints!r}")
+    if max_samples is not None and max_samples < 1:
+        raise UserError(f"--max-samples must be at least 1, got {max_samples}")
     ds = open_dataset(path)
     rows, frames, t_mp = [], 0, 0.0
     try:

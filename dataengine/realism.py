@@ -21,7 +21,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from dataengine.inspect import caption, draw_overlay, open_dataset, tile_grid, write_png
+from dataengine.errors import UserError
+from dataengine.inspect import caption, draw_overlay, image_path, open_dataset, tile_grid, write_png
 from dataengine.keypoints import extract_keypoints
 from schemas import gesture as G
 from schemas import landmarks as LM
@@ -41,6 +42,8 @@ def realism_score(path: str | Path, max_samples: int | None = None, zoom: bool =
     Returns {"summary": {...}, "keyframes": [one record per keyframe]}; a record's "mediapipe" holds
     MediaPipe's 21 pixels (for the worst-case sheet) and is not meant for JSON.
     """
+    if max_samples is not None and max_samples < 1:
+        raise UserError(f"--max-samples must be at least 1, got {max_samples}")
     ds = open_dataset(path)
     records, t_mp, size = [], 0.0, None
     try:
@@ -128,9 +131,17 @@ def worst_keyframes(records: list[dict], count: int) -> list[dict]:
     return misses[:n_miss] + wrong[:count - n_miss]
 
 
+def check_sheet_args(out: str | Path, count: int) -> None:
+    """The sheet's arguments, checked before MediaPipe runs for minutes."""
+    if count < 1:
+        raise UserError(f"--worst must be at least 1, got {count}")
+    image_path(out)
+
+
 def worst_sheet(path: str | Path, report: dict, out: str | Path, count: int = 12, tile: int = 320,
                 columns: int = 4) -> Path:
     """`worst_keyframes` cropped to the hand: the exact skeleton in green, MediaPipe's in magenta."""
+    check_sheet_args(out, count)
     ranked = worst_keyframes(report["keyframes"], count)
     ds = open_dataset(path)
     tiles = []

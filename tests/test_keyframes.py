@@ -218,3 +218,12 @@ def test_a_file_that_is_no_keypoints_file_is_one_line(tmp_path, content):
     path.write_text(content)
     result = runner.invoke(gesdata, ["keyframes", str(path)])
     assert result.exit_code == 2 and f"{path}: not a keypoints file" in one_error_line(result)
+
+
+@pytest.mark.parametrize("args, expected", [
+    (["--max-samples", "0"], "--max-samples must be at least 1, got 0"),
+    (["kp.json"], "not both"),
+])
+def test_keyframes_eval_with_bad_arguments_is_one_line(small_dataset, args, expected):
+    result = runner.invoke(gesdata, ["keyframes", "--eval", str(small_dataset), *args])
+    assert result.exit_code == 2 and expected in one_error_line(result)

@@ -3,6 +3,7 @@ import json
 
 import cv2
 import numpy as np
+import pytest
 from typer.testing import CliRunner
 
 from cli import gesdata
@@ -10,6 +11,7 @@ from dataengine.keypoints import KeypointTrack
 from dataengine.realism import _record, _summary, worst_keyframes
 from schemas import landmarks as LM
 from shared_data import needs_mediapipe
+from test_cli import one_error_line
 
 GT = np.stack([np.linspace(100, 300, 21), np.linspace(200, 250, 21)], axis=1)   # a hand 200 px wide
 
@@ -84,3 +86,14 @@ def test_realism_command_scores_every_keyframe_and_draws_the_worst(small_dataset
     assert all(set(r) >= {"sample", "frame", "detected", "hand_size_px"} for r in keyframes)
     img = cv2.imread(str(sheet))
     assert img is not None and img.shape[1] == 4 * 320
+
+
+@pytest.mark.parametrize("args, expected", [
+    (["--max-samples", "0"], "--max-samples must be at least 1, got 0"),
+    (["--sheet", "{tmp}/w.png", "--worst", "0"], "--worst must be at least 1"),
+    (["--sheet", "{tmp}/w.txt"], "give an image file name ending in .png"),
+])
+def test_realism_with_bad_arguments_is_one_line_before_any_work(small_dataset, tmp_path, args, expected):
+    result = runner.invoke(gesdata, ["realism", str(small_dataset), *[a.format(tmp=tmp_path) for a in args]])
+    assert result.exit_code == 2 and expected in one_error_line(result)
+    assert list(tmp_path.iterdir()) == []
