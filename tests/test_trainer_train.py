@@ -170,7 +170,10 @@ def test_bad_input_gives_one_line_and_a_nonzero_exit(case, expect, data, tmp_pat
         monkeypatch.undo()
     elif case == "empty split":
         T.train(tiny(data, tmp_path / "ckpt", steps=1), progress=False)
-        args = ["eval-intent", "--ckpt", str(tmp_path / "ckpt"), "--data", str(d), "--split", "test", "--quiet"]
+        manifest = json.loads((d / "manifest.json").read_text())
+        manifest["shards"] = [sh for sh in manifest["shards"] if sh["split"] != "val"]
+        (d / "manifest.json").write_text(json.dumps(manifest))
+        args = ["eval-intent", "--ckpt", str(tmp_path / "ckpt"), "--data", str(d), "--split", "val", "--quiet"]
     elif case == "other model":
         (tmp_path / "ckpt").mkdir()
         (tmp_path / "ckpt" / "config.json").write_text(json.dumps({"model_type": "gpt2"}))
@@ -184,6 +187,43 @@ def test_bad_input_gives_one_line_and_a_nonzero_exit(case, expect, data, tmp_pat
     assert r.exit_code == 2, r.output
     lines = [ln for ln in r.output.splitlines() if ln.startswith("error:")]
     assert len(lines) == 1 and expect in lines[0], r.output
+
+
+@pytest.mark.parametrize("args,expect", [
+    (["stage1", "--device", "tpu"], "device must be auto, cpu, mps, cuda or cuda:N"),
+    (["stage1", "--bins", "1"], "num_bins (--bins) must be in 2..1024"),
+    (["stage1", "--lr", "-1"], "lr must be a number above 0"),
+    (["stage1", "--lr", "nan"], "lr must be a number above 0"),
+    (["stage1", "--input-size", "0x0"], "input_size must be two whole numbers"),
+    (["stage1", "--precision", "bogus"], "precision must be one of auto, fp32, bf16"),
+    (["stage1", "--steps", "0"], "options: steps must be a whole number >= 1"),
+    (["eval-intent", "--batch-size", "0"], "--batch-size must be at least 1"),
+    (["eval-intent", "--limit", "-1"], "--limit must be 0 (all) or more"),
+    (["eval-intent", "--split", "test"], "--split must be val or train"),
+    (["eval-intent", "--out", "/proc/no-such-dir/ev"], "cannot write the evaluation there"),
+    (["predict", "--sample", "{data}:-1"], "INDEX 0 or more"),
+])
+def test_bad_options_are_one_line_before_any_work(args, expect, data, tmp_path):
+    base = {"stage1": ["--preset", "tiny", "--data", str(data), "--out", str(tmp_path / "run"), "--quiet"],
+            "eval-intent": ["--ckpt", str(tmp_path / "none"), "--data", str(data), "--quiet"],
+            "predict": ["--ckpt", str(tmp_path / "none")]}[args[0]]
+    r = CliRunner().invoke(cli.gestrain, [args[0], *base, *[a.format(data=data) for a in args[1:]]])
+    assert r.exit_code == 2, r.output
+    lines = [ln for ln in r.output.splitlines() if ln.startswith("error:")]
+    assert len(lines) == 1 and expect in lines[0] and "Traceback" not in r.output, r.output
+    assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.parametrize("content,expect", [(b"\xff\xfe\x00", "not a text file"),
+                                            (b"steps: [1\nlr: 2\n", "not valid YAML")])
+def test_an_unreadable_config_file_is_one_line(content, expect, data, tmp_path):
+    f = tmp_path / "s1.yaml"
+    f.write_bytes(content)
+    r = CliRunner().invoke(cli.gestrain, ["stage1", "--preset", "tiny", "--config", str(f), "--data", str(data),
+                                          "--out", str(tmp_path / "run"), "--quiet"])
+    assert r.exit_code == 2 and "Traceback" not in r.output, r.output
+    lines = [ln for ln in r.output.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith(f"error: {f}: {expect}"), r.output
 
 
 def test_a_new_run_refuses_a_folder_that_holds_one(data, tmp_path):

@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -87,14 +89,17 @@ def read_file(path: str | Path) -> dict:
         text = path.read_text()
     except OSError as e:
         raise UserError(f"{path}: cannot read ({e.strerror})") from None
+    except UnicodeDecodeError:
+        raise UserError(f"{path}: not a text file (a config is YAML or JSON)") from None
     try:
         if path.suffix in (".yaml", ".yml"):
             import yaml
             d = yaml.safe_load(text) or {}
         else:
             d = json.loads(text)
-    except Exception as e:  # a parser error of any kind is the file's problem
-        raise UserError(f"{path}: not valid {'YAML' if path.suffix in ('.yaml', '.yml') else 'JSON'} ({e})") from None
+    except Exception as e:  # a parser error of any kind is the file's problem: its first line says where
+        raise UserError(f"{path}: not valid {'YAML' if path.suffix in ('.yaml', '.yml') else 'JSON'} "
+                        f"({str(e).splitlines()[0] if str(e) else type(e).__name__})") from None
     if not isinstance(d, dict):
         raise UserError(f"{path}: expected a mapping of settings")
     return d
@@ -134,12 +139,43 @@ def _validate(cfg: TrainConfig, where: str) -> None:
         v = getattr(cfg, name)
         if not isinstance(v, int) or isinstance(v, bool) or v < 0:
             raise UserError(f"{where}: {name} must be a whole number >= 0, got {v!r}")
+    for name, low, high in (("lr", 0.0, None), ("min_lr", None, None), ("weight_decay", None, None),
+                            ("grad_clip", 0.0, None), ("max_minutes", None, None)):
+        v = getattr(cfg, name)
+        if not _number(v) or not math.isfinite(v) or (low is not None and v <= low) or v < 0:
+            raise UserError(f"{where}: {name} must be a number {'above 0' if low is not None else '>= 0'}, got {v!r}")
+    if not _number(cfg.ema) or not 0 <= cfg.ema < 1:
+        raise UserError(f"{where}: ema must be in [0, 1), got {cfg.ema!r}")
+    for name in ("threads", "val_samples"):
+        v = getattr(cfg, name)
+        if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+            raise UserError(f"{where}: {name} must be a whole number >= 1, got {v!r}")
+    if cfg.precision not in PRECISIONS:
+        raise UserError(f"{where}: precision must be one of {', '.join(PRECISIONS)}, got {cfg.precision!r}")
+    if not isinstance(cfg.device, str) or not re.fullmatch(r"auto|cpu|mps|cuda(:\d+)?", cfg.device):
+        raise UserError(f"{where}: device must be auto, cpu, mps, cuda or cuda:N, got {cfg.device!r}")
+    m = cfg.model
+    from schemas.tokens import MAX_BINS
+    if not isinstance(m.num_bins, int) or not 2 <= m.num_bins <= MAX_BINS:
+        raise UserError(f"{where}: num_bins (--bins) must be in 2..{MAX_BINS}, got {m.num_bins!r}")
+    if m.backbone == "small":
+        size = m.input_size
+        if (len(size) != 2 or not all(isinstance(v, int) and v >= m.patch_stride for v in size)):
+            raise UserError(f"{where}: input_size must be two whole numbers (width, height) of at least the "
+                            f"CNN's stride {m.patch_stride}, got {size!r}")
     if cfg.tasks is not None:
         if not isinstance(cfg.tasks, (tuple, list)) or not all(isinstance(t, str) for t in cfg.tasks):
             raise UserError(f"{where}: tasks must be a list of task names, got {cfg.tasks!r}")
         unknown = [t for t in cfg.tasks if t not in TASKS]
         if unknown:
             raise UserError(f"{where}: unknown task(s) {', '.join(unknown)}; tasks: {', '.join(TASKS)}")
+
+
+PRECISIONS = ("auto", "fp32", "bf16")
+
+
+def _number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
 
 
 def stage1_config(preset: str = "sim-cpu", file: str | Path | None = None, **overrides) -> TrainConfig:
@@ -149,12 +185,13 @@ def stage1_config(preset: str = "sim-cpu", file: str | Path | None = None, **ove
     d = PRESETS[preset]
     if file is not None:
         d = _merge(d, read_file(file))
+        build(d, str(file))            # the file's own mistakes name the file
     over = {k: v for k, v in overrides.items() if v is not None and k != "model"}
     model_over = {k: v for k, v in (overrides.get("model") or {}).items() if v is not None}
     d = _merge(d, over)
     if model_over:
         d = _merge(d, {"model": model_over})
-    return build(d, str(file) if file else f"preset {preset}")
+    return build(d, "options" if over or model_over else str(file) if file else f"preset {preset}")
 
 
 def to_dict(cfg: TrainConfig) -> dict:

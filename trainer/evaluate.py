@@ -68,6 +68,14 @@ def evaluate(ckpt: str | Path, data: str | Path, split: str = "val", keypoints: 
     `baseline` keeps the geometric baseline's candidates per sample between calls on the same
     data (they do not depend on the model, and each needs the sample's depth from its shard)."""
     baseline = {} if baseline is None else baseline
+    if split not in ("val", "train"):
+        raise UserError(f"--split must be val or train, got {split!r}")
+    if batch_size < 1:
+        raise UserError(f"--batch-size must be at least 1, got {batch_size}")
+    if limit < 0:
+        raise UserError(f"--limit must be 0 (all) or more, got {limit}")
+    if out is not None:
+        _writable_folder(Path(out))
     torch.set_num_threads(max(1, threads))
     model = IntentModel.from_pretrained(checkpoint_model_dir(ckpt), device=device)
     cache = KeyframeCache.open(data, tuple(model.config.input_size), progress=progress)
@@ -98,13 +106,23 @@ def evaluate(ckpt: str | Path, data: str | Path, split: str = "val", keypoints: 
               "keypoints": ds.keypoints, "min_objects": min_objects, "figures": figures(rows, min_objects)}
     if out is not None:
         out = Path(out)
-        out.mkdir(parents=True, exist_ok=True)
         (out / "intent_eval.json").write_text(json.dumps({**result, "samples": rows}, indent=1))
         fails = [r for r in rows if not r["model_correct"]][:sheet_failures]
         if fails:
             result["failures_png"] = str(failure_sheet(fails, Path(data), out / "failures.png"))
     result["samples"] = rows
     return result
+
+
+def _writable_folder(out: Path) -> Path:
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / ".write-test"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as e:
+        raise UserError(f"{out}: cannot write the evaluation there ({e.strerror})") from None
+    return out
 
 
 def _baseline_candidates(rec: dict, readers: dict, root: Path) -> list[int]:
@@ -190,8 +208,7 @@ def learning_curve(run: str | Path, data: str | Path, out: str | Path | None = N
             if group == "all" or "task" not in group:
                 points.append({"series": f"model {group}", "step": st["step"], "minutes": minutes, **f["model"]})
                 points.append({"series": f"baseline {group}", "step": st["step"], "minutes": minutes, **f["baseline"]})
-    out = Path(out or run)
-    out.mkdir(parents=True, exist_ok=True)
+    out = _writable_folder(Path(out or run))
     (out / "learning_curve.json").write_text(json.dumps(points, indent=1))
     return {"points": points, "png": str(plot(points, out / "learning_curve.png"))}
 

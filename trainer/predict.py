@@ -28,8 +28,9 @@ def _load(ckpt) -> IntentModel:
 def predict_sample(ckpt, spec: str, out: str | Path, keypoints: str | None = None) -> dict:
     """`spec` = SHARD:INDEX: a shard file or dataset folder, and a sample position in it."""
     path, sep, index = spec.rpartition(":")
-    if not sep or not index.lstrip("-").isdigit():
-        raise UserError(f"--sample expects SHARD:INDEX (e.g. data/val-00000.mcap:3), got {spec!r}")
+    if not sep or not index.isdigit():
+        raise UserError(f"--sample expects SHARD:INDEX with INDEX 0 or more (e.g. data/val-00000.mcap:3), "
+                        f"got {spec!r}")
     if not Path(path).exists():
         raise UserError(f"{path}: no such shard or dataset folder")
     model = _load(ckpt)
