@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from dataengine.config import GenConfig
-from dataengine.errors import SceneError, UserError
+from dataengine.errors import SceneError, UserError, writable_folder
 from dataengine.progress import progress_bar
 from dataengine.shards import ShardReader, ShardWriter, manifest_problem
 from schemas import shard as S
@@ -368,13 +368,7 @@ def generate(n: int, out: str | Path, scenes: str | Path | None = None, workers:
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise UserError(f"{out}: is a file, not a dataset folder")
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-        probe = out / ".write-test"
-        probe.write_bytes(b"")
-        probe.unlink()
-    except OSError as e:
-        raise UserError(f"{out}: output folder is not writable ({e.strerror})") from None
+    writable_folder(out, "output folder is not writable")
 
     with _only_run_in(out):
         return _generate(n, out, scenes, workers, seed, cfg, progress, intrinsics, depth_scale, detect)

@@ -149,6 +149,14 @@ def _rewrite_with_version(shard, version, monkeypatch):
     w.close()
 
 
+def one_error(r) -> str:
+    """The one error line of a failed command (exit 2, no traceback)."""
+    assert r.exit_code == 2 and "Traceback" not in r.output, r.output
+    lines = [ln for ln in r.output.splitlines() if ln.startswith("error:")]
+    assert len(lines) == 1, r.output
+    return lines[0]
+
+
 @pytest.mark.parametrize("case,expect", [("missing shard", "listed in the manifest but missing"),
                                          ("corrupt shard", "truncated or corrupt"),
                                          ("other version", "this reader reads gesvla-shard v1"),
@@ -183,10 +191,7 @@ def test_bad_input_gives_one_line_and_a_nonzero_exit(case, expect, data, tmp_pat
         args = ["eval-intent", "--ckpt", str(tmp_path / "ckpt"), "--data", str(d), "--keypoints", "mediapipe", "--quiet"]
     elif case == "a shard, not a folder":
         args[args.index("--data") + 1] = str(shard)
-    r = CliRunner().invoke(cli.gestrain, args)
-    assert r.exit_code == 2, r.output
-    lines = [ln for ln in r.output.splitlines() if ln.startswith("error:")]
-    assert len(lines) == 1 and expect in lines[0], r.output
+    assert expect in one_error(CliRunner().invoke(cli.gestrain, args))
 
 
 @pytest.mark.parametrize("args,expect", [
@@ -207,10 +212,7 @@ def test_bad_options_are_one_line_before_any_work(args, expect, data, tmp_path):
     base = {"stage1": ["--preset", "tiny", "--data", str(data), "--out", str(tmp_path / "run"), "--quiet"],
             "eval-intent": ["--ckpt", str(tmp_path / "none"), "--data", str(data), "--quiet"],
             "predict": ["--ckpt", str(tmp_path / "none")]}[args[0]]
-    r = CliRunner().invoke(cli.gestrain, [args[0], *base, *[a.format(data=data) for a in args[1:]]])
-    assert r.exit_code == 2, r.output
-    lines = [ln for ln in r.output.splitlines() if ln.startswith("error:")]
-    assert len(lines) == 1 and expect in lines[0] and "Traceback" not in r.output, r.output
+    assert expect in one_error(CliRunner().invoke(cli.gestrain, [args[0], *base, *[a.format(data=data) for a in args[1:]]]))
     assert not (tmp_path / "run").exists()
 
 
@@ -242,9 +244,8 @@ def test_a_bad_config_file_is_one_line_naming_it(settings, expect, data, tmp_pat
     f.write_text(json.dumps(settings))
     r = CliRunner().invoke(cli.gestrain, ["stage1", "--preset", "tiny", "--config", str(f), "--data", str(data),
                                           "--out", str(tmp_path / "run"), "--quiet"])
-    assert r.exit_code == 2, r.output
-    lines = [ln for ln in r.output.splitlines() if ln.startswith("error:")]
-    assert len(lines) == 1 and str(f) in lines[0] and expect in lines[0], r.output
+    line = one_error(r)
+    assert str(f) in line and expect in line
 
 
 def test_resume_after_the_time_limit_asks_for_more_time_and_drops_rerun_log_rows(data, tmp_path):

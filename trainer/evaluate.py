@@ -16,7 +16,7 @@ import cv2
 import numpy as np
 import torch
 
-from dataengine.errors import UserError
+from dataengine.errors import UserError, writable_folder
 from dataengine.inspect import caption, draw_overlay, put_label, tile_grid, write_png
 from dataengine.progress import progress_bar
 from dataengine.shards import ShardReader
@@ -75,7 +75,7 @@ def evaluate(ckpt: str | Path, data: str | Path, split: str = "val", keypoints: 
     if limit < 0:
         raise UserError(f"--limit must be 0 (all) or more, got {limit}")
     if out is not None:
-        _writable_folder(Path(out))
+        writable_folder(out, "cannot write the evaluation there")
     torch.set_num_threads(max(1, threads))
     model = IntentModel.from_pretrained(checkpoint_model_dir(ckpt), device=device)
     cache = KeyframeCache.open(data, tuple(model.config.input_size), progress=progress)
@@ -112,17 +112,6 @@ def evaluate(ckpt: str | Path, data: str | Path, split: str = "val", keypoints: 
             result["failures_png"] = str(failure_sheet(fails, Path(data), out / "failures.png"))
     result["samples"] = rows
     return result
-
-
-def _writable_folder(out: Path) -> Path:
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-        probe = out / ".write-test"
-        probe.write_bytes(b"")
-        probe.unlink()
-    except OSError as e:
-        raise UserError(f"{out}: cannot write the evaluation there ({e.strerror})") from None
-    return out
 
 
 def _baseline_candidates(rec: dict, readers: dict, root: Path) -> list[int]:
@@ -208,7 +197,7 @@ def learning_curve(run: str | Path, data: str | Path, out: str | Path | None = N
             if group == "all" or "task" not in group:
                 points.append({"series": f"model {group}", "step": st["step"], "minutes": minutes, **f["model"]})
                 points.append({"series": f"baseline {group}", "step": st["step"], "minutes": minutes, **f["baseline"]})
-    out = _writable_folder(Path(out or run))
+    out = writable_folder(out or run, "cannot write the learning curve there")
     (out / "learning_curve.json").write_text(json.dumps(points, indent=1))
     return {"points": points, "png": str(plot(points, out / "learning_curve.png"))}
 
