@@ -26,7 +26,7 @@ import cv2
 import numpy as np
 
 from dataengine.annotations import CocoIndex, load_annotated, read_object_mask
-from dataengine.errors import SceneError, UserError
+from dataengine.errors import SceneError, UserError, writable_folder
 from dataengine.inspect import caption, put_label, tile_grid, write_png
 from dataengine.progress import progress_bar
 from dataengine.scenes import discover, show_path, sidecar, write_candidates
@@ -99,7 +99,7 @@ class GroundingDino:
             model_type = None
         if model_type != "grounding-dino":
             found = f"its config.json has model_type {model_type!r}" if model_type else "no readable config.json"
-            raise SceneError(f"{self.where}: not a GroundingDINO model folder ({found})")
+            raise UserError(f"{self.where}: not a GroundingDINO model folder ({found})")
         try:
             import torch
             from transformers import AutoProcessor, GroundingDinoForObjectDetection
@@ -111,7 +111,7 @@ class GroundingDino:
             self.model = GroundingDinoForObjectDetection.from_pretrained(path, local_files_only=True).eval()
         except Exception as e:  # a broken folder fails in library-specific ways (safetensors, tokenizers)
             reason = str(e).splitlines()[0] if str(e) else type(e).__name__
-            raise SceneError(f"{self.where}: cannot load GroundingDINO from it ({reason})") from None
+            raise UserError(f"{self.where}: cannot load GroundingDINO from it ({reason})") from None
 
     def __call__(self, scene: Scene, prompt: str) -> list[Candidate]:
         """Boxes for the phrases of `prompt` ("block . plate . cup"), one label each, after
@@ -217,6 +217,9 @@ def detect_folder(scenes, method: str = "auto", *, labels: str | None = None, we
     resolve_method(method, False, weights)  # a bad method or a missing --weights stops here
     refs, warnings = discover(scenes, intrinsics=intrinsics, depth_scale=depth_scale)
     report = FolderReport(Path(out) if out is not None else Path(scenes) / OUT_FOLDER, skipped=list(warnings))
+    if weights is not None and method in ("gdino", "auto"):
+        grounding_dino(weights)             # a folder that is no model is one error, not one per scene
+    writable_folder(report.out, "cannot write the overlays there" + ("" if out is not None else "; pass --out"))
     coco = CocoIndex(annotations) if annotations is not None else None
     tiles = []
     with progress_bar("scenes", progress) as bar:
@@ -272,7 +275,7 @@ def _write_found(ref, found: list[Candidate], source: Path | None, out, overwrit
     try:
         write_candidates(dest, found)
     except OSError as e:
-        raise SceneError(f"{show_path(dest)}: cannot write ({e.strerror}); pass --out") from None
+        raise SceneError(f"{show_path(dest)}: cannot write ({e.strerror})" + ("" if out is not None else "; pass --out")) from None
     return str(dest)
 
 
@@ -335,8 +338,9 @@ def format_report(report: FolderReport) -> str:
             ", precision not measured (the ground truth covers only some objects)") + " at IoU >= 0.5")
     if report.skipped:
         lines.append(f"{len(report.skipped)} scene(s) skipped (see the warnings above)")
-    lines.append(f"overlays in {show_path(report.out / 'overlays')}" +
-                 (f", contact sheet {show_path(report.sheet)}" if report.sheet else ""))
+    if report.results:
+        lines.append(f"overlays in {show_path(report.out / 'overlays')}" +
+                     (f", contact sheet {show_path(report.sheet)}" if report.sheet else ""))
     return "\n".join(lines)
 
 

@@ -76,9 +76,10 @@ def scene_sources(scenes: str | Path | None, cfg: GenConfig, intrinsics=None, de
     if detect not in DETECT_MODES:
         raise UserError(f"--detect must be one of {', '.join(DETECT_MODES)}, got {detect!r}")
     from dataengine.annotations import load_annotated
-    from dataengine.scenes import discover, write_candidates
+    from dataengine.scenes import discover, new_run, write_candidates
     from dataengine.targets import feasible_tasks
     from dataengine.tabletop_detector import tabletop
+    new_run()
     refs, warnings = discover(scenes, intrinsics=intrinsics, depth_scale=depth_scale)
     for w in warnings:
         log.warning(w)
@@ -146,6 +147,8 @@ def _init_worker(cfg: GenConfig, sources: list) -> None:
 def _init_pool_worker(cfg: GenConfig, sources: list) -> None:
     # Ctrl-C is the parent's to handle: it finishes the samples in hand and closes the shards.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    from dataengine import scenes
+    scenes.new_run(quiet=True)      # the parent has given each scene's warnings
     _init_worker(cfg, sources)
 
 

@@ -37,6 +37,24 @@ from schemas.scene import Candidate, Intrinsics, Scene, default_role
 
 log = logging.getLogger("gesdata")
 
+# A scene's warnings are given once per run: generation reads every scene before its workers do,
+# so workers keep quiet and the parent says each warning only the first time.
+_warned: set[str] = set()
+_quiet = False
+
+
+def warn_once(message: str) -> None:
+    if not _quiet and message not in _warned:
+        _warned.add(message)
+        log.warning(message)
+
+
+def new_run(quiet: bool = False) -> None:
+    """Forget the warnings given so far; `quiet` for a worker whose parent reports them."""
+    global _quiet
+    _warned.clear()
+    _quiet = quiet
+
 COLOR_EXTS = (".png", ".jpg", ".jpeg")
 DEPTH_EXTS = (".png", ".npy", ".exr", ".tif", ".tiff")
 # A name part (between -, _ or .) that marks a file or folder as colour or depth.
@@ -398,7 +416,7 @@ def read_depth(path: Path, depth_scale: float | None) -> tuple[np.ndarray, bool]
                 raise SceneError(f"{show_path(path)}: depth is 8-bit, which has no standard unit; state "
                                  "depth_scale in the intrinsics file or pass --depth-scale, or save "
                                  "16-bit millimetres")
-            log.warning("%s: depth is 8-bit, treated as relative units, not metric", show_path(path))
+            warn_once(f"{show_path(path)}: depth is 8-bit, treated as relative units, not metric")
             metric = False
         depth = raw.astype(np.float32) * np.float32(depth_scale or MILLIMETRE)
     else:
@@ -487,8 +505,8 @@ def fit_candidates(candidates: list[Candidate], width: int, height: int, boxes: 
         box = tuple(float(min(max(b, 0), limit))
                     for b, limit in zip(c.box, (width, height, width, height)))
         if box[2] <= box[0] or box[3] <= box[1]:
-            log.warning("%s: candidate %d (%s) box %s is empty inside the %dx%d image; dropped",
-                        show_path(boxes), i, c.label, list(c.box), width, height)
+            warn_once(f"{show_path(boxes)}: candidate {i} ({c.label}) box {list(c.box)} is empty inside the "
+                      f"{width}x{height} image; dropped")
             continue
         if c.mask is not None and c.mask.shape != (height, width):
             raise SceneError(f"{show_path(boxes)}: candidate {i} ({c.label}) mask is "
@@ -642,8 +660,8 @@ def validate(doc, definition: str, path: Path) -> None:
 def show_path(path) -> str:
     """A path as the user would type it: relative to the working folder when inside it."""
     p = Path(path)
-    try:
-        return p.resolve().relative_to(Path.cwd()).as_posix()
+    try:   # abspath, not resolve: a link is named as the user named it, not by its target
+        return Path(os.path.abspath(p)).relative_to(Path.cwd()).as_posix()
     except (ValueError, OSError):
         return str(p)
 

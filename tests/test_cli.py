@@ -1,6 +1,9 @@
 """The CLI on bad input: one clear line naming the file and the problem, a non-zero exit, no
 traceback, and nothing half-written that looks valid."""
 import json
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import cv2
@@ -78,6 +81,8 @@ def _only_bad_scene(tmp_path, spoil, *extra) -> tuple:
     ("all-zero depth", lambda f: cv2.imwrite(str(f / "depth.png"), np.zeros((180, 320), np.uint16)), "depth.png", ()),
     ("NaN intrinsics", lambda f: (f / "intrinsics.json").write_text(
         json.dumps({**json.loads((f / "intrinsics.json").read_text()), "fx": float("nan")})), "intrinsics", ()),
+    ("colour is a broken link", lambda f: ((f / "color.png").unlink(), (f / "color.png").symlink_to(f / "gone.png")),
+     "color.png: cannot read", ()),
     ("no objects, detection off", lambda f: (f / "boxes.json").unlink(), "no candidate objects",
      ("--detect", "off")),
     ("a flat table, nothing on it", lambda f: ((f / "boxes.json").unlink(), cv2.imwrite(
@@ -269,3 +274,17 @@ def test_a_manifest_of_the_wrong_shape_is_one_line_for_inspect_and_generate(tmp_
     result = run(*generate_args(tmp_path / "rgbd", tmp_path))
     assert result.exit_code == 2 and "not a gesdata manifest" in one_error_line(result)
     assert (tmp_path / "manifest.json").read_text() == text
+
+
+def test_a_scene_warning_is_given_once_whatever_the_worker_count(tmp_path):
+    folder = good_scene(tmp_path / "rgbd")
+    depth = cv2.imread(str(folder / "depth.png"), cv2.IMREAD_UNCHANGED)
+    cv2.imwrite(str(folder / "depth.png"), (depth // 8).astype(np.uint8))
+    args = [str(a) for a in generate_args(tmp_path / "rgbd", tmp_path / "out", n=2)]
+    args[args.index("--workers") + 1] = "2"
+    # A subprocess: the workers' own stderr is the real file descriptor, which CliRunner does not see.
+    code = f"import sys; sys.argv = ['gesdata'] + {args + ['--depth-scale', '0.008']!r}; from cli import gesdata; gesdata()"
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300,
+                            env={**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])})
+    assert result.returncode == 0, result.stderr
+    assert result.stderr.count("depth is 8-bit, treated as relative units") == 1, result.stderr

@@ -371,18 +371,32 @@ def test_gdino_round_trip_through_a_saved_tiny_model(tiny_gdino):
     assert all(box_iou(a.box, b.box) <= 0.5 for i, a in enumerate(found) for b in found[i + 1:])  # NMS
 
 
-def test_a_folder_that_is_not_a_groundingdino_model_skips_each_scene_with_one_line(tmp_path):
+def test_a_folder_that_is_not_a_groundingdino_model_is_one_line_for_the_whole_run(tmp_path):
     scenes = tmp_path / "rgbd"
-    write_scene(table_scene(320, 180, scene_id="a"), scenes / "a")
-    (scenes / "a" / "boxes.json").unlink()
+    for name in ("a", "b"):
+        write_scene(table_scene(320, 180, scene_id=name), scenes / name)
+        (scenes / name / "boxes.json").unlink()
     weights = tmp_path / "bert"
     weights.mkdir()
     (weights / "config.json").write_text(json.dumps({"model_type": "bert"}))
     result = run_cli("detect", "--scenes", scenes, "--method", "gdino", "--weights", weights, "--quiet")
     assert result.exit_code == 2 and "Traceback" not in result.output + result.stderr
-    assert ("warning: skipping scene rgbd/a: bert: not a GroundingDINO model folder (its config.json has "
-            "model_type 'bert')") in result.stderr.replace(str(tmp_path) + "/", "")
-    assert "1 scene(s) skipped" in result.output
+    assert result.stderr.replace(str(tmp_path) + "/", "").strip() == (
+        "error: bert: not a GroundingDINO model folder (its config.json has model_type 'bert')")
+    assert not (scenes / ".detect").exists()
+
+
+def test_an_unwritable_detect_output_is_one_line_before_any_work(tmp_path):
+    scenes = tmp_path / "rgbd"
+    write_scene(table_scene(320, 180, scene_id="a"), scenes / "a")
+    (scenes / "a" / "boxes.json").unlink()
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    result = run_cli("detect", "--scenes", scenes, "--out", blocker / "out", "--quiet")
+    assert result.exit_code == 2 and "Traceback" not in result.output + result.stderr
+    lines = [ln for ln in result.stderr.splitlines() if ln.startswith("error:")]
+    assert len(lines) == 1 and "cannot write the overlays there" in lines[0] and "pass --out" not in lines[0]
+    assert "overlays in" not in result.output
 
 
 # ----------------------------------------------------------------------------------------------
