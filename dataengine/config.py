@@ -236,7 +236,9 @@ def validate(cfg: GenConfig) -> None:
         raise UserError(f"motion.fps must be positive, got {cfg.motion.fps}")
     if any(w < 0 for w in cfg.task_weights) or not any(cfg.task_weight(t) > 0 for t in cfg.tasks):
         raise UserError(f"task_weights must be >= 0 and give a selected task a weight above 0, got {cfg.task_weights}")
-    _at_least(cfg, 1, "sim_scenes", "samples_per_scene_block", "target.depth_retries", "target.sequence_objects",
+    if cfg.sim_scenes < 1:
+        raise UserError(f"sim_scenes (--sim-scenes) must be at least 1, got {cfg.sim_scenes}")
+    _at_least(cfg, 1, "samples_per_scene_block", "target.depth_retries", "target.sequence_objects",
               "target.point_targets")
     _at_least(cfg, 0, "target.depth_window")
     _at_least(cfg, 0.0, "motion.tau", "motion.table_clearance", "motion.min_camera_distance", "motion.lift_height",

@@ -71,10 +71,10 @@ def scene_sources(scenes: str | Path | None, cfg: GenConfig, intrinsics=None, de
     scene's reference points there, so workers load them like any other. Each unusable scene is
     reported with one warning line; none usable is an error.
     """
-    if scenes is None:
-        return [SimSceneRef(j) for j in range(cfg.sim_scenes)]
     if detect not in DETECT_MODES:
         raise UserError(f"--detect must be one of {', '.join(DETECT_MODES)}, got {detect!r}")
+    if scenes is None:
+        return [SimSceneRef(j) for j in range(cfg.sim_scenes)]
     from dataengine.annotations import load_annotated
     from dataengine.scenes import discover, new_run, write_candidates
     from dataengine.targets import feasible_tasks

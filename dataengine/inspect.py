@@ -303,6 +303,9 @@ def write_video(path: str | Path, out: str | Path, index: int = 0, overlay: bool
         s = ds[index]
     finally:
         ds.close()
+    if not s.video:
+        raise UserError(f"{path}: sample {index} has no video (the dataset was made with --no-video); "
+                        "--sheet draws its keyframes")
     frames = s.frames()
     try:
         out.parent.mkdir(parents=True, exist_ok=True)

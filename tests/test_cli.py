@@ -181,7 +181,7 @@ def test_bad_config_file_is_named(tmp_path):
     (b"render: {qp: 1000}\n", "render.qp must be in 0..51"),
     (b"render: {keyframe_jpeg_quality: 500}\n", "keyframe_jpeg_quality must be in 1..100"),
     (b"render: {video_codec: vp9}\n", "only h264"),
-    (b"sim_scenes: 0\n", "sim_scenes must be at least 1"),
+    (b"sim_scenes: 0\n", "sim_scenes (--sim-scenes) must be at least 1"),
     (b"samples_per_scene_block: 0\n", "samples_per_scene_block must be at least 1"),
     (b"task_weights: [0, 0, 0, 0]\n", "task_weights must be"),
     (b"shard: {max_bytes: 0}\n", "shard.max_bytes must be positive"),
@@ -288,3 +288,16 @@ def test_a_scene_warning_is_given_once_whatever_the_worker_count(tmp_path):
                             env={**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])})
     assert result.returncode == 0, result.stderr
     assert result.stderr.count("depth is 8-bit, treated as relative units") == 1, result.stderr
+
+
+def test_a_video_of_a_dataset_without_videos_says_so(tmp_path):
+    scenes = make_scenes(tmp_path / "rgbd", n=1)
+    assert run(*generate_args(scenes, tmp_path / "out", n=1), "--no-video").exit_code == 0
+    result = run("inspect", tmp_path / "out", "--video", tmp_path / "v.mp4")
+    assert result.exit_code == 2 and "made with --no-video); --sheet draws its keyframes" in one_error_line(result)
+    assert not (tmp_path / "v.mp4").exists()
+
+
+def test_a_bad_detect_mode_is_refused_with_the_built_in_scenes_too(tmp_path):
+    result = run("generate", "--n", 1, "--out", tmp_path / "out", "--sim-scenes", 1, "--detect", "bogus", "--quiet")
+    assert result.exit_code == 2 and "--detect must be one of auto, off" in one_error_line(result)

@@ -203,6 +203,8 @@ def test_bad_input_gives_one_line_and_a_nonzero_exit(case, expect, data, tmp_pat
     (["stage1", "--precision", "bogus"], "precision must be one of auto, fp32, bf16"),
     (["stage1", "--steps", "0"], "options: steps must be a whole number >= 1"),
     (["eval-intent", "--batch-size", "0"], "--batch-size must be at least 1"),
+    (["eval-intent", "--device", "tpu"], "--device must be auto, cpu, mps, cuda or cuda:N"),
+    (["eval-intent", "--min-objects", "0"], "--min-objects must be at least 1"),
     (["eval-intent", "--limit", "-1"], "--limit must be 0 (all) or more"),
     (["eval-intent", "--split", "test"], "--split must be val or train"),
     (["eval-intent", "--out", "/proc/no-such-dir/ev"], "cannot write the evaluation there"),
@@ -226,6 +228,14 @@ def test_an_unreadable_config_file_is_one_line(content, expect, data, tmp_path):
     assert r.exit_code == 2 and "Traceback" not in r.output, r.output
     lines = [ln for ln in r.output.splitlines() if ln.strip()]
     assert len(lines) == 1 and lines[0].startswith(f"error: {f}: {expect}"), r.output
+
+
+def test_a_run_folder_that_is_a_file_is_one_line(data, tmp_path):
+    blocker = tmp_path / "run"
+    blocker.write_text("mine")
+    r = CliRunner().invoke(cli.gestrain, ["stage1", "--preset", "tiny", "--data", str(data), "--out", str(blocker),
+                                          "--quiet"])
+    assert "is a file, not a run folder" in one_error(r) and blocker.read_text() == "mine"
 
 
 def test_a_new_run_refuses_a_folder_that_holds_one(data, tmp_path):

@@ -152,8 +152,7 @@ def _validate(cfg: TrainConfig, where: str) -> None:
             raise UserError(f"{where}: {name} must be a whole number >= 1, got {v!r}")
     if cfg.precision not in PRECISIONS:
         raise UserError(f"{where}: precision must be one of {', '.join(PRECISIONS)}, got {cfg.precision!r}")
-    if not isinstance(cfg.device, str) or not re.fullmatch(r"auto|cpu|mps|cuda(:\d+)?", cfg.device):
-        raise UserError(f"{where}: device must be auto, cpu, mps, cuda or cuda:N, got {cfg.device!r}")
+    check_device(cfg.device, f"{where}: device")
     m = cfg.model
     from schemas.tokens import MAX_BINS
     if not isinstance(m.num_bins, int) or not 2 <= m.num_bins <= MAX_BINS:
@@ -172,6 +171,11 @@ def _validate(cfg: TrainConfig, where: str) -> None:
 
 
 PRECISIONS = ("auto", "fp32", "bf16")
+
+
+def check_device(device, where: str) -> None:
+    if not isinstance(device, str) or not re.fullmatch(r"auto|cpu|mps|cuda(:\d+)?", device):
+        raise UserError(f"{where} must be auto, cpu, mps, cuda or cuda:N, got {device!r}")
 
 
 def _number(v) -> bool:

@@ -26,7 +26,7 @@ from trainer.baseline import candidate_centres, pointed_candidate
 from trainer.data import IntentDataset, KeyframeCache, batches, collate, require_samples
 from trainer.intent.modeling_intent import IntentModel
 from trainer.keypoints import gesture_vectors
-from trainer.train import checkpoint_model_dir
+from trainer.train import checkpoint_model_dir, resolve_device
 
 
 def score(predicted: list[int], true: list[int]) -> tuple[bool, float]:
@@ -74,6 +74,9 @@ def evaluate(ckpt: str | Path, data: str | Path, split: str = "val", keypoints: 
         raise UserError(f"--batch-size must be at least 1, got {batch_size}")
     if limit < 0:
         raise UserError(f"--limit must be 0 (all) or more, got {limit}")
+    if min_objects < 1:
+        raise UserError(f"--min-objects must be at least 1, got {min_objects}")
+    device = resolve_device(device)
     if out is not None:
         writable_folder(out, "cannot write the evaluation there")
     torch.set_num_threads(max(1, threads))

@@ -32,7 +32,7 @@ import torch
 
 from dataengine.errors import UserError
 from dataengine.progress import progress_bar
-from trainer.config import TrainConfig, build, to_dict
+from trainer.config import TrainConfig, build, check_device, to_dict
 from trainer.data import IntentDataset, KeyframeCache, batches, collate, require_samples
 from trainer.intent.configuration_intent import IntentConfig
 from trainer.intent.modeling_intent import IntentModel
@@ -72,11 +72,21 @@ class EMA:
 
 
 def _device(cfg: TrainConfig, local_rank: int) -> torch.device:
-    if cfg.device == "auto":
+    return resolve_device(cfg.device, local_rank)
+
+
+def resolve_device(name: str, local_rank: int = 0) -> torch.device:
+    """auto (this process's GPU, else the CPU), cpu, mps, cuda or cuda:N, if this machine has it."""
+    check_device(name, "--device")
+    if name == "auto":
         return torch.device(f"cuda:{local_rank}" if torch.cuda.is_available() else "cpu")
-    dev = torch.device(cfg.device)
+    dev = torch.device(name)
     if dev.type == "cuda" and not torch.cuda.is_available():
-        raise UserError(f"--device {cfg.device}: no CUDA device here")
+        raise UserError(f"--device {name}: no CUDA device here")
+    if dev.type == "cuda" and dev.index is not None and dev.index >= torch.cuda.device_count():
+        raise UserError(f"--device {name}: this machine has {torch.cuda.device_count()} CUDA device(s)")
+    if dev.type == "mps" and not torch.backends.mps.is_available():
+        raise UserError(f"--device {name}: no MPS device here")
     return dev
 
 
@@ -168,6 +178,8 @@ def _write_loss_png(out: Path) -> None:
 
 def train(cfg: TrainConfig, progress: bool = True) -> dict:
     """A new stage-1 run in cfg.out. Returns the run's summary and per-step records."""
+    if Path(cfg.out).exists() and not Path(cfg.out).is_dir():
+        raise UserError(f"{cfg.out}: is a file, not a run folder")
     if (Path(cfg.out) / "checkpoints" / "last").exists():
         raise UserError(f"{cfg.out}: already holds a run; pass --resume to continue it or choose another --out")
     return _run(cfg, resume=False, progress=progress)

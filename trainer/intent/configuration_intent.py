@@ -49,7 +49,8 @@ class IntentConfig:
         if self.backbone == "small" and self.d_model % self.n_heads:
             raise UserError(f"d_model {self.d_model} is not a multiple of n_heads {self.n_heads}")
         if self.max_keyframes < 1 or self.max_targets < self.max_keyframes:
-            raise UserError(f"need 1 <= max_keyframes <= max_targets, got {self.max_keyframes}, {self.max_targets}")
+            raise UserError(f"need 1 <= max_keyframes (--keyframes) <= max_targets, got {self.max_keyframes}, "
+                            f"{self.max_targets}")
 
     @property
     def patch_stride(self) -> int:
