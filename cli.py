@@ -86,8 +86,8 @@ def generate(
                                           "file pair; see README 'Scene folders'). Default: built-in MuJoCo tabletops."),
     workers: int = typer.Option(os.cpu_count() or 1, "--workers", help="Parallel worker processes "
                                 "(0: one per CPU core)."),
-    seed: int = typer.Option(0, "--seed", help="Dataset seed (0 or more): same seed, scenes and config give the same samples "
-                             "whatever the worker count."),
+    seed: int = typer.Option(0, "--seed", help="Dataset seed (0 or more): same seed, scenes and config give the "
+                             "same samples whatever the worker count."),
     tasks: Optional[List[str]] = typer.Option(None, "--tasks", help="Restrict to these tasks (repeatable): grab, "
                                               "grab_and_move, grab_sequence, point."),
     config: Optional[Path] = typer.Option(None, "--config", help="YAML/JSON file overriding generation settings "
@@ -104,9 +104,11 @@ def generate(
     hand_asset: Optional[Path] = typer.Option(None, "--hand-asset", help="A rigged glTF hand (.glb/.gltf, joints "
                                               "named as in the WebXR Hand Input spec) instead of the built-in hand."),
     keypoints: Optional[str] = typer.Option(None, "--keypoints", help="Source of the label's gesture vectors: gt "
-                                  "(exact landmarks; the default, or the config's `keypoints`), gt+noise, or mediapipe (MediaPipe on the rendered keyframes; needs "
-                                  "the [handpose] extra; where it misses the hand, the sample draws a new gesture with the same "
-                                  "hand, up to keypoint_attempts times in all, then is skipped and counted)."),
+                                            "(exact landmarks; the default, or the config's `keypoints`), gt+noise, "
+                                            "or mediapipe (MediaPipe on the rendered keyframes; needs the [handpose] "
+                                            "extra; where it misses the hand, the sample draws a new gesture with the "
+                                            "same hand, up to keypoint_attempts times in all, then is skipped and "
+                                            "counted)."),
     video: bool = typer.Option(True, "--video/--no-video", help="--no-video stores only the keyframe images "
                                "(several times faster; enough for stage-1 training on ground-truth pauses)."),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),

@@ -275,7 +275,8 @@ def _write_found(ref, found: list[Candidate], source: Path | None, out, overwrit
     try:
         write_candidates(dest, found)
     except OSError as e:
-        raise SceneError(f"{show_path(dest)}: cannot write ({e.strerror})" + ("" if out is not None else "; pass --out")) from None
+        advice = "" if out is not None else "; pass --out"
+        raise SceneError(f"{show_path(dest)}: cannot write ({e.strerror}){advice}") from None
     return str(dest)
 
 

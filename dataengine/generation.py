@@ -9,12 +9,12 @@ their samples made again, and no sample is written twice.
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import fcntl
 import hashlib
 import json
 import logging
-import contextlib
-import fcntl
 import multiprocessing as mp
 import os
 import signal
@@ -324,6 +324,8 @@ def _only_run_in(out: Path):
         yield
     finally:
         f.close()
+        if os.listdir(out) == [LOCK]:     # a run refused before it wrote anything leaves nothing
+            (out / LOCK).unlink(missing_ok=True)
 
 
 class _Interrupt:
@@ -371,10 +373,14 @@ def generate(n: int, out: str | Path, scenes: str | Path | None = None, workers:
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise UserError(f"{out}: is a file, not a dataset folder")
+    created = not out.exists()
     writable_folder(out, "output folder is not writable")
-
-    with _only_run_in(out):
-        return _generate(n, out, scenes, workers, seed, cfg, progress, intrinsics, depth_scale, detect)
+    try:
+        with _only_run_in(out):
+            return _generate(n, out, scenes, workers, seed, cfg, progress, intrinsics, depth_scale, detect)
+    finally:
+        if created and out.is_dir() and not any(out.iterdir()):
+            out.rmdir()
 
 
 def _generate(n, out, scenes, workers, seed, cfg, progress, intrinsics, depth_scale, detect) -> dict:

@@ -65,6 +65,7 @@ def test_unwritable_output_is_named(tmp_path):
 def test_missing_scenes_folder_is_named(tmp_path):
     result = run(*generate_args(tmp_path / "nope", tmp_path / "out"))
     assert result.exit_code == 2 and "nope" in one_error_line(result)
+    assert not (tmp_path / "out").exists()      # a refused run leaves no folder (nor a lock file) behind
 
 
 def _only_bad_scene(tmp_path, spoil, *extra) -> tuple:
