@@ -165,6 +165,10 @@ def inspect(
     from dataengine.errors import UserError
     if sample != 0 and video is None:
         raise UserError("--sample chooses the sample --video shows; add --video out.mp4")
+    if sheet is not None:
+        I.check_sheet(sheet, max_samples)
+    if video is not None:
+        I.video_path(video)
     summary = I.summarize(path)
     typer.echo(json.dumps(summary, indent=1) if as_json else I.format_summary(summary))
     if sheet is not None:

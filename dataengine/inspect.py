@@ -231,9 +231,7 @@ def put_label(img: np.ndarray, text: str, org: tuple[int, int], colour, scale: f
 def contact_sheet(path: str | Path, out: str | Path, max_samples: int = 12, tile_width: int = 480,
                   columns: int = 4) -> Path:
     """One tile per keyframe of the first samples, with landmarks and targets drawn."""
-    if max_samples < 1:
-        raise UserError(f"--max-samples must be at least 1, got {max_samples}")
-    image_path(out)
+    check_sheet(out, max_samples)
     ds = open_dataset(path)
     tiles = []
     try:
@@ -263,6 +261,7 @@ def tile_grid(tiles: list[np.ndarray], columns: int) -> np.ndarray:
 
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
+VIDEO_SUFFIXES = (".mp4", ".mkv", ".mov")
 
 
 def image_path(out: str | Path) -> Path:
@@ -272,6 +271,20 @@ def image_path(out: str | Path) -> Path:
         raise UserError(f"{out}: is a folder; give an image file name (.png)")
     if out.suffix.lower() not in IMAGE_SUFFIXES:
         raise UserError(f"{out}: give an image file name ending in .png (or .jpg), not {out.suffix or 'no extension'}")
+    return out
+
+
+def check_sheet(out: str | Path, max_samples: int) -> None:
+    """A contact sheet's arguments, before anything is read."""
+    if max_samples < 1:
+        raise UserError(f"--max-samples must be at least 1, got {max_samples}")
+    image_path(out)
+
+
+def video_path(out: str | Path) -> Path:
+    out = Path(out)
+    if out.is_dir() or out.suffix.lower() not in VIDEO_SUFFIXES:
+        raise UserError(f"{out}: give a video file name ending in {' or '.join(VIDEO_SUFFIXES)}")
     return out
 
 
@@ -287,15 +300,10 @@ def write_png(out: str | Path, rgb: np.ndarray) -> Path:
     return out
 
 
-VIDEO_SUFFIXES = (".mp4", ".mkv", ".mov")
-
-
 def write_video(path: str | Path, out: str | Path, index: int = 0, overlay: bool = True) -> Path:
     """One sample as an MP4 (H.264) at its own frame rate, with landmarks and targets drawn."""
     import av
-    out = Path(out)
-    if out.is_dir() or out.suffix.lower() not in VIDEO_SUFFIXES:
-        raise UserError(f"{out}: give a video file name ending in {' or '.join(VIDEO_SUFFIXES)}")
+    out = video_path(out)
     ds = open_dataset(path)
     try:
         if not 0 <= index < len(ds):

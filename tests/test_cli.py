@@ -262,6 +262,8 @@ def test_inspect_outputs_with_bad_arguments_are_one_line(two_samples, tmp_path, 
     result = run("inspect", two_samples, *[a.format(tmp=tmp_path) for a in args])
     assert result.exit_code == 2 and expected in one_error_line(result)
     assert list(tmp_path.iterdir()) == []
+    if "--sample" not in args:     # a bad output path is refused before the summary is printed
+        assert result.stdout == ""
 
 
 @pytest.mark.parametrize("text, expected", [("[1, 2]", "a JSON list, not an object"), ("{}", "no format"),
