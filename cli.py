@@ -56,6 +56,9 @@ def _user_errors(fn):
         except UserError as e:
             typer.echo(f"error: {e}", err=True)
             raise typer.Exit(2)
+        except KeyboardInterrupt:    # Ctrl-C where a command has nothing to save: no traceback
+            typer.echo("error: interrupted", err=True)
+            raise typer.Exit(130)
     return wrapper
 
 

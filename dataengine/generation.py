@@ -17,8 +17,6 @@ import json
 import logging
 import multiprocessing as mp
 import os
-import signal
-import threading
 import time
 from collections import deque
 from concurrent.futures import ProcessPoolExecutor
@@ -29,7 +27,7 @@ import numpy as np
 
 from dataengine.config import GenConfig
 from dataengine.errors import SceneError, UserError, writable_folder
-from dataengine.progress import progress_bar
+from dataengine.progress import GracefulInterrupt, ignore_interrupts, progress_bar
 from dataengine.shards import ShardReader, ShardWriter, manifest_problem
 from schemas import shard as S
 
@@ -145,8 +143,7 @@ def _init_worker(cfg: GenConfig, sources: list) -> None:
 
 
 def _init_pool_worker(cfg: GenConfig, sources: list) -> None:
-    # Ctrl-C is the parent's to handle: it finishes the samples in hand and closes the shards.
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    ignore_interrupts()     # Ctrl-C is the parent's: it finishes the samples in hand and closes the shards
     from dataengine import scenes
     scenes.new_run(quiet=True)      # the parent has given each scene's warnings
     _init_worker(cfg, sources)
@@ -328,31 +325,6 @@ def _only_run_in(out: Path):
             (out / LOCK).unlink(missing_ok=True)
 
 
-class _Interrupt:
-    """The first Ctrl-C asks the run to stop after the samples in hand and close its shards; a
-    second one stops at once (the open shards are dropped and made again on resume)."""
-
-    def __init__(self):
-        self.asked = False
-        self._old = None
-
-    def __enter__(self):
-        if threading.current_thread() is threading.main_thread():
-            self._old = signal.signal(signal.SIGINT, self._handle)
-        return self
-
-    def _handle(self, signum, frame):
-        if self.asked:
-            raise KeyboardInterrupt
-        self.asked = True
-        log.warning("interrupted: closing the shards (Ctrl-C again to stop at once and drop the open ones)")
-
-    def __exit__(self, *exc):
-        if self._old is not None:
-            signal.signal(signal.SIGINT, self._old)
-        return False
-
-
 # This many sample indices failing in a row means the scenes cannot host what the config asks for:
 # stop and say why rather than draw for ever. Far above what a usable set gives (a few in a row).
 GIVE_UP_AFTER = 500
@@ -422,7 +394,7 @@ def _generate(n, out, scenes, workers, seed, cfg, progress, intrinsics, depth_sc
     job_iter = jobs()
     next_index = start
     gave_up = None
-    interrupt = _Interrupt()
+    interrupt = GracefulInterrupt("closing the shards", "stop at once and drop the open ones")
     try:
         with bar, interrupt:
             task = bar.add_task("generating", total=n, completed=written)

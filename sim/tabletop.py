@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import math
 import os
+import shutil
 from dataclasses import dataclass
 from pathlib import Path
 from typing import NamedTuple
@@ -519,9 +520,19 @@ def export_scenes(n: int, out: str | Path, seed: int = 0, config: TabletopConfig
         task = bar.add_task("writing scenes", total=n)
         for j in range(n):
             scene = make_scene(seed + j, config)
+            dest = out / scene.scene_id
+            # Written whole under a hidden name, then renamed: a stopped export leaves no half scene.
+            tmp = out / f".{scene.scene_id}.partial"
             try:
-                paths.append(write_scene(scene, out / scene.scene_id))
+                shutil.rmtree(tmp, ignore_errors=True)
+                write_scene(scene, tmp)
+                if dest.exists():            # only with overwrite (checked above)
+                    shutil.rmtree(dest)
+                os.replace(tmp, dest)
             except OSError as e:
-                raise UserError(f"{out / scene.scene_id}: cannot write ({e.strerror})") from None
+                raise UserError(f"{dest}: cannot write ({e.strerror})") from None
+            finally:
+                shutil.rmtree(tmp, ignore_errors=True)
+            paths.append(dest)
             bar.advance(task)
     return paths

@@ -1,9 +1,6 @@
 """The CLI on bad input: one clear line naming the file and the problem, a non-zero exit, no
 traceback, and nothing half-written that looks valid."""
 import json
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import cv2
@@ -13,6 +10,7 @@ from typer.testing import CliRunner
 
 from cli import gesdata
 from dataengine.scenes import write_scene
+from cli_process import run_cli
 from synthetic import table_scene
 from test_generate import make_scenes
 
@@ -283,12 +281,10 @@ def test_a_scene_warning_is_given_once_whatever_the_worker_count(tmp_path):
     folder = good_scene(tmp_path / "rgbd")
     depth = cv2.imread(str(folder / "depth.png"), cv2.IMREAD_UNCHANGED)
     cv2.imwrite(str(folder / "depth.png"), (depth // 8).astype(np.uint8))
-    args = [str(a) for a in generate_args(tmp_path / "rgbd", tmp_path / "out", n=2)]
-    args[args.index("--workers") + 1] = "2"
+    args = generate_args(tmp_path / "rgbd", tmp_path / "out", n=2)
+    args[args.index("--workers") + 1] = 2
     # A subprocess: the workers' own stderr is the real file descriptor, which CliRunner does not see.
-    code = f"import sys; sys.argv = ['gesdata'] + {args + ['--depth-scale', '0.008']!r}; from cli import gesdata; gesdata()"
-    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300,
-                            env={**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])})
+    result = run_cli("gesdata", args + ["--depth-scale", 0.008])
     assert result.returncode == 0, result.stderr
     assert result.stderr.count("depth is 8-bit, treated as relative units") == 1, result.stderr
 
@@ -304,3 +300,14 @@ def test_a_video_of_a_dataset_without_videos_says_so(tmp_path):
 def test_a_bad_detect_mode_is_refused_with_the_built_in_scenes_too(tmp_path):
     result = run("generate", "--n", 1, "--out", tmp_path / "out", "--sim-scenes", 1, "--detect", "bogus", "--quiet")
     assert result.exit_code == 2 and "--detect must be one of auto, off" in one_error_line(result)
+
+
+def test_ctrl_c_during_scene_export_is_one_line_and_leaves_only_whole_scenes(tmp_path):
+    from cli_process import interrupt_cli
+    out = tmp_path / "rgbd"
+    code, err = interrupt_cli("gesdata", ["scenes", "--n", 200, "--out", out, "--quiet"],
+                              ready=lambda: len(list(out.glob("sim-*"))) >= 2)
+    assert code == 130 and err.strip().splitlines()[-1] == "error: interrupted" and "Traceback" not in err, err
+    scenes = sorted(out.iterdir())
+    assert 2 <= len(scenes) < 200 and all(p.name.startswith("sim-") for p in scenes)    # no .partial left
+    assert all((p / "meta.json").exists() and (p / "boxes.json").exists() for p in scenes)

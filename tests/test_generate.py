@@ -19,6 +19,7 @@ from dataengine.inspect import check
 from dataengine.scenes import write_scene
 from dataengine.shards import Dataset, ShardReader
 from schemas.scene import OBJECT, PLACE
+from cli_process import interrupt_cli
 from synthetic import table_scene
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -238,22 +239,10 @@ def test_ctrl_c_closes_the_shards_and_says_how_many_samples_are_kept(scenes, tmp
     cfg = tmp_path / "gen.yaml"
     cfg.write_text("samples_per_scene_block: 2\nshard: {val_fraction: 0.34}\nrender: {video: false}\n")
     out = tmp_path / "stopped"
-    args = ["generate", "--n", str(n), "--out", str(out), "--scenes", str(scenes), "--seed", "5", "--workers", "2",
-            "--config", str(cfg), "--quiet"]
-    code = f"import sys; sys.argv = ['gesdata'] + {args!r}; from cli import gesdata; gesdata()"
-    proc = subprocess.Popen([sys.executable, "-c", code], env={**os.environ, "PYTHONPATH": str(ROOT)},
-                            stderr=subprocess.PIPE, text=True)
-    try:
-        deadline = time.time() + 120
-        while time.time() < deadline and proc.poll() is None and not list(out.glob("*.partial")):
-            time.sleep(0.01)
-        assert proc.poll() is None, "the run finished before it could be interrupted"
-        time.sleep(0.5)
-        proc.send_signal(signal.SIGINT)
-        _, err = proc.communicate(timeout=120)
-    finally:
-        proc.kill()
-    assert proc.returncode == 2 and "Traceback" not in err, err
+    code, err = interrupt_cli("gesdata", ["generate", "--n", n, "--out", out, "--scenes", scenes, "--seed", 5,
+                                          "--workers", 2, "--config", cfg, "--quiet"],
+                              ready=lambda: list(out.glob("*.partial")), settle=0.5)
+    assert code == 2 and "Traceback" not in err, err
     kept = int(err.split("interrupted; ")[1].split(" samples")[0])
     manifest = json.loads((out / "manifest.json").read_text())
     assert kept > 0 and kept == sum(sh["count"] for sh in manifest["shards"]) and not manifest["complete"]

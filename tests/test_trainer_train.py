@@ -317,3 +317,17 @@ def test_a_depth_input_model_reads_the_depth_and_refuses_frames_without_it(data,
     np.save(tmp_path / "small.npy", s.depth()[::2, ::2])
     r = runner.invoke(cli.gestrain, args + ["--depth", str(tmp_path / "small.npy")])
     assert r.exit_code != 0 and "small.npy" in r.output and "Traceback" not in r.output
+
+
+def test_ctrl_c_saves_a_checkpoint_that_resume_continues(data, tmp_path):
+    from cli_process import interrupt_cli
+    run, log = tmp_path / "run", tmp_path / "run" / "log.jsonl"
+    code, err = interrupt_cli("gestrain", ["stage1", "--preset", "tiny", "--data", data, "--out", run, "--steps", 100000,
+                                           "--save-every", 100000, "--workers", 1, "--quiet"],
+                              ready=lambda: log.exists() and len(log.read_text().splitlines()) >= 3)
+    assert code == 2 and "Traceback" not in err, err
+    step = int(err.split("interrupted at step ")[1].split(" ")[0])
+    assert step >= 3 and "--resume` continues" in err
+    state = json.loads((run / "checkpoints" / "last" / "training_state" / "training_step.json").read_text())
+    assert state["step"] == step
+    assert T.resume(run, steps=step + 2, progress=False)["steps"] == step + 2

@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from dataengine.errors import UserError
-from dataengine.progress import progress_bar
+from dataengine.progress import ignore_interrupts, progress_bar
 from dataengine.shards import ShardReader, read_manifest
 from schemas.answer import AnswerTarget
 from schemas.scene import Intrinsics
@@ -130,7 +130,7 @@ def _build(root: Path, manifest: dict, folder: Path, input_size, workers: int, p
             open(tmp / "depth.f16", "wb") as fd:
         task = bar.add_task(f"caching keyframes at {input_size[0]}x{input_size[1]}",
                             total=sum(len(j[1]) for j in jobs))
-        with ProcessPoolExecutor(max(1, workers)) as pool:
+        with ProcessPoolExecutor(max(1, workers), initializer=ignore_interrupts) as pool:
             for recs, ims, depths in pool.map(_cache_shard, jobs):
                 f.write(ims.tobytes())
                 fd.write(depths.tobytes())

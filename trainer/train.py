@@ -31,7 +31,7 @@ import numpy as np
 import torch
 
 from dataengine.errors import UserError
-from dataengine.progress import progress_bar
+from dataengine.progress import GracefulInterrupt, ignore_interrupts, progress_bar
 from trainer.config import TrainConfig, build, check_device, to_dict
 from trainer.data import IntentDataset, KeyframeCache, batches, collate, require_samples
 from trainer.intent.configuration_intent import IntentConfig
@@ -200,6 +200,7 @@ def resume(out: str | Path, steps: int | None = None, max_minutes: float | None 
 
 def _worker_init(_) -> None:
     torch.set_num_threads(1)   # workers share the cores with the update
+    ignore_interrupts()        # Ctrl-C is the training process's: it saves, then stops
 
 
 def _run(cfg: TrainConfig, resume: bool, progress: bool) -> dict:
@@ -292,8 +293,11 @@ def _run(cfg: TrainConfig, resume: bool, progress: bool) -> dict:
     logf = open(out / "log.jsonl", "a") if main else None
     start_time = time.time() - elapsed
     done = False
+    # Alone, a first Ctrl-C ends the run after this step with a checkpoint, as --max-minutes does
+    # (under torchrun the launcher owns the signals).
+    interrupt = GracefulInterrupt("saving a checkpoint after this step", "stop at once without saving")
     try:
-        with progress_bar("steps", enabled=progress and main) as bar:
+        with progress_bar("steps", enabled=progress and main) as bar, (interrupt if world == 1 else nullcontext()):
             task = bar.add_task("stage 1", total=cfg.steps, completed=step)
             while not done and step < cfg.steps:
                 train_set.epoch = epoch
@@ -342,7 +346,7 @@ def _run(cfg: TrainConfig, resume: bool, progress: bool) -> dict:
                         flag = torch.tensor([float(out_of_time)], device=device)
                         torch.distributed.broadcast(flag, src=0)
                         out_of_time = bool(flag.item())
-                    done = step >= cfg.steps or out_of_time
+                    done = step >= cfg.steps or out_of_time or interrupt.asked
                     if main:
                         bar.advance(task)
                         if cfg.val_every and step % cfg.val_every == 0 and val_batches:
@@ -372,6 +376,9 @@ def _run(cfg: TrainConfig, resume: bool, progress: bool) -> dict:
             logf.close()
         if world > 1:
             torch.distributed.destroy_process_group()
+    if interrupt.asked:
+        raise UserError(f"interrupted at step {step} of {cfg.steps}; checkpoint {out / 'checkpoints' / str(last_good)} "
+                        f"saved. `gestrain stage1 --out {out} --resume` continues")
     return {"out": str(out), "steps": step, "minutes": (time.time() - start_time) / 60,
             "last_checkpoint": last_good, "history": history, "main": main}
 
