@@ -1,4 +1,4 @@
-"""Progress bars with rate and ETA for long work (generation, scene export, training)."""
+"""Long work as the user sees it: progress bars with rate and ETA, and a Ctrl-C that stops cleanly."""
 from __future__ import annotations
 
 import logging
