@@ -116,9 +116,9 @@ def discover(root, *, intrinsics: Intrinsics | dict | None = None, depth_scale: 
         intrinsics = intrinsics.to_dict() if isinstance(intrinsics, Intrinsics) else dict(intrinsics)
         # Only the numbers can be checked here; the size is checked against each image at load.
         _make_intrinsics(intrinsics, intrinsics.get("width", 1), intrinsics.get("height", 1),
-                         "intrinsics argument")
+                         "intrinsics argument (--intrinsics)")
     if depth_scale is not None:
-        _check_depth_scale(depth_scale, "depth_scale argument")
+        _check_depth_scale(depth_scale, "depth_scale argument (--depth-scale)")
     found = _Discovery(path.resolve(), intrinsics, depth_scale)
     found.walk()
     if not found.refs and not found.warnings:
@@ -354,7 +354,7 @@ def load_scene(ref: SceneRef) -> Scene:
     height, width = rgb.shape[:2]
     if ref.depth_scale is not None:
         _check_depth_scale(ref.depth_scale, show_path(ref.intrinsics_file) if ref.intrinsics_file
-                           else "depth_scale argument")
+                           else "depth_scale argument (--depth-scale)")
     depth, metric = read_depth(Path(ref.depth), ref.depth_scale)
     if depth.shape != (height, width):
         raise SceneError(f"{show_path(ref.depth)}: depth is {depth.shape[1]}x{depth.shape[0]} but "
