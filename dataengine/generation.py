@@ -297,6 +297,11 @@ class _Run:
         """Samples in closed shards: what a resumed run keeps."""
         return sum(sh["count"] for sh in self.manifest["shards"])
 
+    def stopped(self, note: str = "") -> str:
+        """What an interrupted run tells the user."""
+        return (f"interrupted; {self.on_disk()} samples are on disk in {self.out}{f' ({note})' if note else ''}. "
+                "Run the same command again to resume")
+
 
 LOCK = ".gesdata.lock"
 
@@ -444,8 +449,7 @@ def _generate(n, out, scenes, workers, seed, cfg, progress, intrinsics, depth_sc
             run.save(next_index)
     except KeyboardInterrupt:
         run.abort()
-        raise UserError(f"interrupted; {run.on_disk()} samples are on disk in {out} (the open shards were dropped). "
-                        "Run the same command again to resume") from None
+        raise UserError(run.stopped("the open shards were dropped")) from None
     except BaseException:
         run.abort()
         raise
@@ -457,8 +461,7 @@ def _generate(n, out, scenes, workers, seed, cfg, progress, intrinsics, depth_sc
     if gave_up is not None:
         raise UserError(f"{gave_up}. {run.on_disk()} samples are on disk")
     if interrupt.asked:
-        raise UserError(f"interrupted; {run.on_disk()} samples are on disk in {out}. Run the same command again "
-                        "to resume")
+        raise UserError(run.stopped())
     elapsed = time.perf_counter() - t0
     return _report(run, made, elapsed, stats)
 

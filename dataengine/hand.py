@@ -609,9 +609,9 @@ class HandModel:
             if (sleeve_end - tip) @ axis < 0:
                 tip = base = sleeve_end
                 radius = m.geom_size[sleeve, 0]
-        u = np.cross(axis, [1.0, 0, 0] if abs(axis[0]) < 0.9 else [0, 1.0, 0])
-        u /= np.linalg.norm(u)
-        v = np.cross(axis, u)
+        # Round the rim in the forearm's own frame (its x and y axes are normal to its axis), so
+        # the points are fixed on the arm: rigid with the hand (see `arm_end_local`).
+        u, v = d.geom_xmat[g].reshape(3, 3)[:, 0], d.geom_xmat[g].reshape(3, 3)[:, 1]
         a = np.linspace(0, 2 * np.pi, rim, endpoint=False)[:, None]
         return np.vstack([tip, base + radius * (np.cos(a) * u + np.sin(a) * v)])
 
@@ -643,10 +643,24 @@ class HandModel:
         The back of the hand faces `up` as far as the ray allows, then turns by `roll` (radians)
         about the ray; positive turns the thumb up, for either hand.
         """
+        R, t = self.root_poses(np.asarray(tip, dtype=float)[None], np.asarray(direction, dtype=float)[None],
+                               np.array([roll], dtype=float), up)
+        self.set_root(R[0], t[0])
+
+    def root_poses(self, tips: np.ndarray, directions: np.ndarray, rolls: np.ndarray, up: np.ndarray
+                   ) -> tuple[np.ndarray, np.ndarray]:
+        """The root rotations (N, 3, 3) and translations (N, 3) that `place` would set for each of
+        N (tip, direction, roll), computed together and without moving the model."""
         local = self._local
-        R = aim_rotation(local[LM.INDEX_TIP] - local[LM.INDEX_MCP], direction, up,
-                         roll if self.side == "right" else -roll)
-        self.set_root(R, np.asarray(tip, dtype=float) - R @ local[LM.INDEX_TIP])
+        R = aim_rotations(local[LM.INDEX_TIP] - local[LM.INDEX_MCP], directions, up,
+                          rolls if self.side == "right" else -rolls)
+        return R, tips - R @ local[LM.INDEX_TIP]
+
+    def arm_end_local(self) -> np.ndarray:
+        """`arm_end` in the hand's root frame for the current joints. The arm is rigid in that frame
+        while the joints hold still (a whole gesture), so its end anywhere is R @ p + t of a root pose."""
+        self.set_root(np.eye(3), np.zeros(3))
+        return self.arm_end()
 
     def point(self, pose: HandPose, target: np.ndarray, direction: np.ndarray, distance: float,
               roll: float, up: np.ndarray) -> None:
@@ -656,22 +670,28 @@ class HandModel:
         self.place(np.asarray(target, dtype=float) - distance * d, d, roll, up)
 
 
-def aim_rotation(ray_local: np.ndarray, direction: np.ndarray, up: np.ndarray, roll: float) -> np.ndarray:
-    """Rotation taking the hand-frame ray to `direction`, hand +z toward `up`, then rolled."""
-    u = ray_local / np.linalg.norm(ray_local)
-    d = np.asarray(direction, dtype=float)
-    d = d / np.linalg.norm(d)
+def aim_rotations(ray_local: np.ndarray, directions: np.ndarray, up: np.ndarray, rolls: np.ndarray) -> np.ndarray:
+    """Rotations (N, 3, 3) taking the hand-frame ray to each of N `directions`, hand +z toward
+    `up`, then rolled about the direction by `rolls` (radians)."""
+    u = np.asarray(ray_local, dtype=float)
+    u = u / np.linalg.norm(u)
+    d = np.asarray(directions, dtype=float)
+    d = d / np.linalg.norm(d, axis=1, keepdims=True)
 
-    def frame(axis, hint):
-        z = hint - np.dot(hint, axis) * axis
-        if np.linalg.norm(z) < 1e-6:  # pointing straight along `up`: any perpendicular will do
-            z = np.cross(axis, [1.0, 0, 0]) if abs(axis[0]) < 0.9 else np.cross(axis, [0, 1.0, 0])
-        z /= np.linalg.norm(z)
-        return np.stack([axis, np.cross(z, axis), z], axis=1)
+    def frames(axis, hint):   # (N, 3, 3): columns axis, z x axis, z, with z the hint made orthogonal
+        z = hint - (axis @ hint)[:, None] * axis
+        flat = np.linalg.norm(z, axis=1) < 1e-6    # pointing straight along `up`: any perpendicular will do
+        if flat.any():
+            other = np.where(np.abs(axis[flat, :1]) < 0.9, [1.0, 0, 0], [0, 1.0, 0])
+            z[flat] = np.cross(axis[flat], other)
+        z /= np.linalg.norm(z, axis=1, keepdims=True)
+        return np.stack([axis, np.cross(z, axis), z], axis=2)
 
-    R0 = frame(d, np.asarray(up, dtype=float)) @ frame(u, np.array([0, 0, 1.0])).T
-    c, s = np.cos(roll), np.sin(roll)
-    K = np.array([[0, -d[2], d[1]], [d[2], 0, -d[0]], [-d[1], d[0], 0]])
+    R0 = frames(d, np.asarray(up, dtype=float)) @ frames(u[None], np.array([0, 0, 1.0]))[0].T
+    c, s = np.cos(rolls)[:, None, None], np.sin(rolls)[:, None, None]
+    K = np.zeros((len(d), 3, 3))
+    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -d[:, 2], d[:, 1], -d[:, 0]
+    K[:, 1, 0], K[:, 2, 0], K[:, 2, 1] = d[:, 2], -d[:, 1], d[:, 0]
     return (np.eye(3) + s * K + (1 - c) * K @ K) @ R0
 
 

@@ -304,11 +304,13 @@ class Engine:
         for a, _ in plan.pauses:
             if not self._pose_ok(prep, plan.tips[a], plan.directions[a], plan.rolls[a]):
                 return None, "pose"
-        # The model's arm ends at about the elbow: in no frame may its end be seen.
-        for k in np.flatnonzero(plan.moving):
-            self.hand.place(plan.tips[k], plan.directions[k], plan.rolls[k], up)
-            if self._arm_end_in_view(prep):
-                return None, "arm end"
+        # The model's arm ends at about the elbow: in no frame may its end be seen. The end is
+        # rigid in the hand's frame for the whole gesture, so all moving frames are checked at once.
+        moving = np.flatnonzero(plan.moving)
+        R, t = self.hand.root_poses(plan.tips[moving], plan.directions[moving], plan.rolls[moving], up)
+        end = np.einsum("nij,kj->nki", R, self.hand.arm_end_local()) + t[:, None]
+        if self._arm_end_in_view(prep, end.reshape(-1, 3)):
+            return None, "arm end"
         return plan, "ok"
 
     def _pose_ok(self, prep: PreparedScene, tip, direction, roll) -> bool:
@@ -343,12 +345,13 @@ class Engine:
         inside, hidden = _in_view_and_hidden(prep, arm, project(arm, prep.scene.intrinsics), 0.03)
         return np.count_nonzero(inside) >= 3 and np.count_nonzero(hidden) > 0.5 * np.count_nonzero(inside)
 
-    def _arm_end_in_view(self, prep: PreparedScene) -> bool:
+    def _arm_end_in_view(self, prep: PreparedScene, end: np.ndarray | None = None) -> bool:
         """Whether any of the far end of the drawn arm (`HandModel.arm_end`: its tip and the rim of
-        its full width) is in the picture and not behind a scene surface. There a person's arm goes
-        on past the elbow to the body, which the model does not have: the end would float in the air
-        (part of it did in 1 sample in 5 on the built-in scenes)."""
-        end = self.hand.arm_end()
+        its full width; `end`: those points of one or more poses, default the current one) is in the
+        picture and not behind a scene surface. There a person's arm goes on past the elbow to the
+        body, which the model does not have: the end would float in the air (part of it did in 1
+        sample in 5 on the built-in scenes)."""
+        end = self.hand.arm_end() if end is None else end
         inside, hidden = _in_view_and_hidden(prep, end, project(end, prep.scene.intrinsics), 0.03)
         return bool(np.any(inside & ~hidden))
 

@@ -26,7 +26,7 @@ def run_cli(app: str, args: list, timeout: float = 300) -> subprocess.CompletedP
     return subprocess.run(_command(app, args), capture_output=True, text=True, timeout=timeout, env=_env())
 
 
-def interrupt_cli(app: str, args: list, ready, settle: float = 0.0, timeout: float = 180) -> tuple[int, str]:
+def interrupt_cli(app: str, args: list, ready, timeout: float = 180) -> tuple[int, str]:
     """Start `app args`, wait until `ready()` is true, send one SIGINT; its exit code and stderr."""
     proc = subprocess.Popen(_command(app, args), stderr=subprocess.PIPE, text=True, env=_env())
     try:
@@ -34,7 +34,6 @@ def interrupt_cli(app: str, args: list, ready, settle: float = 0.0, timeout: flo
         while time.time() < deadline and proc.poll() is None and not ready():
             time.sleep(0.02)
         assert proc.poll() is None, f"{app} ended before it could be interrupted"
-        time.sleep(settle)
         proc.send_signal(signal.SIGINT)
         _, err = proc.communicate(timeout=timeout)
     finally:

@@ -172,7 +172,7 @@ def test_a_camera_that_always_sees_the_arm_end_says_so(scenes, tmp_path, monkeyp
     from dataengine.errors import UserError
     from dataengine.worker import Engine
     monkeypatch.setattr(generation, "GIVE_UP_AFTER", 4)
-    monkeypatch.setattr(Engine, "_arm_end_in_view", lambda self, prep: True)
+    monkeypatch.setattr(Engine, "_arm_end_in_view", lambda self, prep, end=None: True)
     with pytest.raises(UserError, match=r"most refused because the drawn arm's end \(at the elbow\) would be in view"):
         generate(4, tmp_path, scenes=scenes, workers=1, seed=3, config=small_config(), progress=False)
 
@@ -235,13 +235,13 @@ def _samples_by_index(out: Path) -> dict:
 def test_ctrl_c_closes_the_shards_and_says_how_many_samples_are_kept(scenes, tmp_path):
     """The first Ctrl-C stops after the samples in hand and closes the open shards: what the
     message counts is on disk, whole, and the same command then finishes the same dataset."""
-    n = 16
+    n = 32                                  # enough that the run is still going when interrupted
     cfg = tmp_path / "gen.yaml"
     cfg.write_text("samples_per_scene_block: 2\nshard: {val_fraction: 0.34}\nrender: {video: false}\n")
     out = tmp_path / "stopped"
     code, err = interrupt_cli("gesdata", ["generate", "--n", n, "--out", out, "--scenes", scenes, "--seed", 5,
                                           "--workers", 2, "--config", cfg, "--quiet"],
-                              ready=lambda: list(out.glob("*.partial")), settle=0.5)
+                              ready=lambda: list(out.glob("*.partial")))
     assert code == 2 and "Traceback" not in err, err
     kept = int(err.split("interrupted; ")[1].split(" samples")[0])
     manifest = json.loads((out / "manifest.json").read_text())

@@ -436,3 +436,26 @@ def test_8bit_streak_is_within_a_grey_level_of_the_float_sum_of_its_copies(motio
             f[max(-oy, 0):h - max(oy, 0), max(-ox, 0):w - max(ox, 0)]
     reference = acc / len(offsets)
     assert np.abs(apply_streak(image, streak).astype(float) - reference).max() <= 1.0
+
+
+def test_aim_rotations_take_the_ray_to_each_direction_one_at_a_time_or_together():
+    from dataengine.hand import aim_rotations
+    rng = np.random.default_rng(3)
+    ray = np.array([0.9, 0.1, -0.2])
+    dirs = np.vstack([rng.normal(size=(7, 3)), -UP])          # the last points straight along -up
+    rolls = rng.uniform(-1, 1, len(dirs))
+    R = aim_rotations(ray, dirs, UP, rolls)
+    for k, Rk in enumerate(R):
+        assert np.allclose(Rk @ Rk.T, np.eye(3)) and np.isclose(np.linalg.det(Rk), 1.0)
+        assert np.allclose(Rk @ (ray / np.linalg.norm(ray)), dirs[k] / np.linalg.norm(dirs[k]))
+        assert np.allclose(Rk, aim_rotations(ray, dirs[k:k + 1], UP, rolls[k:k + 1])[0], atol=1e-12)
+
+
+def test_the_arm_end_of_a_root_pose_is_where_placing_the_hand_puts_it(rig):
+    hand, renderer = rig
+    pose_hand(hand, renderer)
+    local = hand.arm_end_local()
+    tip, direction, up = TARGET - 0.1 * DIRECTION, DIRECTION, UP
+    R, t = hand.root_poses(tip[None], direction[None], np.array([0.4]), up)
+    hand.place(tip, direction, 0.4, up)
+    assert np.allclose(local @ R[0].T + t[0], hand.arm_end(), atol=1e-9)
