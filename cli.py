@@ -492,11 +492,27 @@ def predict(
     typer.echo(f"picture: {result['png']}")
 
 
+def _refuse_empty_arguments(argv: list[str]) -> None:
+    """An empty argument is most often an unset shell variable (`--out "$OUT"`); as a path it would
+    silently mean the current folder, so it is refused before any command runs."""
+    for i, arg in enumerate(argv):
+        if arg.startswith("--") and arg.endswith("=") and len(arg) > 3:
+            what = f"{arg[:-1]} has an empty value"
+        elif arg == "":
+            what = f"an empty argument after {argv[i - 1]}" if i > 0 else "the first argument is empty"
+        else:
+            continue
+        typer.echo(f"error: {what} (an unset shell variable?)", err=True)
+        raise SystemExit(2)
+
+
 def gesdata_main() -> None:
+    _refuse_empty_arguments(sys.argv[1:])
     gesdata()
 
 
 def gestrain_main() -> None:
+    _refuse_empty_arguments(sys.argv[1:])
     gestrain()
 
 

@@ -229,6 +229,23 @@ def test_a_negative_seed_is_one_line(tmp_path, command):
     assert result.exit_code == 2 and "--seed must be 0 or more" in one_error_line(result)
 
 
+@pytest.mark.parametrize("main, args, expected", [
+    ("gesdata_main", ["generate", "--n", "1", "--out", ""], "an empty argument after --out"),
+    ("gesdata_main", ["generate", "--n", "1", "--out="], "--out has an empty value"),
+    ("gestrain_main", ["stage1", "--out", "", "--steps", "1"], "an empty argument after --out"),
+])
+def test_an_empty_argument_is_refused_rather_than_meaning_the_current_folder(tmp_path, monkeypatch, capsys,
+                                                                           main, args, expected):
+    import cli
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr("sys.argv", [main.split("_")[0]] + args)
+    with pytest.raises(SystemExit) as stop:
+        getattr(cli, main)()
+    assert stop.value.code == 2
+    assert capsys.readouterr().err.strip() == f"error: {expected} (an unset shell variable?)"
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_an_output_that_is_a_file_is_named_as_such(tmp_path):
     good_scene(tmp_path / "rgbd")
     blocker = tmp_path / "data"
