@@ -33,12 +33,19 @@ MCP_POS = {
 }
 FINGER_YAW = {"index": 0.06, "middle": 0.0, "ring": -0.06, "pinky": -0.13}
 # Proximal, middle, distal phalanx lengths and capsule radii.
+# The thumb's proximal phalanx (28 mm, was 33) and the distal phalanges of the middle, ring and
+# pinky fingers, which are curled in every pointing pose (x0.85), are where MediaPipe puts them:
+# its thumb IP was 0.13 palm lengths nearer the wrist than ours and the curled fingertips 0.05-0.1
+# further from it. On 300 held-out samples each of seeds 5 and 6 (`gesdata realism`, paired by
+# keyframe): median landmark error 8.93 -> 8.45 and 8.99 -> 8.44 px; on seed 5 thumb IP 13.5 ->
+# 10.6 px, curled tips 10.9-11.9 -> 9.6-10.1 px. A shorter index tip (x0.9) measured worse; a 25 mm
+# thumb phalanx a little better (-0.25 +- 0.13 px) but shorter than adult thumbs, so not taken.
 PHALANX_LEN = {
     "index": (0.043, 0.025, 0.022),
-    "middle": (0.047, 0.029, 0.023),
-    "ring": (0.044, 0.028, 0.022),
-    "pinky": (0.035, 0.020, 0.020),
-    "thumb": (0.040, 0.033, 0.028),  # metacarpal, proximal, distal
+    "middle": (0.047, 0.029, 0.01955),
+    "ring": (0.044, 0.028, 0.0187),
+    "pinky": (0.035, 0.020, 0.017),
+    "thumb": (0.040, 0.02805, 0.028),  # metacarpal, proximal, distal
 }
 PHALANX_RADIUS = {
     "index": (0.0095, 0.0085, 0.0078),
