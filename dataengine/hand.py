@@ -38,8 +38,10 @@ FINGER_YAW = {"index": 0.06, "middle": 0.0, "ring": -0.06, "pinky": -0.13}
 # its thumb IP was 0.13 palm lengths nearer the wrist than ours and the curled fingertips 0.05-0.1
 # further from it. On 300 held-out samples each of seeds 5 and 6 (`gesdata realism`, paired by
 # keyframe): median landmark error 8.93 -> 8.45 and 8.99 -> 8.44 px; on seed 5 thumb IP 13.5 ->
-# 10.6 px, curled tips 10.9-11.9 -> 9.6-10.1 px. A shorter index tip (x0.9) measured worse; a 25 mm
-# thumb phalanx a little better (-0.25 +- 0.13 px) but shorter than adult thumbs, so not taken.
+# 10.6 px, curled tips 10.9-11.9 -> 9.6-10.1 px. A shorter index tip (x0.9) measured no better
+# (+0.16 +- 0.11 px); a 25 mm thumb phalanx a little better (-0.25 +- 0.13 px) but shorter than
+# adult thumbs, so not taken; the thumb's base 5 mm nearer the wrist split the seeds (median
+# -0.07 and +0.13 px).
 PHALANX_LEN = {
     "index": (0.043, 0.025, 0.022),
     "middle": (0.047, 0.029, 0.01955),
