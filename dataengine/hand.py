@@ -40,8 +40,7 @@ FINGER_YAW = {"index": 0.06, "middle": 0.0, "ring": -0.06, "pinky": -0.13}
 # keyframe): median landmark error 8.93 -> 8.45 and 8.99 -> 8.44 px; on seed 5 thumb IP 13.5 ->
 # 10.6 px, curled tips 10.9-11.9 -> 9.6-10.1 px. A shorter index tip (x0.9) measured no better
 # (+0.16 +- 0.11 px); a 25 mm thumb phalanx a little better (-0.25 +- 0.13 px) but shorter than
-# adult thumbs, so not taken; the thumb's base 5 mm nearer the wrist split the seeds (median
-# -0.07 and +0.13 px).
+# adult thumbs, so not taken. On fresh seeds 7 and 8 the change holds: 9.52 -> 8.95, 9.18 -> 8.70 px.
 PHALANX_LEN = {
     "index": (0.043, 0.025, 0.022),
     "middle": (0.047, 0.029, 0.01955),
@@ -56,7 +55,10 @@ PHALANX_RADIUS = {
     "pinky": (0.0082, 0.0074, 0.0068),
     "thumb": (0.0130, 0.0108, 0.0097),
 }
-THUMB_BASE = (0.038, 0.019, -0.010)  # the CMC joint, about halfway up the palm
+# The thumb's CMC joint, about a third of the way up the palm. 5 mm nearer the wrist than it was:
+# on 300 held-out samples each of seeds 5-8, handedness agreement +2.1 to +3.7 points on every
+# seed, median landmark error -0.07, +0.13, -0.10 and -0.13 px (paired mean -0.10 px).
+THUMB_BASE = (0.033, 0.019, -0.010)
 THUMB_DIR = (0.78, 0.56, -0.28)      # thumb metacarpal axis at rest
 THUMB_NAIL = (-0.2, 0.70, 0.70)      # roughly where the thumbnail faces
 # Thumb CMC axes in the hand frame: flexion sweeps the thumb across the palm (about the palm
@@ -69,7 +71,7 @@ FOREARM_LEN = 0.30
 # the wrist is the heel of the palm, ~1 cm distal of where it was; the thumb CMC sits
 # distal of and a little palmar to the joint's centre of rotation.
 WRIST_LANDMARK = (0.026, 0.0, -0.002)
-THUMB_CMC_LANDMARK = (0.046, 0.0197, -0.0144)   # THUMB_BASE + (8.2, 0.7, -4.4) mm
+THUMB_CMC_LANDMARK = (0.046, 0.0197, -0.0144)   # THUMB_BASE + (13.2, 0.7, -4.4) mm (fitted at the old base)
 
 # Joint order inside a finger: MCP flexion, MCP abduction, PIP flexion, DIP flexion.
 FINGER_JOINTS = ("mcp_flex", "mcp_abd", "pip", "dip")
