@@ -71,7 +71,7 @@ FOREARM_LEN = 0.30
 # the wrist is the heel of the palm, ~1 cm distal of where it was; the thumb CMC sits
 # distal of and a little palmar to the joint's centre of rotation.
 WRIST_LANDMARK = (0.026, 0.0, -0.002)
-THUMB_CMC_LANDMARK = (0.046, 0.0197, -0.0144)   # THUMB_BASE + (13.2, 0.7, -4.4) mm (fitted at the old base)
+THUMB_CMC_LANDMARK = (0.046, 0.0197, -0.0144)   # THUMB_BASE + (13.2, 0.7, -4.4) mm; fitted at the old base
 
 # Joint order inside a finger: MCP flexion, MCP abduction, PIP flexion, DIP flexion.
 FINGER_JOINTS = ("mcp_flex", "mcp_abd", "pip", "dip")
