@@ -28,7 +28,7 @@ import numpy as np
 from dataengine.config import GenConfig
 from dataengine.errors import SceneError, UserError, writable_folder
 from dataengine.progress import GracefulInterrupt, ignore_interrupts, progress_bar
-from dataengine.shards import ShardReader, ShardWriter, manifest_problem
+from dataengine.shards import ShardReader, ShardWriter, read_manifest
 from schemas import shard as S
 
 log = logging.getLogger("gesdata")
@@ -210,12 +210,9 @@ class _Run:
 
     def _resume(self) -> dict:
         try:
-            m = json.loads(self.manifest_path.read_text())
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-            raise UserError(f"{self.manifest_path}: unreadable manifest ({e}); use a new --out") from None
-        problem = manifest_problem(m)
-        if problem:
-            raise UserError(f"{self.manifest_path}: not a gesdata manifest ({problem}); use a new --out")
+            m = read_manifest(self.out)
+        except UserError as e:
+            raise UserError(f"{e}; use a new --out") from None
         for key in ("config_hash", "seed", "scenes_hash", "version"):
             if m.get(key) != self.identity[key]:
                 raise UserError(f"{self.out}: holds a dataset made with a different {key.replace('_', ' ')} "

@@ -506,7 +506,7 @@ def export_scenes(n: int, out: str | Path, seed: int = 0, config: TabletopConfig
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise UserError(f"{out}: is a file, not a folder")
-    there = [out / f"sim-{seed + j:05d}" for j in range(n) if (out / f"sim-{seed + j:05d}").exists()]
+    there = [p for p in (out / f"sim-{seed + j:05d}" for j in range(n)) if p.exists()]
     if there and not overwrite:
         raise UserError(f"{there[0]}: already exists ({len(there)} of the {n} scene folders do); "
                         "pass --overwrite to replace them or choose another --out or --seed")

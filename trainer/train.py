@@ -71,10 +71,6 @@ class EMA:
                 self.shadow[k].copy_(v)
 
 
-def _device(cfg: TrainConfig, local_rank: int) -> torch.device:
-    return resolve_device(cfg.device, local_rank)
-
-
 def resolve_device(name: str, local_rank: int = 0) -> torch.device:
     """auto (this process's GPU, else the CPU), cpu, mps, cuda or cuda:N, if this machine has it."""
     check_device(name, "--device")
@@ -209,7 +205,7 @@ def _run(cfg: TrainConfig, resume: bool, progress: bool) -> dict:
     out = Path(cfg.out)
     last = out / "checkpoints" / "last"
     torch.set_num_threads(max(1, cfg.threads))
-    device = _device(cfg, local_rank)
+    device = resolve_device(cfg.device, local_rank)
     if world > 1:
         backend = "nccl" if device.type == "cuda" else "gloo"
         torch.distributed.init_process_group(backend)
