@@ -158,11 +158,15 @@ def _hands(static: bool, model_complexity: int, min_detection: float, min_tracki
     """One MediaPipe graph per setting and process: building one costs ~0.3 s, `reset` a few ms.
 
     One hand: a pointing gesture is made with one, and a second would only add false detections.
+    The graph starts its models in its own threads after the constructor returns, and they print
+    as they start: a first image, blank, waits for that while the notices are silenced.
     """
     hands = _solutions()
     with _quiet_native_stderr():
-        return hands.Hands(static_image_mode=static, max_num_hands=1, model_complexity=model_complexity,
-                           min_detection_confidence=min_detection, min_tracking_confidence=min_tracking)
+        graph = hands.Hands(static_image_mode=static, max_num_hands=1, model_complexity=model_complexity,
+                            min_detection_confidence=min_detection, min_tracking_confidence=min_tracking)
+        graph.process(np.zeros((64, 64, 3), np.uint8))
+    return graph
 
 
 _SWAP = {"Left": "right", "Right": "left"}

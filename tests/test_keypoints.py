@@ -4,6 +4,7 @@ Tests that run MediaPipe skip with the reason when it is not installed; the phot
 ones (skipped when absent). Bad input gives one line naming the file and a non-zero exit.
 """
 import sys
+import time
 
 import av
 import cv2
@@ -131,6 +132,15 @@ def test_zoom_boxes_cover_the_frame_and_start_at_the_last_hand():
     assert 160 <= s < 720 and x0 + s <= 1280 and y0 + s <= 720
     assert (x0 <= hand[:, 0]).all() and (hand[:, 0] <= x0 + s).all() and (y0 <= hand[:, 1]).all()
     assert [b[2] for b in zoom_boxes(480, 640)] == [480] * 3 and zoom_boxes(480, 640)[-1][1] == 160
+
+
+def test_a_new_mediapipe_graph_prints_nothing(photos, capfd):
+    """The graph starts its models in its own threads and TFLite prints a notice as each starts;
+    that happened after the constructor returned, so a command's stderr got an "INFO:" line."""
+    from dataengine.keypoints import _hands
+    _hands(True, 1, 0.41, 0.5)       # a setting no other test uses: this starts a new graph
+    time.sleep(1.0)
+    assert capfd.readouterr().err == ""
 
 
 def test_handedness_is_the_persons_hand_on_unmirrored_images(photos):
