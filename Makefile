@@ -50,9 +50,9 @@ bench: install
 	$(PY) -m dataengine.bench
 
 # The hand-realism and keyframe figures (README "Hand pose"), from scratch on built-in scenes:
-# MediaPipe on the keyframes of 200 held-out samples (refined, then not), then keyframe selection
-# on 100 videos with the exact landmarks, MediaPipe with the frames, and MediaPipe alone.
-# About 8 minutes on 2 cores.
+# MediaPipe on the keyframes of 200 held-out samples (refined, then not, then read from six views),
+# then keyframe selection on 100 videos with the exact landmarks, MediaPipe with the frames, and
+# MediaPipe alone. About 11 minutes on 2 cores.
 REALISM_DIR ?= realism-out
 realism: handpose
 	rm -rf $(REALISM_DIR)/keyframes $(REALISM_DIR)/videos && mkdir -p $(REALISM_DIR)
@@ -60,6 +60,7 @@ realism: handpose
 	$(BIN)/gesdata generate --n 200 --out $(REALISM_DIR)/keyframes --sim-scenes 60 --seed 6 --no-video --workers $(WORKERS) --config $(REALISM_DIR)/gen.yaml
 	$(BIN)/gesdata realism $(REALISM_DIR)/keyframes --sheet $(REALISM_DIR)/worst.png
 	$(BIN)/gesdata realism $(REALISM_DIR)/keyframes --no-refine
+	$(BIN)/gesdata realism $(REALISM_DIR)/keyframes --views 6
 	$(BIN)/gesdata generate --n 100 --out $(REALISM_DIR)/videos --sim-scenes 40 --seed 12 --workers $(WORKERS) --config $(REALISM_DIR)/gen.yaml
 	$(BIN)/gesdata keyframes --eval $(REALISM_DIR)/videos --keypoints gt
 	$(BIN)/gesdata keyframes --eval $(REALISM_DIR)/videos --keypoints mediapipe

@@ -78,6 +78,8 @@ def _parse_intrinsics(text: str | None):
 _NO_ZOOM_HELP = "MediaPipe on the whole frame only, without looking closer at crops where it finds no hand."
 _REFINE_HELP = ("Look again at a crop of three hand sizes around each hand found and keep those landmarks "
                 "(a second MediaPipe pass per frame; sharper than the palm detector's box on the whole frame).")
+_VIEWS_HELP = ("1, or 6: read each hand found also mirrored, turned 12 degrees either way and both, and take "
+               "each landmark's median (test-time augmentation: up to five more MediaPipe passes per frame).")
 
 
 @gesdata.command()
@@ -252,10 +254,11 @@ def keypoints(
     refine: Optional[bool] = typer.Option(None, "--refine/--no-refine", help=_REFINE_HELP + " Default: on in "
                                           "static mode, off when tracking (tracking already crops around the "
                                           "last frame's landmarks)."),
+    views: int = typer.Option(1, "--views", help=_VIEWS_HELP),
 ):
     """Hand keypoints with MediaPipe (optional extra `handpose`): 21 landmarks per frame, handedness, score."""
     from dataengine.keypoints import keypoints_from_path
-    track = keypoints_from_path(source, static=static, zoom=not no_zoom, refine=refine)
+    track = keypoints_from_path(source, static=static, zoom=not no_zoom, refine=refine, views=views)
     track.save(out)
     typer.echo(f"{out}: {int(track.detected.sum())} of {len(track)} frame(s) with a hand "
                f"({track.width}x{track.height}, {track.fps:g} fps)")
@@ -324,12 +327,13 @@ def realism(
     no_zoom: bool = typer.Option(False, "--no-zoom", help=_NO_ZOOM_HELP),
     no_refine: bool = typer.Option(False, "--no-refine", help="Keep MediaPipe's first landmarks, without the "
                                    "second look at a crop around each hand found."),
+    views: int = typer.Option(1, "--views", help=_VIEWS_HELP),
 ):
     """How real the rendered hand looks to MediaPipe: detection, landmark error, handedness."""
     from dataengine import realism as R
     if sheet is not None:
         R.check_sheet_args(sheet, worst)
-    report = R.realism_score(path, max_samples, zoom=not no_zoom, refine=not no_refine)
+    report = R.realism_score(path, max_samples, zoom=not no_zoom, refine=not no_refine, views=views)
     if as_json:
         rows = [{k: v for k, v in r.items() if k != "mediapipe"} for r in report["keyframes"]]
         typer.echo(json.dumps({"summary": report["summary"], "keyframes": rows}, indent=1))

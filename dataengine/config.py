@@ -104,6 +104,9 @@ class GenConfig:
     # the same hand this many times in all before it is skipped. Skipping at once drops the hands
     # MediaPipe sees worst (dark skin, edge-on views) and skews the dataset's hands toward the rest.
     keypoint_attempts: int = 3
+    # With mediapipe: 6 reads each keyframe's hand from six views of its crop and takes the median
+    # (`keypoints.extract_keypoints`, three times the MediaPipe time); use the same at inference.
+    keypoint_views: int = 1
     task_weights: tuple[float, ...] = (1.0, 2.0, 1.0, 1.0)
     sim_scenes: int = 300                # built-in scenes when no --scenes folder is given
     samples_per_scene_block: int = 16    # consecutive samples share a scene (worker cache)
@@ -228,6 +231,8 @@ def validate(cfg: GenConfig) -> None:
         load_hand_asset(cfg.hand.asset)  # one clear line now, not a failure in every worker
     if cfg.hand.surface not in ("skin", "capsules"):
         raise UserError(f"hand.surface must be skin or capsules, got {cfg.hand.surface!r}")
+    if cfg.keypoint_views not in (1, 6):
+        raise UserError(f"keypoint_views must be 1 or 6, got {cfg.keypoint_views}")
     if cfg.keypoint_attempts < 1:
         raise UserError(f"keypoint_attempts must be at least 1, got {cfg.keypoint_attempts}")
     if cfg.motion.retries < 1:

@@ -22,12 +22,13 @@ _EDGES = np.array(LM.EDGES)
 
 def gesture_features(data: Sample | KeypointTrack, keyframes: Sequence[int], source: str = "gt",
                      rng: np.random.Generator | None = None, depth: np.ndarray | None = None,
-                     noise: G.NoiseModel = G.NoiseModel()) -> np.ndarray:
+                     noise: G.NoiseModel = G.NoiseModel(), views: int = 1) -> np.ndarray:
     """(K, 12) float32, one row per keyframe.
 
     Sample: `source` is one of schemas.gesture.SOURCES; `gt+noise` draws from `rng` (required, so a
     sample stays a function of its seed). `mediapipe` runs MediaPipe on the keyframe images and
-    raises `HandNotFound` when it misses the hand on one (inside `generate`: skip the sample).
+    raises `HandNotFound` when it misses the hand on one (inside `generate`: skip the sample);
+    `views` as in `extract_keypoints`.
     KeypointTrack: `source` is ignored (the track is its own source); `depth` is the depth image
     in metres that d is read from, one for the video or one per keyframe.
     """
@@ -42,7 +43,8 @@ def gesture_features(data: Sample | KeypointTrack, keyframes: Sequence[int], sou
             raise ValueError("gt+noise needs an rng (the sample's own generator)")
         rows = [noise.apply(data.landmarks_px[k], data.landmarks_cam[k][:, 2], rng) for k in keyframes]
     elif source == "mediapipe":
-        track = extract_keypoints(_images(data, keyframes), static=True, origin=f"sample {data.label['sample_index']}")
+        track = extract_keypoints(_images(data, keyframes), static=True, views=views,
+                                  origin=f"sample {data.label['sample_index']}")
         missed = [k for k, ok in zip(keyframes, track.detected) if not ok]
         if missed:
             raise HandNotFound(f"sample {data.label['sample_index']}: MediaPipe finds no hand on keyframe(s) {missed}")

@@ -196,6 +196,46 @@ def refine_box(width: int, height: int, hand: np.ndarray, centre=None) -> tuple[
     return int(np.clip(cx - side / 2, 0, width - side)), int(np.clip(cy - side / 2, 0, height - side)), side
 
 
+# More views of a hand's crop for `views=6` in `extract_keypoints` (mirrored?, degrees turned):
+# mirrored, turned 12 degrees either way, and both. With the crop as read, six views.
+EXTRA_VIEWS = ((True, 0.0), (False, 12.0), (False, -12.0), (True, 12.0), (True, -12.0))
+
+
+def check_views(views: int) -> None:
+    if views not in (1, 6):
+        raise UserError(f"--views must be 1 or 6, got {views}")
+
+
+def read_view(graph, img: np.ndarray, box: tuple[int, int, int], mirror: bool, degrees: float
+              ) -> tuple[np.ndarray, np.ndarray] | None:
+    """MediaPipe on the square crop `box` (x0, y0, side) of `img`, mirrored left to right and/or
+    turned by `degrees` about its centre; the landmarks mapped back to frame pixels (21, 2) and
+    MediaPipe's z in the crop's pixels (21,), or None without a hand.
+
+    MediaPipe's normalised x times the width is a column index (pixel centres on integers, as in
+    OpenCV), so mirroring maps x to side - 1 - x: with side - x, the mirrored view read 1.0-1.1 px
+    right of the same hand unmirrored (median over 970 rendered keyframes, seeds 5 and 7).
+    """
+    x0, y0, s = box
+    view = img[y0:y0 + s, x0:x0 + s]
+    if mirror:
+        view = view[:, ::-1]
+    turn = cv2.getRotationMatrix2D((s / 2, s / 2), degrees, 1.0)
+    view = (cv2.warpAffine(view, turn, (s, s), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+            if degrees else np.ascontiguousarray(view))
+    with _quiet_native_stderr():
+        found = _first_hand(graph.process(view))
+    if found is None:
+        return None
+    p = _frame_pixels(found[0], (0, 0, s, s))
+    if degrees:
+        back = cv2.invertAffineTransform(turn)
+        p = p @ back[:, :2].T + back[:, 2]
+    if mirror:
+        p[:, 0] = s - 1 - p[:, 0]
+    return p + (x0, y0), np.array([q.z for q in found[0]]) * s
+
+
 def _frame_pixels(landmarks, box) -> np.ndarray:
     """MediaPipe's normalised landmarks of a crop box (x0, y0, w, h) as (21, 2) frame pixels."""
     x0, y0, bw, bh = box
@@ -210,7 +250,7 @@ def _first_hand(result):
 def extract_keypoints(frames: Iterable[np.ndarray | None], *, static: bool = False, fps: float = 30.0,
                       mirrored: bool = False, model_complexity: int = 1, min_detection: float = 0.5,
                       min_tracking: float = 0.5, zoom: bool = True, refine: bool | None = None,
-                      origin: str = "") -> KeypointTrack:
+                      views: int = 1, origin: str = "") -> KeypointTrack:
     """MediaPipe's 21 landmarks on each RGB frame (uint8, H x W x 3).
 
     Frames are consumed one at a time, so a long video never sits in memory. `None` stands for a
@@ -229,10 +269,17 @@ def extract_keypoints(frames: Iterable[np.ndarray | None], *, static: bool = Fal
     there. It costs a second MediaPipe pass per detected frame. On by default in static mode; off
     by default in video mode, where tracking already draws the box from the last frame's landmarks
     (on 12 generated videos: 11.3 -> 10.9 px for twice the time).
+
+    `views=6`: test-time augmentation, as pose estimators' "flip test" does. The crop of three
+    hand sizes around the landmarks found is read five more times (`EXTRA_VIEWS`: mirrored,
+    turned 12 degrees either way, and both), and each landmark is the median of the views that
+    find the hand (the handedness stays the first view's). Each view is a MediaPipe pass, so a
+    detected frame costs up to five more. 1 (the default): the landmarks as found.
     """
+    check_views(views)
     hands = _hands(static, model_complexity, min_detection, min_tracking)
     refine = static if refine is None else refine
-    closer = _hands(True, model_complexity, min_detection, min_tracking) if zoom or refine else None
+    closer = _hands(True, model_complexity, min_detection, min_tracking) if zoom or refine or views > 1 else None
     if not static:
         with _quiet_native_stderr():
             hands.reset()  # a new video: no track carried over from the last one (restarts the graph)
@@ -274,8 +321,15 @@ def extract_keypoints(frames: Iterable[np.ndarray | None], *, static: bool = Fal
             continue
         lm, cls = found
         last = _frame_pixels(lm, box)
+        rel_z = np.array([p.z * box[2] for p in lm])      # MediaPipe's z is in units of its image's width
+        if views > 1:
+            around = refine_box(width, height, last)
+            seen = [(last, rel_z)] + [v for v in (read_view(closer, img, around, m, d) for m, d in EXTRA_VIEWS)
+                                      if v is not None]
+            last = np.median([p for p, _ in seen], axis=0)
+            rel_z = np.median([q for _, q in seen], axis=0)
         px.append(last)
-        z.append([p.z * box[2] / width for p in lm])      # MediaPipe's z is in units of its image's width
+        z.append(rel_z / width)
         det.append(True)
         side.append(names.get(cls.label, ""))
         score.append(cls.score)

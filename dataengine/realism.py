@@ -23,7 +23,7 @@ import numpy as np
 
 from dataengine.errors import UserError
 from dataengine.inspect import caption, draw_overlay, image_path, open_dataset, tile_grid, write_png
-from dataengine.keypoints import extract_keypoints
+from dataengine.keypoints import check_views, extract_keypoints
 from schemas import gesture as G
 from schemas import landmarks as LM
 
@@ -33,17 +33,21 @@ _MEDIAPIPE_COLOUR = (255, 60, 255)
 _LUMA = (0.2126, 0.7152, 0.0722)     # Rec. 709 luminance of linear RGB
 
 
-def realism_score(path: str | Path, max_samples: int | None = None, zoom: bool = True, refine: bool = True) -> dict:
+def realism_score(path: str | Path, max_samples: int | None = None, zoom: bool = True, refine: bool = True,
+                  views: int = 1) -> dict:
     """MediaPipe against the exact landmarks on every keyframe of the first `max_samples` samples
     (`zoom` and `refine` as in `extract_keypoints`: looking closer at crops where the whole frame
     shows no hand, and again at a crop around each hand found). Keypoints from MediaPipe in the
-    data engine (`--keypoints mediapipe`) are extracted the same way, refined.
+    data engine (`--keypoints mediapipe`) are extracted the same way, refined. `views=6` reads each
+    hand from six views of its crop and takes the median (`extract_keypoints`): a better reader,
+    not a more real hand, so the summary says which was used.
 
     Returns {"summary": {...}, "keyframes": [one record per keyframe]}; a record's "mediapipe" holds
     MediaPipe's 21 pixels (for the worst-case sheet) and is not meant for JSON.
     """
     if max_samples is not None and max_samples < 1:
         raise UserError(f"--max-samples must be at least 1, got {max_samples}")
+    check_views(views)
     ds = open_dataset(path)
     records, t_mp, size = [], 0.0, None
     try:
@@ -53,7 +57,7 @@ def realism_score(path: str | Path, max_samples: int | None = None, zoom: bool =
             side = s.label["hand"]["side"]
             kfs = [k for k, _ in s.keyframes]
             t0 = time.perf_counter()
-            track = extract_keypoints(s.keyframe_images(), static=True, zoom=zoom, refine=refine,
+            track = extract_keypoints(s.keyframe_images(), static=True, zoom=zoom, refine=refine, views=views,
                                       origin=f"sample {s.label['sample_index']}")
             t_mp += time.perf_counter() - t0
             size = (track.width, track.height)
@@ -64,7 +68,8 @@ def realism_score(path: str | Path, max_samples: int | None = None, zoom: bool =
                 records.append(rec)
     finally:
         ds.close()
-    return {"summary": {**_summary(records, size, t_mp, path), "zoom": zoom, "refine": refine}, "keyframes": records}
+    return {"summary": {**_summary(records, size, t_mp, path), "zoom": zoom, "refine": refine, "views": views},
+            "keyframes": records}
 
 
 def _record(position: int, index: int, k: int, side: str, gt: np.ndarray, track, j: int) -> dict:
@@ -190,6 +195,8 @@ def format_report(summary: dict) -> str:
              + (", ".join(pct(x) for x in summary["detection_by_skin_quarter"])
                 if summary.get("detection_by_skin_quarter") else "n/a"),
              f"  MediaPipe: {summary['mediapipe_ms_per_frame']} ms per keyframe"
-             + "".join(f", {k} off" for k in ("zoom", "refine") if summary.get(k) is False),
+             + "".join(f", {k} off" for k in ("zoom", "refine") if summary.get(k) is False)
+             + (f", {summary['views']} views per hand (a better reader, not a more real hand)"
+                if summary.get("views", 1) > 1 else ""),
              f"  goals {'met' if summary['meets_goals'] else 'not met'}"]
     return "\n".join(lines)

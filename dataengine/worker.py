@@ -248,7 +248,7 @@ class Engine:
         source = self.cfg.keypoints
         t0 = time.perf_counter()
         try:
-            features = gesture_features(data, keyframes, source, rng)
+            features = gesture_features(data, keyframes, source, rng, views=self.cfg.keypoint_views)
         except HandNotFound as e:
             raise SampleFailure(f"{e} (--keypoints {source})",
                                 kind=f"MediaPipe found no hand on a keyframe (--keypoints {source})") from None
@@ -257,6 +257,8 @@ class Engine:
         gesture["features"] = [[round(float(x), 6) for x in f] for f in features]
         if source == "gt+noise":
             gesture["noise"] = dataclasses.asdict(G.NoiseModel())
+        if source == "mediapipe":
+            gesture["views"] = self.cfg.keypoint_views
 
     def _set_lighting(self, prep: PreparedScene, rng: np.random.Generator, around: tuple[float, float]) -> None:
         """Hand lighting from above the table, its brightness and colour taken from the scene

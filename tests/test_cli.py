@@ -185,6 +185,7 @@ def test_bad_config_file_is_named(tmp_path):
     (b"task_weights: [0, 0, 0, 0]\n", "task_weights must be"),
     (b"shard: {max_bytes: 0}\n", "shard.max_bytes must be positive"),
     (b"keypoints: bogus\n", "keypoints (--keypoints) must be one of"),
+    (b"keypoint_views: 2\n", "keypoint_views must be 1 or 6, got 2"),
     (b"tasks: [grab, 3]\n", "tasks: expected a list of names"),
 ])
 def test_each_bad_setting_in_a_config_file_is_one_line_naming_the_file(tmp_path, text, expected):

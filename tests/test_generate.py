@@ -424,7 +424,7 @@ def test_a_mediapipe_miss_redraws_the_gesture_with_the_same_hand(monkeypatch):
     real = features.gesture_features
     calls = []
 
-    def misses_first(data, keyframes, source, rng):
+    def misses_first(data, keyframes, source, rng, views=1):
         calls.append(data.label["pauses"])
         if len(calls) == 1:
             raise HandNotFound("no hand on keyframe(s) [12]")
@@ -448,4 +448,5 @@ def test_a_mediapipe_miss_redraws_the_gesture_with_the_same_hand(monkeypatch):
     assert redrawn.label["stats"]["keypoint_redraws"] == 1 and gt.label["stats"]["keypoint_redraws"] == 0
     assert redrawn.label["pointing"] != gt.label["pointing"]           # ... pointing anew
     assert redrawn.label["gesture"]["source"] == "mediapipe" and len(redrawn.label["gesture"]["features"]) > 0
+    assert redrawn.label["gesture"]["views"] == 1
     assert failed.value.kind.startswith("MediaPipe found no hand")

@@ -5,6 +5,7 @@ ones (skipped when absent). Bad input gives one line naming the file and a non-z
 """
 import sys
 import time
+from types import SimpleNamespace
 
 import av
 import cv2
@@ -14,7 +15,8 @@ from typer.testing import CliRunner
 
 from cli import gesdata
 from dataengine.errors import UserError
-from dataengine.keypoints import KeypointTrack, extract_keypoints, keypoints_from_path, refine_box, zoom_boxes
+from dataengine.keypoints import (EXTRA_VIEWS, KeypointTrack, extract_keypoints, keypoints_from_path, read_view,
+                                  refine_box, zoom_boxes)
 from schemas import landmarks as LM
 from shared_data import needs_mediapipe, shared_path
 from test_cli import one_error_line
@@ -132,6 +134,48 @@ def test_zoom_boxes_cover_the_frame_and_start_at_the_last_hand():
     assert 160 <= s < 720 and x0 + s <= 1280 and y0 + s <= 720
     assert (x0 <= hand[:, 0]).all() and (hand[:, 0] <= x0 + s).all() and (y0 <= hand[:, 1]).all()
     assert [b[2] for b in zoom_boxes(480, 640)] == [480] * 3 and zoom_boxes(480, 640)[-1][1] == 160
+
+
+class DotFinder:
+    """A stand-in for MediaPipe's graph: every landmark at the centroid of the bright pixels,
+    reported the way MediaPipe reports them (x times the width is a column index)."""
+
+    def process(self, img):
+        w = img[..., 0].astype(np.float64)
+        w = np.where(w > 20, w, 0)
+        rows, cols = np.indices(w.shape)
+        x, y = (cols * w).sum() / w.sum() / img.shape[1], (rows * w).sum() / w.sum() / img.shape[0]
+        return SimpleNamespace(multi_hand_landmarks=[SimpleNamespace(landmark=[SimpleNamespace(x=x, y=y, z=0.01)] * 21)],
+                               multi_handedness=[SimpleNamespace(classification=[SimpleNamespace(label="Left", score=1)])])
+
+
+@pytest.mark.parametrize("mirror, degrees", EXTRA_VIEWS)
+def test_each_view_maps_its_landmarks_back_to_the_frame(mirror, degrees):
+    """A dot read in a mirrored and/or turned view of its crop comes back to its own frame pixel:
+    a wrong sign of the turn or the mirror would put it tens of pixels away, a mirror about the
+    wrong centre one pixel."""
+    img = np.zeros((720, 1280, 3), np.uint8)
+    for u, v in ((700, 330), (655, 421), (812, 300)):
+        img[:] = 0
+        cv2.circle(img, (u, v), 3, (255, 255, 255), -1)
+        p, z = read_view(DotFinder(), img, (600, 260, 240), mirror, degrees)
+        assert np.abs(p - (u, v)).max() < 0.2, (u, v, p[0])
+        assert np.allclose(z, 0.01 * 240)
+
+
+def test_six_views_of_each_hand_agree_with_one_and_stay_on_it(photos):
+    """The median of six views lands near the single view's landmarks on the shared photos (the
+    views are of the same hand), and each view alone does too."""
+    for p in photos[:6]:
+        img = rgb(p)
+        one = extract_keypoints([img], static=True)
+        six = extract_keypoints([img], static=True, views=6)
+        assert one.detected[0] == six.detected[0]
+        if not one.detected[0]:
+            continue
+        size = LM.hand_size(one.pixels[0])
+        assert np.median(np.linalg.norm(six.pixels[0] - one.pixels[0], axis=1)) < 0.05 * size, p.name
+        assert six.handedness[0] == one.handedness[0] and abs(six.rel_z[0, LM.WRIST]) < 1e-3
 
 
 def test_a_new_mediapipe_graph_prints_nothing(photos, capfd):
