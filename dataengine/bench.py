@@ -100,6 +100,7 @@ def throughput_figures(n: int, workers: int, out: Path) -> dict:
         "mean_region_px": int(region),
         "engine_ms_per_rendered_frame": round(engine_ms, 2),
         "hand_render_ms_in_engine": round(report["render_ms_per_rendered_frame"], 2),
+        "h264_encode_ms_in_engine": round(report["encode_ms_per_rendered_frame"], 2),
         "bare_region_render_ms": round(bare, 2),
         "ratio_engine_to_bare_render": round(engine_ms / bare, 2),
         "mb_per_sample": round(report["mb_per_sample"], 3),
@@ -131,7 +132,10 @@ def main(argv=None) -> int:
     if args.n > 0:
         print(f"\n{f['samples_per_s']} samples/s, {f['rendered_frames_per_s']} rendered frames/s with "
               f"{args.workers} workers; engine {f['engine_ms_per_rendered_frame']:.1f} ms per rendered frame vs "
-              f"{f['bare_region_render_ms']:.1f} ms bare region render (ratio {f['ratio_engine_to_bare_render']}); "
+              f"{f['bare_region_render_ms']:.1f} ms bare region render (ratio {f['ratio_engine_to_bare_render']}; "
+              f"in the engine: hand render {f['hand_render_ms_in_engine']:.1f} ms, H.264 encode "
+              f"{f['h264_encode_ms_in_engine']:.1f} ms, the rest "
+              f"{f['engine_ms_per_rendered_frame'] - f['hand_render_ms_in_engine'] - f['h264_encode_ms_in_engine']:.1f} ms); "
               f"{f['mb_per_sample']} MB/sample; 16,000 samples would take {f['projected_minutes_for_16000']} min")
     if args.memory_samples:
         print(f"worker memory: {f['worker_rss_mb'][0][1]} MB at the start, {f['worker_rss_mb'][-1][1]} MB after "

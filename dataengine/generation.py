@@ -380,7 +380,7 @@ def _generate(n, out, scenes, workers, seed, cfg, progress, intrinsics, depth_sc
             yield pos, indices, seed, [splits[pos]] * len(indices)
             block += 1
 
-    stats = {"frames": 0, "rendered_frames": 0, "time_hand_render": 0.0, "time_total": 0.0,
+    stats = {"frames": 0, "rendered_frames": 0, "time_hand_render": 0.0, "time_encode": 0.0, "time_total": 0.0,
              "depth_resamples": 0, "keypoint_redraws": 0, "region_pixels": 0.0, "bytes": 0}
     made = 0
     failed_in_a_row = 0
@@ -429,8 +429,8 @@ def _generate(n, out, scenes, workers, seed, cfg, progress, intrinsics, depth_sc
                     run.write(split, res)
                     written += 1
                     made += 1
-                    for k in ("frames", "rendered_frames", "time_hand_render", "time_total", "depth_resamples",
-                              "keypoint_redraws"):
+                    for k in ("frames", "rendered_frames", "time_hand_render", "time_encode", "time_total",
+                              "depth_resamples", "keypoint_redraws"):
                         stats[k] += res.stats.get(k, 0)
                     stats["region_pixels"] += res.stats.get("mean_region_pixels", 0) * res.stats.get("rendered_frames", 0)
                     run.maybe_rotate(split, next_index)
@@ -482,6 +482,7 @@ def _report(run: _Run, made: int, elapsed: float, stats: dict) -> dict:
         "rendered_frames_per_s": rendered / elapsed if elapsed else 0.0,
         "engine_ms_per_rendered_frame": 1000 * stats.get("time_total", 0) / max(rendered, 1),
         "render_ms_per_rendered_frame": 1000 * stats.get("time_hand_render", 0) / max(rendered, 1),
+        "encode_ms_per_rendered_frame": 1000 * stats.get("time_encode", 0) / max(rendered, 1),
         "mean_region_pixels": stats.get("region_pixels", 0) / max(rendered, 1),
         "depth_resamples": stats.get("depth_resamples", 0),
         "keypoint_redraws": stats.get("keypoint_redraws", 0),

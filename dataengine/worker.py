@@ -147,7 +147,7 @@ class Engine:
         # the same hand (cfg.keypoint_attempts in all), so the kept samples' hands are drawn as
         # all samples' are. The first attempt is the sample any other source makes.
         attempts = cfg.keypoint_attempts if cfg.keypoints == "mediapipe" else 1
-        discarded = {"rendered_frames": 0, "time_hand_render": 0.0}   # work of the attempts redrawn
+        discarded = {"rendered_frames": 0, "time_hand_render": 0.0, "time_encode": 0.0}   # attempts redrawn
         for attempt in range(attempts):
             data = self._gesture_sample(prep, tasks, weights, spots, look, rng, index, seed, split,
                                         (side, shape, appearance, pose))
@@ -390,7 +390,7 @@ class Engine:
         video, keyframes = [], []
         keyset = set(plan.keyframes)
         prev_region, last_window = None, None
-        t_render = 0.0
+        t_render = t_encode = 0.0
         rendered = 0
         region_pixels = 0
         with_video = cfg.render.video
@@ -448,7 +448,9 @@ class Engine:
                     region = window_region
                 prev_region = region
                 if with_video:
+                    t0 = time.perf_counter()
                     video += enc.encode(frame.av_frame, k)
+                    t_encode += time.perf_counter() - t0
             lm_px[k], lm_cam[k], visible[k] = uv, lm, vis
             if k in keyset:
                 full = prep.bgr.copy()
@@ -459,8 +461,10 @@ class Engine:
                                        [cv2.IMWRITE_JPEG_QUALITY, cfg.render.keyframe_jpeg_quality])
                 keyframes.append((k, jpg.tobytes()))
         if enc is not None:
+            t0 = time.perf_counter()
             video += enc.flush()
-        stats = {"frames": F, "rendered_frames": rendered, "time_hand_render": t_render,
+            t_encode += time.perf_counter() - t0
+        stats = {"frames": F, "rendered_frames": rendered, "time_hand_render": t_render, "time_encode": t_encode,
                  "mean_region_pixels": region_pixels / max(rendered, 1)}
         return Sample({}, video, keyframes, prep.depth_png, lm_px, lm_cam, visible, stats)
 

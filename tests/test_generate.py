@@ -66,6 +66,14 @@ def test_generate_writes_a_dataset_that_checks_clean(dataset):
     assert check(out) == []
 
 
+def test_the_report_splits_engine_time_into_render_encode_and_the_rest(dataset):
+    """`make bench` prints where a rendered frame's time goes; the parts are measured, not derived."""
+    _, report = dataset
+    render, encode = report["render_ms_per_rendered_frame"], report["encode_ms_per_rendered_frame"]
+    assert render > 0 and encode > 0
+    assert render + encode < report["engine_ms_per_rendered_frame"]
+
+
 def test_split_is_by_scene(dataset):
     out, _ = dataset
     by_split = {"train": set(), "val": set()}
