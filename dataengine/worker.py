@@ -395,11 +395,13 @@ class Engine:
         region_pixels = 0
         with_video = cfg.render.video
         uv = None
+        # The hand's root pose of every frame at once (what `place` would set, frame by frame).
+        roots = self.hand.root_poses(plan.tips, plan.directions, plan.rolls, prep.up)
         for k in range(F):
             moving = k == 0 or bool(plan.moving[k])
             if moving:
                 prev_uv = uv
-                self.hand.place(plan.tips[k], plan.directions[k], plan.rolls[k], prep.up)
+                self.hand.set_root(roots[0][k], roots[1][k])
                 lm = self.hand.landmarks()
                 uv = project(lm, K)
                 vis = self._landmarks_visible(prep, lm, uv)
@@ -431,15 +433,15 @@ class Engine:
                         oy, ox = sy.start - window_region.y0, sx.start - window_region.x0
                         sub = back[oy:oy + shade.shape[0], ox:ox + shade.shape[1]]
                         sub[:] = cv2.multiply(sub, cv2.merge([shade] * 3), scale=1 / 255)
-                    if window_region != region:  # the render sits inside a larger window
-                        hand_rgb = np.zeros((window_region.h, window_region.w, 3), np.uint8)
-                        hand_depth = np.zeros((window_region.h, window_region.w), np.float32)
+                    hand = (prep.occlusion[region.slices], rgb, depth, cfg.render.occlusion_margin,
+                            cfg.render.feather, look, motion, rng)
+                    if window_region == region:
+                        window, _ = composite(back, *hand)
+                    else:   # the render sits inside a larger window (shadow, JPEG blocks): blend it there
+                        window = back if shadow is not None else back.copy()   # never write into the scene
                         oy, ox = region.y0 - window_region.y0, region.x0 - window_region.x0
-                        hand_rgb[oy:oy + region.h, ox:ox + region.w] = rgb
-                        hand_depth[oy:oy + region.h, ox:ox + region.w] = depth
-                        rgb, depth = hand_rgb, hand_depth
-                    window, _ = composite(back, prep.occlusion[ys, xs], rgb, depth, cfg.render.occlusion_margin,
-                                          cfg.render.feather, look, motion, rng)
+                        inner = window[oy:oy + region.h, ox:ox + region.w]
+                        inner[:], _ = composite(inner, *hand)
                     if look.jpeg is not None:
                         window = match_compression(window, bg[ys, xs], look.jpeg)
                     if with_video:

@@ -243,10 +243,10 @@ def test_no_frame_of_a_generated_gesture_shows_the_end_of_the_arm():
     cfg = GenConfig()
     engine = Engine(dataclasses.replace(cfg, render=dataclasses.replace(cfg.render, video=False)))
     seen, frames = [], {"on": False, "n": 0}
-    place, render_video = engine.hand.place, engine._render_video
+    set_root, render_video = engine.hand.set_root, engine._render_video
 
-    def placed(*args):
-        place(*args)
+    def placed(*args):          # the video sets each moving frame's root pose
+        set_root(*args)
         if frames["on"]:
             frames["n"] += 1
             seen.append(engine._arm_end_in_view(frames["prep"]))
@@ -258,7 +258,7 @@ def test_no_frame_of_a_generated_gesture_shows_the_end_of_the_arm():
         finally:
             frames["on"] = False
 
-    engine.hand.place, engine._render_video = placed, rendering
+    engine.hand.set_root, engine._render_video = placed, rendering
     try:
         scene = load_source(SimSceneRef(0))
         for i in range(6, 10):
