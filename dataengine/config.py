@@ -231,8 +231,8 @@ def validate(cfg: GenConfig) -> None:
         load_hand_asset(cfg.hand.asset)  # one clear line now, not a failure in every worker
     if cfg.hand.surface not in ("skin", "capsules"):
         raise UserError(f"hand.surface must be skin or capsules, got {cfg.hand.surface!r}")
-    if cfg.keypoint_views not in (1, 6):
-        raise UserError(f"keypoint_views must be 1 or 6, got {cfg.keypoint_views}")
+    from dataengine.keypoints import check_views
+    check_views(cfg.keypoint_views, "keypoint_views")
     if cfg.keypoint_attempts < 1:
         raise UserError(f"keypoint_attempts must be at least 1, got {cfg.keypoint_attempts}")
     if cfg.motion.retries < 1:

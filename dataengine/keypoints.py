@@ -201,9 +201,10 @@ def refine_box(width: int, height: int, hand: np.ndarray, centre=None) -> tuple[
 EXTRA_VIEWS = ((True, 0.0), (False, 12.0), (False, -12.0), (True, 12.0), (True, -12.0))
 
 
-def check_views(views: int) -> None:
-    if views not in (1, 6):
-        raise UserError(f"--views must be 1 or 6, got {views}")
+def check_views(views: int, name: str = "--views") -> None:
+    """The views `extract_keypoints` reads a hand from: 1, or 6 with `EXTRA_VIEWS`."""
+    if views not in (1, 1 + len(EXTRA_VIEWS)):
+        raise UserError(f"{name} must be 1 or {1 + len(EXTRA_VIEWS)}, got {views}")
 
 
 def read_view(graph, img: np.ndarray, box: tuple[int, int, int], mirror: bool, degrees: float
