@@ -57,29 +57,32 @@ def region_camera(K: Intrinsics, region: Region) -> Intrinsics:
 
 def hand_region(centres: np.ndarray, radii: np.ndarray, K: Intrinsics, margin: int = 4,
                 align: int = 2) -> Region | None:
-    """The image window that contains every bounding sphere, or None when none is in view.
+    """The image window that contains every bounding sphere's image, `margin` pixels round it,
+    or None when none is in view.
 
-    Each sphere projects inside the square of half-size f·r/(z - r) around its centre's pixel
-    (conservative for spheres off the axis too, since we clip to the image anyway). Corners are
-    aligned to `align` pixels so 4:2:0 chroma planes can be updated in place.
+    A sphere's image spans, in u, the pixels between the two planes through the camera centre
+    that contain the v axis and touch it: X/Z = (xz ± r·sqrt(x² + z² - r²)) / (z² - r²) for a
+    centre (x, y, z), and likewise in v. That is exact anywhere in the picture; the square of
+    half-size f·r/(z - r) round the centre's pixel falls short off the axis (by up to 9 pixels
+    near the edges of a 1280x720 picture). Corners are aligned to `align` pixels so 4:2:0 chroma
+    planes can be updated in place.
     """
-    z = centres[:, 2]
-    front = z - radii > 1e-3
+    W, H = K.width, K.height
+    front = centres[:, 2] - radii > 1e-3
     if not np.any(front):
         return None
-    c, r, z = centres[front], radii[front], z[front]
-    uv = project(c, K)
-    half_u = K.fx * r / (z - r)
-    half_v = K.fy * r / (z - r)
-    x0 = np.floor(np.min(uv[:, 0] - half_u)) - margin
-    x1 = np.ceil(np.max(uv[:, 0] + half_u)) + margin
-    y0 = np.floor(np.min(uv[:, 1] - half_v)) - margin
-    y1 = np.ceil(np.max(uv[:, 1] + half_v)) + margin
+    (x, y, z), r = centres[front].T, radii[front]
+    den = z * z - r * r
+    su, sv = r * np.sqrt(x * x + den), r * np.sqrt(y * y + den)
+    x0 = np.floor(K.cx + K.fx * np.min((x * z - su) / den)) - margin
+    x1 = np.ceil(K.cx + K.fx * np.max((x * z + su) / den)) + margin
+    y0 = np.floor(K.cy + K.fy * np.min((y * z - sv) / den)) - margin
+    y1 = np.ceil(K.cy + K.fy * np.max((y * z + sv) / den)) + margin
     x0, y0 = max(0, int(x0)), max(0, int(y0))
-    x1, y1 = min(K.width, int(x1)), min(K.height, int(y1))
+    x1, y1 = min(W, int(x1)), min(H, int(y1))
     if x1 <= x0 or y1 <= y0:
         return None
-    r = Region(x0, y0, x1 - x0, y1 - y0).aligned(align, K.width, K.height)
+    r = Region(x0, y0, x1 - x0, y1 - y0).aligned(align, W, H)
     return r if r.w >= align and r.h >= align else None
 
 

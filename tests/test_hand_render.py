@@ -63,6 +63,33 @@ def test_region_with_odd_offset_also_matches(rig):
     assert np.abs(rgb.astype(int) - full_rgb[region.slices]).max() <= 1
 
 
+def test_a_sphere_s_image_fills_its_region_exactly_anywhere_in_the_picture():
+    # Points all over each sphere, projected: those in the picture lie inside its region, off
+    # the axis and near the edges too (the square bound f·r/(z - r) missed them by up to 9 px
+    # there), and for a sphere wholly in the picture the region is no wider than they are (to
+    # the gaps between the samples).
+    rng = np.random.default_rng(0)
+    n = rng.normal(size=(4000, 3))
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    checked = 0
+    for _ in range(300):
+        c = np.array([rng.uniform(-0.5, 0.5), rng.uniform(-0.3, 0.3), rng.uniform(0.3, 1.2)])
+        r = rng.uniform(0.005, 0.08)
+        uv = project(c + r * n, K)
+        in_view = (uv[:, 0] >= 0) & (uv[:, 0] < K.width) & (uv[:, 1] >= 0) & (uv[:, 1] < K.height)
+        region = hand_region(c[None], np.array([r]), K, margin=0, align=1)
+        if not in_view.any():
+            continue
+        assert region is not None
+        lo = np.array([region.x0, region.y0])
+        hi = lo + (region.w, region.h)
+        assert np.all(uv[in_view] >= lo - 1e-6) and np.all(uv[in_view] <= hi + 1e-6)
+        if in_view.all():
+            assert np.all(uv.min(axis=0) - lo < 2) and np.all(hi - uv.max(axis=0) < 2)
+            checked += 1
+    assert checked > 100
+
+
 def test_landmark_pixels_lie_on_the_rendered_hand(rig):
     hand, renderer = rig
     rng = np.random.default_rng(0)
