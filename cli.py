@@ -335,7 +335,7 @@ def realism(
         R.check_sheet_args(sheet, worst)
     report = R.realism_score(path, max_samples, zoom=not no_zoom, refine=not no_refine, views=views)
     if as_json:
-        rows = [{k: v for k, v in r.items() if k != "mediapipe"} for r in report["keyframes"]]
+        rows = [{k: v for k, v in r.items() if k not in R.ARRAY_FIELDS} for r in report["keyframes"]]
         typer.echo(json.dumps({"summary": report["summary"], "keyframes": rows}, indent=1))
     else:
         typer.echo(R.format_report(report["summary"]))

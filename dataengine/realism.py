@@ -43,7 +43,8 @@ def realism_score(path: str | Path, max_samples: int | None = None, zoom: bool =
     not a more real hand, so the summary says which was used.
 
     Returns {"summary": {...}, "keyframes": [one record per keyframe]}; a record's "mediapipe" holds
-    MediaPipe's 21 pixels (for the worst-case sheet) and is not meant for JSON.
+    MediaPipe's 21 pixels (for the worst-case sheet) and its "offsets" MediaPipe minus the exact
+    pixels (NaN outside the image); those two (`ARRAY_FIELDS`) are not meant for JSON.
     """
     if max_samples is not None and max_samples < 1:
         raise UserError(f"--max-samples must be at least 1, got {max_samples}")
@@ -72,6 +73,9 @@ def realism_score(path: str | Path, max_samples: int | None = None, zoom: bool =
             "keyframes": records}
 
 
+ARRAY_FIELDS = ("mediapipe", "offsets")
+
+
 def _record(position: int, index: int, k: int, side: str, gt: np.ndarray, track, j: int) -> dict:
     rec = {"position": position, "sample": index, "frame": k, "side": side, "detected": bool(track.detected[j]),
            "hand_size_px": round(float(LM.hand_size(gt)), 2)}
@@ -83,7 +87,8 @@ def _record(position: int, index: int, k: int, side: str, gt: np.ndarray, track,
     rec.update(error_px=round(float(err[inside].mean()), 3) if inside.any() else None,
                gesture_error_px=round(float(err[list(G.KEYPOINTS)].mean()), 3),
                handedness=str(track.handedness[j]), handedness_score=round(float(track.score[j]), 4),
-               handedness_ok=bool(track.handedness[j] == side), mediapipe=mp)
+               handedness_ok=bool(track.handedness[j] == side), mediapipe=mp,
+               offsets=np.where(inside[:, None], mp - gt, np.nan))
     rec["error_frac"] = None if rec["error_px"] is None else round(rec["error_px"] / rec["hand_size_px"], 4)
     palm = float(LM.palm_size(gt))
     rec["error_palm"] = None if rec["error_px"] is None or palm < 1.0 else round(rec["error_px"] / palm, 4)
@@ -111,10 +116,24 @@ def _summary(records: list[dict], size, t_mp: float, path) -> dict:
            "handedness_agreement": round(np.mean([r["handedness_ok"] for r in hits]), 4) if hits else None,
            "detection_by_skin_quarter": _by_skin_quarter(records),
            "mediapipe_ms_per_frame": round(1000 * t_mp / max(len(records), 1), 1),
-           "goals": GOALS}
+           **_by_landmark(hits), "goals": GOALS}
     out["meets_goals"] = all(out[k] is not None and (out[k] >= v if k == "detection_rate" else out[k] <= v)
                              for k, v in GOALS.items())
     return out
+
+
+def _by_landmark(hits: list[dict]) -> dict:
+    """Where the error is: each landmark's median error (pixels, MediaPipe order; None where it
+    was never in the picture) and the mean of MediaPipe minus the exact pixels over every
+    landmark in the picture, a bias that the same reading of a real hand would share or not."""
+    if not hits:
+        return {"median_error_px_by_landmark": None, "mean_offset_px": None}
+    off = np.stack([r["offsets"] for r in hits])                      # (keyframes, 21, 2)
+    err = np.linalg.norm(off, axis=2)
+    seen = np.isfinite(err)
+    by = [round(float(np.median(err[seen[:, i], i])), 2) if seen[:, i].any() else None for i in range(LM.COUNT)]
+    mean = [round(float(x), 2) for x in np.nanmean(off.reshape(-1, 2), axis=0)] if seen.any() else None
+    return {"median_error_px_by_landmark": by, "mean_offset_px": mean}
 
 
 def _by_skin_quarter(records: list[dict]) -> list[float] | None:
@@ -190,6 +209,7 @@ def format_report(summary: dict) -> str:
              f"{pct(summary.get('median_error_palm'))} (MediaPipe Hands paper, its real test images: mean "
              f"{100 * MEDIAPIPE_PAPER_PALM_ERROR:.1f} %)",
              f"  gesture keypoints (wrist, index MCP/PIP/tip): median {summary['median_gesture_error_px']} px",
+             *_landmark_lines(summary),
              f"  handedness agreement: {pct(summary['handedness_agreement'])} of detected",
              f"  detection by skin tone, in quarters from the darkest: "
              + (", ".join(pct(x) for x in summary["detection_by_skin_quarter"])
@@ -200,3 +220,16 @@ def format_report(summary: dict) -> str:
                 if summary.get("views", 1) > 1 else ""),
              f"  goals {'met' if summary['meets_goals'] else 'not met'}"]
     return "\n".join(lines)
+
+
+def _landmark_lines(summary: dict) -> list[str]:
+    by, mean = summary.get("median_error_px_by_landmark"), summary.get("mean_offset_px")
+    if not by:
+        return []
+
+    def px(i):
+        return "-" if by[i] is None else f"{by[i]:.1f}"
+
+    joints = " | ".join(f"{f} " + " ".join(px(i) for i in idx) for f, idx in LM.FINGERS.items())
+    return [f"  median error by landmark, px (wrist | each finger from its base): {px(LM.WRIST)} | {joints}",
+            f"  MediaPipe minus exact, mean over landmarks: dx {mean[0]:+.2f} px, dy {mean[1]:+.2f} px"]

@@ -8,7 +8,7 @@ from typer.testing import CliRunner
 
 from cli import gesdata
 from dataengine.keypoints import KeypointTrack
-from dataengine.realism import _record, _summary, worst_keyframes
+from dataengine.realism import _record, _summary, format_report, worst_keyframes
 from schemas import landmarks as LM
 from shared_data import needs_mediapipe
 from test_cli import one_error_line
@@ -56,6 +56,29 @@ def test_landmarks_outside_the_image_do_not_count():
     mp[LM.INDEX_TIP] = (1270.0, 240.0)               # MediaPipe clamps it inside: not an error we score
     rec = _record(0, 0, 0, "right", gt, detections([mp], ["right"]), 0)
     assert rec["error_px"] == 0.0 and rec["gesture_error_px"] > 0
+
+
+def test_the_summary_says_which_landmarks_err_and_in_which_direction():
+    # MediaPipe reads every landmark 2 px high, and the middle fingertip 10 px short as well;
+    # the ring tip is outside the picture in one keyframe, where it does not count.
+    a, b = GT + (0.0, -2.0), GT + (0.0, -2.0)
+    a[LM.FINGERS["middle"][3]] += (-10.0, 0.0)
+    b[LM.FINGERS["middle"][3]] += (-6.0, 0.0)
+    gt_b = GT.copy()
+    gt_b[16] = (1400.0, 240.0)
+    b[16] = gt_b[16] + (50.0, 0.0)
+    track = detections([a, b, None], ["right", "right", ""])
+    records = [_record(0, 0, 0, "right", GT, track, 0), _record(0, 0, 1, "right", gt_b, track, 1),
+               _record(0, 0, 2, "right", GT, track, 2)]
+    summary = _summary(records, (1280, 720), 0.1, "data")
+    by = summary["median_error_px_by_landmark"]
+    assert by[LM.WRIST] == 2.0 and by[16] == 2.0
+    assert by[12] == round(float(np.median([np.hypot(10, 2), np.hypot(6, 2)])), 2)
+    n = 21 + 20                                       # landmarks in the picture over both keyframes
+    assert summary["mean_offset_px"] == [round(-16.0 / n, 2), -2.0]
+    report = format_report(summary)
+    assert f"middle 2.0 2.0 2.0 {by[12]:.1f} |" in report and "dy -2.00 px" in report
+    assert _summary(records[2:], (1280, 720), 0.1, "data")["median_error_px_by_landmark"] is None
 
 
 def test_errors_at_another_resolution_are_scaled_to_1280x720():
