@@ -124,8 +124,8 @@ def _summary(records: list[dict], size, t_mp: float, path) -> dict:
 
 def _by_landmark(hits: list[dict]) -> dict:
     """Where the error is: each landmark's median error (pixels, MediaPipe order; None where it
-    was never in the picture) and the mean of MediaPipe minus the exact pixels over every
-    landmark in the picture, a bias that the same reading of a real hand would share or not."""
+    was never in the picture), and the mean of MediaPipe minus the exact pixels over every
+    landmark in the picture: the direction, if any, in which MediaPipe misreads these renders."""
     if not hits:
         return {"median_error_px_by_landmark": None, "mean_offset_px": None}
     off = np.stack([r["offsets"] for r in hits])                      # (keyframes, 21, 2)

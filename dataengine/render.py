@@ -12,7 +12,6 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from dataengine.geometry import project
 from schemas.scene import Intrinsics
 
 # Buffers grow in steps so a moving hand does not reallocate the framebuffer every frame.
