@@ -371,14 +371,19 @@ def _generate(n, out, scenes, workers, seed, cfg, progress, intrinsics, depth_sc
     B = cfg.samples_per_scene_block
     perm = np.random.default_rng(seed).permutation(len(sources))
     start = run.manifest["resume_from"]
+    cursor = start            # the next sample index to hand out
 
-    def jobs():
-        block = start // B
-        while True:
-            pos = int(perm[block % len(sources)])
-            indices = [i for i in range(block * B, (block + 1) * B) if i >= start]
-            yield pos, indices, seed, [splits[pos]] * len(indices)
-            block += 1
+    def next_job(size: int):
+        """Up to `size` indices from the cursor on, inside one block (block k is scene perm[k]).
+        A block is one job while more samples are needed than it holds; near the end, jobs hold
+        only what is still needed, spread over the workers, so no worker makes samples the run
+        then throws away (a 1-sample run made a whole block of 16 before)."""
+        nonlocal cursor
+        block = cursor // B
+        pos = int(perm[block % len(sources)])
+        indices = list(range(cursor, min((block + 1) * B, cursor + size)))
+        cursor = indices[-1] + 1
+        return pos, indices, seed, [splits[pos]] * len(indices)
 
     stats = {"frames": 0, "rendered_frames": 0, "time_hand_render": 0.0, "time_encode": 0.0, "time_total": 0.0,
              "depth_resamples": 0, "keypoint_redraws": 0, "region_pixels": 0.0, "bytes": 0}
@@ -392,8 +397,8 @@ def _generate(n, out, scenes, workers, seed, cfg, progress, intrinsics, depth_sc
                                    initializer=_init_pool_worker, initargs=(cfg, sources))
     else:
         _init_worker(cfg, sources)
-    pending: deque = deque()
-    job_iter = jobs()
+    pending: deque = deque()      # (job or its future, how many new samples it can give)
+    in_flight = 0                 # new samples the pending jobs can give, all told
     next_index = start
     gave_up = None
     interrupt = GracefulInterrupt("closing the shards", "stop at once and drop the open ones")
@@ -401,10 +406,13 @@ def _generate(n, out, scenes, workers, seed, cfg, progress, intrinsics, depth_sc
         with bar, interrupt:
             task = bar.add_task("generating", total=n, completed=written)
             while written < n and not interrupt.asked and gave_up is None:
-                while len(pending) < max(2, 2 * workers):
-                    job = next(job_iter)
-                    pending.append(pool.submit(_work, job) if pool else job)
-                head = pending.popleft()
+                while len(pending) < max(2, 2 * workers) and n - written - in_flight > 0:
+                    job = next_job(min(n - written - in_flight, -(-(n - written) // workers)))
+                    new = sum(i not in run.done for i in job[1])
+                    pending.append((pool.submit(_work, job) if pool else job, new))
+                    in_flight += new
+                head, new = pending.popleft()
+                in_flight -= new
                 results = head.result() if pool else _work(head)
                 for index, res in results:
                     if interrupt.asked:
@@ -452,7 +460,7 @@ def _generate(n, out, scenes, workers, seed, cfg, progress, intrinsics, depth_sc
         raise
     finally:
         if pool is not None:
-            for f in pending:
+            for f, _ in pending:
                 f.cancel()
             pool.shutdown(wait=True, cancel_futures=True)
     if gave_up is not None:

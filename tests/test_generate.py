@@ -355,6 +355,19 @@ def test_builtin_sim_scenes_generate(tmp_path):
     assert check(tmp_path / "sim") == []
 
 
+def test_a_run_makes_no_more_samples_than_it_keeps(tmp_path, monkeypatch):
+    # Scene blocks hold 16 samples by default; a 3-sample run makes 3, not the whole block.
+    from dataengine.worker import Engine
+    made = []
+    make = Engine.make_sample
+    monkeypatch.setattr(Engine, "make_sample", lambda self, scene, i, *a, **k: made.append(i) or make(self, scene, i, *a, **k))
+    cfg = load_config(None, sim_scenes=2, render={"video": False})
+    assert cfg.samples_per_scene_block > 3
+    report = generate(3, tmp_path / "out", workers=1, seed=0, config=cfg, progress=False)
+    assert report["samples"] == 3 and len(made) == 3 + report["failures"]
+    assert made == sorted(made) and made[0] == 0
+
+
 def test_no_video_mode_stores_keyframes_that_match_the_video(scenes, dataset, tmp_path):
     out, _ = dataset
     cfg = load_config(None, samples_per_scene_block=2, shard={"val_fraction": 0.34}, render={"video": False})
