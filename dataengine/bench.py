@@ -6,8 +6,8 @@
 Prints samples/s and rendered frames/s for two-target samples (grab_and_move) at 1280x720 on the
 built-in scenes, the engine's time per rendered frame against a bare hand-region render (one
 `mjr_render` + `mjr_readPixels` of the same mean region size) measured in the same process, disk
-size per sample, the projected time for 16,000 samples, and a worker's resident memory over a run
-of samples. These are figures, never assertions: the machines are shared and noisy.
+size per sample, the projected time for 16,000 samples (the start-up plus the steady rate, found
+with a second, shorter run), and a worker's resident memory over a run of samples. These are figures, never assertions: the machines are shared and noisy.
 """
 from __future__ import annotations
 
@@ -78,15 +78,27 @@ def memory_run(samples: int, every: int) -> list[tuple[int, float]]:
     return trace
 
 
-def throughput_figures(n: int, workers: int, out: Path) -> dict:
-    """Two-target samples at 1280x720 with full videos: speed, the engine-to-bare-render ratio, size."""
-    from dataengine.config import load_config
+def _timed_run(n: int, workers: int, out: Path, cfg) -> tuple[float, dict]:
     from dataengine.generation import generate
     shutil.rmtree(out, ignore_errors=True)
-    cfg = load_config(None, tasks=("grab_and_move",))
     t = time.perf_counter()
     report = generate(n, out, workers=workers, seed=0, config=cfg, progress=sys.stderr.isatty())
-    wall = time.perf_counter() - t
+    return time.perf_counter() - t, report
+
+
+def throughput_figures(n: int, workers: int, out: Path) -> dict:
+    """Two-target samples at 1280x720 with full videos: speed, the engine-to-bare-render ratio, size.
+
+    A run's wall time includes its start-up (spawning workers, building the hand, the first
+    scenes). A second, shorter run (two scene blocks a worker) separates the two: the steady rate
+    is the difference in samples over the difference in wall time, and the 16,000-sample figure is
+    the start-up plus 16,000 samples at that rate.
+    """
+    from dataengine.config import load_config
+    cfg = load_config(None, tasks=("grab_and_move",))
+    small = min(2 * workers * cfg.samples_per_scene_block, n // 2)
+    wall_small = _timed_run(small, workers, out, cfg)[0] if small > 0 else None
+    wall, report = _timed_run(n, workers, out, cfg)
     region = report["mean_region_pixels"]
     side = int(np.sqrt(region))
     bare = bare_region_render_ms(side, side)
@@ -104,8 +116,18 @@ def throughput_figures(n: int, workers: int, out: Path) -> dict:
         "bare_region_render_ms": round(bare, 2),
         "ratio_engine_to_bare_render": round(engine_ms / bare, 2),
         "mb_per_sample": round(report["mb_per_sample"], 3),
-        "projected_minutes_for_16000": round(16000 * wall / n / 60, 1),
+        **_steady(n, wall, small, wall_small),
     }
+
+
+def _steady(n: int, wall: float, small: int, wall_small: float | None) -> dict:
+    if wall_small is None or wall <= wall_small:
+        return {"steady_samples_per_s": None, "startup_s": None,
+                "projected_minutes_for_16000": round(16000 * wall / n / 60, 1)}   # start-up included n/16,000 times
+    rate = (n - small) / (wall - wall_small)
+    startup = max(wall_small - small / rate, 0.0)
+    return {"steady_samples_per_s": round(rate, 2), "startup_s": round(startup, 1),
+            "projected_minutes_for_16000": round((startup + 16000 / rate) / 60, 1)}
 
 
 def main(argv=None) -> int:
@@ -136,7 +158,10 @@ def main(argv=None) -> int:
               f"in the engine: hand render {f['hand_render_ms_in_engine']:.1f} ms, H.264 encode "
               f"{f['h264_encode_ms_in_engine']:.1f} ms, the rest "
               f"{f['engine_ms_per_rendered_frame'] - f['hand_render_ms_in_engine'] - f['h264_encode_ms_in_engine']:.1f} ms); "
-              f"{f['mb_per_sample']} MB/sample; 16,000 samples would take {f['projected_minutes_for_16000']} min")
+              f"{f['mb_per_sample']} MB/sample; "
+              + (f"steady {f['steady_samples_per_s']} samples/s after {f['startup_s']} s of start-up, so "
+                 if f["steady_samples_per_s"] else "")
+              + f"16,000 samples would take {f['projected_minutes_for_16000']} min")
     if args.memory_samples:
         print(f"worker memory: {f['worker_rss_mb'][0][1]} MB at the start, {f['worker_rss_mb'][-1][1]} MB after "
               f"{args.memory_samples} samples; growth after the first third "

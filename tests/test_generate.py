@@ -74,6 +74,15 @@ def test_the_report_splits_engine_time_into_render_encode_and_the_rest(dataset):
     assert render + encode < report["engine_ms_per_rendered_frame"]
 
 
+def test_the_bench_projects_16000_samples_from_the_steady_rate_plus_the_start_up():
+    from dataengine.bench import _steady
+    # 32 samples in 12 s and 160 in 40 s: 128 samples in 28 s, after 5 s of start-up.
+    f = _steady(160, 40.0, 32, 12.0)
+    assert f["steady_samples_per_s"] == round(128 / 28, 2) and f["startup_s"] == 5.0
+    assert f["projected_minutes_for_16000"] == round((5.0 + 16000 * 28 / 128) / 60, 1)
+    assert _steady(160, 40.0, 0, None)["projected_minutes_for_16000"] == round(16000 * 40 / 160 / 60, 1)
+
+
 def test_split_is_by_scene(dataset):
     out, _ = dataset
     by_split = {"train": set(), "val": set()}
