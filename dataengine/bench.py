@@ -7,7 +7,8 @@ Prints samples/s and rendered frames/s for two-target samples (grab_and_move) at
 built-in scenes, the engine's time per rendered frame against a bare hand-region render (one
 `mjr_render` + `mjr_readPixels` of the same mean region size) measured in the same process, disk
 size per sample, the projected time for 16,000 samples (the start-up plus the steady rate, found
-with a second, shorter run), and a worker's resident memory over a run of samples. These are figures, never assertions: the machines are shared and noisy.
+with a second, shorter run), and a worker's resident memory over a run of samples. These are
+figures, never assertions: the machines are shared and noisy.
 """
 from __future__ import annotations
 
@@ -123,7 +124,7 @@ def throughput_figures(n: int, workers: int, out: Path) -> dict:
 def _steady(n: int, wall: float, small: int, wall_small: float | None) -> dict:
     if wall_small is None or wall <= wall_small:
         return {"steady_samples_per_s": None, "startup_s": None,
-                "projected_minutes_for_16000": round(16000 * wall / n / 60, 1)}   # start-up included n/16,000 times
+                "projected_minutes_for_16000": round(16000 * wall / n / 60, 1)}   # start-up counted 16,000/n times
     rate = (n - small) / (wall - wall_small)
     startup = max(wall_small - small / rate, 0.0)
     return {"steady_samples_per_s": round(rate, 2), "startup_s": round(startup, 1),
