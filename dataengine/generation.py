@@ -406,8 +406,8 @@ def _generate(n, out, scenes, workers, seed, cfg, progress, intrinsics, depth_sc
         with bar, interrupt:
             task = bar.add_task("generating", total=n, completed=written)
             while written < n and not interrupt.asked and gave_up is None:
-                while len(pending) < max(2, 2 * workers) and n - written - in_flight > 0:
-                    job = next_job(min(n - written - in_flight, -(-(n - written) // workers)))
+                while len(pending) < max(2, 2 * workers) and (need := n - written - in_flight) > 0:
+                    job = next_job(min(need, -(-(n - written) // workers)))
                     new = sum(i not in run.done for i in job[1])
                     pending.append((pool.submit(_work, job) if pool else job, new))
                     in_flight += new

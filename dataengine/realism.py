@@ -83,12 +83,13 @@ def _record(position: int, index: int, k: int, side: str, gt: np.ndarray, track,
         return rec
     mp = track.pixels[j]
     inside = (gt[:, 0] >= 0) & (gt[:, 0] < track.width) & (gt[:, 1] >= 0) & (gt[:, 1] < track.height)
-    err = np.linalg.norm(mp - gt, axis=1)
+    diff = mp - gt
+    err = np.linalg.norm(diff, axis=1)
     rec.update(error_px=round(float(err[inside].mean()), 3) if inside.any() else None,
                gesture_error_px=round(float(err[list(G.KEYPOINTS)].mean()), 3),
                handedness=str(track.handedness[j]), handedness_score=round(float(track.score[j]), 4),
                handedness_ok=bool(track.handedness[j] == side), mediapipe=mp,
-               offsets=np.where(inside[:, None], mp - gt, np.nan))
+               offsets=np.where(inside[:, None], diff, np.nan))
     rec["error_frac"] = None if rec["error_px"] is None else round(rec["error_px"] / rec["hand_size_px"], 4)
     palm = float(LM.palm_size(gt))
     rec["error_palm"] = None if rec["error_px"] is None or palm < 1.0 else round(rec["error_px"] / palm, 4)
