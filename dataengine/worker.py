@@ -177,8 +177,10 @@ class Engine:
         # The sample's own candidate list: a table spot made for it must not leak into the cache.
         scene = dataclasses.replace(prep.scene, candidates=list(prep.scene.candidates))
         failures = {"targets": 0, "placement": 0, "arm end": 0}
+        # The task is drawn once: retries draw new targets and gestures for it, so a task that
+        # is harder to fit is not swapped for an easier one and the mix follows the weights.
+        task = tasks[int(rng.choice(len(tasks), p=weights / weights.sum()))]
         for _ in range(cfg.motion.retries):
-            task = tasks[int(rng.choice(len(tasks), p=weights / weights.sum()))]
             try:
                 targets = select_targets(scene, task, rng, cfg.target, spot=(
                     (lambda r: table_spot(scene, prep.on_table, prep.up, r)) if spots else None))

@@ -480,3 +480,28 @@ def test_a_mediapipe_miss_redraws_the_gesture_with_the_same_hand(monkeypatch):
     assert redrawn.label["gesture"]["source"] == "mediapipe" and len(redrawn.label["gesture"]["features"]) > 0
     assert redrawn.label["gesture"]["views"] == 1
     assert failed.value.kind.startswith("MediaPipe found no hand")
+
+
+def test_a_sample_keeps_its_task_through_the_retries(monkeypatch):
+    """Redrawing the task on each retry swapped the tasks that are hard to fit (grab_sequence)
+    for easy ones, so the kept mix did not follow the weights: retries redraw targets only."""
+    import dataengine.worker as worker
+    from dataengine.targets import TargetError
+    real = worker.select_targets
+    asked = []
+
+    def fails_three_times(scene, task, rng, cfg, spot=None):
+        asked.append(task)
+        if len(asked) % 4:
+            raise TargetError("no candidate fits")
+        return real(scene, task, rng, cfg, spot=spot)
+
+    monkeypatch.setattr(worker, "select_targets", fails_three_times)
+    engine = worker.Engine(load_config(None, render={"video": False}, tasks=("grab", "point")))
+    try:
+        for seed in range(4):
+            asked.clear()
+            label = engine.make_sample(table_scene(480, 270), seed, seed).label
+            assert set(asked) == {label["task"]} and label["stats"]["target_failures"] >= 3
+    finally:
+        engine.close()
