@@ -404,7 +404,7 @@ def _generate(n, out, scenes, workers, seed, cfg, progress, intrinsics, depth_sc
     interrupt = GracefulInterrupt("closing the shards", "stop at once and drop the open ones")
     try:
         with bar, interrupt:
-            task = bar.add_task("generating", total=n, completed=written)
+            task = bar.add_task("generating", total=n, completed=written, resumed_from=written)
             while written < n and not interrupt.asked and gave_up is None:
                 while len(pending) < max(2, 2 * workers) and (need := n - written - in_flight) > 0:
                     job = next_job(min(need, -(-(n - written) // workers)))
@@ -442,9 +442,7 @@ def _generate(n, out, scenes, workers, seed, cfg, progress, intrinsics, depth_sc
                         stats[k] += res.stats.get(k, 0)
                     stats["region_pixels"] += res.stats.get("mean_region_pixels", 0) * res.stats.get("rendered_frames", 0)
                     run.maybe_rotate(split, next_index)
-                    elapsed = time.perf_counter() - t0
-                    bar.update(task, completed=written,
-                               description=f"generating ({stats['rendered_frames'] / max(elapsed, 1e-9):.0f} rendered frames/s)")
+                    bar.update(task, completed=written)   # frames/s is in the report: the bar fits 80 columns
                     if written >= n:
                         break
             # Every sample written is whole: close the shards even when stopping early.

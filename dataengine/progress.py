@@ -4,10 +4,23 @@ from __future__ import annotations
 import logging
 import signal
 import threading
+from datetime import timedelta
 
 from rich.progress import (BarColumn, MofNCompleteColumn, Progress, ProgressColumn, TaskProgressColumn,
-                           TextColumn, TimeElapsedColumn, TimeRemainingColumn)
+                           TextColumn, TimeElapsedColumn)
 from rich.text import Text
+
+
+def mean_rate(task) -> float | None:
+    """Units per second since the task started, counting only the work done in this run (a
+    resumed task is added with `resumed_from=` what was already done). Work that arrives in
+    bursts (a whole scene block of samples at once) makes rich's own windowed speed swing between
+    zero and many times the true rate; the mean over the run does not."""
+    elapsed = task.elapsed
+    done = task.completed - task.fields.get("resumed_from", 0)
+    if not elapsed or done <= 0:
+        return None
+    return done / elapsed
 
 
 class RateColumn(ProgressColumn):
@@ -16,14 +29,26 @@ class RateColumn(ProgressColumn):
         self.unit = unit
 
     def render(self, task) -> Text:
-        speed = task.finished_speed or task.speed
-        return Text("-- " + self.unit + "/s" if speed is None else f"{speed:.2f} {self.unit}/s")
+        rate = mean_rate(task)
+        return Text("-- " + self.unit + "/s" if rate is None else f"{rate:.2f} {self.unit}/s")
+
+
+class RemainingColumn(ProgressColumn):
+    """ETA at the mean rate (`mean_rate`)."""
+
+    def render(self, task) -> Text:
+        rate = mean_rate(task)
+        if task.finished:
+            return Text("0:00:00")
+        if rate is None or task.total is None:
+            return Text("-:--:--")
+        return Text(str(timedelta(seconds=int(round((task.total - task.completed) / rate)))))
 
 
 def progress_bar(unit: str, enabled: bool = True) -> Progress:
     """A bar that shows done/total, percent, rate in `unit`/s, elapsed time and ETA."""
     return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TaskProgressColumn(),
-                    RateColumn(unit), TimeElapsedColumn(), TextColumn("ETA"), TimeRemainingColumn(),
+                    RateColumn(unit), TimeElapsedColumn(), TextColumn("ETA"), RemainingColumn(),
                     disable=not enabled)
 
 

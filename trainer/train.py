@@ -294,7 +294,7 @@ def _run(cfg: TrainConfig, resume: bool, progress: bool) -> dict:
     interrupt = GracefulInterrupt("saving a checkpoint after this step", "stop at once without saving")
     try:
         with progress_bar("steps", enabled=progress and main) as bar, (interrupt if world == 1 else nullcontext()):
-            task = bar.add_task("stage 1", total=cfg.steps, completed=step)
+            task = bar.add_task("stage 1", total=cfg.steps, completed=step, resumed_from=step)
             while not done and step < cfg.steps:
                 train_set.epoch = epoch
                 epoch_batches = batches(train_set, cfg.batch_size, cfg.seed, epoch, rank=rank, world=world)

@@ -1,0 +1,19 @@
+"""Progress bars on long work: the rate and ETA a user reads are the run's own."""
+from dataengine.progress import RateColumn, RemainingColumn, progress_bar
+
+
+def test_rate_and_eta_hold_when_results_arrive_in_bursts():
+    """generate gets a whole scene block of samples at once; rich's windowed speed then read
+    ~50 samples/s on a 1.6 samples/s run. The bar shows the mean since the start, counting
+    only this run's work (a resumed run starts at what is already on disk)."""
+    now = [0.0]
+    bar = progress_bar("samples")
+    bar.get_time = lambda: now[0]
+    task = bar.add_task("generating", total=1000, completed=100, resumed_from=100)
+    state = bar.tasks[0]
+    assert str(RateColumn("samples").render(state)) == "-- samples/s"
+    for t, done in ((10.0, 108), (10.01, 116)):     # two bursts of 8
+        now[0] = t
+        bar.update(task, completed=done)
+    assert str(RateColumn("samples").render(state)) == "1.60 samples/s"
+    assert str(RemainingColumn().render(state)) == "0:09:13"   # 884 samples at 16 / 10.01 s
