@@ -359,8 +359,9 @@ def load_scene(ref: SceneRef) -> Scene:
     if depth.shape != (height, width):
         raise SceneError(f"{show_path(ref.depth)}: depth is {depth.shape[1]}x{depth.shape[0]} but "
                          f"{Path(ref.color).name} is {width}x{height}")
-    intrinsics = _make_intrinsics(ref.intrinsics, width, height, show_path(ref.intrinsics_file)
-                                  if ref.intrinsics_file else "intrinsics argument")
+    where = show_path(ref.intrinsics_file) if ref.intrinsics_file else "intrinsics argument"
+    intrinsics = _make_intrinsics(ref.intrinsics, width, height, where)
+    _check_principal_point(intrinsics, where)
     candidates = []
     if ref.boxes:
         candidates = fit_candidates(read_candidates(ref.boxes), width, height, Path(ref.boxes))
@@ -489,6 +490,12 @@ def _make_intrinsics(d: dict, width: int, height: int, where: str) -> Intrinsics
         raise SceneError(f"{where}: intrinsics are for {stated[0]}x{stated[1]} images but the "
                          f"image is {width}x{height}")
     return intrinsics
+
+
+def _check_principal_point(K: Intrinsics, where: str) -> None:
+    if not (0 <= K.cx <= K.width and 0 <= K.cy <= K.height):
+        raise SceneError(f"{where}: the principal point ({K.cx:g}, {K.cy:g}) lies outside the "
+                         f"{K.width}x{K.height} image (intrinsics of another resolution?)")
 
 
 def _check_depth_scale(depth_scale, where: str) -> None:
@@ -654,7 +661,8 @@ def validate(doc, definition: str, path: Path) -> None:
         # When no alternative fits, the alternatives' own description says what was expected.
         message = error.schema.get("description", error.message) if error.validator == "anyOf" \
             else error.message
-        raise SceneError(f"{show_path(path)}: {error.json_path}: {message}")
+        where = error.json_path.removeprefix("$").removeprefix(".")   # "$.fx" -> "fx"; the document itself: ""
+        raise SceneError(f"{show_path(path)}: {f'{where}: ' if where else ''}{message}")
 
 
 def show_path(path) -> str:

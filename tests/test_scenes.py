@@ -413,11 +413,11 @@ def test_candidate_masks_round_trip_beside_a_sidecar(tmp_path):
 
 
 @pytest.mark.parametrize("doc, where", [
-    ({"version": 1, "candidates": [{"box": [0, 0, 1, 1]}]}, "$.candidates[0]"),
-    ({"version": 1, "candidates": [{"label": "a", "box": [0, 0, 1]}]}, "$.candidates[0].box"),
-    ([{"label": "a", "box": [0, 0, 1, 1], "role": "thing"}], "$[0].role"),
-    ([{"label": "a", "bbox": [0, 0, 1, 1], "box": [0, 0, 1, 1]}], "$[0]"),
-    ({"version": 2, "candidates": []}, "$.version"),
+    ({"version": 1, "candidates": [{"box": [0, 0, 1, 1]}]}, "candidates[0]"),
+    ({"version": 1, "candidates": [{"label": "a", "box": [0, 0, 1]}]}, "candidates[0].box"),
+    ([{"label": "a", "box": [0, 0, 1, 1], "role": "thing"}], "[0].role"),
+    ([{"label": "a", "bbox": [0, 0, 1, 1], "box": [0, 0, 1, 1]}], "[0]"),
+    ({"version": 2, "candidates": []}, "version"),
 ])
 def test_boxes_file_failing_the_schema_names_file_and_json_path(tmp_path, doc, where):
     path = write_json(tmp_path / "boxes.json", doc)
@@ -552,6 +552,8 @@ def test_missing_intrinsics_is_warned_and_skipped(tmp_path):
     ('{"fx": NaN, "fy": 101, "cx": 3.5, "cy": 2.5}', "fx is not a finite number"),
     ('{"fx": 100, "fy": 101, "cx": 3.5, "cy": 2.5, "width": 640, "height": 480}',
      "intrinsics are for 640x480 images but the image is 8x6"),
+    ('{"fx": 100, "fy": 101, "cx": 320, "cy": 2.5}',   # intrinsics of a 640-wide camera on an 8x6 image
+     r"the principal point \(320, 2.5\) lies outside the 8x6 image"),
 ])
 def test_bad_intrinsics_values_are_scene_errors_naming_the_file(tmp_path, text, problem):
     generic_scene(tmp_path, intrinsics=None)
@@ -562,9 +564,9 @@ def test_bad_intrinsics_values_are_scene_errors_naming_the_file(tmp_path, text, 
 
 
 @pytest.mark.parametrize("text, problem", [
-    ('{"fx": -5, "fy": 101, "cx": 3.5, "cy": 2.5}', "$.fx: -5 is less than or equal to"),
-    ('{"fy": 101, "cx": 3.5, "cy": 2.5}', "$: 'fx' is a required property"),
-    ('{"fx": 100, "fy": 101, "cy": 2.5}', "$: needs cx"),
+    ('{"fx": -5, "fy": 101, "cx": 3.5, "cy": 2.5}', "fx: -5 is less than or equal to"),
+    ('{"fy": 101, "cx": 3.5, "cy": 2.5}', "'fx' is a required property"),
+    ('{"fx": 100, "fy": 101, "cy": 2.5}', "needs cx"),
     ('{"fx": 100, "fy": 101,', "not valid JSON"),
 ])
 def test_unusable_intrinsics_file_skips_its_scenes_with_a_warning(tmp_path, text, problem):
@@ -578,7 +580,7 @@ def test_unusable_intrinsics_file_skips_its_scenes_with_a_warning(tmp_path, text
 def test_boxes_file_failing_the_schema_fails_the_scene(tmp_path):
     generic_scene(tmp_path)
     write_json(tmp_path / "boxes.json", {"candidates": [{"label": "a", "box": "wide"}]})
-    with pytest.raises(SceneError, match=r"\$\.candidates\[0\]\.box") as e:
+    with pytest.raises(SceneError, match=r"boxes.json: candidates\[0\]\.box") as e:
         only_scene(tmp_path)
     assert names(e, "boxes.json")
 
