@@ -18,6 +18,19 @@ from pathlib import Path
 from typing import List, Optional
 
 import typer
+import typer.core
+
+
+def _flags_take_no_value():
+    """typer 0.29 prints a type after every option, so a flag reads `--quiet <bool>` as if it took
+    a value (`--quiet true` is refused). Flags show none; everything else keeps its type."""
+    option = typer.core.TyperOption
+    typed = getattr(option, "display_type_rich", None)
+    if typed is not None:
+        option.display_type_rich = lambda self, ctx: None if self.is_flag else typed(self, ctx)
+
+
+_flags_take_no_value()
 
 gesdata = typer.Typer(
     help="Gesture data engine: RGB-D table scenes -> pointing-gesture videos in MCAP shards.\n\n"
@@ -93,7 +106,8 @@ def generate(
                                 "(0: one per CPU core)."),
     seed: int = typer.Option(0, "--seed", help="Dataset seed (0 or more): same seed, scenes and config give the "
                              "same samples whatever the worker count."),
-    tasks: Optional[List[str]] = typer.Option(None, "--tasks", help="Restrict to these tasks (repeatable): grab, "
+    tasks: Optional[List[str]] = typer.Option(None, "--tasks", metavar="TASK", help="Restrict to these tasks "
+                                              "(repeatable): grab, "
                                               "grab_and_move, grab_sequence, point."),
     config: Optional[Path] = typer.Option(None, "--config", help="YAML/JSON file overriding generation settings "
                                           "(see dataengine/config.py for every setting)."),
@@ -102,7 +116,7 @@ def generate(
                                                 "depth (default 0.001 for 16-bit; 8-bit depth needs one)."),
     sim_scenes: Optional[int] = typer.Option(None, "--sim-scenes", help="How many built-in scenes to use "
                                              "(default 300)."),
-    detect: str = typer.Option("auto", "--detect", help="auto: scenes without annotations get the candidates "
+    detect: str = typer.Option("auto", "--detect", metavar="auto|off", help="auto: scenes without annotations get the candidates "
                                "the tabletop detector finds (kept in OUT/detected); off: they are skipped."),
     no_jitter: bool = typer.Option(False, "--no-jitter", help="Point at exact box centres (ablation)."),
     no_hand_aug: bool = typer.Option(False, "--no-hand-aug", help="One fixed hand shape and appearance (ablation)."),
@@ -110,7 +124,7 @@ def generate(
                                               "named as in the WebXR Hand Input spec) instead of the built-in hand."),
     keypoints: Optional[str] = typer.Option(None, "--keypoints", help="Source of the label's gesture vectors: gt "
                                             "(exact landmarks; the default, or the config's `keypoints`), gt+noise, "
-                                            "or mediapipe (MediaPipe on the rendered keyframes; needs the [handpose] "
+                                            "or mediapipe (MediaPipe on the rendered keyframes; needs the \\[handpose] "
                                             "extra; where it misses the hand, the sample draws a new gesture with the "
                                             "same hand, up to keypoint_attempts times in all, then is skipped and "
                                             "counted)."),
@@ -147,6 +161,8 @@ def generate(
     if report["keypoint_redraws"]:
         typer.echo(f"MediaPipe missed the hand on a keyframe {report['keypoint_redraws']} time(s); each time the "
                    "sample drew a new gesture with the same hand")
+    if report["skipped_scenes"]:
+        typer.echo(f"{report['skipped_scenes']} scene(s) were skipped (the warnings above say why)")
     if report["depth_resamples"]:
         typer.echo(f"a jittered target pixel was redrawn {report['depth_resamples']} time(s) (no depth there, off the "
                    "object, or inside a smaller box of another candidate)")
@@ -156,8 +172,8 @@ def generate(
 @_user_errors
 def inspect(
     path: Path = typer.Argument(..., help="A dataset folder or one .mcap shard."),
-    check: bool = typer.Option(False, "--check", help="Decode everything and check labels against frames; "
-                               "exit 1 on any problem."),
+    check: bool = typer.Option(False, "--check", help="Decode everything and check labels against frames "
+                               "(and that the run finished); list every problem and exit 1 if any."),
     sheet: Optional[Path] = typer.Option(None, "--sheet", help="Write a contact sheet PNG of keyframes with "
                                          "landmarks and targets drawn."),
     video: Optional[Path] = typer.Option(None, "--video", help="Write one sample as an MP4 with overlays."),
@@ -174,6 +190,13 @@ def inspect(
         I.check_sheet(sheet, max_samples)
     if video is not None:
         I.video_path(video)
+    if check:   # first: a damaged dataset may not even summarise, and every problem is listed
+        problems = I.check(path)
+        for p in problems:
+            typer.echo(f"problem: {p}", err=True)
+        if problems:
+            typer.echo(f"check failed: {len(problems)} problem(s)", err=True)
+            raise typer.Exit(1)
     summary = I.summarize(path)
     typer.echo(json.dumps(summary, indent=1) if as_json else I.format_summary(summary))
     if sheet is not None:
@@ -181,12 +204,6 @@ def inspect(
     if video is not None:
         typer.echo(f"video of sample {sample}: {I.write_video(path, video, sample)}")
     if check:
-        problems = I.check(path)
-        for p in problems:
-            typer.echo(f"problem: {p}", err=True)
-        if problems:
-            typer.echo(f"check failed: {len(problems)} problem(s)", err=True)
-            raise typer.Exit(1)
         typer.echo(f"check passed: {summary['samples']} samples decoded and consistent")
 
 
@@ -386,7 +403,7 @@ def stage1(
     max_minutes: Optional[float] = typer.Option(None, "--max-minutes", help="Stop and save after this long."),
     save_every: Optional[int] = typer.Option(None, "--save-every", help="Checkpoint every N steps."),
     val_every: Optional[int] = typer.Option(None, "--val-every", help="Held-out loss every N steps (0: never)."),
-    tasks: Optional[List[str]] = typer.Option(None, "--tasks", help="Train on these tasks only (repeatable)."),
+    tasks: Optional[List[str]] = typer.Option(None, "--tasks", metavar="TASK", help="Train on these tasks only (repeatable)."),
     backbone: Optional[str] = typer.Option(None, "--backbone", help="small (from scratch) or paligemma."),
     weights: Optional[Path] = typer.Option(None, "--weights", help="--backbone paligemma: a local PaliGemma folder."),
     init: Optional[Path] = typer.Option(None, "--init", help="Start from this checkpoint's weights."),

@@ -67,21 +67,26 @@ def scene_sources(scenes: str | Path | None, cfg: GenConfig, intrinsics=None, de
     masks), else, with `detect="auto"`, what the tabletop detector finds. Candidates that are not
     in the scene's own candidates file are written to `detected/<scene id>.boxes.json` and the
     scene's reference points there, so workers load them like any other. Each unusable scene is
-    reported with one warning line; none usable is an error.
+    reported with one warning line; none usable is an error (the one reason itself when the folder
+    has a single scene).
     """
+    return _scene_sources(scenes, cfg, intrinsics, depth_scale, validate, detected=detected, detect=detect)[0]
+
+
+def _scene_sources(scenes, cfg: GenConfig, intrinsics, depth_scale, validate: bool, *, detected: Path,
+                   detect: str) -> tuple[list, int]:
+    """`scene_sources` and how many scenes it skipped."""
     if detect not in DETECT_MODES:
         raise UserError(f"--detect must be one of {', '.join(DETECT_MODES)}, got {detect!r}")
     if scenes is None:
-        return [SimSceneRef(j) for j in range(cfg.sim_scenes)]
+        return [SimSceneRef(j) for j in range(cfg.sim_scenes)], 0
     from dataengine.annotations import load_annotated
     from dataengine.scenes import discover, new_run, write_candidates
     from dataengine.targets import feasible_tasks
     from dataengine.tabletop_detector import tabletop
     new_run()
-    refs, warnings = discover(scenes, intrinsics=intrinsics, depth_scale=depth_scale)
-    for w in warnings:
-        log.warning(w)
-    usable, skipped = [], len(warnings)
+    refs, problems = discover(scenes, intrinsics=intrinsics, depth_scale=depth_scale)
+    usable = []
     for ref in refs:
         if validate:
             try:
@@ -89,18 +94,15 @@ def scene_sources(scenes: str | Path | None, cfg: GenConfig, intrinsics=None, de
                 if not scene.candidates and detect == "auto":
                     scene.candidates = tabletop(scene)
             except SceneError as e:
-                log.warning(f"skipping scene {ref.scene_id}: {e}")
-                skipped += 1
+                problems.append(f"skipping scene {ref.scene_id}: {e}")
                 continue
             if not scene.candidates:
-                log.warning(f"skipping scene {ref.scene_id}: no candidate objects (add boxes.json, "
-                            "run `gesdata detect`, or leave --detect at auto)")
-                skipped += 1
+                problems.append(f"skipping scene {ref.scene_id}: no candidate objects (add boxes.json, "
+                                "run `gesdata detect`, or leave --detect at auto)")
                 continue
             if not feasible_tasks(scene, cfg.tasks, cfg.target, table_places=cfg.target.table_spots):
-                log.warning(f"skipping scene {ref.scene_id}: its candidates fit none of the tasks "
-                            f"{', '.join(cfg.tasks)}")
-                skipped += 1
+                problems.append(f"skipping scene {ref.scene_id}: its candidates fit none of the tasks "
+                                f"{', '.join(cfg.tasks)}")
                 continue
             own_file = Path(ref.boxes) if ref.boxes else None
             if source is None or source != own_file:
@@ -108,11 +110,15 @@ def scene_sources(scenes: str | Path | None, cfg: GenConfig, intrinsics=None, de
                 write_candidates(path, scene.candidates)
                 ref = dataclasses.replace(ref, boxes=str(path))
         usable.append(ref)
-    if skipped:
-        log.warning(f"{skipped} scene(s) skipped, {len(usable)} usable")
+    if not usable and len(problems) == 1:   # one scene, one reason: that is the error
+        raise UserError(problems[0].removeprefix("skipping scene "))
+    for w in problems:
+        log.warning(w)
+    if problems:
+        log.warning(f"{len(problems)} scene(s) skipped, {len(usable)} usable")
     if not usable:
-        raise UserError(f"{scenes}: no usable scene (see the warnings above)")
-    return usable
+        raise UserError(f"{scenes}: none of its {len(problems)} scenes is usable (the reasons are above)")
+    return usable, len(problems)
 
 
 def split_of(scene_id: str, val_fraction: float) -> str:
@@ -251,12 +257,22 @@ class _Run:
             k += 1
         return f"{split}-{k:05d}.mcap"
 
+    @contextlib.contextmanager
+    def _writing(self):
+        """A full disk (or any failed write) is the user's to fix: one line, and resume after."""
+        try:
+            yield
+        except OSError as e:
+            raise UserError(f"{self.out}: cannot write the dataset ({e.strerror or e}); {self.on_disk()} samples "
+                            "are on disk in closed shards. Make room and run the same command again to resume") from None
+
     def write(self, split: str, sample) -> None:
-        w = self.writers.get(split)
-        if w is None:
-            w = self.writers[split] = ShardWriter(self.out / self.shard_name(split), self.cfg.hash())
-            self.open_first[split] = sample.label["sample_index"]
-        w.write(sample)
+        with self._writing():
+            w = self.writers.get(split)
+            if w is None:
+                w = self.writers[split] = ShardWriter(self.out / self.shard_name(split), self.cfg.hash())
+                self.open_first[split] = sample.label["sample_index"]
+            w.write(sample)
         self.done.add(sample.label["sample_index"])
 
     def maybe_rotate(self, split: str, next_index: int) -> None:
@@ -267,7 +283,12 @@ class _Run:
     def close(self, split: str, next_index: int) -> None:
         w = self.writers.pop(split)
         self.open_first.pop(split)
-        path = w.close()
+        with self._writing():
+            try:
+                path = w.close()
+            except OSError:
+                w.abort()
+                raise
         self.manifest["shards"].append({"file": path.name, "split": split, "count": len(w.samples),
                                         "samples": [i for i, _, _ in w.samples], "bytes": path.stat().st_size})
         self.save(next_index)
@@ -282,7 +303,8 @@ class _Run:
             sp["shards"] += 1
             sp["bytes"] += sh["bytes"]
         self.manifest["splits"] = splits
-        _write_json_atomic(self.manifest_path, self.manifest)
+        with self._writing():
+            _write_json_atomic(self.manifest_path, self.manifest)
 
     def abort(self) -> None:
         for w in self.writers.values():
@@ -358,7 +380,8 @@ def generate(n: int, out: str | Path, scenes: str | Path | None = None, workers:
 
 
 def _generate(n, out, scenes, workers, seed, cfg, progress, intrinsics, depth_scale, detect) -> dict:
-    sources = scene_sources(scenes, cfg, intrinsics, depth_scale, detect=detect, detected=out / DETECTED)
+    sources, skipped_scenes = _scene_sources(scenes, cfg, intrinsics, depth_scale, True, detect=detect,
+                                             detected=out / DETECTED)
     splits = [split_of(r.scene_id, cfg.shard.val_fraction) if len(sources) > 1 else "train" for r in sources]
     run = _Run(out, cfg, seed, sources, scenes)
     written = len(run.done)
@@ -366,7 +389,7 @@ def _generate(n, out, scenes, workers, seed, cfg, progress, intrinsics, depth_sc
         log.info(f"{out}: already holds {written} samples (asked for {n}); nothing to do")
         run.manifest["complete"] = True
         run.save(run.manifest["resume_from"])
-        return _report(run, 0, 0.0, {})
+        return _report(run, 0, 0.0, {}, skipped_scenes)
 
     B = cfg.samples_per_scene_block
     perm = np.random.default_rng(seed).permutation(len(sources))
@@ -466,7 +489,7 @@ def _generate(n, out, scenes, workers, seed, cfg, progress, intrinsics, depth_sc
     if interrupt.asked:
         raise UserError(run.stopped())
     elapsed = time.perf_counter() - t0
-    return _report(run, made, elapsed, stats)
+    return _report(run, made, elapsed, stats, skipped_scenes)
 
 
 def top_reasons(reasons: dict, k: int = 3) -> str:
@@ -474,7 +497,7 @@ def top_reasons(reasons: dict, k: int = 3) -> str:
     return ", ".join(f"{r} ({c})" for r, c in sorted(reasons.items(), key=lambda rc: -rc[1])[:k])
 
 
-def _report(run: _Run, made: int, elapsed: float, stats: dict) -> dict:
+def _report(run: _Run, made: int, elapsed: float, stats: dict, skipped_scenes: int = 0) -> dict:
     m = run.manifest
     total = sum(sh["count"] for sh in m["shards"])
     size = sum(sh["bytes"] for sh in m["shards"])
@@ -492,4 +515,5 @@ def _report(run: _Run, made: int, elapsed: float, stats: dict) -> dict:
         "mean_region_pixels": stats.get("region_pixels", 0) / max(rendered, 1),
         "depth_resamples": stats.get("depth_resamples", 0),
         "keypoint_redraws": stats.get("keypoint_redraws", 0),
+        "skipped_scenes": skipped_scenes,
     }

@@ -43,7 +43,8 @@ def summarize(path: str | Path) -> dict:
             "shards": len(ds.shard_paths), "tasks": dict(tasks), "splits": dict(splits), "scenes": len(scenes),
             "frames": int(sum(frames)), "mean_frames": float(np.mean(frames)) if frames else 0.0,
             "bytes": size, "mb_per_sample": size / max(len(ds), 1) / 1e6,
-            "config_hash": (ds.manifest or {}).get("config_hash")}
+            "config_hash": (ds.manifest or {}).get("config_hash"),
+            "complete": None if ds.manifest is None else ds.manifest.get("complete", True)}
 
 
 # --- check -------------------------------------------------------------------------------------
@@ -126,6 +127,10 @@ def check_sample(sample: Sample) -> list[str]:
     return problems
 
 
+INCOMPLETE = ("the last `gesdata generate` into it stopped before its --n (the samples on disk are whole; "
+              "run the same command again to finish)")
+
+
 def check(path: str | Path, progress: bool = False) -> list[str]:
     """All problems found in a dataset folder or shard; empty means it is sound."""
     p = Path(path)
@@ -148,6 +153,8 @@ def check(path: str | Path, progress: bool = False) -> list[str]:
         for f in sorted(p.glob("*.mcap*")):
             if f.name not in listed:
                 problems.append(f"{f}: not in the manifest (unfinished or stray shard)")
+        if manifest.get("complete") is False:
+            problems.append(f"{p}: incomplete: {INCOMPLETE}")
         both = scenes_by_split.get("train", set()) & scenes_by_split.get("val", set())
         if both:
             problems.append(f"{p}: scenes in both train and val: {sorted(both)[:5]}")
@@ -315,24 +322,24 @@ def write_video(path: str | Path, out: str | Path, index: int = 0, overlay: bool
         raise UserError(f"{path}: sample {index} has no video (the dataset was made with --no-video); "
                         "--sheet draws its keyframes")
     frames = s.frames()
-    try:
+    try:   # FFmpeg opens the file at the first packet: any write error can come until the end
         out.parent.mkdir(parents=True, exist_ok=True)
-        container = av.open(str(out), "w")
-    except (OSError, ValueError, av.error.FFmpegError) as e:
-        raise UserError(f"{out}: cannot write ({e})") from None
-    with container:
-        stream = container.add_stream("libx264", rate=s.label["fps"])
-        stream.width, stream.height = frames[0].shape[1], frames[0].shape[0]
-        stream.pix_fmt = "yuv420p"
-        for k, img in enumerate(frames):
-            if overlay:
-                upto = sum(1 for a, _ in s.label["pauses"] if a <= k)
-                img = draw_overlay(img, s.label, s.landmarks_px[k], s.visible[k], upto=upto)
-                img = caption(img, [f"{s.label['instruction']}   frame {k}"])
-            for packet in stream.encode(av.VideoFrame.from_ndarray(img, format="rgb24")):
+        with av.open(str(out), "w") as container:
+            stream = container.add_stream("libx264", rate=s.label["fps"])
+            stream.width, stream.height = frames[0].shape[1], frames[0].shape[0]
+            stream.pix_fmt = "yuv420p"
+            for k, img in enumerate(frames):
+                if overlay:
+                    upto = sum(1 for a, _ in s.label["pauses"] if a <= k)
+                    img = draw_overlay(img, s.label, s.landmarks_px[k], s.visible[k], upto=upto)
+                    img = caption(img, [f"{s.label['instruction']}   frame {k}"])
+                for packet in stream.encode(av.VideoFrame.from_ndarray(img, format="rgb24")):
+                    container.mux(packet)
+            for packet in stream.encode():
                 container.mux(packet)
-        for packet in stream.encode():
-            container.mux(packet)
+    except (OSError, ValueError, av.error.FFmpegError) as e:
+        out.unlink(missing_ok=True)   # never leave a cut-off video behind
+        raise UserError(f"{out}: cannot write ({e})") from None
     return out
 
 
@@ -344,4 +351,6 @@ def format_summary(summary: dict) -> str:
              f"  size: {summary['bytes'] / 1e6:.1f} MB ({summary['mb_per_sample']:.2f} MB per sample)"]
     if summary.get("config_hash"):
         lines.append(f"  config hash: {summary['config_hash']}")
+    if summary.get("complete") is False:
+        lines.append(f"  incomplete: {INCOMPLETE}")
     return "\n".join(lines)

@@ -250,6 +250,8 @@ class ShardWriter:
     def abort(self) -> None:
         try:
             self._f.close()
+        except OSError:    # flushing what is buffered can fail the way the write did (a full disk)
+            pass
         finally:
             self.partial.unlink(missing_ok=True)
 
@@ -318,6 +320,11 @@ class ShardReader:
 
     def read_index(self, sample_index: int) -> Sample:
         """The sample with this global sample index."""
+        if sample_index not in self._ranges:   # a manifest that lists samples its shard lacks
+            held = self.sample_indices
+            raise UserError(f"{self.path}: holds no sample {sample_index} (it holds "
+                            f"{f'{min(held)}..{max(held)}' if held else 'none'}): the dataset's manifest "
+                            "does not match this shard")
         start, end = self._ranges[sample_index]
         label, depth, video, keyframes = None, b"", [], []
         lms: dict[int, dict] = {}

@@ -89,12 +89,22 @@ def _only_bad_scene(tmp_path, spoil, *extra) -> tuple:
      "nothing stands above the table plane", ()),
 ])
 def test_a_bad_only_scene_is_reported_and_fails(tmp_path, case, spoil, expected, extra):
+    """One scene, one problem: the error line is that problem, naming the scene, not a pointer to
+    warnings above it."""
     result, folder = _only_bad_scene(tmp_path, spoil, *extra)
     assert result.exit_code == 2
-    warnings = [l for l in result.stderr.splitlines() if l.startswith("warning:")]
-    assert any(expected in w for w in warnings), result.stderr
-    assert "no usable scene" in one_error_line(result)
+    assert expected in one_error_line(result) and "good" in one_error_line(result)
+    assert not [l for l in result.stderr.splitlines() if l.startswith("warning:")], result.stderr
     assert not list((tmp_path / "out").glob("*.mcap*"))   # nothing half-written
+
+
+def test_a_folder_of_bad_scenes_gives_each_reason_and_fails(tmp_path):
+    for name in ("a", "b"):
+        (good_scene(tmp_path / "rgbd", name) / "color.png").write_bytes(b"broken")
+    result = run(*generate_args(tmp_path / "rgbd", tmp_path / "out"))
+    warnings = [l for l in result.stderr.splitlines() if l.startswith("warning: skipping scene")]
+    assert result.exit_code == 2 and len(warnings) == 2, result.stderr
+    assert "none of its 2 scenes is usable" in one_error_line(result)
 
 
 def test_missing_intrinsics_skips_the_scene_with_advice(tmp_path):
@@ -108,7 +118,7 @@ def test_bad_scene_among_good_ones_is_skipped_with_a_count(tmp_path):
     result = run(*generate_args(scenes, tmp_path / "out", n=2))
     assert result.exit_code == 0, result.output + result.stderr
     assert "scene1" in result.stderr and "1 scene(s) skipped, 1 usable" in result.stderr
-    assert "2 samples" in result.output
+    assert "2 samples" in result.output and "1 scene(s) were skipped" in result.output   # and again at the end
 
 
 def test_inspect_on_a_truncated_shard_is_one_line(tmp_path):
@@ -126,9 +136,11 @@ def test_inspect_on_a_truncated_shard_is_one_line(tmp_path):
 def test_inspect_on_a_file_that_is_not_a_shard_is_one_line(tmp_path, content):
     bad = tmp_path / "bad.mcap"
     bad.write_bytes(content)
-    for args in ((), ("--check",)):
-        result = run("inspect", bad, *args)
-        assert result.exit_code == 2 and "bad.mcap: not a complete MCAP shard" in one_error_line(result)
+    result = run("inspect", bad)
+    assert result.exit_code == 2 and "bad.mcap: not a complete MCAP shard" in one_error_line(result)
+    result = run("inspect", bad, "--check")      # a problem the check found: listed, exit 1
+    assert result.exit_code == 1 and "Traceback" not in result.output
+    assert "problem: " in result.stderr and "bad.mcap: not a complete MCAP shard" in result.stderr
 
 
 def test_inspect_check_exits_non_zero_on_a_damaged_dataset(tmp_path):
@@ -329,3 +341,48 @@ def test_ctrl_c_during_scene_export_is_one_line_and_leaves_only_whole_scenes(tmp
     scenes = sorted(out.iterdir())
     assert 2 <= len(scenes) < 200 and all(p.name.startswith("sim-") for p in scenes)    # no .partial left
     assert all((p / "meta.json").exists() and (p / "boxes.json").exists() for p in scenes)
+
+
+def test_a_manifest_that_lists_samples_its_shard_lacks_is_a_problem_not_a_traceback(two_samples, tmp_path):
+    import shutil
+    out = tmp_path / "out"
+    shutil.copytree(two_samples, out)
+    manifest = json.loads((out / "manifest.json").read_text())
+    manifest["shards"][0]["samples"][0] = 99
+    (out / "manifest.json").write_text(json.dumps(manifest))
+    shard = manifest["shards"][0]["file"]
+    result = run("inspect", out)
+    assert result.exit_code == 2 and f"{shard}: holds no sample 99" in one_error_line(result)
+    result = run("inspect", out, "--check")          # every problem listed, the check's own exit code
+    assert result.exit_code == 1 and "Traceback" not in result.output
+    assert f"{shard}: holds samples" in result.stderr and "check failed" in result.stderr
+
+
+@pytest.mark.skipif(not Path("/proc/self").exists(), reason="needs Linux's /proc (a folder nothing can be written in)")
+def test_a_video_that_cannot_be_written_is_one_line_and_leaves_nothing(two_samples):
+    result = run("inspect", two_samples, "--video", "/proc/v.mp4")
+    assert result.exit_code == 2 and "/proc/v.mp4: cannot write" in one_error_line(result)
+
+
+def test_a_full_disk_stops_generate_with_one_line_and_keeps_the_closed_shards(tmp_path, monkeypatch):
+    import errno
+    from dataengine.shards import ShardWriter
+    real, calls = ShardWriter.write, []
+
+    def fills_up(self, sample):
+        calls.append(1)
+        if len(calls) > 2:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return real(self, sample)
+
+    monkeypatch.setattr(ShardWriter, "write", fills_up)
+    scenes = make_scenes(tmp_path / "rgbd", n=1)
+    out = tmp_path / "out"
+    (tmp_path / "gen.yaml").write_text("shard: {max_bytes: 1}\nrender: {video: false}\n")   # a shard per sample
+    result = run(*generate_args(scenes, out, n=4), "--config", tmp_path / "gen.yaml")
+    line = one_error_line(result)
+    assert result.exit_code == 2 and "cannot write the dataset (No space left on device)" in line
+    assert "2 samples are on disk" in line and not list(out.glob("*.partial"))
+    result = run("inspect", out, "--check")      # what is there is sound, and marked unfinished
+    assert result.exit_code == 1 and "incomplete: the last `gesdata generate`" in result.stderr
+    assert result.stderr.count("problem:") == 1

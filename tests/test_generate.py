@@ -263,7 +263,8 @@ def test_ctrl_c_closes_the_shards_and_says_how_many_samples_are_kept(scenes, tmp
     kept = int(err.split("interrupted; ")[1].split(" samples")[0])
     manifest = json.loads((out / "manifest.json").read_text())
     assert kept > 0 and kept == sum(sh["count"] for sh in manifest["shards"]) and not manifest["complete"]
-    assert not list(out.glob("*.partial")) and check(out) == []
+    # What is on disk is sound; the check says only that the run did not finish.
+    assert not list(out.glob("*.partial")) and [p.split(": ", 1)[1][:10] for p in check(out)] == ["incomplete"]
     stopped = _samples_by_index(out)
     config = load_config(cfg)
     report = generate(n, out, scenes=scenes, workers=1, seed=5, config=config, progress=False)
