@@ -165,8 +165,21 @@ def _hands(static: bool, model_complexity: int, min_detection: float, min_tracki
     with _quiet_native_stderr():
         graph = hands.Hands(static_image_mode=static, max_num_hands=1, model_complexity=model_complexity,
                             min_detection_confidence=min_detection, min_tracking_confidence=min_tracking)
-        graph.process(np.zeros((64, 64, 3), np.uint8))
+        graph.process(_BLANK)
     return graph
+
+
+_BLANK = np.zeros((64, 64, 3), np.uint8)
+
+
+def _restart(graph) -> None:
+    """A new video: no track carried over from the last one. `reset` restarts the graph, whose
+    models print again as they start, after it returns (while a video's first frame decoded,
+    `gesdata keypoints` printed two TFLite notices): a blank image waits for them, silenced,
+    and being without a hand it starts no track either."""
+    with _quiet_native_stderr():
+        graph.reset()
+        graph.process(_BLANK)
 
 
 _SWAP = {"Left": "right", "Right": "left"}
@@ -282,8 +295,7 @@ def extract_keypoints(frames: Iterable[np.ndarray | None], *, static: bool = Fal
     refine = static if refine is None else refine
     closer = _hands(True, model_complexity, min_detection, min_tracking) if zoom or refine or views > 1 else None
     if not static:
-        with _quiet_native_stderr():
-            hands.reset()  # a new video: no track carried over from the last one (restarts the graph)
+        _restart(hands)
     names = _SAME if mirrored else _SWAP
     px, z, det, side, score = [], [], [], [], []
     width = height = None

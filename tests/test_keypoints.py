@@ -187,6 +187,23 @@ def test_a_new_mediapipe_graph_prints_nothing(photos, capfd):
     assert capfd.readouterr().err == ""
 
 
+def test_a_video_read_with_a_restarted_graph_prints_nothing(photos, capfd):
+    """Each video restarts the tracking graph (`reset`), whose models again start in their own
+    threads and print: that came out while the first frame was still being decoded, and
+    `gesdata keypoints FRAMES_DIR` printed a TFLite "Feedback manager" notice."""
+    img = rgb(photos[0])
+
+    def decoded_slowly():      # a video's first frame takes a while to decode
+        time.sleep(0.5)
+        yield img
+        yield img
+
+    for _ in range(2):         # a new graph (a setting no other test uses), then the same one again
+        assert extract_keypoints(decoded_slowly(), min_detection=0.42).detected.all()
+    time.sleep(1.0)
+    assert capfd.readouterr().err == ""
+
+
 def test_handedness_is_the_persons_hand_on_unmirrored_images(photos):
     img = rgb(photos[0])
     plain = extract_keypoints([img], static=True)
