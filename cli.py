@@ -274,7 +274,8 @@ def keyframes(
     keypoint_source: str = typer.Option("gt", "--keypoints", help="With --eval: gt (exact landmarks) or mediapipe "
                                         "(MediaPipe on the decoded videos)."),
     max_keyframes: Optional[int] = typer.Option(None, "--max", help="At most this many keyframes (the number of "
-                                                "targets). With --eval: the sample's targets."),
+                                                "targets; the longest pauses), at least 1. Default: one per pause "
+                                                "found. With --eval: the sample's targets."),
     max_samples: Optional[int] = typer.Option(None, "--max-samples", help="With --eval: only the first N samples."),
     as_json: bool = typer.Option(False, "--json", help="Print the result as JSON (with --eval: every sample)."),
     no_zoom: bool = typer.Option(False, "--no-zoom", help=_NO_ZOOM_HELP),
@@ -286,6 +287,7 @@ def keyframes(
     from dataengine.errors import UserError
     if evaluate is not None and source is not None:
         raise UserError(f"give keypoints or a video ({source}) or --eval DATASET, not both")
+    KF.check_max_keyframes(max_keyframes)     # before MediaPipe spends its time on a video
     if evaluate is not None:
         report = KF.evaluate_keyframes(evaluate, keypoint_source, max_samples, zoom=not no_zoom,
                                        image_motion=not no_image_motion)

@@ -197,9 +197,16 @@ def select_keyframes(track: KeypointTrack, max_keyframes: int | None = None,
     return keyframes_in(track, find_pauses(track, cfg, frames), max_keyframes)
 
 
+def check_max_keyframes(max_keyframes: int | None, name: str = "--max") -> None:
+    """None: a keyframe for every pause found; a number: at least 1 (0 gave none, -1 one fewer)."""
+    if max_keyframes is not None and max_keyframes < 1:
+        raise UserError(f"{name} must be at least 1, got {max_keyframes}")
+
+
 def keyframes_in(track: KeypointTrack, pauses: list[tuple[int, int]], max_keyframes: int | None = None
                  ) -> list[int]:
     """The keyframe of each of `find_pauses`' pauses, the longest `max_keyframes` in time order."""
+    check_max_keyframes(max_keyframes)
     if max_keyframes is not None and len(pauses) > max_keyframes:
         longest = sorted(range(len(pauses)), key=lambda i: (-(pauses[i][1] - pauses[i][0]), i))[:max_keyframes]
         pauses = [pauses[i] for i in sorted(longest)]

@@ -10,6 +10,7 @@ import pytest
 from typer.testing import CliRunner
 
 from cli import gesdata
+from dataengine.errors import UserError
 from dataengine.keyframes import evaluate_keyframes, find_pauses, score_keyframes, select_keyframes
 from dataengine.keypoints import KeypointTrack
 from dataengine.trajectory import min_jerk
@@ -210,6 +211,17 @@ def test_keyframes_of_a_keypoints_file_and_a_hand_that_never_pauses(tmp_path):
     assert result.exit_code == 2
     assert one_error_line(result) == (f"error: {tmp_path / 'drift.json'}: the hand never pauses "
                                       f"(no keyframe in {len(track)} frame(s))")
+
+
+@pytest.mark.parametrize("n", [0, -1])
+def test_asking_for_fewer_than_one_keyframe_is_one_line(tmp_path, n):
+    """--max 0 said the hand never pauses, and --max -1 quietly dropped the last keyframe."""
+    track, _ = gesture_track(**THREE)
+    track.save(tmp_path / "kp.json")
+    result = runner.invoke(gesdata, ["keyframes", str(tmp_path / "kp.json"), "--max", str(n)])
+    assert result.exit_code == 2 and one_error_line(result) == f"error: --max must be at least 1, got {n}"
+    with pytest.raises(UserError, match=f"at least 1, got {n}"):
+        select_keyframes(track, n)
 
 
 @pytest.mark.parametrize("content", ['[1, 2]', '{"format": "gesvla-keypoints", "frames": 3}', "not json"])
