@@ -288,6 +288,7 @@ def keyframes(
     if evaluate is not None and source is not None:
         raise UserError(f"give keypoints or a video ({source}) or --eval DATASET, not both")
     KF.check_max_keyframes(max_keyframes)     # before MediaPipe spends its time on a video
+    KF.check_keypoint_source(keypoint_source)  # used only with --eval, but a typo is a typo
     if evaluate is not None:
         report = KF.evaluate_keyframes(evaluate, keypoint_source, max_samples, zoom=not no_zoom,
                                        image_motion=not no_image_motion)

@@ -227,6 +227,11 @@ def keyframes_in(track: KeypointTrack, pauses: list[tuple[int, int]], max_keyfra
 KEYPOINT_SOURCES = ("gt", "mediapipe")
 
 
+def check_keypoint_source(keypoints: str) -> None:
+    if keypoints not in KEYPOINT_SOURCES:
+        raise UserError(f"--keypoints must be one of {', '.join(KEYPOINT_SOURCES)}, got {keypoints!r}")
+
+
 def score_keyframes(keyframes: list[int], pauses: list[list[int]]) -> str:
     """'ok' when keyframe i lies in pause i for every target, else what went wrong."""
     if len(keyframes) < len(pauses):
@@ -245,8 +250,7 @@ def evaluate_keyframes(path, keypoints: str = "gt", max_samples: int | None = No
     video, as on a real one; `image_motion`: the frames fill in where MediaPipe lost the hand).
     A sample counts only if every keyframe falls in its own target's pause.
     """
-    if keypoints not in KEYPOINT_SOURCES:
-        raise UserError(f"--keypoints must be one of {', '.join(KEYPOINT_SOURCES)}, got {keypoints!r}")
+    check_keypoint_source(keypoints)
     if max_samples is not None and max_samples < 1:
         raise UserError(f"--max-samples must be at least 1, got {max_samples}")
     ds = open_dataset(path)

@@ -224,6 +224,15 @@ def test_asking_for_fewer_than_one_keyframe_is_one_line(tmp_path, n):
         select_keyframes(track, n)
 
 
+def test_an_unknown_keypoint_source_is_one_line_without_eval_too(tmp_path):
+    """Without --eval, --keypoints bogus was ignored and the keyframes printed."""
+    track, _ = gesture_track(**THREE)
+    track.save(tmp_path / "kp.json")
+    result = runner.invoke(gesdata, ["keyframes", str(tmp_path / "kp.json"), "--keypoints", "bogus"])
+    assert result.exit_code == 2
+    assert one_error_line(result) == "error: --keypoints must be one of gt, mediapipe, got 'bogus'"
+
+
 @pytest.mark.parametrize("content", ['[1, 2]', '{"format": "gesvla-keypoints", "frames": 3}', "not json"])
 def test_a_file_that_is_no_keypoints_file_is_one_line(tmp_path, content):
     path = tmp_path / "kp.json"
