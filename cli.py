@@ -78,6 +78,7 @@ def _parse_intrinsics(text: str | None):
 _NO_ZOOM_HELP = "MediaPipe on the whole frame only, without looking closer at crops where it finds no hand."
 _REFINE_HELP = ("Look again at a crop of three hand sizes around each hand found and keep those landmarks "
                 "(a second MediaPipe pass per frame; sharper than the palm detector's box on the whole frame).")
+_FPS_HELP = "Frame rate of a folder of frames or an image (default 30); a video plays at its own rate."
 _VIEWS_HELP = ("1, or 6: read each hand found also mirrored, turned 12 degrees either way and both, and take "
                "each landmark's median (test-time augmentation: up to five more MediaPipe passes per frame).")
 
@@ -246,7 +247,8 @@ def detect(
 @gesdata.command()
 @_user_errors
 def keypoints(
-    source: Path = typer.Argument(..., help="A video file, a folder of a video's frames (sorted by name), or an image."),
+    source: Path = typer.Argument(..., help="A video file, a folder of a video's frames (by name, 2.png before "
+                                  "10.png), or an image."),
     out: Path = typer.Option(..., "--out", help="Where to write the keypoints (JSON)."),
     static: Optional[bool] = typer.Option(None, "--static/--video", help="Detect on every frame on its own, or track "
                                           "across frames. Default: track for videos and folders, static for an image."),
@@ -255,13 +257,15 @@ def keypoints(
                                           "static mode, off when tracking (tracking already crops around the "
                                           "last frame's landmarks)."),
     views: int = typer.Option(1, "--views", help=_VIEWS_HELP),
+    fps: Optional[float] = typer.Option(None, "--fps", help=_FPS_HELP),
 ):
     """Hand keypoints with MediaPipe (optional extra `handpose`): 21 landmarks per frame, handedness, score."""
-    from dataengine.keypoints import keypoints_from_path
-    track = keypoints_from_path(source, static=static, zoom=not no_zoom, refine=refine, views=views)
+    from dataengine.keypoints import IMAGE_SUFFIXES, keypoints_from_path
+    track = keypoints_from_path(source, static=static, fps=fps, zoom=not no_zoom, refine=refine, views=views)
     track.save(out)
+    one_image = source.is_file() and source.suffix.lower() in IMAGE_SUFFIXES    # a rate means nothing there
     typer.echo(f"{out}: {int(track.detected.sum())} of {len(track)} frame(s) with a hand "
-               f"({track.width}x{track.height}, {track.fps:g} fps)")
+               f"({track.width}x{track.height}{'' if one_image else f', {track.fps:g} fps'})")
 
 
 @gesdata.command()
@@ -281,6 +285,8 @@ def keyframes(
     no_zoom: bool = typer.Option(False, "--no-zoom", help=_NO_ZOOM_HELP),
     no_image_motion: bool = typer.Option(False, "--no-image-motion", help="Pauses from the keypoints alone, not "
                                          "also from frame differences where MediaPipe lost the hand (video input)."),
+    fps: Optional[float] = typer.Option(None, "--fps", help=_FPS_HELP + " A keypoints file: its rate instead of "
+                                        "the one it was written with (a frame folder's was 30 unless given)."),
 ):
     """Keyframes where the hand pauses (the paper's S), or their accuracy on a dataset with --eval."""
     from dataengine import keyframes as KF
@@ -304,9 +310,12 @@ def keyframes(
         return
     if source is None:
         raise UserError("give keypoints (.json) or a video to select keyframes from, or --eval DATASET")
-    from dataengine.keypoints import KeypointTrack, keypoints_from_path, read_frames
+    from dataengine.keypoints import KeypointTrack, check_fps, keypoints_from_path, read_frames
+    check_fps(fps)
     is_track = source.suffix.lower() == ".json"
-    track = KeypointTrack.load(source) if is_track else keypoints_from_path(source, zoom=not no_zoom)
+    track = KeypointTrack.load(source) if is_track else keypoints_from_path(source, fps=fps, zoom=not no_zoom)
+    if is_track and fps is not None:
+        track.fps = fps
 
     # A second, streaming pass over the video for its motion (see select_keyframes).
     video = None if is_track or no_image_motion else read_frames(source)[0]

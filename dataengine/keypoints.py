@@ -20,6 +20,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import re
 import sys
 from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
@@ -355,26 +356,44 @@ def extract_keypoints(frames: Iterable[np.ndarray | None], *, static: bool = Fal
 
 # --- reading videos and frame folders ----------------------------------------------------------
 
-def read_frames(path: str | Path) -> tuple[Iterator[np.ndarray | None], float, bool]:
-    """RGB frames of a video file, an image folder (sorted by name) or one image.
+def read_frames(path: str | Path, fps: float | None = None) -> tuple[Iterator[np.ndarray | None], float, bool]:
+    """RGB frames of a video file, an image folder (in name order, numbers by value) or one image.
 
-    Returns (frames, fps, is_video): a folder is a video's frames at 30 fps unless told otherwise;
-    a single image is not a video. A frame that does not decode is yielded as None, so the rest of
-    the video still counts; a file that cannot be opened at all is a `UserError`.
+    Returns (frames, fps, is_video): a folder is a video's frames at `fps` (default 30); a single
+    image is not a video (its `fps` only fills the field); a video has its own rate, whatever
+    `fps` says. A frame that does not decode is yielded as None, so the rest of the video still
+    counts; a file that cannot be opened at all is a `UserError`.
     """
+    check_fps(fps)
     path = Path(path)
     if not path.exists():
         raise UserError(f"{path}: no such file or folder")
     if path.is_dir():
-        files = sorted(p for p in path.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+        files = sorted((p for p in path.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES), key=_name_order)
         if not files:
             raise UserError(f"{path}: no images ({', '.join(IMAGE_SUFFIXES)}) in this folder")
-        return _images(files), 30.0, True
+        return _images(files), fps or 30.0, True
     if path.suffix.lower() in IMAGE_SUFFIXES:
         if cv2.imread(str(path)) is None:
             raise UserError(f"{path}: not a readable image")
-        return _images([path]), 30.0, False
-    return _video(path)
+        return _images([path]), fps or 30.0, False
+    frames, rate, _ = _video(path)
+    if fps is not None and fps != rate:
+        log.warning(f"{path}: a video plays at its own rate, {rate:g} fps (--fps is for frame folders and images)")
+    return frames, rate, True
+
+
+def check_fps(fps: float | None) -> None:
+    """A frame rate given for frames that carry none: None (the default) or more than 0."""
+    if fps is not None and not fps > 0:
+        raise UserError(f"--fps must be more than 0, got {fps:g}")
+
+
+def _name_order(path: Path) -> tuple:
+    """Numbers in a name compare by value, so ffmpeg's %d frames (1.png ... 10.png) keep their
+    order; the name itself breaks ties (01.png, 1.png). Too small a need for the natsort package."""
+    parts = re.split(r"(\d+)", path.name)
+    return [int(t) if t.isdecimal() else t for t in parts], path.name
 
 
 def _images(files: list[Path]) -> Iterator[np.ndarray | None]:
@@ -413,12 +432,14 @@ def _video(path: Path) -> tuple[Iterator[np.ndarray | None], float, bool]:
     return frames(), fps, True
 
 
-def keypoints_from_path(path: str | Path, static: bool | None = None, **options) -> KeypointTrack:
+def keypoints_from_path(path: str | Path, static: bool | None = None, fps: float | None = None, **options
+                        ) -> KeypointTrack:
     """`extract_keypoints` on a video, a frame folder or an image; a file without any hand is an error.
 
     Video mode for videos and frame folders, static for a single image, unless `static` says.
+    `fps`: a frame folder's rate (`read_frames`).
     """
-    frames, fps, is_video = read_frames(path)
+    frames, fps, is_video = read_frames(path, fps)
     track = extract_keypoints(frames, static=not is_video if static is None else static, fps=fps,
                               origin=str(path), **options)
     if not track.detected.any():

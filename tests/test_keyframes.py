@@ -224,6 +224,16 @@ def test_asking_for_fewer_than_one_keyframe_is_one_line(tmp_path, n):
         select_keyframes(track, n)
 
 
+def test_fps_gives_a_keypoints_file_its_rate(tmp_path):
+    """A file written from a frame folder at the assumed 30 fps, really 60: its first stop of 8
+    frames lasts 0.13 s, shorter than a pause."""
+    track, truth = gesture_track(stops=[(400, 500), (700, 420)], pauses=[8, 20], moves=[20, 16])
+    track.save(tmp_path / "kp.json")
+    for fps, expected in ((30, truth), (60, truth[1:])):
+        result = runner.invoke(gesdata, ["keyframes", str(tmp_path / "kp.json"), "--fps", str(fps), "--json"])
+        assert result.exit_code == 0 and in_order(json.loads(result.output)["keyframes"], expected), result.output
+
+
 def test_an_unknown_keypoint_source_is_one_line_without_eval_too(tmp_path):
     """Without --eval, --keypoints bogus was ignored and the keyframes printed."""
     track, _ = gesture_track(**THREE)

@@ -15,8 +15,8 @@ from typer.testing import CliRunner
 
 from cli import gesdata
 from dataengine.errors import UserError
-from dataengine.keypoints import (EXTRA_VIEWS, KeypointTrack, extract_keypoints, keypoints_from_path, read_view,
-                                  refine_box, zoom_boxes)
+from dataengine.keypoints import (EXTRA_VIEWS, KeypointTrack, extract_keypoints, keypoints_from_path, read_frames,
+                                  read_view, refine_box, zoom_boxes)
 from schemas import landmarks as LM
 from shared_data import needs_mediapipe, shared_path
 from test_cli import one_error_line
@@ -238,7 +238,7 @@ def test_keypoints_file_round_trips(photos, tmp_path):
 def test_keypoints_command_writes_the_track(photos, tmp_path):
     result = runner.invoke(gesdata, ["keypoints", str(photos[0]), "--out", str(tmp_path / "kp.json")])
     assert result.exit_code == 0, result.stderr
-    assert "1 of 1 frame(s) with a hand" in result.output
+    assert "1 of 1 frame(s) with a hand" in result.output and "fps" not in result.output   # no rate for one image
     assert KeypointTrack.load(tmp_path / "kp.json").detected.tolist() == [True]
 
 
@@ -265,6 +265,28 @@ def test_an_unreadable_frame_keeps_its_place_in_the_video(photos, tmp_path):
     (tmp_path / "frame1.png").write_bytes(b"not a png")
     track = keypoints_from_path(tmp_path)
     assert track.detected.tolist() == [True, False, True]
+
+
+def test_a_folders_frames_are_read_in_numeric_order(tmp_path):
+    """ffmpeg's %d names: 1.png ... 12.png were read 1, 10, 11, 12, 2, ... as text."""
+    for k in range(1, 13):
+        cv2.imwrite(str(tmp_path / f"{k}.png"), np.full((4, 6, 3), k, np.uint8))
+    frames, fps, is_video = read_frames(tmp_path)
+    assert [int(f[0, 0, 0]) for f in frames] == list(range(1, 13)) and (fps, is_video) == (30, True)
+
+
+def test_fps_sets_the_rate_of_a_frame_folder_and_is_refused_at_zero(tmp_path):
+    cv2.imwrite(str(tmp_path / "a.png"), np.zeros((4, 6, 3), np.uint8))
+    assert read_frames(tmp_path, fps=12.5)[1] == 12.5
+    for args, fps in ((["keypoints", "--out", str(tmp_path / "kp.json")], "0"), (["keyframes"], "-2")):
+        result = runner.invoke(gesdata, [*args, str(tmp_path), "--fps", fps])
+        assert result.exit_code == 2 and one_error_line(result) == f"error: --fps must be more than 0, got {fps}"
+
+
+def test_a_video_keeps_its_own_rate_whatever_fps_says(tmp_path, caplog):
+    video = write_video(tmp_path / "v.mp4", [np.zeros((16, 16, 3), np.uint8)] * 3, fps=25)
+    assert read_frames(video, fps=12)[1] == 25
+    assert "its own rate, 25 fps (--fps is for frame folders and images)" in caplog.text
 
 
 def test_frames_of_different_sizes_are_refused():
