@@ -348,7 +348,8 @@ def extract_keypoints(frames: Iterable[np.ndarray | None], *, static: bool = Fal
         side.append(names.get(cls.label, ""))
         score.append(cls.score)
     if width is None:
-        raise UserError(f"{origin or 'frames'}: no frame could be read")
+        raise UserError(f"{origin or 'frames'}: " + (f"none of its {len(det)} frames could be read" if det
+                                                     else "has no frames"))
     return KeypointTrack(np.array(px, np.float32), np.array(z, np.float32), np.array(det, bool),
                          np.array(side, dtype="<U5"), np.array(score, np.float32), width, height, float(fps),
                          "mediapipe", origin)
@@ -410,9 +411,13 @@ def _video(path: Path) -> tuple[Iterator[np.ndarray | None], float, bool]:
     import av
     try:
         container = av.open(str(path))
-        stream = container.streams.video[0]
-    except (av.error.FFmpegError, IndexError, UnicodeDecodeError) as e:
+    except (av.error.FFmpegError, UnicodeDecodeError) as e:
         raise UserError(f"{path}: cannot decode as a video ({e})") from None
+    if not container.streams.video:    # audio only, or nothing (an mp4 written without frames keeps no stream)
+        has = " and ".join(sorted({s.type for s in container.streams}))
+        container.close()
+        raise UserError(f"{path}: has no video stream ({'only ' + has if has else 'no streams at all'})")
+    stream = container.streams.video[0]
     fps = float(stream.average_rate or stream.guessed_rate or 30)
 
     def frames():

@@ -250,6 +250,37 @@ def test_an_undecodable_video_is_one_line(tmp_path):
     assert not (tmp_path / "kp.json").exists()
 
 
+def write_audio(path):
+    with av.open(str(path), "w") as c:
+        s = c.add_stream("aac", rate=8000)
+        tone = av.AudioFrame.from_ndarray(np.zeros((1, 1024), np.float32), format="fltp", layout="mono")
+        tone.sample_rate = 8000
+        for p in [*s.encode(tone), *s.encode()]:
+            c.mux(p)
+    return path
+
+
+def test_a_file_without_a_video_stream_is_one_line_that_says_so(tmp_path):
+    """An audio-only .mp4 and one without any stream (what a video of no frames is written as)
+    said `cannot decode as a video (tuple index out of range)`."""
+    with av.open(str(tmp_path / "empty.mp4"), "w") as c:
+        s = c.add_stream("libx264", rate=30)
+        s.width = s.height = 16
+        c.start_encoding()
+    for name, why in (("speech.mp4", "only audio"), ("empty.mp4", "no streams at all")):
+        path = write_audio(tmp_path / name) if name == "speech.mp4" else tmp_path / name
+        result = runner.invoke(gesdata, ["keypoints", str(path), "--out", str(tmp_path / "kp.json")])
+        assert result.exit_code == 2 and one_error_line(result) == f"error: {path}: has no video stream ({why})"
+
+
+def test_frames_that_are_not_there_are_one_line():
+    needs_mediapipe()
+    with pytest.raises(UserError, match="^a video: has no frames$"):
+        extract_keypoints([], origin="a video")
+    with pytest.raises(UserError, match="^a video: none of its 2 frames could be read$"):
+        extract_keypoints([None, None], origin="a video")
+
+
 def test_a_video_without_a_hand_is_one_line(tmp_path):
     needs_mediapipe()
     video = write_video(tmp_path / "table.mp4", [np.full((120, 160, 3), 90, np.uint8)] * 5)
