@@ -262,6 +262,10 @@ def evaluate_keyframes(path, keypoints: str = "gt", max_samples: int | None = No
             if keypoints == "gt":
                 track = KeypointTrack.from_sample(s)
             else:
+                if not s.video:
+                    raise UserError(f"{path}: sample {s.label['sample_index']} has no video (the dataset was made "
+                                    "with --no-video); --eval with --keypoints mediapipe needs a dataset generated "
+                                    "with video")
                 video = s.frames()
                 t0 = time.perf_counter()
                 track = extract_keypoints(video, fps=s.label["fps"], zoom=zoom,

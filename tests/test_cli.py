@@ -307,12 +307,17 @@ def test_a_scene_warning_is_given_once_whatever_the_worker_count(tmp_path):
     assert result.stderr.count("depth is 8-bit, treated as relative units") == 1, result.stderr
 
 
-def test_a_video_of_a_dataset_without_videos_says_so(tmp_path):
+def test_the_video_tools_on_a_dataset_without_videos_say_so(tmp_path):
     scenes = make_scenes(tmp_path / "rgbd", n=1)
     assert run(*generate_args(scenes, tmp_path / "out", n=1), "--no-video").exit_code == 0
     result = run("inspect", tmp_path / "out", "--video", tmp_path / "v.mp4")
     assert result.exit_code == 2 and "made with --no-video); --sheet draws its keyframes" in one_error_line(result)
     assert not (tmp_path / "v.mp4").exists()
+    # It said "sample 0 has no video (made with --no-video); use keyframe_images()": no folder, a Python hint.
+    result = run("keyframes", "--eval", tmp_path / "out", "--keypoints", "mediapipe")
+    assert result.exit_code == 2 and one_error_line(result) == (
+        f"error: {tmp_path / 'out'}: sample 0 has no video (the dataset was made with --no-video); "
+        "--eval with --keypoints mediapipe needs a dataset generated with video")
 
 
 def test_a_bad_detect_mode_is_refused_with_the_built_in_scenes_too(tmp_path):
