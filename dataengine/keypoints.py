@@ -42,6 +42,10 @@ INSTALL_HINT = ("MediaPipe (the [handpose] extra) is not installed: run `make ha
                 "README section 'Installing the [handpose] extra'")
 
 
+# Why frames of other sizes are refused: a track has one width and height (its file too).
+ONE_SIZE = "(frames of one video share one size; run images of other sizes on their own)"
+
+
 class HandNotFound(UserError):
     """MediaPipe found no hand where one was needed. Inside `generate`: skip the sample, count it."""
 
@@ -306,9 +310,11 @@ def extract_keypoints(frames: Iterable[np.ndarray | None], *, static: bool = Fal
         if img is not None:
             if width is None:
                 height, width = img.shape[:2]
-            if img.ndim != 3 or img.shape[2] != 3 or img.shape[:2] != (height, width):
-                raise UserError(f"{origin or 'frames'}: frame {k} is {img.shape}, expected {height}x{width}x3 "
-                                "(frames of one video share one size; run images of other sizes on their own)")
+            if img.ndim != 3 or img.shape[2] != 3:
+                raise UserError(f"{origin or 'frames'}: frame {k} is not RGB (shape {img.shape})")
+            if img.shape[:2] != (height, width):
+                raise UserError(f"{origin or 'frames'}: frame {k} is {img.shape[1]}x{img.shape[0]}, the first "
+                                f"{width}x{height} {ONE_SIZE}")
             img = np.ascontiguousarray(img, dtype=np.uint8)
             with _quiet_native_stderr():
                 found = _first_hand(hands.process(img))
@@ -398,13 +404,18 @@ def _name_order(path: Path) -> tuple:
 
 
 def _images(files: list[Path]) -> Iterator[np.ndarray | None]:
+    first = None
     for f in files:
         img = cv2.imread(str(f), cv2.IMREAD_COLOR)
         if img is None:
             log.warning(f"{f}: not a readable image; counted as a frame without a hand")
             yield None
-        else:
-            yield img[:, :, ::-1]
+            continue
+        first = first or (f, img.shape)
+        if img.shape != first[1]:       # named here: `extract_keypoints` sees only arrays
+            (h, w, _), (fh, fw, _) = img.shape, first[1]
+            raise UserError(f"{f}: is {w}x{h}, the folder's first image {first[0].name} {fw}x{fh} {ONE_SIZE}")
+        yield img[:, :, ::-1]
 
 
 def _video(path: Path) -> tuple[Iterator[np.ndarray | None], float, bool]:

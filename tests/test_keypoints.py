@@ -320,11 +320,23 @@ def test_a_video_keeps_its_own_rate_whatever_fps_says(tmp_path, caplog):
     assert "its own rate, 25 fps (--fps is for frame folders and images)" in caplog.text
 
 
-def test_frames_of_different_sizes_are_refused():
+def test_frames_of_different_sizes_are_refused_in_width_x_height():
     needs_mediapipe()
     frames = [np.zeros((60, 80, 3), np.uint8), np.zeros((40, 80, 3), np.uint8)]
-    with pytest.raises(UserError, match="mixed: frame 1 is"):
+    with pytest.raises(UserError, match="^mixed: frame 1 is 80x40, the first 80x60 "):
         extract_keypoints(frames, origin="mixed")
+    with pytest.raises(UserError, match=r"^mixed: frame 0 is not RGB \(shape \(60, 80\)\)$"):
+        extract_keypoints([frames[0][..., 0]], origin="mixed")
+
+
+def test_an_image_of_another_size_in_a_folder_is_named(tmp_path):
+    """It said `frame 1 is (514, 384, 3), expected 384x512x3`: no file, and sizes two ways."""
+    needs_mediapipe()
+    cv2.imwrite(str(tmp_path / "a.png"), np.zeros((60, 80, 3), np.uint8))
+    cv2.imwrite(str(tmp_path / "b.png"), np.zeros((40, 80, 3), np.uint8))
+    result = runner.invoke(gesdata, ["keypoints", str(tmp_path), "--out", str(tmp_path / "kp.json")])
+    assert result.exit_code == 2 and one_error_line(result).startswith(
+        f"error: {tmp_path / 'b.png'}: is 80x40, the folder's first image a.png 80x60 ")
 
 
 def test_without_mediapipe_the_command_says_how_to_install_it(tmp_path, monkeypatch):
