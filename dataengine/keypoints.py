@@ -278,8 +278,9 @@ def extract_keypoints(frames: Iterable[np.ndarray | None], *, static: bool = Fal
 
     `zoom`: MediaPipe's palm detector sees the whole frame letterboxed to 192x192, where a hand at
     arm's length from a table camera is some 25 pixels and often missed. When the whole frame
-    gives no hand, the detector looks again at square crops (`zoom_boxes`: around the last hand,
-    then tiles of the short side), and the first crop with a hand gives the frame's landmarks.
+    gives no hand, the detector looks again at square crops (`zoom_boxes`: in video mode around
+    the last hand, then tiles of the short side), and the first crop with a hand gives the
+    frame's landmarks.
     On 360 rendered keyframes (README, "Hand pose"): 69 % found without zoom, 91 % with.
 
     `refine`: the landmark model reads the hand from a box the palm detector drew on that same
@@ -320,7 +321,8 @@ def extract_keypoints(frames: Iterable[np.ndarray | None], *, static: bool = Fal
                 found = _first_hand(hands.process(img))
             box = (0, 0, width, height)
             if found is None and zoom:
-                for x0, y0, s in zoom_boxes(width, height, last):
+                # Static: nothing from the image before, so an image reads the same whatever its neighbours.
+                for x0, y0, s in zoom_boxes(width, height, None if static else last):
                     with _quiet_native_stderr():
                         found = _first_hand(closer.process(np.ascontiguousarray(img[y0:y0 + s, x0:x0 + s])))
                     if found is not None:

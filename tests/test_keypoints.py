@@ -65,22 +65,31 @@ def test_mediapipe_finds_the_hands_on_the_shared_photos(photos):
     assert found >= 10, f"MediaPipe found hands on {found} of {len(photos)} photos (11 expected)"
 
 
+def small_hand_in_a_large_frame(img, hand_px=90):
+    """The photo shrunk until its hand is `hand_px` across, at the bottom right of a grey 1280x720
+    frame (a person at arm's length from a table camera); with the factor and offset used."""
+    base = extract_keypoints([img], static=True, zoom=False)
+    if not base.detected[0]:
+        return None
+    f = min(hand_px / LM.hand_size(base.pixels[0]), 500 / max(img.shape[:2]))
+    small = cv2.resize(img, None, fx=f, fy=f, interpolation=cv2.INTER_AREA)
+    h, w = small.shape[:2]
+    canvas = np.full((720, 1280, 3), 128, np.uint8)
+    x0, y0 = 1000 - w // 2, 720 - h
+    canvas[y0:, x0:x0 + w] = small
+    return canvas, base, f, (x0, y0)
+
+
 def test_zoom_finds_small_hands_in_a_large_frame_at_the_right_pixels(photos):
     """A hand of ~90 px in a 1280x720 frame (a person at arm's length from a table camera) is
     mostly missed by the palm detector on the whole frame; the zoomed crops find it, and their
     landmarks land where the photo's own landmarks, scaled and moved, say they are."""
     full = zoomed = 0
     for p in photos:
-        img = rgb(p)
-        base = extract_keypoints([img], static=True, zoom=False)
-        if not base.detected[0]:
+        made = small_hand_in_a_large_frame(rgb(p))
+        if made is None:
             continue
-        f = min(90 / LM.hand_size(base.pixels[0]), 500 / max(img.shape[:2]))
-        small = cv2.resize(img, None, fx=f, fy=f, interpolation=cv2.INTER_AREA)
-        h, w = small.shape[:2]
-        canvas = np.full((720, 1280, 3), 128, np.uint8)
-        x0, y0 = 1000 - w // 2, 720 - h
-        canvas[y0:, x0:x0 + w] = small
+        canvas, base, f, (x0, y0) = made
         full += extract_keypoints([canvas], static=True, zoom=False).detected[0]
         track = extract_keypoints([canvas], static=True)
         if track.detected[0]:
@@ -89,6 +98,22 @@ def test_zoom_finds_small_hands_in_a_large_frame_at_the_right_pixels(photos):
             assert np.median(err) < 4, p.name
             assert abs(track.rel_z[0, LM.WRIST]) < 1e-3
     assert zoomed >= full + 4, f"zoom found {zoomed} hands, the whole frame {full}"
+
+
+def test_static_mode_reads_an_image_the_same_alone_and_after_another(photos):
+    """Static mode carried the last image's hand over as its first zoomed crop, so a keyframe
+    read 4.6 px from the exact landmarks in a `realism` batch and 5.3 px alone."""
+    compared = 0
+    for p in photos:
+        made = small_hand_in_a_large_frame(rgb(p))
+        if made is None or extract_keypoints([made[0]], static=True, zoom=False).detected[0]:
+            continue        # only hands the whole frame misses are zoomed into
+        canvas = made[0]
+        alone = extract_keypoints([canvas], static=True)
+        after = extract_keypoints([np.roll(canvas, -40, axis=1), canvas], static=True)
+        np.testing.assert_array_equal(after.pixels[1], alone.pixels[0], err_msg=p.name)
+        compared += alone.detected[0]
+    assert compared >= 3
 
 
 def test_refining_brings_a_small_hand_closer_to_its_landmarks_at_full_size(photos):
