@@ -197,9 +197,16 @@ def select_keyframes(track: KeypointTrack, max_keyframes: int | None = None,
     return keyframes_in(track, find_pauses(track, cfg, frames), max_keyframes)
 
 
+def check_max_keyframes(max_keyframes: int | None, name: str = "--max") -> None:
+    """None: a keyframe for every pause found; a number: at least 1 (0 gave none, -1 one fewer)."""
+    if max_keyframes is not None and max_keyframes < 1:
+        raise UserError(f"{name} must be at least 1, got {max_keyframes}")
+
+
 def keyframes_in(track: KeypointTrack, pauses: list[tuple[int, int]], max_keyframes: int | None = None
                  ) -> list[int]:
     """The keyframe of each of `find_pauses`' pauses, the longest `max_keyframes` in time order."""
+    check_max_keyframes(max_keyframes)
     if max_keyframes is not None and len(pauses) > max_keyframes:
         longest = sorted(range(len(pauses)), key=lambda i: (-(pauses[i][1] - pauses[i][0]), i))[:max_keyframes]
         pauses = [pauses[i] for i in sorted(longest)]
@@ -220,6 +227,11 @@ def keyframes_in(track: KeypointTrack, pauses: list[tuple[int, int]], max_keyfra
 KEYPOINT_SOURCES = ("gt", "mediapipe")
 
 
+def check_keypoint_source(keypoints: str) -> None:
+    if keypoints not in KEYPOINT_SOURCES:
+        raise UserError(f"--keypoints must be one of {', '.join(KEYPOINT_SOURCES)}, got {keypoints!r}")
+
+
 def score_keyframes(keyframes: list[int], pauses: list[list[int]]) -> str:
     """'ok' when keyframe i lies in pause i for every target, else what went wrong."""
     if len(keyframes) < len(pauses):
@@ -238,8 +250,7 @@ def evaluate_keyframes(path, keypoints: str = "gt", max_samples: int | None = No
     video, as on a real one; `image_motion`: the frames fill in where MediaPipe lost the hand).
     A sample counts only if every keyframe falls in its own target's pause.
     """
-    if keypoints not in KEYPOINT_SOURCES:
-        raise UserError(f"--keypoints must be one of {', '.join(KEYPOINT_SOURCES)}, got {keypoints!r}")
+    check_keypoint_source(keypoints)
     if max_samples is not None and max_samples < 1:
         raise UserError(f"--max-samples must be at least 1, got {max_samples}")
     ds = open_dataset(path)
@@ -251,6 +262,10 @@ def evaluate_keyframes(path, keypoints: str = "gt", max_samples: int | None = No
             if keypoints == "gt":
                 track = KeypointTrack.from_sample(s)
             else:
+                if not s.video:
+                    raise UserError(f"{path}: sample {s.label['sample_index']} has no video (the dataset was made "
+                                    "with --no-video); --eval with --keypoints mediapipe needs a dataset generated "
+                                    "with video")
                 video = s.frames()
                 t0 = time.perf_counter()
                 track = extract_keypoints(video, fps=s.label["fps"], zoom=zoom,

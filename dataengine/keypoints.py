@@ -20,6 +20,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import re
 import sys
 from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
@@ -39,6 +40,10 @@ FILE_FORMAT = "gesvla-keypoints"   # what `gesdata keypoints` writes
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
 INSTALL_HINT = ("MediaPipe (the [handpose] extra) is not installed: run `make handpose`, or see the "
                 "README section 'Installing the [handpose] extra'")
+
+
+# Why frames of other sizes are refused: a track has one width and height (its file too).
+ONE_SIZE = "(frames of one video share one size; run images of other sizes on their own)"
 
 
 class HandNotFound(UserError):
@@ -165,8 +170,21 @@ def _hands(static: bool, model_complexity: int, min_detection: float, min_tracki
     with _quiet_native_stderr():
         graph = hands.Hands(static_image_mode=static, max_num_hands=1, model_complexity=model_complexity,
                             min_detection_confidence=min_detection, min_tracking_confidence=min_tracking)
-        graph.process(np.zeros((64, 64, 3), np.uint8))
+        graph.process(_BLANK)
     return graph
+
+
+_BLANK = np.zeros((64, 64, 3), np.uint8)
+
+
+def _restart(graph) -> None:
+    """A new video: no track carried over from the last one. `reset` restarts the graph, whose
+    models print again as they start, after it returns (while a video's first frame decoded,
+    `gesdata keypoints` printed two TFLite notices): a blank image waits for them, silenced,
+    and being without a hand it starts no track either."""
+    with _quiet_native_stderr():
+        graph.reset()
+        graph.process(_BLANK)
 
 
 _SWAP = {"Left": "right", "Right": "left"}
@@ -260,8 +278,9 @@ def extract_keypoints(frames: Iterable[np.ndarray | None], *, static: bool = Fal
 
     `zoom`: MediaPipe's palm detector sees the whole frame letterboxed to 192x192, where a hand at
     arm's length from a table camera is some 25 pixels and often missed. When the whole frame
-    gives no hand, the detector looks again at square crops (`zoom_boxes`: around the last hand,
-    then tiles of the short side), and the first crop with a hand gives the frame's landmarks.
+    gives no hand, the detector looks again at square crops (`zoom_boxes`: in video mode around
+    the last hand, then tiles of the short side), and the first crop with a hand gives the
+    frame's landmarks.
     On 360 rendered keyframes (README, "Hand pose"): 69 % found without zoom, 91 % with.
 
     `refine`: the landmark model reads the hand from a box the palm detector drew on that same
@@ -282,8 +301,7 @@ def extract_keypoints(frames: Iterable[np.ndarray | None], *, static: bool = Fal
     refine = static if refine is None else refine
     closer = _hands(True, model_complexity, min_detection, min_tracking) if zoom or refine or views > 1 else None
     if not static:
-        with _quiet_native_stderr():
-            hands.reset()  # a new video: no track carried over from the last one (restarts the graph)
+        _restart(hands)
     names = _SAME if mirrored else _SWAP
     px, z, det, side, score = [], [], [], [], []
     width = height = None
@@ -293,15 +311,18 @@ def extract_keypoints(frames: Iterable[np.ndarray | None], *, static: bool = Fal
         if img is not None:
             if width is None:
                 height, width = img.shape[:2]
-            if img.ndim != 3 or img.shape[2] != 3 or img.shape[:2] != (height, width):
-                raise UserError(f"{origin or 'frames'}: frame {k} is {img.shape}, expected {height}x{width}x3 "
-                                "(frames of one video share one size; run images of other sizes on their own)")
+            if img.ndim != 3 or img.shape[2] != 3:
+                raise UserError(f"{origin or 'frames'}: frame {k} is not RGB (shape {img.shape})")
+            if img.shape[:2] != (height, width):
+                raise UserError(f"{origin or 'frames'}: frame {k} is {img.shape[1]}x{img.shape[0]}, the first "
+                                f"{width}x{height} {ONE_SIZE}")
             img = np.ascontiguousarray(img, dtype=np.uint8)
             with _quiet_native_stderr():
                 found = _first_hand(hands.process(img))
             box = (0, 0, width, height)
             if found is None and zoom:
-                for x0, y0, s in zoom_boxes(width, height, last):
+                # Static: nothing from the image before, so an image reads the same whatever its neighbours.
+                for x0, y0, s in zoom_boxes(width, height, None if static else last):
                     with _quiet_native_stderr():
                         found = _first_hand(closer.process(np.ascontiguousarray(img[y0:y0 + s, x0:x0 + s])))
                     if found is not None:
@@ -335,7 +356,8 @@ def extract_keypoints(frames: Iterable[np.ndarray | None], *, static: bool = Fal
         side.append(names.get(cls.label, ""))
         score.append(cls.score)
     if width is None:
-        raise UserError(f"{origin or 'frames'}: no frame could be read")
+        raise UserError(f"{origin or 'frames'}: " + (f"none of its {len(det)} frames could be read" if det
+                                                     else "has no frames"))
     return KeypointTrack(np.array(px, np.float32), np.array(z, np.float32), np.array(det, bool),
                          np.array(side, dtype="<U5"), np.array(score, np.float32), width, height, float(fps),
                          "mediapipe", origin)
@@ -343,45 +365,72 @@ def extract_keypoints(frames: Iterable[np.ndarray | None], *, static: bool = Fal
 
 # --- reading videos and frame folders ----------------------------------------------------------
 
-def read_frames(path: str | Path) -> tuple[Iterator[np.ndarray | None], float, bool]:
-    """RGB frames of a video file, an image folder (sorted by name) or one image.
+def read_frames(path: str | Path, fps: float | None = None) -> tuple[Iterator[np.ndarray | None], float, bool]:
+    """RGB frames of a video file, an image folder (in name order, numbers by value) or one image.
 
-    Returns (frames, fps, is_video): a folder is a video's frames at 30 fps unless told otherwise;
-    a single image is not a video. A frame that does not decode is yielded as None, so the rest of
-    the video still counts; a file that cannot be opened at all is a `UserError`.
+    Returns (frames, fps, is_video): a folder is a video's frames at `fps` (default 30); a single
+    image is not a video (its `fps` only fills the field); a video has its own rate, whatever
+    `fps` says. A frame that does not decode is yielded as None, so the rest of the video still
+    counts; a file that cannot be opened at all is a `UserError`.
     """
+    check_fps(fps)
     path = Path(path)
     if not path.exists():
         raise UserError(f"{path}: no such file or folder")
     if path.is_dir():
-        files = sorted(p for p in path.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+        files = sorted((p for p in path.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES), key=_name_order)
         if not files:
             raise UserError(f"{path}: no images ({', '.join(IMAGE_SUFFIXES)}) in this folder")
-        return _images(files), 30.0, True
+        return _images(files), fps or 30.0, True
     if path.suffix.lower() in IMAGE_SUFFIXES:
         if cv2.imread(str(path)) is None:
             raise UserError(f"{path}: not a readable image")
-        return _images([path]), 30.0, False
-    return _video(path)
+        return _images([path]), fps or 30.0, False
+    frames, rate, _ = _video(path)
+    if fps is not None and fps != rate:
+        log.warning(f"{path}: a video plays at its own rate, {rate:g} fps (--fps is for frame folders and images)")
+    return frames, rate, True
+
+
+def check_fps(fps: float | None) -> None:
+    """A frame rate given for frames that carry none: None (the default) or more than 0."""
+    if fps is not None and not fps > 0:
+        raise UserError(f"--fps must be more than 0, got {fps:g}")
+
+
+def _name_order(path: Path) -> tuple:
+    """Numbers in a name compare by value, so ffmpeg's %d frames (1.png ... 10.png) keep their
+    order; the name itself breaks ties (01.png, 1.png). Too small a need for the natsort package."""
+    parts = re.split(r"(\d+)", path.name)
+    return [int(t) if t.isdecimal() else t for t in parts], path.name
 
 
 def _images(files: list[Path]) -> Iterator[np.ndarray | None]:
+    first = None
     for f in files:
         img = cv2.imread(str(f), cv2.IMREAD_COLOR)
         if img is None:
             log.warning(f"{f}: not a readable image; counted as a frame without a hand")
             yield None
-        else:
-            yield img[:, :, ::-1]
+            continue
+        first = first or (f, img.shape)
+        if img.shape != first[1]:       # named here: `extract_keypoints` sees only arrays
+            (h, w, _), (fh, fw, _) = img.shape, first[1]
+            raise UserError(f"{f}: is {w}x{h}, the folder's first image {first[0].name} {fw}x{fh} {ONE_SIZE}")
+        yield img[:, :, ::-1]
 
 
 def _video(path: Path) -> tuple[Iterator[np.ndarray | None], float, bool]:
     import av
     try:
         container = av.open(str(path))
-        stream = container.streams.video[0]
-    except (av.error.FFmpegError, IndexError, UnicodeDecodeError) as e:
+    except (av.error.FFmpegError, UnicodeDecodeError) as e:
         raise UserError(f"{path}: cannot decode as a video ({e})") from None
+    if not container.streams.video:    # audio only, or nothing (an mp4 written without frames keeps no stream)
+        has = " and ".join(sorted({s.type for s in container.streams}))
+        container.close()
+        raise UserError(f"{path}: has no video stream ({'only ' + has if has else 'no streams at all'})")
+    stream = container.streams.video[0]
     fps = float(stream.average_rate or stream.guessed_rate or 30)
 
     def frames():
@@ -401,12 +450,14 @@ def _video(path: Path) -> tuple[Iterator[np.ndarray | None], float, bool]:
     return frames(), fps, True
 
 
-def keypoints_from_path(path: str | Path, static: bool | None = None, **options) -> KeypointTrack:
+def keypoints_from_path(path: str | Path, static: bool | None = None, fps: float | None = None, **options
+                        ) -> KeypointTrack:
     """`extract_keypoints` on a video, a frame folder or an image; a file without any hand is an error.
 
     Video mode for videos and frame folders, static for a single image, unless `static` says.
+    `fps`: a frame folder's rate (`read_frames`).
     """
-    frames, fps, is_video = read_frames(path)
+    frames, fps, is_video = read_frames(path, fps)
     track = extract_keypoints(frames, static=not is_video if static is None else static, fps=fps,
                               origin=str(path), **options)
     if not track.detected.any():

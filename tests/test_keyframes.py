@@ -10,6 +10,7 @@ import pytest
 from typer.testing import CliRunner
 
 from cli import gesdata
+from dataengine.errors import UserError
 from dataengine.keyframes import evaluate_keyframes, find_pauses, score_keyframes, select_keyframes
 from dataengine.keypoints import KeypointTrack
 from dataengine.trajectory import min_jerk
@@ -210,6 +211,36 @@ def test_keyframes_of_a_keypoints_file_and_a_hand_that_never_pauses(tmp_path):
     assert result.exit_code == 2
     assert one_error_line(result) == (f"error: {tmp_path / 'drift.json'}: the hand never pauses "
                                       f"(no keyframe in {len(track)} frame(s))")
+
+
+@pytest.mark.parametrize("n", [0, -1])
+def test_asking_for_fewer_than_one_keyframe_is_one_line(tmp_path, n):
+    """--max 0 said the hand never pauses, and --max -1 quietly dropped the last keyframe."""
+    track, _ = gesture_track(**THREE)
+    track.save(tmp_path / "kp.json")
+    result = runner.invoke(gesdata, ["keyframes", str(tmp_path / "kp.json"), "--max", str(n)])
+    assert result.exit_code == 2 and one_error_line(result) == f"error: --max must be at least 1, got {n}"
+    with pytest.raises(UserError, match=f"at least 1, got {n}"):
+        select_keyframes(track, n)
+
+
+def test_fps_gives_a_keypoints_file_its_rate(tmp_path):
+    """A file written from a frame folder at the assumed 30 fps, really 60: its first stop of 8
+    frames lasts 0.13 s, shorter than a pause."""
+    track, truth = gesture_track(stops=[(400, 500), (700, 420)], pauses=[8, 20], moves=[20, 16])
+    track.save(tmp_path / "kp.json")
+    for fps, expected in ((30, truth), (60, truth[1:])):
+        result = runner.invoke(gesdata, ["keyframes", str(tmp_path / "kp.json"), "--fps", str(fps), "--json"])
+        assert result.exit_code == 0 and in_order(json.loads(result.output)["keyframes"], expected), result.output
+
+
+def test_an_unknown_keypoint_source_is_one_line_without_eval_too(tmp_path):
+    """Without --eval, --keypoints bogus was ignored and the keyframes printed."""
+    track, _ = gesture_track(**THREE)
+    track.save(tmp_path / "kp.json")
+    result = runner.invoke(gesdata, ["keyframes", str(tmp_path / "kp.json"), "--keypoints", "bogus"])
+    assert result.exit_code == 2
+    assert one_error_line(result) == "error: --keypoints must be one of gt, mediapipe, got 'bogus'"
 
 
 @pytest.mark.parametrize("content", ['[1, 2]', '{"format": "gesvla-keypoints", "frames": 3}', "not json"])

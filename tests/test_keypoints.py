@@ -15,8 +15,8 @@ from typer.testing import CliRunner
 
 from cli import gesdata
 from dataengine.errors import UserError
-from dataengine.keypoints import (EXTRA_VIEWS, KeypointTrack, extract_keypoints, keypoints_from_path, read_view,
-                                  refine_box, zoom_boxes)
+from dataengine.keypoints import (EXTRA_VIEWS, KeypointTrack, extract_keypoints, keypoints_from_path, read_frames,
+                                  read_view, refine_box, zoom_boxes)
 from schemas import landmarks as LM
 from shared_data import needs_mediapipe, shared_path
 from test_cli import one_error_line
@@ -65,22 +65,31 @@ def test_mediapipe_finds_the_hands_on_the_shared_photos(photos):
     assert found >= 10, f"MediaPipe found hands on {found} of {len(photos)} photos (11 expected)"
 
 
+def small_hand_in_a_large_frame(img, hand_px=90):
+    """The photo shrunk until its hand is `hand_px` across, at the bottom right of a grey 1280x720
+    frame (a person at arm's length from a table camera); with the factor and offset used."""
+    base = extract_keypoints([img], static=True, zoom=False)
+    if not base.detected[0]:
+        return None
+    f = min(hand_px / LM.hand_size(base.pixels[0]), 500 / max(img.shape[:2]))
+    small = cv2.resize(img, None, fx=f, fy=f, interpolation=cv2.INTER_AREA)
+    h, w = small.shape[:2]
+    canvas = np.full((720, 1280, 3), 128, np.uint8)
+    x0, y0 = 1000 - w // 2, 720 - h
+    canvas[y0:, x0:x0 + w] = small
+    return canvas, base, f, (x0, y0)
+
+
 def test_zoom_finds_small_hands_in_a_large_frame_at_the_right_pixels(photos):
     """A hand of ~90 px in a 1280x720 frame (a person at arm's length from a table camera) is
     mostly missed by the palm detector on the whole frame; the zoomed crops find it, and their
     landmarks land where the photo's own landmarks, scaled and moved, say they are."""
     full = zoomed = 0
     for p in photos:
-        img = rgb(p)
-        base = extract_keypoints([img], static=True, zoom=False)
-        if not base.detected[0]:
+        made = small_hand_in_a_large_frame(rgb(p))
+        if made is None:
             continue
-        f = min(90 / LM.hand_size(base.pixels[0]), 500 / max(img.shape[:2]))
-        small = cv2.resize(img, None, fx=f, fy=f, interpolation=cv2.INTER_AREA)
-        h, w = small.shape[:2]
-        canvas = np.full((720, 1280, 3), 128, np.uint8)
-        x0, y0 = 1000 - w // 2, 720 - h
-        canvas[y0:, x0:x0 + w] = small
+        canvas, base, f, (x0, y0) = made
         full += extract_keypoints([canvas], static=True, zoom=False).detected[0]
         track = extract_keypoints([canvas], static=True)
         if track.detected[0]:
@@ -89,6 +98,22 @@ def test_zoom_finds_small_hands_in_a_large_frame_at_the_right_pixels(photos):
             assert np.median(err) < 4, p.name
             assert abs(track.rel_z[0, LM.WRIST]) < 1e-3
     assert zoomed >= full + 4, f"zoom found {zoomed} hands, the whole frame {full}"
+
+
+def test_static_mode_reads_an_image_the_same_alone_and_after_another(photos):
+    """Static mode carried the last image's hand over as its first zoomed crop, so a keyframe
+    read 4.6 px from the exact landmarks in a `realism` batch and 5.3 px alone."""
+    compared = 0
+    for p in photos:
+        made = small_hand_in_a_large_frame(rgb(p))
+        if made is None or extract_keypoints([made[0]], static=True, zoom=False).detected[0]:
+            continue        # only hands the whole frame misses are zoomed into
+        canvas = made[0]
+        alone = extract_keypoints([canvas], static=True)
+        after = extract_keypoints([np.roll(canvas, -40, axis=1), canvas], static=True)
+        np.testing.assert_array_equal(after.pixels[1], alone.pixels[0], err_msg=p.name)
+        compared += alone.detected[0]
+    assert compared >= 3
 
 
 def test_refining_brings_a_small_hand_closer_to_its_landmarks_at_full_size(photos):
@@ -187,6 +212,23 @@ def test_a_new_mediapipe_graph_prints_nothing(photos, capfd):
     assert capfd.readouterr().err == ""
 
 
+def test_a_video_read_with_a_restarted_graph_prints_nothing(photos, capfd):
+    """Each video restarts the tracking graph (`reset`), whose models again start in their own
+    threads and print: that came out while the first frame was still being decoded, and
+    `gesdata keypoints FRAMES_DIR` printed a TFLite "Feedback manager" notice."""
+    img = rgb(photos[0])
+
+    def decoded_slowly():      # a video's first frame takes a while to decode
+        time.sleep(0.5)
+        yield img
+        yield img
+
+    for _ in range(2):         # a new graph (a setting no other test uses), then the same one again
+        assert extract_keypoints(decoded_slowly(), min_detection=0.42).detected.all()
+    time.sleep(1.0)
+    assert capfd.readouterr().err == ""
+
+
 def test_handedness_is_the_persons_hand_on_unmirrored_images(photos):
     img = rgb(photos[0])
     plain = extract_keypoints([img], static=True)
@@ -221,7 +263,7 @@ def test_keypoints_file_round_trips(photos, tmp_path):
 def test_keypoints_command_writes_the_track(photos, tmp_path):
     result = runner.invoke(gesdata, ["keypoints", str(photos[0]), "--out", str(tmp_path / "kp.json")])
     assert result.exit_code == 0, result.stderr
-    assert "1 of 1 frame(s) with a hand" in result.output
+    assert "1 of 1 frame(s) with a hand" in result.output and "fps" not in result.output   # no rate for one image
     assert KeypointTrack.load(tmp_path / "kp.json").detected.tolist() == [True]
 
 
@@ -231,6 +273,37 @@ def test_an_undecodable_video_is_one_line(tmp_path):
     result = runner.invoke(gesdata, ["keypoints", str(bad), "--out", str(tmp_path / "kp.json")])
     assert result.exit_code == 2 and str(bad) in one_error_line(result) and "cannot decode" in result.stderr
     assert not (tmp_path / "kp.json").exists()
+
+
+def write_audio(path):
+    with av.open(str(path), "w") as c:
+        s = c.add_stream("aac", rate=8000)
+        tone = av.AudioFrame.from_ndarray(np.zeros((1, 1024), np.float32), format="fltp", layout="mono")
+        tone.sample_rate = 8000
+        for p in [*s.encode(tone), *s.encode()]:
+            c.mux(p)
+    return path
+
+
+def test_a_file_without_a_video_stream_is_one_line_that_says_so(tmp_path):
+    """An audio-only .mp4 and one without any stream (what a video of no frames is written as)
+    said `cannot decode as a video (tuple index out of range)`."""
+    with av.open(str(tmp_path / "empty.mp4"), "w") as c:
+        s = c.add_stream("libx264", rate=30)
+        s.width = s.height = 16
+        c.start_encoding()
+    for name, why in (("speech.mp4", "only audio"), ("empty.mp4", "no streams at all")):
+        path = write_audio(tmp_path / name) if name == "speech.mp4" else tmp_path / name
+        result = runner.invoke(gesdata, ["keypoints", str(path), "--out", str(tmp_path / "kp.json")])
+        assert result.exit_code == 2 and one_error_line(result) == f"error: {path}: has no video stream ({why})"
+
+
+def test_frames_that_are_not_there_are_one_line():
+    needs_mediapipe()
+    with pytest.raises(UserError, match="^a video: has no frames$"):
+        extract_keypoints([], origin="a video")
+    with pytest.raises(UserError, match="^a video: none of its 2 frames could be read$"):
+        extract_keypoints([None, None], origin="a video")
 
 
 def test_a_video_without_a_hand_is_one_line(tmp_path):
@@ -250,11 +323,45 @@ def test_an_unreadable_frame_keeps_its_place_in_the_video(photos, tmp_path):
     assert track.detected.tolist() == [True, False, True]
 
 
-def test_frames_of_different_sizes_are_refused():
+def test_a_folders_frames_are_read_in_numeric_order(tmp_path):
+    """ffmpeg's %d names: 1.png ... 12.png were read 1, 10, 11, 12, 2, ... as text."""
+    for k in range(1, 13):
+        cv2.imwrite(str(tmp_path / f"{k}.png"), np.full((4, 6, 3), k, np.uint8))
+    frames, fps, is_video = read_frames(tmp_path)
+    assert [int(f[0, 0, 0]) for f in frames] == list(range(1, 13)) and (fps, is_video) == (30, True)
+
+
+def test_fps_sets_the_rate_of_a_frame_folder_and_is_refused_at_zero(tmp_path):
+    cv2.imwrite(str(tmp_path / "a.png"), np.zeros((4, 6, 3), np.uint8))
+    assert read_frames(tmp_path, fps=12.5)[1] == 12.5
+    for args, fps in ((["keypoints", "--out", str(tmp_path / "kp.json")], "0"), (["keyframes"], "-2")):
+        result = runner.invoke(gesdata, [*args, str(tmp_path), "--fps", fps])
+        assert result.exit_code == 2 and one_error_line(result) == f"error: --fps must be more than 0, got {fps}"
+
+
+def test_a_video_keeps_its_own_rate_whatever_fps_says(tmp_path, caplog):
+    video = write_video(tmp_path / "v.mp4", [np.zeros((16, 16, 3), np.uint8)] * 3, fps=25)
+    assert read_frames(video, fps=12)[1] == 25
+    assert "its own rate, 25 fps (--fps is for frame folders and images)" in caplog.text
+
+
+def test_frames_of_different_sizes_are_refused_in_width_x_height():
     needs_mediapipe()
     frames = [np.zeros((60, 80, 3), np.uint8), np.zeros((40, 80, 3), np.uint8)]
-    with pytest.raises(UserError, match="mixed: frame 1 is"):
+    with pytest.raises(UserError, match="^mixed: frame 1 is 80x40, the first 80x60 "):
         extract_keypoints(frames, origin="mixed")
+    with pytest.raises(UserError, match=r"^mixed: frame 0 is not RGB \(shape \(60, 80\)\)$"):
+        extract_keypoints([frames[0][..., 0]], origin="mixed")
+
+
+def test_an_image_of_another_size_in_a_folder_is_named(tmp_path):
+    """It said `frame 1 is (514, 384, 3), expected 384x512x3`: no file, and sizes two ways."""
+    needs_mediapipe()
+    cv2.imwrite(str(tmp_path / "a.png"), np.zeros((60, 80, 3), np.uint8))
+    cv2.imwrite(str(tmp_path / "b.png"), np.zeros((40, 80, 3), np.uint8))
+    result = runner.invoke(gesdata, ["keypoints", str(tmp_path), "--out", str(tmp_path / "kp.json")])
+    assert result.exit_code == 2 and one_error_line(result).startswith(
+        f"error: {tmp_path / 'b.png'}: is 80x40, the folder's first image a.png 80x60 ")
 
 
 def test_without_mediapipe_the_command_says_how_to_install_it(tmp_path, monkeypatch):
