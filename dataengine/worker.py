@@ -147,9 +147,13 @@ class Engine:
         # the same hand (cfg.keypoint_attempts in all), so the kept samples' hands are drawn as
         # all samples' are. The first attempt is the sample any other source makes.
         attempts = cfg.keypoint_attempts if cfg.keypoints == "mediapipe" else 1
+        # The task is drawn once, here: neither a retry of the gesture nor a MediaPipe redraw may
+        # swap a task that is harder to fit (more targets, more keyframes to miss) for an easier
+        # one. A sample that fails in the end is skipped and counted, whatever its task.
+        task = tasks[int(rng.choice(len(tasks), p=weights / weights.sum()))]
         discarded = {"rendered_frames": 0, "time_hand_render": 0.0, "time_encode": 0.0}   # attempts redrawn
         for attempt in range(attempts):
-            data = self._gesture_sample(prep, tasks, weights, spots, look, rng, index, seed, split,
+            data = self._gesture_sample(prep, task, spots, look, rng, index, seed, split,
                                         (side, shape, appearance, pose))
             try:
                 self._gesture_features(data, data.label["keyframes"], rng)
@@ -169,7 +173,7 @@ class Engine:
         data.stats["time_total"] = time.perf_counter() - t_start
         return data
 
-    def _gesture_sample(self, prep: PreparedScene, tasks, weights, spots: bool, look: Look,
+    def _gesture_sample(self, prep: PreparedScene, task: str, spots: bool, look: Look,
                         rng: np.random.Generator, index: int, seed: int, split: str, hand) -> Sample:
         """Task, targets and a gesture that fits, rendered and labelled (without its 12-vectors)."""
         cfg = self.cfg
@@ -177,10 +181,7 @@ class Engine:
         # The sample's own candidate list: a table spot made for it must not leak into the cache.
         scene = dataclasses.replace(prep.scene, candidates=list(prep.scene.candidates))
         failures = {"targets": 0, "placement": 0, "arm end": 0}
-        # The task is drawn once: retries draw new targets and gestures for it, so a task that
-        # is harder to fit is not swapped for an easier one and the mix follows the weights.
-        task = tasks[int(rng.choice(len(tasks), p=weights / weights.sum()))]
-        for _ in range(cfg.motion.retries):
+        for _ in range(cfg.motion.retries):   # new targets and gestures for the same task
             try:
                 targets = select_targets(scene, task, rng, cfg.target, spot=(
                     (lambda r: table_spot(scene, prep.on_table, prep.up, r)) if spots else None))

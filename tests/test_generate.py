@@ -485,24 +485,36 @@ def test_a_mediapipe_miss_redraws_the_gesture_with_the_same_hand(monkeypatch):
 
 def test_a_sample_keeps_its_task_through_the_retries(monkeypatch):
     """Redrawing the task on each retry swapped the tasks that are hard to fit (grab_sequence)
-    for easy ones, so the kept mix did not follow the weights: retries redraw targets only."""
+    for easy ones: on uoc_demo grab_and_move fell to 6 of 40 samples at twice the others' weight.
+    Retries of the targets and gestures, and MediaPipe's redraws, keep the sample's task."""
+    import dataengine.features as features
     import dataengine.worker as worker
+    from dataengine.keypoints import HandNotFound
     from dataengine.targets import TargetError
-    real = worker.select_targets
-    asked = []
+    real_targets, real_features = worker.select_targets, features.gesture_features
+    asked, looked = [], []
 
     def fails_three_times(scene, task, rng, cfg, spot=None):
         asked.append(task)
         if len(asked) % 4:
             raise TargetError("no candidate fits")
-        return real(scene, task, rng, cfg, spot=spot)
+        return real_targets(scene, task, rng, cfg, spot=spot)
+
+    def misses_first(data, keyframes, source, rng, views=1):
+        looked.append(1)
+        if len(looked) == 1:
+            raise HandNotFound("no hand on keyframe(s) [12]")
+        return real_features(data, keyframes, "gt", rng)
 
     monkeypatch.setattr(worker, "select_targets", fails_three_times)
-    engine = worker.Engine(load_config(None, render={"video": False}, tasks=("grab", "point")))
+    monkeypatch.setattr(features, "gesture_features", misses_first)
+    engine = worker.Engine(load_config(None, render={"video": False}, tasks=("grab", "point"),
+                                       keypoints="mediapipe"))
     try:
         for seed in range(4):
-            asked.clear()
+            asked.clear(), looked.clear()
             label = engine.make_sample(table_scene(480, 270), seed, seed).label
+            assert label["stats"]["keypoint_redraws"] == 1 and len(asked) >= 8
             assert set(asked) == {label["task"]} and label["stats"]["target_failures"] >= 3
     finally:
         engine.close()
