@@ -11,12 +11,14 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import errno
 import fcntl
 import hashlib
 import json
 import logging
 import multiprocessing as mp
 import os
+import re
 import time
 from collections import deque
 from concurrent.futures import ProcessPoolExecutor
@@ -110,8 +112,8 @@ def _scene_sources(scenes, cfg: GenConfig, intrinsics, depth_scale, validate: bo
                 write_candidates(path, scene.candidates)
                 ref = dataclasses.replace(ref, boxes=str(path))
         usable.append(ref)
-    if not usable and len(problems) == 1:   # one scene, one reason: that is the error
-        raise UserError(problems[0].removeprefix("skipping scene "))
+    if not usable and len(problems) == 1:   # one scene, one reason: that is the error (not "skipped")
+        raise UserError(re.sub(r";(?: \S+)? skipped$", "", problems[0].removeprefix("skipping scene ")))
     for w in problems:
         log.warning(w)
     if problems:
@@ -186,8 +188,12 @@ def _work(job: tuple[int, list[int], int, list[str]]):
 
 def _write_json_atomic(path: Path, data: dict) -> None:
     tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(data, indent=1))
-    os.replace(tmp, path)
+    try:
+        tmp.write_text(json.dumps(data, indent=1))
+        os.replace(tmp, path)
+    except OSError:
+        tmp.unlink(missing_ok=True)   # the old manifest stays as it was
+        raise
 
 
 def _sources_hash(sources: list) -> str:
@@ -257,14 +263,17 @@ class _Run:
             k += 1
         return f"{split}-{k:05d}.mcap"
 
+    def _cannot_write(self, e: OSError) -> UserError:
+        """A full disk (or any failed write) is the user's to fix: one line, and resume after."""
+        return UserError(f"{self.out}: cannot write the dataset ({e.strerror or e}); {self.on_disk()} samples are "
+                         "on disk in closed shards. Make room and run the same command again to resume")
+
     @contextlib.contextmanager
     def _writing(self):
-        """A full disk (or any failed write) is the user's to fix: one line, and resume after."""
         try:
             yield
         except OSError as e:
-            raise UserError(f"{self.out}: cannot write the dataset ({e.strerror or e}); {self.on_disk()} samples "
-                            "are on disk in closed shards. Make room and run the same command again to resume") from None
+            raise self._cannot_write(e) from None
 
     def write(self, split: str, sample) -> None:
         with self._writing():
@@ -283,17 +292,24 @@ class _Run:
     def close(self, split: str, next_index: int) -> None:
         w = self.writers.pop(split)
         self.open_first.pop(split)
-        with self._writing():
-            try:
-                path = w.close()
-            except OSError:
-                w.abort()
-                raise
+        try:
+            path = w.close()
+        except OSError as e:
+            w.abort()
+            raise self._cannot_write(e) from None
         self.manifest["shards"].append({"file": path.name, "split": split, "count": len(w.samples),
                                         "samples": [i for i, _, _ in w.samples], "bytes": path.stat().st_size})
-        self.save(next_index)
+        try:
+            self._save(next_index)
+        except OSError as e:   # not listed, so not kept: the next run removes the shard and redoes it
+            self.manifest["shards"].pop()
+            raise self._cannot_write(e) from None
 
     def save(self, next_index: int) -> None:
+        with self._writing():
+            self._save(next_index)
+
+    def _save(self, next_index: int) -> None:
         # Everything before resume_from is on disk in a closed shard, or failed (deterministically).
         self.manifest["resume_from"] = min([next_index] + list(self.open_first.values()))
         splits = {}
@@ -303,8 +319,7 @@ class _Run:
             sp["shards"] += 1
             sp["bytes"] += sh["bytes"]
         self.manifest["splits"] = splits
-        with self._writing():
-            _write_json_atomic(self.manifest_path, self.manifest)
+        _write_json_atomic(self.manifest_path, self.manifest)
 
     def abort(self) -> None:
         for w in self.writers.values():
@@ -374,6 +389,12 @@ def generate(n: int, out: str | Path, scenes: str | Path | None = None, workers:
     try:
         with _only_run_in(out):
             return _generate(n, out, scenes, workers, seed, cfg, progress, intrinsics, depth_scale, detect)
+    except OSError as e:
+        if e.errno not in (errno.ENOSPC, errno.EDQUOT):
+            raise
+        # Anywhere else (the lock, detected candidates): what is on disk stays valid.
+        raise UserError(f"{out}: cannot write ({e.strerror}{f': {e.filename}' if e.filename else ''}); make room "
+                        "and run the same command again") from None
     finally:
         if created and out.is_dir() and not any(out.iterdir()):
             out.rmdir()
@@ -391,6 +412,7 @@ def _generate(n, out, scenes, workers, seed, cfg, progress, intrinsics, depth_sc
         run.save(run.manifest["resume_from"])
         return _report(run, 0, 0.0, {}, skipped_scenes)
 
+    run.save(run.manifest["resume_from"])   # on disk as unfinished until the run says otherwise
     B = cfg.samples_per_scene_block
     perm = np.random.default_rng(seed).permutation(len(sources))
     start = run.manifest["resume_from"]

@@ -1,6 +1,7 @@
 """Looking at a dataset: a summary, a full consistency check, contact sheets and videos."""
 from __future__ import annotations
 
+import contextlib
 import json
 from collections import Counter
 from pathlib import Path
@@ -163,6 +164,11 @@ def check(path: str | Path, progress: bool = False) -> list[str]:
     return problems
 
 
+def _some(indices: set, k: int = 5) -> str:
+    first = sorted(indices)[:k]
+    return "none" if not first else ", ".join(map(str, first)) + (", ..." if len(indices) > k else "")
+
+
 def _check_shard(path: Path, entry: dict | None, scenes_by_split: dict) -> list[str]:
     try:
         reader = ShardReader(path)
@@ -171,7 +177,9 @@ def _check_shard(path: Path, entry: dict | None, scenes_by_split: dict) -> list[
     problems = []
     with reader:
         if entry is not None and sorted(reader.sample_indices) != sorted(entry["samples"]):
-            problems.append(f"{path}: holds samples {reader.sample_indices[:5]}..., manifest lists {entry['samples'][:5]}...")
+            held, listed = set(reader.sample_indices), set(entry["samples"])
+            problems.append(f"{path}: holds samples the manifest does not list ({_some(held - listed)}) and lacks "
+                            f"samples it lists ({_some(listed - held)})")
         for i in reader.sample_indices:
             try:
                 sample = reader.read_index(i)
@@ -338,7 +346,8 @@ def write_video(path: str | Path, out: str | Path, index: int = 0, overlay: bool
             for packet in stream.encode():
                 container.mux(packet)
     except (OSError, ValueError, av.error.FFmpegError) as e:
-        out.unlink(missing_ok=True)   # never leave a cut-off video behind
+        with contextlib.suppress(OSError):   # never leave a cut-off video behind (there may be none)
+            out.unlink()
         raise UserError(f"{out}: cannot write ({e})") from None
     return out
 

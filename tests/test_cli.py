@@ -77,6 +77,7 @@ def _only_bad_scene(tmp_path, spoil, *extra) -> tuple:
     ("unreadable image", lambda f: (f / "color.png").write_bytes(b"\x89PNG garbage"), "color.png", ()),
     ("depth size differs", lambda f: cv2.imwrite(str(f / "depth.png"), np.full((90, 160), 700, np.uint16)), "depth",
      ()),
+    ("no depth file", lambda f: (f / "depth.png").unlink(), "color.png: no depth file to pair with", ()),
     ("all-zero depth", lambda f: cv2.imwrite(str(f / "depth.png"), np.zeros((180, 320), np.uint16)), "depth.png", ()),
     ("NaN intrinsics", lambda f: (f / "intrinsics.json").write_text(
         json.dumps({**json.loads((f / "intrinsics.json").read_text()), "fx": float("nan")})), "intrinsics", ()),
@@ -93,7 +94,8 @@ def test_a_bad_only_scene_is_reported_and_fails(tmp_path, case, spoil, expected,
     warnings above it."""
     result, folder = _only_bad_scene(tmp_path, spoil, *extra)
     assert result.exit_code == 2
-    assert expected in one_error_line(result) and "good" in one_error_line(result)
+    line = one_error_line(result)
+    assert expected in line and "good" in line and "skipped" not in line   # the run fails: nothing is skipped
     assert not [l for l in result.stderr.splitlines() if l.startswith("warning:")], result.stderr
     assert not list((tmp_path / "out").glob("*.mcap*"))   # nothing half-written
 
@@ -360,13 +362,19 @@ def test_a_manifest_that_lists_samples_its_shard_lacks_is_a_problem_not_a_traceb
     assert result.exit_code == 2 and f"{shard}: holds no sample 99" in one_error_line(result)
     result = run("inspect", out, "--check")          # every problem listed, the check's own exit code
     assert result.exit_code == 1 and "Traceback" not in result.output
-    assert f"{shard}: holds samples" in result.stderr and "check failed" in result.stderr
+    assert f"{shard}: holds samples the manifest does not list" in result.stderr
+    assert "lacks samples it lists (99)" in result.stderr and "check failed" in result.stderr
 
 
-@pytest.mark.skipif(not Path("/proc/self").exists(), reason="needs Linux's /proc (a folder nothing can be written in)")
-def test_a_video_that_cannot_be_written_is_one_line_and_leaves_nothing(two_samples):
-    result = run("inspect", two_samples, "--video", "/proc/v.mp4")
-    assert result.exit_code == 2 and "/proc/v.mp4: cannot write" in one_error_line(result)
+def test_a_video_that_cannot_be_written_is_one_line(two_samples, tmp_path):
+    (tmp_path / "a_file").write_text("")
+    places = [tmp_path / "a_file" / "v.mp4"]      # its folder is a file
+    if Path("/proc/self").exists():                # Linux: FFmpeg fails only when it opens the file
+        places.append(Path("/proc/v.mp4"))
+    for out in places:
+        result = run("inspect", two_samples, "--video", out)
+        assert result.exit_code == 2 and f"{out}: cannot write" in one_error_line(result)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a_file"]
 
 
 def test_a_full_disk_stops_generate_with_one_line_and_keeps_the_closed_shards(tmp_path, monkeypatch):
@@ -391,3 +399,38 @@ def test_a_full_disk_stops_generate_with_one_line_and_keeps_the_closed_shards(tm
     result = run("inspect", out, "--check")      # what is there is sound, and marked unfinished
     assert result.exit_code == 1 and "incomplete: the last `gesdata generate`" in result.stderr
     assert result.stderr.count("problem:") == 1
+
+
+def test_a_resumed_run_stopped_before_its_first_shard_is_marked_unfinished(tmp_path, monkeypatch):
+    """The manifest says the dataset is unfinished from the run's start, not from its first shard."""
+    import errno
+    from dataengine.shards import ShardWriter
+    scenes = make_scenes(tmp_path / "rgbd", n=1)
+    out = tmp_path / "out"
+    assert run(*generate_args(scenes, out, n=2), "--no-video").exit_code == 0
+    assert run("inspect", out, "--check").exit_code == 0
+
+    def full(self, sample):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(ShardWriter, "write", full)
+    result = run(*generate_args(scenes, out, n=4), "--no-video")
+    assert result.exit_code == 2 and "2 samples are on disk" in one_error_line(result)
+    result = run("inspect", out, "--check")
+    assert result.exit_code == 1 and "incomplete" in result.stderr
+
+
+def test_a_full_disk_outside_the_shards_is_one_line(tmp_path, monkeypatch):
+    """Candidates found for a scene without boxes are written too (OUT/detected)."""
+    import errno
+    import dataengine.scenes as scenes_module
+
+    def full(path, candidates):
+        raise OSError(errno.ENOSPC, "No space left on device", str(path))
+
+    folder = good_scene(tmp_path / "rgbd")
+    (folder / "boxes.json").unlink()
+    monkeypatch.setattr(scenes_module, "write_candidates", full)
+    result = run(*generate_args(tmp_path / "rgbd", tmp_path / "out"))
+    line = one_error_line(result)
+    assert result.exit_code == 2 and "cannot write (No space left on device: " in line and "good.boxes.json" in line
