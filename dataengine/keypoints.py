@@ -108,6 +108,8 @@ class KeypointTrack:
             if d.get("format") != FILE_FORMAT:
                 raise ValueError(f"format is {d.get('format')!r}, not {FILE_FORMAT!r}")
             F = d["frames"]
+            if not MIN_FPS <= float(d["fps"]) <= MAX_FPS:
+                raise ValueError(f"fps {d['fps']} is not a frame rate from {MIN_FPS:g} to {MAX_FPS:g}")
             px = np.full((F, LM.COUNT, 2), np.nan, np.float32)
             z = np.full((F, LM.COUNT), np.nan, np.float32)
             for k in range(F):
@@ -314,8 +316,8 @@ def extract_keypoints(frames: Iterable[np.ndarray | None], *, static: bool = Fal
             if img.ndim != 3 or img.shape[2] != 3:
                 raise UserError(f"{origin or 'frames'}: frame {k} is not RGB (shape {img.shape})")
             if img.shape[:2] != (height, width):
-                raise UserError(f"{origin or 'frames'}: frame {k} is {img.shape[1]}x{img.shape[0]}, the first "
-                                f"{width}x{height} {ONE_SIZE}")
+                raise UserError(f"{origin or 'frames'}: frame {k} is {img.shape[1]}x{img.shape[0]} but the first "
+                                f"is {width}x{height} {ONE_SIZE}")
             img = np.ascontiguousarray(img, dtype=np.uint8)
             with _quiet_native_stderr():
                 found = _first_hand(hands.process(img))
@@ -392,10 +394,13 @@ def read_frames(path: str | Path, fps: float | None = None) -> tuple[Iterator[np
     return frames, rate, True
 
 
+MIN_FPS, MAX_FPS = 1.0, 1000.0   # a pause is 0.2 s or more: below 1 fps there is no motion to read
+
+
 def check_fps(fps: float | None) -> None:
-    """A frame rate given for frames that carry none: None (the default) or more than 0."""
-    if fps is not None and not fps > 0:
-        raise UserError(f"--fps must be more than 0, got {fps:g}")
+    """A frame rate given for frames that carry none: None (the default) or a camera's rate."""
+    if fps is not None and not MIN_FPS <= fps <= MAX_FPS:   # NaN and inf fail too
+        raise UserError(f"--fps must be a frame rate from {MIN_FPS:g} to {MAX_FPS:g}, got {fps:g}")
 
 
 def _name_order(path: Path) -> tuple:
@@ -416,7 +421,7 @@ def _images(files: list[Path]) -> Iterator[np.ndarray | None]:
         first = first or (f, img.shape)
         if img.shape != first[1]:       # named here: `extract_keypoints` sees only arrays
             (h, w, _), (fh, fw, _) = img.shape, first[1]
-            raise UserError(f"{f}: is {w}x{h}, the folder's first image {first[0].name} {fw}x{fh} {ONE_SIZE}")
+            raise UserError(f"{f}: is {w}x{h} but the folder's first image {first[0].name} is {fw}x{fh} {ONE_SIZE}")
         yield img[:, :, ::-1]
 
 

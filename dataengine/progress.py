@@ -16,7 +16,7 @@ def mean_rate(task) -> float | None:
     resumed task is added with `resumed_from=` what was already done). Work that arrives in
     bursts (a whole scene block of samples at once) makes rich's own windowed speed swing between
     zero and many times the true rate; the mean over the run does not."""
-    elapsed = task.elapsed
+    elapsed = task.finished_time if task.finished else task.elapsed   # rich's elapsed runs on after the end
     done = task.completed - task.fields.get("resumed_from", 0)
     if not elapsed or done <= 0:
         return None

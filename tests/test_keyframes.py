@@ -243,7 +243,8 @@ def test_an_unknown_keypoint_source_is_one_line_without_eval_too(tmp_path):
     assert one_error_line(result) == "error: --keypoints must be one of gt, mediapipe, got 'bogus'"
 
 
-@pytest.mark.parametrize("content", ['[1, 2]', '{"format": "gesvla-keypoints", "frames": 3}', "not json"])
+@pytest.mark.parametrize("content", ['[1, 2]', '{"format": "gesvla-keypoints", "frames": 3}', "not json",
+                                     '{"format": "gesvla-keypoints", "frames": 3, "fps": Infinity}'])
 def test_a_file_that_is_no_keypoints_file_is_one_line(tmp_path, content):
     path = tmp_path / "kp.json"
     path.write_text(content)

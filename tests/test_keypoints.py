@@ -112,7 +112,7 @@ def test_static_mode_reads_an_image_the_same_alone_and_after_another(photos):
         alone = extract_keypoints([canvas], static=True)
         after = extract_keypoints([np.roll(canvas, -40, axis=1), canvas], static=True)
         np.testing.assert_array_equal(after.pixels[1], alone.pixels[0], err_msg=p.name)
-        compared += alone.detected[0]
+        compared += bool(after.detected[0] and alone.detected[0])   # a hand the second image could inherit
     assert compared >= 3
 
 
@@ -331,12 +331,15 @@ def test_a_folders_frames_are_read_in_numeric_order(tmp_path):
     assert [int(f[0, 0, 0]) for f in frames] == list(range(1, 13)) and (fps, is_video) == (30, True)
 
 
-def test_fps_sets_the_rate_of_a_frame_folder_and_is_refused_at_zero(tmp_path):
+def test_fps_sets_the_rate_of_a_frame_folder_and_is_refused_outside_a_camera_s_range(tmp_path):
     cv2.imwrite(str(tmp_path / "a.png"), np.zeros((4, 6, 3), np.uint8))
     assert read_frames(tmp_path, fps=12.5)[1] == 12.5
-    for args, fps in ((["keypoints", "--out", str(tmp_path / "kp.json")], "0"), (["keyframes"], "-2")):
+    for args, fps in ((["keypoints", "--out", str(tmp_path / "kp.json")], "0"), (["keyframes"], "-2"),
+                      (["keyframes"], "inf"), (["keypoints", "--out", str(tmp_path / "kp.json")], "1e-300")):
         result = runner.invoke(gesdata, [*args, str(tmp_path), "--fps", fps])
-        assert result.exit_code == 2 and one_error_line(result) == f"error: --fps must be more than 0, got {fps}"
+        assert result.exit_code == 2 and one_error_line(result) == \
+            f"error: --fps must be a frame rate from 1 to 1000, got {float(fps):g}"
+    assert not (tmp_path / "kp.json").exists()
 
 
 def test_a_video_keeps_its_own_rate_whatever_fps_says(tmp_path, caplog):
@@ -348,7 +351,7 @@ def test_a_video_keeps_its_own_rate_whatever_fps_says(tmp_path, caplog):
 def test_frames_of_different_sizes_are_refused_in_width_x_height():
     needs_mediapipe()
     frames = [np.zeros((60, 80, 3), np.uint8), np.zeros((40, 80, 3), np.uint8)]
-    with pytest.raises(UserError, match="^mixed: frame 1 is 80x40, the first 80x60 "):
+    with pytest.raises(UserError, match="^mixed: frame 1 is 80x40 but the first is 80x60 "):
         extract_keypoints(frames, origin="mixed")
     with pytest.raises(UserError, match=r"^mixed: frame 0 is not RGB \(shape \(60, 80\)\)$"):
         extract_keypoints([frames[0][..., 0]], origin="mixed")
@@ -361,7 +364,7 @@ def test_an_image_of_another_size_in_a_folder_is_named(tmp_path):
     cv2.imwrite(str(tmp_path / "b.png"), np.zeros((40, 80, 3), np.uint8))
     result = runner.invoke(gesdata, ["keypoints", str(tmp_path), "--out", str(tmp_path / "kp.json")])
     assert result.exit_code == 2 and one_error_line(result).startswith(
-        f"error: {tmp_path / 'b.png'}: is 80x40, the folder's first image a.png 80x60 ")
+        f"error: {tmp_path / 'b.png'}: is 80x40 but the folder's first image a.png is 80x60 ")
 
 
 def test_without_mediapipe_the_command_says_how_to_install_it(tmp_path, monkeypatch):

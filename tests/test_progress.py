@@ -17,3 +17,16 @@ def test_rate_and_eta_hold_when_results_arrive_in_bursts():
         bar.update(task, completed=done)
     assert str(RateColumn("samples").render(state)) == "1.60 samples/s"
     assert str(RemainingColumn().render(state)) == "0:09:13"   # 884 samples at 16 / 10.01 s
+
+
+def test_the_rate_stays_put_once_the_work_is_done():
+    """Shards close and checkpoints save inside the live bar, after the last unit: rich's elapsed
+    time runs on until the bar stops, so the last rate shown must come from the finishing time."""
+    now = [0.0]
+    bar = progress_bar("samples")
+    bar.get_time = lambda: now[0]
+    task = bar.add_task("generating", total=10)
+    now[0] = 10.0
+    bar.update(task, completed=10)
+    now[0] = 40.0
+    assert str(RateColumn("samples").render(bar.tasks[0])) == "1.00 samples/s"
