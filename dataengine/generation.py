@@ -449,7 +449,8 @@ def _generate(n, out, scenes, workers, seed, cfg, progress, intrinsics, depth_sc
     interrupt = GracefulInterrupt("closing the shards", "stop at once and drop the open ones")
     try:
         with bar, interrupt:
-            task = bar.add_task("generating", total=n, completed=written, resumed_from=written)
+            # The first samples come with the first whole scene block, after the workers start.
+            task = bar.add_task("starting", total=n, completed=written, resumed_from=written)
             while written < n and not interrupt.asked and gave_up is None:
                 while len(pending) < max(2, 2 * workers) and (need := n - written - in_flight) > 0:
                     job = next_job(min(need, -(-(n - written) // workers)))
@@ -487,7 +488,8 @@ def _generate(n, out, scenes, workers, seed, cfg, progress, intrinsics, depth_sc
                         stats[k] += res.stats.get(k, 0)
                     stats["region_pixels"] += res.stats.get("mean_region_pixels", 0) * res.stats.get("rendered_frames", 0)
                     run.maybe_rotate(split, next_index)
-                    bar.update(task, completed=written)   # frames/s is in the report: the bar fits 80 columns
+                    # frames/s is in the report: the bar fits 80 columns
+                    bar.update(task, completed=written, description="generating")
                     if written >= n:
                         break
             # Every sample written is whole: close the shards even when stopping early.
