@@ -108,8 +108,7 @@ def generate(
     seed: int = typer.Option(0, "--seed", help="Dataset seed (0 or more): same seed, scenes and config give the "
                              "same samples whatever the worker count."),
     tasks: Optional[List[str]] = typer.Option(None, "--tasks", metavar="TASK", help="Restrict to these tasks "
-                                              "(repeatable): grab, "
-                                              "grab_and_move, grab_sequence, point."),
+                                              "(repeatable): grab, grab_and_move, grab_sequence, point."),
     config: Optional[Path] = typer.Option(None, "--config", help="YAML/JSON file overriding generation settings "
                                           "(see dataengine/config.py for every setting)."),
     intrinsics: Optional[str] = typer.Option(None, "--intrinsics", help="fx,fy,cx,cy for scenes that ship none."),
@@ -117,8 +116,9 @@ def generate(
                                                 "depth (default 0.001 for 16-bit; 8-bit depth needs one)."),
     sim_scenes: Optional[int] = typer.Option(None, "--sim-scenes", help="How many built-in scenes to use "
                                              "(default 300)."),
-    detect: str = typer.Option("auto", "--detect", metavar="auto|off", help="auto: scenes without annotations get the candidates "
-                               "the tabletop detector finds (kept in OUT/detected); off: they are skipped."),
+    detect: str = typer.Option("auto", "--detect", metavar="auto|off", help="auto: scenes without annotations "
+                               "get the candidates the tabletop detector finds (kept in OUT/detected); off: they "
+                               "are skipped."),
     no_jitter: bool = typer.Option(False, "--no-jitter", help="Point at exact box centres (ablation)."),
     no_hand_aug: bool = typer.Option(False, "--no-hand-aug", help="One fixed hand shape and appearance (ablation)."),
     hand_asset: Optional[Path] = typer.Option(None, "--hand-asset", help="A rigged glTF hand (.glb/.gltf, joints "
@@ -415,7 +415,8 @@ def stage1(
     max_minutes: Optional[float] = typer.Option(None, "--max-minutes", help="Stop and save after this long."),
     save_every: Optional[int] = typer.Option(None, "--save-every", help="Checkpoint every N steps."),
     val_every: Optional[int] = typer.Option(None, "--val-every", help="Held-out loss every N steps (0: never)."),
-    tasks: Optional[List[str]] = typer.Option(None, "--tasks", metavar="TASK", help="Train on these tasks only (repeatable)."),
+    tasks: Optional[List[str]] = typer.Option(None, "--tasks", metavar="TASK", help="Train on these tasks only "
+                                              "(repeatable)."),
     backbone: Optional[str] = typer.Option(None, "--backbone", help="small (from scratch) or paligemma."),
     weights: Optional[Path] = typer.Option(None, "--weights", help="--backbone paligemma: a local PaliGemma folder."),
     init: Optional[Path] = typer.Option(None, "--init", help="Start from this checkpoint's weights."),
