@@ -298,13 +298,14 @@ class _AssetBuilder(_Builder):
 
         for bone in children["hand"]:
             L += emit(bone)
-        L += b.forearm(group=surface_group(b.side))  # the asset ends at the wrist; ours goes on
+        # The asset ends at the wrist; ours goes on, drawn as a tube of the asset's skin (`skin`).
+        L += b.forearm()
         L.append("</body>")
         return "\n".join(L)
 
     def skin(self, body_ids: dict[str, int] | None = None) -> str:
         """The asset's own mesh and weights as the <skin> of this side."""
-        from dataengine.hand_mesh import Skin, skin_xml
+        from dataengine.hand_mesh import Skin, forearm_tube, skin_xml, wrist_section
         sk = self.skeleton
         M = self.M
         frames = {"hand": (np.zeros(3), np.eye(3))} | {bn.body: (bn.pos, bn.R) for bn in sk.bones}
@@ -319,8 +320,24 @@ class _AssetBuilder(_Builder):
             pos.append(M @ p)
             quat.append(_quat_from_matrix(M @ R @ M))
             weights.append((ids.astype(np.int32), sk.weights[ids, j].astype(np.float32)))
-        faces = sk.faces if self.side == "right" else sk.faces[:, ::-1]
-        skin = Skin(sk.vertices @ M.T, faces, list(range(len(bones))), np.array(pos), np.array(quat), weights)
+        # The forearm: a tube from the asset's own wrist section, on the hand and forearm bodies.
+        start = 0.004   # just distal of the wrist joint, inside the hand's surface
+        cover = start - sk.vertices[:, 0].min()   # to where the asset's mesh ends
+        tube, tube_faces, on_hand = forearm_tube(start, *wrist_section(sk.vertices, 0.0), FOREARM_LEN, cover)
+        ids = len(sk.vertices) + np.arange(len(tube))
+        hand_bone = bones.index("hand")
+        h_ids, h_w = weights[hand_bone]
+        near = on_hand > 0
+        weights[hand_bone] = (np.concatenate([h_ids, ids[near]]).astype(np.int32),
+                              np.concatenate([h_w, on_hand[near]]).astype(np.float32))
+        bones.append("forearm")
+        pos.append(np.zeros(3))
+        quat.append(np.array([1.0, 0, 0, 0]))
+        weights.append((ids[on_hand < 1].astype(np.int32), (1 - on_hand[on_hand < 1]).astype(np.float32)))
+        vertices = np.concatenate([sk.vertices, tube])
+        faces = np.concatenate([sk.faces, tube_faces + len(sk.vertices)])
+        faces = faces if self.side == "right" else faces[:, ::-1]
+        skin = Skin(vertices @ M.T, faces, list(range(len(bones))), np.array(pos), np.array(quat), weights)
         names = {k: f"{self.side}_{body}" for k, body in enumerate(bones)}
         return skin_xml(skin, f"{self.side}_skin", f"{self.side}_skin", surface_group(self.side), names)
 
@@ -508,7 +525,8 @@ class HandModel:
         parts = self._part_cache[side]
         for g, part in parts["geoms"]:
             finger = part.split("_")[0]
-            if part.startswith("forearm") or part == "sleeve":
+            if part == "sleeve" or (part.startswith("forearm") and self.asset is None):
+                # (An asset's forearm is its skin's tube, which the capsules only bound.)
                 m.geom_size[g, 0] *= shape.forearm_width
             elif finger in lengths:  # a phalanx: thicker or thinner, longer or shorter
                 m.geom_size[g, 0] *= shape.finger_width

@@ -184,3 +184,53 @@ def skin_xml(skin: Skin, name: str, material: str, group: int, body_names: dict[
         for b, p, q, (ids, wt) in zip(skin.bones, skin.bind_pos, skin.bind_quat, skin.weights) if len(ids))
     return (f'<skin name="{name}" material="{material}" group="{group}" vertex="{f(skin.vertices)}" '
             f'face="{" ".join(map(str, skin.faces.reshape(-1)))}">\n{bones}\n</skin>')
+
+
+def wrist_section(vertices: np.ndarray, at: float = 0.0, width: float = 0.003) -> tuple[np.ndarray, np.ndarray]:
+    """Centre (y, z) and semi-axes (y, z) of a hand mesh's cross-section near x = `at` (hand
+    frame: x along the hand, the wrist joint at 0), from the vertices within `width` of it; the
+    slice is moved distally to the first one that holds a full ring when the mesh ends sooner."""
+    x = vertices[:, 0]
+    at = float(np.clip(at, x.min() + 0.008, x.max()))
+    ring = vertices[np.abs(x - at) < width, 1:]
+    lo, hi = ring.min(axis=0), ring.max(axis=0)
+    return (lo + hi) / 2, (hi - lo) / 2
+
+
+def forearm_tube(start: float, centre: np.ndarray, semi: np.ndarray, length: float, cover: float = 0.0,
+                 far_centre=(0.0, -0.001), far_semi=(0.028, 0.024), widen: float = 0.15,
+                 blend: float = 0.03, around: int = 32, step: float = 0.005
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A forearm for a hand mesh that ends at the wrist: an elliptic tube from x = `start`, where
+    its section is the hand's own (`wrist_section`), widening to `far_semi` over `widen` metres and
+    running to x = -`length`, closed there (it stays within 28.5 mm of the forearm capsules'
+    axis, their radius plus the skin's 4 mm allowance in `HandModel.bounding_spheres`). Returns (vertices, faces outward, weight of the hand
+    bone per vertex): 1 at the start, 0 from `blend` metres on (the forearm bone), so the wrist
+    bends smoothly.
+
+    Hand assets end at the wrist and our forearm capsule is round: where the two met, the capsule
+    stood about 5 mm proud of the WebXR hand's 26 x 19 mm wrist, a step any camera sees."""
+    xs = np.concatenate([np.arange(start, -length, -step), [-length]])
+    t = np.clip((start - xs) / widen, 0.0, 1.0)[:, None]
+    c = (1 - t) * np.asarray(centre) + t * np.asarray(far_centre)
+    # Starting just inside the hand's surface, the tube swells past it over `cover` metres, so
+    # the hand mesh's open end (often cut at a slant) lies inside the tube, not on it, then
+    # settles back over 2 cm (inside the forearm capsules that bound it for region rendering).
+    d = (start - xs) / max(cover, 1e-9)
+    swell = np.where(d <= 1, 0.97 + 0.07 * np.clip(d, 0, 1), 1.04 - 0.04 * np.clip((d - 1) * cover / 0.02, 0, 1))
+    swell = swell[:, None]
+    s = swell * ((1 - t) * np.asarray(semi) + t * np.maximum(np.asarray(far_semi), semi))
+    a = np.linspace(0.0, 2 * np.pi, around, endpoint=False)
+    rings = np.stack([np.repeat(xs[:, None], around, 1),
+                      c[:, :1] + s[:, :1] * np.cos(a), c[:, 1:] + s[:, 1:] * np.sin(a)], axis=-1)
+    verts = np.concatenate([rings.reshape(-1, 3), [[-length - s[-1].min() / 2, *c[-1]]]])
+    faces = []
+    for i in range(len(xs) - 1):
+        for j in range(around):
+            p, q = i * around + j, i * around + (j + 1) % around
+            faces += [(p, p + around, q), (q, p + around, q + around)]
+    cap = len(verts) - 1
+    last = (len(xs) - 1) * around
+    faces += [(last + j, cap, last + (j + 1) % around) for j in range(around)]
+    hand_weight = np.clip(1 - (start - verts[:, 0]) / blend, 0.0, 1.0)
+    return verts, np.array(faces, np.int32), hand_weight

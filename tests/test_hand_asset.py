@@ -148,3 +148,27 @@ def test_the_asset_hand_renders_posed_with_its_landmarks_on_it():
             assert thumb_y > 0 if side == "right" else thumb_y < 0      # mirrored for the left
     finally:
         renderer.close()
+
+
+def test_the_forearm_continues_the_asset_s_wrist_and_hides_its_open_end(asset):
+    """Our round forearm capsule stood ~5 mm proud of the WebXR hand's 26 x 19 mm wrist: a step at
+    every wrist. The asset's forearm is now a tube of its skin from its own wrist section, which
+    takes in the mesh's cut end and stays inside the capsules that bound the hand for rendering."""
+    from dataengine.hand import FOREARM_LEN, HandModel, primitive_group
+    from dataengine.hand_asset import asset_skeleton
+    from dataengine.hand_mesh import forearm_tube, wrist_section
+    vertices = asset_skeleton(asset).vertices
+    start, end = 0.004, vertices[:, 0].min()
+    tube, faces, on_hand = forearm_tube(start, *wrist_section(vertices, 0.0), FOREARM_LEN, start - end)
+    rings = tube[:-1].reshape(-1, 32, 3)
+    lo, hi = rings[:, :, 1:].min(axis=1), rings[:, :, 1:].max(axis=1)
+    last = vertices[vertices[:, 0] < end + 0.007]              # the mesh's last 7 mm
+    k = np.abs(rings[:, 0, 0][None] - last[:, :1]).argmin(axis=1)
+    inside = np.hypot(*((last[:, 1:] - (lo[k] + hi[k]) / 2) / ((hi[k] - lo[k]) / 2)).T)
+    assert len(last) > 10 and inside.max() < 1.0
+    assert np.hypot(tube[:, 1], tube[:, 2] + 0.001).max() <= 0.0245 + 0.004     # capsule + skin allowance
+    assert on_hand[0] == 1 and on_hand[-1] == 0 and faces.max() == len(tube) - 1
+    hand = HandModel(asset=str(asset.path))
+    for side in ("right", "left"):
+        for g in hand._ids[side]["forearm_geoms"]:           # bounds only: the tube is what is drawn
+            assert hand.model.geom_group[g] == primitive_group(side)
