@@ -324,16 +324,16 @@ class _AssetBuilder(_Builder):
         start = 0.004   # just distal of the wrist joint, inside the hand's surface
         cover = start - sk.vertices[:, 0].min()   # to where the asset's mesh ends
         tube, tube_faces, on_hand = forearm_tube(start, *wrist_section(sk.vertices, 0.0), FOREARM_LEN, cover)
-        ids = len(sk.vertices) + np.arange(len(tube))
+        tube_ids = len(sk.vertices) + np.arange(len(tube))
         hand_bone = bones.index("hand")
         h_ids, h_w = weights[hand_bone]
         near = on_hand > 0
-        weights[hand_bone] = (np.concatenate([h_ids, ids[near]]).astype(np.int32),
+        weights[hand_bone] = (np.concatenate([h_ids, tube_ids[near]]).astype(np.int32),
                               np.concatenate([h_w, on_hand[near]]).astype(np.float32))
         bones.append("forearm")
         pos.append(np.zeros(3))
         quat.append(np.array([1.0, 0, 0, 0]))
-        weights.append((ids[on_hand < 1].astype(np.int32), (1 - on_hand[on_hand < 1]).astype(np.float32)))
+        weights.append((tube_ids[on_hand < 1].astype(np.int32), (1 - on_hand[on_hand < 1]).astype(np.float32)))
         vertices = np.concatenate([sk.vertices, tube])
         faces = np.concatenate([sk.faces, tube_faces + len(sk.vertices)])
         faces = faces if self.side == "right" else faces[:, ::-1]
