@@ -189,7 +189,7 @@ def skin_xml(skin: Skin, name: str, material: str, group: int, body_names: dict[
 def wrist_section(vertices: np.ndarray, at: float = 0.0, width: float = 0.003) -> tuple[np.ndarray, np.ndarray]:
     """Centre (y, z) and semi-axes (y, z) of a hand mesh's cross-section near x = `at` (hand
     frame: x along the hand, the wrist joint at 0), from the vertices within `width` of it; the
-    slice is moved distally to the first one that holds a full ring when the mesh ends sooner."""
+    slice is kept at least 8 mm distal of the mesh's proximal end, where a cut end is partial."""
     x = vertices[:, 0]
     at = float(np.clip(at, x.min() + 0.008, x.max()))
     ring = vertices[np.abs(x - at) < width, 1:]
@@ -204,9 +204,9 @@ def forearm_tube(start: float, centre: np.ndarray, semi: np.ndarray, length: flo
     """A forearm for a hand mesh that ends at the wrist: an elliptic tube from x = `start`, where
     its section is the hand's own (`wrist_section`), widening to `far_semi` over `widen` metres and
     running to x = -`length`, closed there (it stays within 28.5 mm of the forearm capsules'
-    axis, their radius plus the skin's 4 mm allowance in `HandModel.bounding_spheres`). Returns (vertices, faces outward, weight of the hand
-    bone per vertex): 1 at the start, 0 from `blend` metres on (the forearm bone), so the wrist
-    bends smoothly.
+    axis, their radius plus the skin's 4 mm allowance in `HandModel.bounding_spheres`). Returns
+    (vertices, faces outward, weight of the hand bone per vertex): 1 at the start, 0 from `blend`
+    metres on (the forearm bone), so the wrist bends smoothly.
 
     Hand assets end at the wrist and our forearm capsule is round: where the two met, the capsule
     stood about 5 mm proud of the WebXR hand's 26 x 19 mm wrist, a step any camera sees."""
