@@ -211,7 +211,7 @@ class AssetSkeleton:
     """A right hand in our hand frame: x toward the fingers, y toward the thumb, z out of the back."""
 
     bones: list[AssetBone]
-    vertices: np.ndarray           # (V, 3) bind-pose mesh in the hand frame
+    vertices: np.ndarray           # (V, 3) bind-pose mesh in the hand frame, seams welded (`weld_seams`)
     faces: np.ndarray              # (T, 3), outward
     weights: np.ndarray            # (V, 25) in WEBXR_JOINTS order
     wrist_R: np.ndarray            # the wrist joint's body axes in the hand frame (identity)
@@ -221,6 +221,24 @@ def _body_axes(T: np.ndarray) -> np.ndarray:
     """WebXR joint frame (−Z along the bone, +Y out of the back) to our body axes."""
     x, z = -T[:3, 2], T[:3, 1]
     return np.stack([x, np.cross(z, x), z], axis=1)
+
+
+def weld_seams(vertices: np.ndarray, faces: np.ndarray, weights: np.ndarray, tol: float = 1e-6
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One vertex per position: a glTF mesh repeats a vertex wherever its UVs or normals are split
+    (201 of the WebXR hand's 1360). A MuJoCo skin computes each vertex's normal from its own
+    faces and inflates along it (`skin_inflate`, the finger-width variation), so the copies of a
+    seam vertex part and the seam opens into a dotted crack of background. Copies within `tol`
+    metres become one, with the mean of their skin weights; faces that collapse are dropped."""
+    key = np.round(vertices / tol).astype(np.int64)
+    _, first, inverse = np.unique(key, axis=0, return_index=True, return_inverse=True)
+    inverse = inverse.reshape(-1)
+    w = np.zeros((len(first), weights.shape[1]))
+    np.add.at(w, inverse, weights)
+    w /= w.sum(axis=1, keepdims=True)
+    f = inverse[faces]
+    f = f[(f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 2] != f[:, 0])]
+    return vertices[first], f.astype(np.int32), w.astype(np.float32)
 
 
 def asset_skeleton(asset: HandAsset) -> AssetSkeleton:
@@ -233,8 +251,8 @@ def asset_skeleton(asset: HandAsset) -> AssetSkeleton:
     W = asset.bind[0]
     to_hand = np.linalg.inv(np.block([[_body_axes(W), W[:3, 3:4]], [np.zeros((1, 3)), np.ones((1, 1))]]))
     bind = np.einsum("ij,njk->nik", to_hand, asset.bind)
-    verts = asset.mesh.vertices @ to_hand[:3, :3].T + to_hand[:3, 3]
-    faces = np.asarray(asset.mesh.faces, dtype=np.int32)
+    verts, faces, weights = weld_seams(np.asarray(asset.mesh.vertices), np.asarray(asset.mesh.faces), asset.weights)
+    verts = verts @ to_hand[:3, :3].T + to_hand[:3, 3]
     if bind[J.index("thumb-metacarpal"), 1, 3] < 0:  # thumb on -y: a left hand; mirror it
         M = np.diag([1.0, -1.0, 1.0, 1.0])
         bind = np.einsum("ij,njk,kl->nil", M, bind, M)
@@ -259,4 +277,4 @@ def asset_skeleton(asset: HandAsset) -> AssetSkeleton:
             bones.append(AssetBone(body, parent, j, bind[j, :3, 3].copy(), _body_axes(bind[j]), joints, landmark,
                                    tip, float(np.linalg.norm(bind[nxt, :3, 3] - bind[j, :3, 3]))))
             parent = body
-    return AssetSkeleton(bones, verts, faces, asset.weights, np.eye(3))
+    return AssetSkeleton(bones, verts, faces, weights, np.eye(3))

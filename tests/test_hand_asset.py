@@ -172,3 +172,45 @@ def test_the_forearm_continues_the_asset_s_wrist_and_hides_its_open_end(asset):
     for side in ("right", "left"):
         for g in hand._ids[side]["forearm_geoms"]:           # bounds only: the tube is what is drawn
             assert hand.model.geom_group[g] == primitive_group(side)
+
+
+def test_seams_are_welded_so_a_wider_finger_does_not_crack_open(asset):
+    """A glTF mesh repeats vertices along its UV and normal seams. MuJoCo's skin inflates each copy
+    along its own normal (finger-width variation), which parted them into dotted cracks of
+    background: 3569 pinholes in 12 renders at finger width 1.15 against 241 at 1.0."""
+    import dataclasses
+
+    import cv2
+
+    from dataengine.config import HandConfig
+    from dataengine.hand import HandModel, sample_hand
+    from dataengine.hand_asset import asset_skeleton
+    from dataengine.render import RegionRenderer
+    from schemas.scene import Intrinsics
+    sk = asset_skeleton(asset)
+    assert len(np.unique(sk.vertices.round(7), axis=0)) == len(sk.vertices) < len(asset.mesh.vertices)
+    assert np.allclose(sk.weights.sum(axis=1), 1, atol=1e-5) and sk.faces.max() < len(sk.vertices)
+    hand = HandModel(asset=str(asset.path))
+    renderer = RegionRenderer(hand.model, hand.camera_id)
+    K = Intrinsics(900.0, 900.0, 639.5, 359.5, 1280, 720)
+    rng = np.random.default_rng(0)
+    poses = [sample_hand(rng, HandConfig()) for _ in range(6)]
+    dirs = [np.array([0.5, 0.7, 0.5]), np.array([-0.6, 0.5, 0.6]), np.array([0.1, 0.9, 0.4])]
+    pinholes = {}
+    try:
+        for width in (1.0, 1.15):
+            n = 0
+            for k, (side, shape, appearance, pose) in enumerate(poses):
+                hand.set_hand(side, dataclasses.replace(shape, finger_width=width), appearance)
+                renderer.set_groups(*hand.render_groups)
+                d = dirs[k % 3]
+                hand.point(pose, np.array([0.05, 0.1, 0.6]), d / np.linalg.norm(d), 0.1, 0.5 * k - 1,
+                           np.array([0.0, -0.8, -0.6]))
+                _, depth = renderer.render(hand.data, K)
+                mask = (depth > 0).astype(np.uint8)
+                closed = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
+                n += int(np.count_nonzero(closed > mask))
+            pinholes[width] = n
+    finally:
+        renderer.close()
+    assert pinholes[1.15] < 1.5 * pinholes[1.0] + 30, pinholes
