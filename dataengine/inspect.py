@@ -226,8 +226,15 @@ def draw_overlay(img: np.ndarray, label: dict, px: np.ndarray | None, vis: np.nd
     return out
 
 
-def caption(img: np.ndarray, lines: list[str]) -> np.ndarray:
-    out = img.copy()
+def caption(img: np.ndarray, lines: list[str], above: bool = True) -> np.ndarray:
+    """The lines in a black strip above the picture (`above`), so they never hide what is in it (a
+    hand near the top-left corner was under its sheet tile's caption); else over its top-left
+    corner, at the picture's own size (video frames)."""
+    if above:
+        out = np.zeros((img.shape[0] + 18 * len(lines) + 6, *img.shape[1:]), img.dtype)
+        out[out.shape[0] - img.shape[0]:] = img
+    else:
+        out = img.copy()
     for j, text in enumerate(lines):
         put_label(out, text, (6, 18 + 18 * j), (255, 255, 255))
     return out
@@ -340,7 +347,7 @@ def write_video(path: str | Path, out: str | Path, index: int = 0, overlay: bool
                 if overlay:
                     upto = sum(1 for a, _ in s.label["pauses"] if a <= k)
                     img = draw_overlay(img, s.label, s.landmarks_px[k], s.visible[k], upto=upto)
-                    img = caption(img, [f"{s.label['instruction']}   frame {k}"])
+                    img = caption(img, [f"{s.label['instruction']}   frame {k}"], above=False)
                 for packet in stream.encode(av.VideoFrame.from_ndarray(img, format="rgb24")):
                     container.mux(packet)
             for packet in stream.encode():

@@ -156,6 +156,15 @@ def test_inspect_check_exits_non_zero_on_a_damaged_dataset(tmp_path):
     assert result.exit_code != 0 and shard.name in (result.stderr + result.output)
 
 
+def test_a_sheet_caption_sits_above_its_picture_and_hides_nothing_of_it():
+    from dataengine.inspect import caption
+    img = np.random.default_rng(0).integers(0, 256, (90, 160, 3), dtype=np.uint8)
+    tile = caption(img, ["#3 grab_and_move (right) pause 1/2", "Pick this up and put it there."])
+    assert tile.shape == (90 + 2 * 18 + 6, 160, 3) and np.array_equal(tile[-90:], img)
+    frame = caption(img, ["Pick this up.   frame 4"], above=False)     # video frames keep their size
+    assert frame.shape == img.shape and not np.array_equal(frame, img)
+
+
 def test_inspect_writes_sheet_and_video(tmp_path):
     scenes = make_scenes(tmp_path / "rgbd", n=1)
     out = tmp_path / "out"

@@ -424,7 +424,7 @@ def test_detect_writes_candidates_beside_the_scenes_an_overlay_each_and_one_shee
         assert all(c.mask is not None and c.mask.shape == (180, 320) for c in cands)
         assert cv2.imread(str(scenes / ".detect" / "overlays" / f"rgbd__{name}.png")).shape == (180, 320, 3)
     sheet = cv2.imread(str(scenes / ".detect" / "sheet.png"))
-    assert sheet.shape[:2] == (180, 2 * 320) and "2 scene(s), 6 candidates" in result.output
+    assert sheet.shape[:2] == (180 + 24, 2 * 320) and "2 scene(s), 6 candidates" in result.output  # + caption
     assert [r.scene_id for r in discover(scenes)[0]] == ["rgbd/a", "rgbd/b"]   # overlays are no scenes
 
 
