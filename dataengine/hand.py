@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 import mujoco
 import numpy as np
 
+from dataengine.hand_mesh import PALM_TEXELS
 from schemas import landmarks as LM
 
 SIDES = ("right", "left")
@@ -339,7 +340,7 @@ class _AssetBuilder(_Builder):
         faces = faces if self.side == "right" else faces[:, ::-1]
         skin = Skin(vertices @ M.T, faces, list(range(len(bones))), np.array(pos), np.array(quat), weights)
         names = {k: f"{self.side}_{body}" for k, body in enumerate(bones)}
-        return skin_xml(skin, f"{self.side}_skin", f"{self.side}_skin", surface_group(self.side), names)
+        return skin_xml(skin, f"{self.side}_skin", f"{self.side}_skin_mesh", surface_group(self.side), names)
 
 
 # Render groups. The smooth skin and the sleeve of a side share a group (1 right, 2 left); the
@@ -367,6 +368,8 @@ def hand_mjcf(skins: dict[str, str] | None = None, builders: dict | None = None)
     deformable = f"<deformable>{''.join(skins.values())}</deformable>" if skins else ""
     mats = "\n".join(
         f'<material name="{s}_skin" rgba="0.8 0.62 0.5 1" specular="0.15" shininess="0.25"/>'
+        f'<texture name="{s}_palm" type="2d" builtin="flat" width="{PALM_TEXELS}" height="1" rgb1="1 1 1"/>'
+        f'<material name="{s}_skin_mesh" texture="{s}_palm" rgba="0.8 0.62 0.5 1" specular="0.15" shininess="0.25"/>'
         f'<material name="{s}_sleeve" rgba="0.2 0.3 0.5 1" specular="0.05" shininess="0.1"/>'
         f'<material name="{s}_nail" rgba="0.9 0.75 0.7 1" specular="0.45" shininess="0.7"/>'
         for s in SIDES)
@@ -421,7 +424,7 @@ def _skins_xml() -> dict[str, str]:
     names = {b: m.body(b).name for b in range(m.nbody)}
     to_left = {b: m.body("left_" + names[b][len("right_"):]).id for b in skin.bones}
     left = mirror_skin(skin, to_left)
-    return {side: skin_xml(sk, f"{side}_skin", f"{side}_skin", surface_group(side), names)
+    return {side: skin_xml(sk, f"{side}_skin", f"{side}_skin_mesh", surface_group(side), names)
             for side, sk in (("right", skin), ("left", left))}
 
 
@@ -465,6 +468,8 @@ class HandModel:
                 "geoms": np.array([g for g in range(m.ngeom) if m.geom(g).name.startswith(side + "_")]),
                 "hand_body": m.body(f"{side}_hand").id,
                 "skin_mat": m.material(f"{side}_skin").id,
+                "skin_mesh_mat": m.material(f"{side}_skin_mesh").id,
+                "palm_tex": m.texture(f"{side}_palm").id,
                 "sleeve_mat": m.material(f"{side}_sleeve").id,
                 "nail_mat": m.material(f"{side}_nail").id,
                 "sleeve_geom": m.geom(f"{side}_sleeve").id,
@@ -565,8 +570,17 @@ class HandModel:
         m.mat_rgba[ids["skin_mat"], :3] = appearance.skin_rgb
         # Nails are the skin's colour lifted toward a pale pink, as on any skin tone.
         m.mat_rgba[ids["nail_mat"], :3] = 0.55 * np.asarray(appearance.skin_rgb) + 0.45 * np.array([0.95, 0.82, 0.8])
-        m.mat_specular[ids["skin_mat"]] = appearance.specular
-        m.mat_shininess[ids["skin_mat"]] = appearance.shininess
+        # The skin mesh: its texture (times the material's colour) runs from the back's colour to the palm's.
+        back, palm = np.asarray(appearance.skin_rgb), palm_rgb(appearance.skin_rgb)
+        top = np.maximum(np.maximum(back, palm), 1e-3)
+        ramp = np.linspace(back / top, palm / top, PALM_TEXELS)
+        tex = ids["palm_tex"]
+        a = m.tex_adr[tex]
+        m.tex_data[a:a + ramp.size] = np.round(255 * ramp).astype(np.uint8).reshape(-1)
+        m.mat_rgba[ids["skin_mesh_mat"], :3] = top
+        for mat in ("skin_mat", "skin_mesh_mat"):
+            m.mat_specular[ids[mat]] = appearance.specular
+            m.mat_shininess[ids[mat]] = appearance.shininess
         sleeve = ids["sleeve_geom"]
         if appearance.sleeve_rgb is None:
             m.geom_group[sleeve] = HIDDEN_GROUP
@@ -740,6 +754,15 @@ SLEEVE_COLOURS = np.array([
 ])
 
 FIXED_HAND = (HandShape(), HandAppearance(), HandPose())
+# Palms and the fingers' pads carry little melanin: on dark hands they are much lighter than the
+# back, on light hands a little pinker. A palm is its hand's back colour mixed with this one.
+PALM_BASE = np.array([0.86, 0.64, 0.56])
+PALM_MIX = 0.55
+
+
+def palm_rgb(skin_rgb) -> np.ndarray:
+    """The palm's colour for a hand whose back is `skin_rgb`."""
+    return (1 - PALM_MIX) * np.asarray(skin_rgb, dtype=np.float64) + PALM_MIX * PALM_BASE
 
 
 def sample_hand(rng: np.random.Generator, cfg) -> tuple[str, HandShape, HandAppearance, HandPose]:

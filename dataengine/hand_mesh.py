@@ -175,15 +175,56 @@ def mirror_skin(skin: Skin, bone_map: dict[int, int]) -> Skin:
                 skin.bind_pos * [1, -1, 1], np.array(quats), skin.weights)
 
 
+def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Unit vertex normals, the area-weighted mean of the outward normals of their faces."""
+    v0, v1, v2 = (vertices[faces[:, k]] for k in range(3))
+    fn = np.cross(v1 - v0, v2 - v0)
+    n = np.zeros_like(vertices, dtype=np.float64)
+    for k in range(3):
+        np.add.at(n, faces[:, k], fn)
+    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+
+
+# Where the skin turns from the back's colour to the palm's: on the sides of the fingers and the
+# hand, eased over this band of the normal's palm-ward component.
+PALM_EDGE = (0.0, 0.45)
+FOREARM_PALM = 0.4   # the inner forearm is lighter too, less than the palm
+PALM_TEXELS = 64     # the skin texture's width: the ramp from the back's colour to the palm's
+
+
+def palm_side(skin: Skin) -> np.ndarray:
+    """How much each vertex is palm skin, 0 (the back of the hand) to 1 (the palm and the fingers'
+    pads), for the skin's texture coordinate. From the vertex normal against its main bone's +z
+    (out of the back of the hand, of each phalanx and of the thumbnail) at the bind pose; behind
+    the wrist (hand-frame x < 0) it eases to FOREARM_PALM over 4 cm."""
+    n = vertex_normals(skin.vertices, skin.faces)
+    w = np.zeros((len(skin.vertices), len(skin.bones)))
+    for j, (ids, wt) in enumerate(skin.weights):
+        w[ids, j] = wt
+    back = np.zeros((len(skin.bones), 3))
+    for j, q in enumerate(skin.bind_quat):
+        R = np.zeros(9)
+        mujoco.mju_quat2Mat(R, np.asarray(q, dtype=np.float64))
+        back[j] = R.reshape(3, 3)[:, 2]
+    palmward = -np.einsum("ij,ij->i", n, back[w.argmax(axis=1)])
+    lo, hi = PALM_EDGE
+    t = np.clip((palmward - lo) / (hi - lo), 0.0, 1.0)
+    eased = t * t * (3 - 2 * t)
+    return eased * np.interp(skin.vertices[:, 0], [-0.04, 0.0], [FOREARM_PALM, 1.0])
+
+
 def skin_xml(skin: Skin, name: str, material: str, group: int, body_names: dict[int, str]) -> str:
-    """The <skin> element for an MJCF <deformable> block."""
+    """The <skin> element for an MJCF <deformable> block; its texture coordinate u is
+    `palm_side` (the material's texture runs from the back's colour to the palm's)."""
     f = lambda a: " ".join(f"{x:.6g}" for x in np.asarray(a).reshape(-1))  # noqa: E731
     bones = "\n".join(
         f'<bone body="{body_names[b]}" bindpos="{f(p)}" bindquat="{f(q)}" vertid="{" ".join(map(str, ids))}" '
         f'vertweight="{f(wt)}"/>'
         for b, p, q, (ids, wt) in zip(skin.bones, skin.bind_pos, skin.bind_quat, skin.weights) if len(ids))
+    u = (0.5 + (PALM_TEXELS - 1) * palm_side(skin)) / PALM_TEXELS   # texel centres: no wrap at the ends
+    uv = np.stack([u, np.full(len(skin.vertices), 0.5)], axis=1)
     return (f'<skin name="{name}" material="{material}" group="{group}" vertex="{f(skin.vertices)}" '
-            f'face="{" ".join(map(str, skin.faces.reshape(-1)))}">\n{bones}\n</skin>')
+            f'texcoord="{f(uv)}" face="{" ".join(map(str, skin.faces.reshape(-1)))}">\n{bones}\n</skin>')
 
 
 def wrist_section(vertices: np.ndarray, at: float = 0.0, width: float = 0.003) -> tuple[np.ndarray, np.ndarray]:

@@ -112,6 +112,10 @@ class RegionRenderer:
         extent = model.stat.extent
         self._znear = np.float64(np.float32(model.vis.map.znear * extent))
         self._zfar = np.float64(np.float32(model.vis.map.zfar * extent))
+        self._textures = model.tex_data.copy()   # as the context uploaded them
+        for t in range(model.ntex):
+            if model.tex_type[t] == mujoco.mjtTexture.mjTEXTURE_2D:
+                self._sample_nearest(t)
 
     def set_groups(self, geom_groups: tuple[int, ...], skin_groups: tuple[int, ...] = ()) -> None:
         """Only geoms and skins in these groups are drawn."""
@@ -149,6 +153,7 @@ class RegionRenderer:
         self._gl.make_current()
         self._ensure_buffer(region.w, region.h)
         self._set_camera(region_camera(K, region))
+        self._upload_textures()
         mujoco.mjv_updateScene(self.model, data, self.option, self._perturb, self._cam,
                                mujoco.mjtCatBit.mjCAT_ALL, self._scene)
         rect = mujoco.MjrRect(0, 0, region.w, region.h)
@@ -157,6 +162,30 @@ class RegionRenderer:
         zbuf = np.empty((region.h, region.w), dtype=np.float32)
         mujoco.mjr_readPixels(rgb, zbuf, rect, self._ctx)
         return rgb[::-1], self._metric_depth(zbuf[::-1])
+
+    def _upload_textures(self) -> None:
+        """Send the model's textures to the GPU again where they changed since the last render
+        (the hand's skin texture is recoloured per sample; a few hundred bytes to compare)."""
+        m = self.model
+        if np.array_equal(self._textures, m.tex_data):
+            return
+        for t in range(m.ntex):
+            n = int(m.tex_width[t] * m.tex_height[t] * m.tex_nchannel[t])
+            part = slice(m.tex_adr[t], m.tex_adr[t] + n)
+            if not np.array_equal(self._textures[part], m.tex_data[part]):
+                mujoco.mjr_uploadTexture(m, self._ctx, t)
+                if m.tex_type[t] == mujoco.mjtTexture.mjTEXTURE_2D:
+                    self._sample_nearest(t)
+        self._textures[:] = m.tex_data
+
+    def _sample_nearest(self, t: int) -> None:
+        """Nearest-texel sampling, no mipmaps, for texture t. The hand's only texture is a smooth
+        64-texel colour ramp, where this looks the same; MuJoCo's trilinear mipmapping cost 7-18 %
+        of a region render on llvmpipe, nearest sampling about 2 %."""
+        from OpenGL import GL   # PyOpenGL: a dependency of mujoco
+        GL.glBindTexture(GL.GL_TEXTURE_2D, int(self._ctx.texture[t]))
+        GL.glTexParameteri(GL.GL_TEXTURE_2D, GL.GL_TEXTURE_MIN_FILTER, GL.GL_NEAREST)
+        GL.glTexParameteri(GL.GL_TEXTURE_2D, GL.GL_TEXTURE_MAG_FILTER, GL.GL_NEAREST)
 
     def _metric_depth(self, zbuf: np.ndarray) -> np.ndarray:
         """Reverse-Z depth buffer values to distance along the optical axis (0 = background)."""

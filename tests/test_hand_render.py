@@ -143,6 +143,33 @@ def test_skin_is_drawn_instead_of_the_capsules():
     assert np.mean(skin_depth[both] <= caps_depth[both] + 0.002) > 0.98
 
 
+@pytest.mark.parametrize("side", ["right", "left"])
+def test_a_dark_hand_s_palm_is_lighter_than_its_back_and_a_light_hand_s_is_not(side):
+    """Palms carry little melanin: the skin's texture runs from the back's colour to the palm's
+    (`hand.palm_rgb`), recoloured per sample and re-sent to the GPU when it changes."""
+    from dataengine.hand import SKIN_TONES
+    hand = HandModel("skin")
+    renderer = RegionRenderer(hand.model, hand.camera_id)
+    hand.model.light_diffuse[:] = 0          # the headlight alone: both faces lit alike
+    x = np.array([1.0, 0.0, 0.0])
+    mean = {}
+    try:
+        for tone in ("dark", "light"):
+            hand.set_hand(side, HandShape(), HandAppearance(skin_rgb=tuple(SKIN_TONES[-1 if tone == "dark" else 0]),
+                                                            sleeve_rgb=None))
+            renderer.set_groups(*hand.render_groups)
+            hand.set_joints(HandPose())
+            for face, z in (("back", -1.0), ("palm", 1.0)):     # the hand's +z (its back) away or toward us
+                zz = np.array([0.0, 0.0, z])       # (a left hand is mirrored across y: +z is its back too)
+                hand.set_root(np.stack([x, np.cross(zz, x), zz], axis=1), np.array([-0.04, 0.0, 0.5]))
+                rgb, depth = renderer.render(hand.data, K)
+                mean[tone, face] = rgb[depth > 0].astype(float).mean()
+    finally:
+        renderer.close()
+    assert mean["dark", "palm"] > 1.5 * mean["dark", "back"], mean
+    assert 0.8 < mean["light", "palm"] / mean["light", "back"] < 1.1, mean
+
+
 def test_left_hand_is_the_mirror_of_the_right(rig):
     hand, _ = rig
     hand.set_hand("right", HandShape(), HandAppearance())
