@@ -306,26 +306,37 @@ class _AssetBuilder(_Builder):
 
     def skin(self, body_ids: dict[str, int] | None = None) -> str:
         """The asset's own mesh and weights as the <skin> of this side."""
-        from dataengine.hand_mesh import Skin, forearm_tube, skin_xml, wrist_section
+        from dataengine.hand_mesh import TUBE_AROUND, Skin, forearm_tube, skin_xml, tube_hand_weight, wrist_section
         sk = self.skeleton
         M = self.M
         frames = {"hand": (np.zeros(3), np.eye(3))} | {bn.body: (bn.pos, bn.R) for bn in sk.bones}
         joint_body = {0: "hand"} | {bn.joint: bn.body for bn in sk.bones}
+        # The forearm: a tube from the asset's own wrist section, on the hand and forearm bodies.
+        start = 0.004   # just distal of the wrist joint, inside the hand's surface
+        cover = start - sk.vertices[:, 0].min()   # to where the asset's mesh ends
+        # The mesh's own end, inside the tube, moves as the tube does where it is: part on the
+        # forearm as the wrist bends (on the hand alone, its rim stood out of the tube as a lip).
+        W = sk.weights.astype(np.float64)
+        on_hand_mesh = tube_hand_weight(sk.vertices[:, 0], start)
+        W *= on_hand_mesh[:, None]
         bones, pos, quat, weights = [], [], [], []
         for j, body in sorted(joint_body.items()):
-            ids = np.nonzero(sk.weights[:, j] > 1e-4)[0]
+            ids = np.nonzero(W[:, j] > 1e-4)[0]
             if not len(ids):
                 continue
             p, R = frames[body]
             bones.append(body)
             pos.append(M @ p)
             quat.append(_quat_from_matrix(M @ R @ M))
-            weights.append((ids.astype(np.int32), sk.weights[ids, j].astype(np.float32)))
-        # The forearm: a tube from the asset's own wrist section, on the hand and forearm bodies.
-        start = 0.004   # just distal of the wrist joint, inside the hand's surface
-        cover = start - sk.vertices[:, 0].min()   # to where the asset's mesh ends
-        tube, tube_faces, on_hand = forearm_tube(start, *wrist_section(sk.vertices, 0.0), FOREARM_LEN, cover)
+            weights.append((ids.astype(np.int32), W[ids, j].astype(np.float32)))
+        tube, tube_faces, on_hand = forearm_tube(start, *wrist_section(sk.vertices, 0.0), FOREARM_LEN, cover,
+                                                 around=TUBE_AROUND)
         tube_ids = len(sk.vertices) + np.arange(len(tube))
+        # For the shape's forearm width: each tube vertex's ring centre, and how much of the width
+        # change it takes (none at the wrist, where the tube meets the hand, all from 5 cm on).
+        centres = np.repeat(tube[:-1].reshape(-1, TUBE_AROUND, 3).mean(axis=1), TUBE_AROUND, axis=0)
+        centres = np.concatenate([centres, tube[-1:]])
+        self.forearm_widening = (tube_ids, centres @ M.T, np.clip((start - tube[:, 0]) / 0.05, 0.0, 1.0))
         hand_bone = bones.index("hand")
         h_ids, h_w = weights[hand_bone]
         near = on_hand > 0
@@ -334,7 +345,9 @@ class _AssetBuilder(_Builder):
         bones.append("forearm")
         pos.append(np.zeros(3))
         quat.append(np.array([1.0, 0, 0, 0]))
-        weights.append((tube_ids[on_hand < 1].astype(np.int32), (1 - on_hand[on_hand < 1]).astype(np.float32)))
+        mesh_ids = np.flatnonzero(on_hand_mesh < 1)
+        weights.append((np.concatenate([mesh_ids, tube_ids[on_hand < 1]]).astype(np.int32),
+                        np.concatenate([1 - on_hand_mesh[mesh_ids], 1 - on_hand[on_hand < 1]]).astype(np.float32)))
         vertices = np.concatenate([sk.vertices, tube])
         faces = np.concatenate([sk.faces, tube_faces + len(sk.vertices)])
         faces = faces if self.side == "right" else faces[:, ::-1]
@@ -446,6 +459,7 @@ class HandModel:
             builders = {side: _AssetBuilder(side, skeleton) for side in SIDES}
             self.surface = "skin"
             xml = hand_mjcf({side: b.skin() for side, b in builders.items()}, builders)
+            widening = {side: b.forearm_widening for side, b in builders.items()}
         else:
             xml = hand_mjcf(_skins_xml() if surface == "skin" else None)
         self.model = mujoco.MjModel.from_xml_string(xml)
@@ -489,7 +503,8 @@ class HandModel:
             b0, nb = m.skin_boneadr[k], m.skin_bonenum[k]
             self._skin[side] = {"id": k, "verts": slice(v0, v0 + nv), "bones": slice(b0, b0 + nb),
                                 "vert0": m.skin_vert[v0:v0 + nv].copy(),
-                                "bind0": m.skin_bonebindpos[b0:b0 + nb].copy()}
+                                "bind0": m.skin_bonebindpos[b0:b0 + nb].copy(),
+                                "forearm": widening[side] if asset is not None else None}
         self._part_cache: dict = {}
         self._local = np.zeros((LM.COUNT, 3))
         self.set_hand("right", HandShape(), HandAppearance())
@@ -531,8 +546,11 @@ class HandModel:
         for g, part in parts["geoms"]:
             finger = part.split("_")[0]
             if part == "sleeve" or (part.startswith("forearm") and self.asset is None):
-                # (An asset's forearm is its skin's tube, which the capsules only bound.)
                 m.geom_size[g, 0] *= shape.forearm_width
+            elif part.startswith("forearm"):
+                # An asset's forearm is its skin's tube (widened below) and these capsules only bound
+                # it: they widen with it, and never narrow, as the tube keeps the wrist's own width.
+                m.geom_size[g, 0] *= max(shape.forearm_width, 1.0)
             elif finger in lengths:  # a phalanx: thicker or thinner, longer or shorter
                 m.geom_size[g, 0] *= shape.finger_width
                 m.geom_size[g, 1] *= lengths[finger]
@@ -563,7 +581,13 @@ class HandModel:
         m.site_pos[ids["sites"]] *= s
         sk = self._skin.get(side)
         if sk is not None:  # the skin scales with the bones; width is an offset along its normals
-            m.skin_vert[sk["verts"]] = sk["vert0"] * s
+            verts = sk["vert0"]
+            if sk["forearm"] is not None and shape.forearm_width != 1.0:   # an asset's forearm tube
+                ids_, centres, share = sk["forearm"]
+                verts = verts.copy()
+                f = 1.0 + (shape.forearm_width - 1.0) * share[:, None]
+                verts[ids_] = centres + (verts[ids_] - centres) * f
+            m.skin_vert[sk["verts"]] = verts * s
             m.skin_bonebindpos[sk["bones"]] = sk["bind0"] * s
             m.skin_inflate[sk["id"]] = (shape.finger_width - 1.0) * 0.008 * s
         # Appearance.

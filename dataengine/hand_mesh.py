@@ -238,9 +238,19 @@ def wrist_section(vertices: np.ndarray, at: float = 0.0, width: float = 0.003) -
     return (lo + hi) / 2, (hi - lo) / 2
 
 
+TUBE_AROUND = 32   # vertices around each ring of a forearm tube
+TUBE_BLEND = 0.03  # metres behind a tube's start over which it passes from the hand bone to the forearm
+
+
+def tube_hand_weight(x: np.ndarray, start: float, blend: float = TUBE_BLEND) -> np.ndarray:
+    """The hand bone's share of a point at hand-frame x on a forearm tube from x = `start`:
+    1 at the start and distal of it, 0 from `blend` metres behind it (the forearm bone)."""
+    return np.clip(1 - (start - np.asarray(x)) / blend, 0.0, 1.0)
+
+
 def forearm_tube(start: float, centre: np.ndarray, semi: np.ndarray, length: float, cover: float = 0.0,
                  far_centre=(0.0, -0.001), far_semi=(0.028, 0.024), widen: float = 0.15,
-                 blend: float = 0.03, around: int = 32, step: float = 0.005
+                 blend: float = TUBE_BLEND, around: int = TUBE_AROUND, step: float = 0.005
                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """A forearm for a hand mesh that ends at the wrist: an elliptic tube from x = `start`, where
     its section is the hand's own (`wrist_section`), widening to `far_semi` over `widen` metres and
@@ -273,5 +283,4 @@ def forearm_tube(start: float, centre: np.ndarray, semi: np.ndarray, length: flo
     cap = len(verts) - 1
     last = (len(xs) - 1) * around
     faces += [(last + j, cap, last + (j + 1) % around) for j in range(around)]
-    hand_weight = np.clip(1 - (start - verts[:, 0]) / blend, 0.0, 1.0)
-    return verts, np.array(faces, np.int32), hand_weight
+    return verts, np.array(faces, np.int32), tube_hand_weight(verts[:, 0], start, blend)

@@ -214,3 +214,57 @@ def test_seams_are_welded_so_a_wider_finger_does_not_crack_open(asset):
     finally:
         renderer.close()
     assert pinholes[1.15] < 1.5 * pinholes[1.0] + 30, pinholes
+
+
+def test_an_asset_s_forearm_is_as_wide_as_the_shape_says_and_stays_in_its_bounds(asset):
+    """Built-in forearms vary in width (`HandShape.forearm_width`); an asset's tube now does too,
+    from 5 cm behind the wrist (where it meets the hand it keeps the hand's own section), and the
+    capsules that bound it for region rendering (plus the skin's 4 mm) widen with it."""
+    from dataengine.hand import HandAppearance, HandModel, HandShape
+    hand = HandModel(asset=str(asset.path))
+    m = hand.model
+    for side in ("right", "left"):
+        sk = hand._skin[side]
+        ids, centres, share = sk["forearm"]
+        near, far = hand._ids[side]["forearm_geoms"]          # capsules from the wrist, then to the elbow
+        spread = {}
+        for width in (1.0, 0.9, 1.15):
+            hand.set_hand(side, HandShape(forearm_width=width), HandAppearance(sleeve_rgb=None))
+            v = m.skin_vert[sk["verts"]][ids]                  # hand frame, bind pose
+            spread[width] = np.linalg.norm((v - centres)[:, 1:], axis=1)
+            from_axis = np.hypot(v[:, 1], v[:, 2] + 0.001)
+            x = v[:, 0]
+            for g, span in ((near, (x < -0.012) & (x >= -0.13)), (far, x < -0.13)):
+                assert span.any() and from_axis[span].max() <= m.geom_size[g, 0] + 0.004 + 1e-6, (side, width)
+        far_part, wrist = share == 1, share == 0
+        assert far_part.sum() > 100 and wrist.sum() >= 32
+        for width in (0.9, 1.15):
+            assert np.allclose(spread[width][far_part], width * spread[1.0][far_part], rtol=1e-4)
+            assert np.allclose(spread[width][wrist], spread[1.0][wrist], rtol=1e-4)
+
+
+def test_the_asset_s_cut_end_bends_with_the_forearm_tube_around_it(asset):
+    """The mesh's open end lies inside the tube; on the hand bone alone it stayed put while the
+    tube bent with the wrist, and its rim stood out as a bright lip. Now every mesh vertex behind
+    the tube's start has the tube's own hand/forearm split at its x, so the two move as one."""
+    from dataengine.hand import HandModel
+    from dataengine.hand_asset import asset_skeleton
+    from dataengine.hand_mesh import tube_hand_weight
+    hand = HandModel(asset=str(asset.path))
+    m = hand.model
+    n_mesh = len(asset_skeleton(asset).vertices)
+    for side in ("right", "left"):
+        k = m.skin(f"{side}_skin").id
+        vert = m.skin_vert[m.skin_vertadr[k]:m.skin_vertadr[k] + m.skin_vertnum[k]]
+        on_forearm = np.zeros(len(vert))
+        for b in range(m.skin_boneadr[k], m.skin_boneadr[k] + m.skin_bonenum[k]):
+            if m.skin_bonebodyid[b] == m.body(f"{side}_forearm").id:
+                a, n = m.skin_bonevertadr[b], m.skin_bonevertnum[b]
+                np.add.at(on_forearm, m.skin_bonevertid[a:a + n], m.skin_bonevertweight[a:a + n])
+        x = vert[:, 0]
+        behind = x[:n_mesh] < 0.004 - 0.005                    # the mesh's end, 5 mm behind the tube's start on
+        assert behind.sum() > 20
+        expected = 1 - tube_hand_weight(x, 0.004)
+        assert np.allclose(on_forearm[:n_mesh][behind], expected[:n_mesh][behind], atol=1e-4)
+        assert np.allclose(on_forearm[n_mesh:], expected[n_mesh:], atol=1e-4)    # the tube's own
+        assert not on_forearm[:n_mesh][x[:n_mesh] > 0.004].any()                # the hand is not on it
