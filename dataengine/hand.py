@@ -599,6 +599,7 @@ class HandModel:
         top = np.maximum(np.maximum(back, palm), 1e-3)
         ramp = np.linspace(back / top, palm / top, PALM_TEXELS)
         tex = ids["palm_tex"]
+        assert m.tex_nchannel[tex] == 3 and m.tex_width[tex] * m.tex_height[tex] == PALM_TEXELS
         a = m.tex_adr[tex]
         m.tex_data[a:a + ramp.size] = np.round(255 * ramp).astype(np.uint8).reshape(-1)
         m.mat_rgba[ids["skin_mesh_mat"], :3] = top

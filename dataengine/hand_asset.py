@@ -228,8 +228,9 @@ def weld_seams(vertices: np.ndarray, faces: np.ndarray, weights: np.ndarray, tol
     """One vertex per position: a glTF mesh repeats a vertex wherever its UVs or normals are split
     (201 of the WebXR hand's 1360). A MuJoCo skin computes each vertex's normal from its own
     faces and inflates along it (`skin_inflate`, the finger-width variation), so the copies of a
-    seam vertex part and the seam opens into a dotted crack of background. Copies within `tol`
-    metres become one, with the mean of their skin weights; faces that collapse are dropped."""
+    seam vertex part and the seam opens into a dotted crack of background. Copies on the same
+    point of a `tol` grid (the file's units, metres in glTF; a file's copies are bit-identical)
+    become one, with the mean of their skin weights; faces that collapse are dropped."""
     key = np.round(vertices / tol).astype(np.int64)
     _, first, inverse = np.unique(key, axis=0, return_index=True, return_inverse=True)
     inverse = inverse.reshape(-1)

@@ -179,9 +179,9 @@ class RegionRenderer:
         self._textures[:] = m.tex_data
 
     def _sample_nearest(self, t: int) -> None:
-        """Nearest-texel sampling, no mipmaps, for texture t. The hand's only texture is a smooth
-        64-texel colour ramp, where this looks the same; MuJoCo's trilinear mipmapping cost 7-18 %
-        of a region render on llvmpipe, nearest sampling about 2 %."""
+        """Nearest-texel sampling, no mipmaps, for 2D texture t. The hand's textures (one per side)
+        are smooth 64-texel colour ramps, where this looks the same; MuJoCo's trilinear mipmapping
+        cost 7-18 % of a region render on llvmpipe, nearest sampling about 2 %."""
         from OpenGL import GL   # PyOpenGL: a dependency of mujoco
         GL.glBindTexture(GL.GL_TEXTURE_2D, int(self._ctx.texture[t]))
         GL.glTexParameteri(GL.GL_TEXTURE_2D, GL.GL_TEXTURE_MIN_FILTER, GL.GL_NEAREST)

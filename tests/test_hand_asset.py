@@ -177,7 +177,8 @@ def test_the_forearm_continues_the_asset_s_wrist_and_hides_its_open_end(asset):
 def test_seams_are_welded_so_a_wider_finger_does_not_crack_open(asset):
     """A glTF mesh repeats vertices along its UV and normal seams. MuJoCo's skin inflates each copy
     along its own normal (finger-width variation), which parted them into dotted cracks of
-    background: 3569 pinholes in 12 renders at finger width 1.15 against 241 at 1.0."""
+    background: in the renders below, 1828 pinholes at finger width 1.15 against 101 at 1.0
+    (right hand; left 3163 against 111), and 101-149 at either width once welded."""
     import dataclasses
 
     import cv2
