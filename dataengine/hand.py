@@ -314,11 +314,18 @@ class _AssetBuilder(_Builder):
         # The forearm: a tube from the asset's own wrist section, on the hand and forearm bodies.
         start = 0.004   # just distal of the wrist joint, inside the hand's surface
         cover = start - sk.vertices[:, 0].min()   # to where the asset's mesh ends
-        # The mesh's own end, inside the tube, moves as the tube does where it is: part on the
-        # forearm as the wrist bends (on the hand alone, its rim stood out of the tube as a lip).
-        W = sk.weights.astype(np.float64)
-        on_hand_mesh = tube_hand_weight(sk.vertices[:, 0], start)
-        W *= on_hand_mesh[:, None]
+        tube, tube_faces, _ = forearm_tube(start, *wrist_section(sk.vertices, 0.0), FOREARM_LEN, cover,
+                                           around=TUBE_AROUND)
+        tube_ids = len(sk.vertices) + np.arange(len(tube))
+        # One rule for the mesh and the tube: a vertex's share of the hand (its own bones, the tube
+        # the hand bone) against the forearm's, by its x. So the mesh's own end, inside the tube,
+        # moves as the tube does there as the wrist bends (on the hand alone, its rim stood out of
+        # the tube as a lip).
+        share = tube_hand_weight(np.concatenate([sk.vertices[:, 0], tube[:, 0]]), start)
+        W = np.zeros((len(share), sk.weights.shape[1]))
+        W[:len(sk.vertices)] = sk.weights
+        W[tube_ids, 0] = 1.0
+        W *= share[:, None]
         bones, pos, quat, weights = [], [], [], []
         for j, body in sorted(joint_body.items()):
             ids = np.nonzero(W[:, j] > 1e-4)[0]
@@ -329,25 +336,16 @@ class _AssetBuilder(_Builder):
             pos.append(M @ p)
             quat.append(_quat_from_matrix(M @ R @ M))
             weights.append((ids.astype(np.int32), W[ids, j].astype(np.float32)))
-        tube, tube_faces, on_hand = forearm_tube(start, *wrist_section(sk.vertices, 0.0), FOREARM_LEN, cover,
-                                                 around=TUBE_AROUND)
-        tube_ids = len(sk.vertices) + np.arange(len(tube))
+        on_forearm = np.flatnonzero(share < 1)
+        bones.append("forearm")
+        pos.append(np.zeros(3))
+        quat.append(np.array([1.0, 0, 0, 0]))
+        weights.append((on_forearm.astype(np.int32), (1 - share[on_forearm]).astype(np.float32)))
         # For the shape's forearm width: each tube vertex's ring centre, and how much of the width
         # change it takes (none at the wrist, where the tube meets the hand, all from 5 cm on).
         centres = np.repeat(tube[:-1].reshape(-1, TUBE_AROUND, 3).mean(axis=1), TUBE_AROUND, axis=0)
         centres = np.concatenate([centres, tube[-1:]])
-        self.forearm_widening = (tube_ids, centres @ M.T, np.clip((start - tube[:, 0]) / 0.05, 0.0, 1.0))
-        hand_bone = bones.index("hand")
-        h_ids, h_w = weights[hand_bone]
-        near = on_hand > 0
-        weights[hand_bone] = (np.concatenate([h_ids, tube_ids[near]]).astype(np.int32),
-                              np.concatenate([h_w, on_hand[near]]).astype(np.float32))
-        bones.append("forearm")
-        pos.append(np.zeros(3))
-        quat.append(np.array([1.0, 0, 0, 0]))
-        mesh_ids = np.flatnonzero(on_hand_mesh < 1)
-        weights.append((np.concatenate([mesh_ids, tube_ids[on_hand < 1]]).astype(np.int32),
-                        np.concatenate([1 - on_hand_mesh[mesh_ids], 1 - on_hand[on_hand < 1]]).astype(np.float32)))
+        self.forearm_widening = (tube_ids, centres @ M.T, 1 - tube_hand_weight(tube[:, 0], start, 0.05))
         vertices = np.concatenate([sk.vertices, tube])
         faces = np.concatenate([sk.faces, tube_faces + len(sk.vertices)])
         faces = faces if self.side == "right" else faces[:, ::-1]

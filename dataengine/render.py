@@ -114,8 +114,7 @@ class RegionRenderer:
         self._zfar = np.float64(np.float32(model.vis.map.zfar * extent))
         self._textures = model.tex_data.copy()   # as the context uploaded them
         for t in range(model.ntex):
-            if model.tex_type[t] == mujoco.mjtTexture.mjTEXTURE_2D:
-                self._sample_nearest(t)
+            self._sample_nearest(t)
 
     def set_groups(self, geom_groups: tuple[int, ...], skin_groups: tuple[int, ...] = ()) -> None:
         """Only geoms and skins in these groups are drawn."""
@@ -174,15 +173,16 @@ class RegionRenderer:
             part = slice(m.tex_adr[t], m.tex_adr[t] + n)
             if not np.array_equal(self._textures[part], m.tex_data[part]):
                 mujoco.mjr_uploadTexture(m, self._ctx, t)
-                if m.tex_type[t] == mujoco.mjtTexture.mjTEXTURE_2D:
-                    self._sample_nearest(t)
+                self._sample_nearest(t)
         self._textures[:] = m.tex_data
 
     def _sample_nearest(self, t: int) -> None:
         """Nearest-texel sampling, no mipmaps, for 2D texture t. The hand's textures (one per side)
         are smooth 64-texel colour ramps, where this looks the same; MuJoCo's trilinear mipmapping
         cost 7-18 % of a region render on llvmpipe, nearest sampling about 2 %."""
-        from OpenGL import GL   # PyOpenGL: a dependency of mujoco
+        if self.model.tex_type[t] != mujoco.mjtTexture.mjTEXTURE_2D:
+            return
+        from OpenGL import GL
         GL.glBindTexture(GL.GL_TEXTURE_2D, int(self._ctx.texture[t]))
         GL.glTexParameteri(GL.GL_TEXTURE_2D, GL.GL_TEXTURE_MIN_FILTER, GL.GL_NEAREST)
         GL.glTexParameteri(GL.GL_TEXTURE_2D, GL.GL_TEXTURE_MAG_FILTER, GL.GL_NEAREST)
