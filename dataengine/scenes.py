@@ -33,6 +33,7 @@ import yaml
 
 from dataengine.composite import jpeg_settings
 from dataengine.errors import SceneError, UserError
+from dataengine.geometry import backproject_depth
 from schemas.scene import Candidate, Intrinsics, Scene, default_role
 
 log = logging.getLogger("gesdata")
@@ -73,6 +74,12 @@ INTRINSICS_ALIASES = {
 }
 CAMERA_MATRIX_KEYS = ("K", "k", "camera_matrix")
 MILLIMETRE = 0.001  # depth_scale of integer depth that states none
+# Where a tabletop camera's depth lies: the median of a scene's valid depth, metres (the shared
+# captures lie at 0.3-1.1 m, the built-in scenes at 0.6-0.9 m). Outside it the unit is wrong
+# (millimetres read as metres, a depth_scale off by a power of ten) and no hand could reach the
+# table: metric depth there is refused, relative depth is scaled to RELATIVE_DEPTH_MEDIAN.
+TABLE_DEPTH_RANGE = (0.1, 10.0)
+RELATIVE_DEPTH_MEDIAN = 0.8
 BOXES_FILE = "boxes.json"
 
 _DELIMITER = re.compile(r"([-_.])")
@@ -355,7 +362,7 @@ def load_scene(ref: SceneRef) -> Scene:
     if ref.depth_scale is not None:
         _check_depth_scale(ref.depth_scale, show_path(ref.intrinsics_file) if ref.intrinsics_file
                            else "depth_scale argument (--depth-scale)")
-    depth, metric = read_depth(Path(ref.depth), ref.depth_scale)
+    depth, metric = read_depth(Path(ref.depth), ref.depth_scale, ref.extra.get("depth_metric", True))
     if depth.shape != (height, width):
         raise SceneError(f"{show_path(ref.depth)}: depth is {depth.shape[1]}x{depth.shape[0]} but "
                          f"{Path(ref.color).name} is {width}x{height}")
@@ -370,6 +377,8 @@ def load_scene(ref: SceneRef) -> Scene:
         raise SceneError(f"{show_path(ref.extra['meta'])}: expected a JSON object")
     if "mask" in ref.extra:
         meta["mask"] = ref.extra["mask"]
+    if "table_plane" in meta:
+        _check_table_plane(meta, depth, intrinsics, show_path(ref.extra["meta"]))
     # How the colour file was compressed (the hand is compressed the same: composite.match_compression).
     # Read from the file alone; a "jpeg" key in the scene's own meta.json is not trusted.
     meta.pop("jpeg", None)
@@ -377,8 +386,32 @@ def load_scene(ref: SceneRef) -> Scene:
     if jpeg is not None:
         meta["jpeg"] = jpeg.to_dict()
     return Scene(scene_id=ref.scene_id, rgb=rgb, depth=depth, intrinsics=intrinsics,
-                 candidates=candidates, depth_metric=metric and ref.extra.get("depth_metric", True),
+                 candidates=candidates, depth_metric=metric,
                  source=ref.color, meta=meta)
+
+
+def _check_table_plane(meta: dict, depth: np.ndarray, K: Intrinsics, where: str) -> None:
+    """Drop meta.json's table_plane, with a warning, unless it is a plane of unit normal and
+    offset that a tenth of the valid depth lies on (within the tolerance `Engine.prepare` uses):
+    one written for other depth (another depth_scale, another frame) would put the hand's table
+    where there is none. The engine then finds the plane in the depth itself."""
+    plane = meta["table_plane"]
+    try:
+        n = np.asarray(plane["normal"], dtype=float)
+        d = float(plane["offset"])
+        ok = n.shape == (3,) and np.isfinite(n).all() and math.isfinite(d) and abs(np.linalg.norm(n) - 1) < 1e-3
+    except (TypeError, KeyError, ValueError):
+        ok = False
+    if ok:
+        pts, _ = backproject_depth(depth, K, stride=max(1, min(depth.shape) // 120))
+        share = float(np.mean(np.abs(pts @ n + d) < 0.012 * max(1.0, abs(d))))
+        if share >= 0.1:
+            return
+        why = f"only {share:.0%} of the depth lies on it"
+    else:
+        why = "it is not a unit normal and an offset"
+    warn_once(f"{where}: table_plane ignored ({why}); the table is found in the depth instead")
+    del meta["table_plane"]
 
 
 def _read_color(path: Path) -> np.ndarray:
@@ -391,11 +424,14 @@ def _read_color(path: Path) -> np.ndarray:
     return cv2.cvtColor(img, cv2.COLOR_BGRA2RGB if img.shape[2] == 4 else cv2.COLOR_BGR2RGB)
 
 
-def read_depth(path: Path, depth_scale: float | None) -> tuple[np.ndarray, bool]:
+def read_depth(path: Path, depth_scale: float | None, metric: bool = True) -> tuple[np.ndarray, bool]:
     """Depth as float32 with 0 = missing, and whether it is metric.
 
     Float depth is metres. Integer depth is units of depth_scale metres, millimetres when none is
-    stated; 8-bit depth has no customary unit, so it needs a stated scale and counts as relative.
+    stated; 8-bit depth has no customary unit, so it needs a stated scale and counts as relative,
+    as does any depth when `metric` is False (the intrinsics file's "depth_metric": false). Metric
+    depth whose median lies outside TABLE_DEPTH_RANGE is refused, naming the likely unit; relative
+    depth there is scaled to a median of RELATIVE_DEPTH_MEDIAN, with a warning.
     """
     ext = path.suffix.lower()
     if ext == ".npy":
@@ -408,9 +444,9 @@ def read_depth(path: Path, depth_scale: float | None) -> tuple[np.ndarray, bool]
         raw = raw[..., 0]
     if raw.ndim != 2:
         raise SceneError(f"{show_path(path)}: depth has shape {raw.shape}, expected one channel (H×W)")
-    metric = True
     if raw.dtype.kind == "f":
         depth = raw.astype(np.float32)
+        unit = "(float depth is metres)"
     elif raw.dtype.kind in "ui":
         if raw.dtype.itemsize == 1:
             if depth_scale is None:
@@ -420,12 +456,40 @@ def read_depth(path: Path, depth_scale: float | None) -> tuple[np.ndarray, bool]
             warn_once(f"{show_path(path)}: depth is 8-bit, treated as relative units, not metric")
             metric = False
         depth = raw.astype(np.float32) * np.float32(depth_scale or MILLIMETRE)
+        unit = (f"at depth_scale {depth_scale:g} m per unit" if depth_scale is not None
+                else "in millimetres (integer depth with no depth_scale)")
     else:
         raise SceneError(f"{show_path(path)}: depth has unsupported type {raw.dtype}")
     depth[~np.isfinite(depth) | (depth < 0)] = 0
     if not depth.any():
         raise SceneError(f"{show_path(path)}: depth has no valid pixel (all zero, negative or not finite)")
+    median = float(np.median(depth[depth > 0]))
+    lo, hi = TABLE_DEPTH_RANGE
+    if not lo <= median <= hi:
+        if metric:
+            raise SceneError(f"{show_path(path)}: median depth {median:.3g} m {unit}, but a tabletop "
+                             f"camera is {lo:g}-{hi:g} m from the table{_unit_hint(median, raw.dtype.kind == 'f', depth_scale)}")
+        factor = RELATIVE_DEPTH_MEDIAN / median
+        depth *= np.float32(factor)
+        warn_once(f"{show_path(path)}: relative depth with a median of {median:.3g} m {unit}, scaled by "
+                  f"{factor:.3g} to a median of {RELATIVE_DEPTH_MEDIAN:g} m, a typical tabletop distance "
+                  "(state depth_scale in metres per unit to set the scale)")
     return depth, metric
+
+
+def _unit_hint(median: float, is_float: bool, depth_scale: float | None) -> str:
+    """What a wrong unit's message suggests: the power of ten (1e-3..1e3) that puts the median
+    nearest RELATIVE_DEPTH_MEDIAN inside TABLE_DEPTH_RANGE, as the depth_scale (or unit) to give."""
+    lo, hi = TABLE_DEPTH_RANGE
+    fits = [10.0 ** p for p in range(-3, 4) if p and lo <= median * 10.0 ** p <= hi]
+    if not fits:
+        return ""
+    f = min(fits, key=lambda f: abs(np.log(median * f / RELATIVE_DEPTH_MEDIAN)))
+    at = f"{median * f:.2g} m"
+    if is_float:
+        names = {1e-3: "millimetres", 1e-2: "centimetres"}
+        return f" (in {names[f]}? saved as metres it would be {at})" if f in names else f" (x{f:g} would be {at})"
+    return f" (depth_scale {(depth_scale or MILLIMETRE) * f:g} would put it at {at})"
 
 
 def _read_exr_depth(path: Path) -> np.ndarray:

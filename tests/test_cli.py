@@ -330,6 +330,29 @@ def test_a_scene_warning_is_given_once_whatever_the_worker_count(tmp_path):
     assert result.stderr.count("depth is 8-bit, treated as relative units") == 1, result.stderr
 
 
+def test_8bit_depth_at_any_stated_scale_gives_gestures(tmp_path):
+    """At 1 m per unit the table is 100 m away: scaled to a tabletop's distance, with its
+    meta.json plane (now off) dropped, the scene hosts gestures (no sample at all before)."""
+    folder = good_scene(tmp_path / "rgbd")
+    depth = cv2.imread(str(folder / "depth.png"), cv2.IMREAD_UNCHANGED)
+    cv2.imwrite(str(folder / "depth.png"), (depth // 8).astype(np.uint8))
+    result = run(*generate_args(tmp_path / "rgbd", tmp_path / "out", n=2), "--no-video", "--depth-scale", 1.0)
+    assert result.exit_code == 0, result.stderr
+    assert "to a median of 0.8 m" in result.stderr and "table_plane ignored" in result.stderr
+    assert run("inspect", tmp_path / "out", "--check").exit_code == 0
+
+
+def test_float_depth_in_millimetres_is_one_line_naming_the_file(tmp_path):
+    folder = good_scene(tmp_path / "rgbd")
+    depth = cv2.imread(str(folder / "depth.png"), cv2.IMREAD_UNCHANGED).astype(np.float32)
+    np.save(folder / "depth.npy", depth)
+    (folder / "depth.png").unlink()
+    result = run(*generate_args(tmp_path / "rgbd", tmp_path / "out"))
+    line = one_error_line(result)
+    assert result.exit_code == 2 and "depth.npy: median depth" in line and "in millimetres?" in line, line
+    assert not (tmp_path / "out" / "manifest.json").exists()
+
+
 def test_the_video_tools_on_a_dataset_without_videos_say_so(tmp_path):
     scenes = make_scenes(tmp_path / "rgbd", n=1)
     assert run(*generate_args(scenes, tmp_path / "out", n=1), "--no-video").exit_code == 0

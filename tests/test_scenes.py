@@ -16,7 +16,7 @@ import pytest
 import yaml
 
 from dataengine.errors import SceneError, UserError
-from dataengine.scenes import discover, load_scene, read_candidates, write_candidates, write_scene
+from dataengine.scenes import discover, load_scene, new_run, read_candidates, write_candidates, write_scene
 from schemas.scene import PLACE, ROLES, Candidate, Intrinsics, Scene
 from shared_data import shared_path
 
@@ -276,9 +276,67 @@ def test_integer_depth_is_millimetres_by_default(tmp_path, name):
 
 
 def test_depth_scale_from_the_file_and_the_argument(tmp_path):
-    generic_scene(tmp_path, intrinsics={**K, "depth_scale": 0.0001})
-    assert only_scene(tmp_path).depth[1, 1] == pytest.approx(0.08)
+    generic_scene(tmp_path, intrinsics={**K, "depth_scale": 0.00125})
+    assert only_scene(tmp_path).depth[1, 1] == pytest.approx(1.0)
     assert only_scene(tmp_path, depth_scale=0.002).depth[1, 1] == pytest.approx(1.6)
+
+
+@pytest.mark.parametrize("depth, name, scale, hint", [
+    (np.full((H, W), 780.0, np.float32), "depth.npy", None, "(in millimetres? saved as metres it would be 0.78 m)"),
+    (np.full((H, W), 78.0, np.float32), "depth.npy", None, "(in centimetres? saved as metres it would be 0.78 m)"),
+    (depth_mm(), "depth.png", 0.0001, "(depth_scale 0.001 would put it at 0.8 m)"),
+    (depth_mm(), "depth.png", 1.0, "(depth_scale 0.001 would put it at 0.8 m)"),
+])
+def test_metric_depth_no_camera_over_a_table_could_see_names_the_unit_it_likely_is(tmp_path, depth, name, scale, hint):
+    generic_scene(tmp_path, depth=depth, depth_name=name,
+                  intrinsics=K if scale is None else {**K, "depth_scale": scale})
+    (ref,), _ = discover(tmp_path)
+    with pytest.raises(SceneError, match="a tabletop camera is 0.1-10 m from the table") as e:
+        load_scene(ref)
+    assert names(e, name) and str(e.value).endswith(hint), e.value
+
+
+def test_relative_depth_far_from_a_tabletop_s_range_is_scaled_to_one_with_a_warning(tmp_path, caplog):
+    depth = np.full((H, W), 200, np.uint8)
+    depth[0, :3] = (0, 100, 250)
+    generic_scene(tmp_path, depth=depth, intrinsics={**K, "depth_scale": 1.0})
+    new_run()   # warnings are given once a run: this one may have been given before
+    with caplog.at_level(logging.WARNING, logger="gesdata"):
+        scene = only_scene(tmp_path)
+    assert not scene.depth_metric
+    assert np.median(scene.depth[scene.depth > 0]) == pytest.approx(0.8)
+    assert scene.depth[0, 0] == 0 and scene.depth[0, 1] == pytest.approx(0.4) and scene.depth[0, 2] == pytest.approx(1.0)
+    assert any(r.getMessage().startswith("depth.png: relative depth with a median of 200 m")
+               and "scaled by 0.004 to a median of 0.8 m" in r.getMessage() for r in caplog.records), caplog.text
+    # Relative depth in the range keeps the scale it was given, as metric depth does.
+    generic_scene(tmp_path, depth=depth, intrinsics={**K, "depth_scale": 0.004})
+    assert only_scene(tmp_path).depth[0, 2] == pytest.approx(1.0)
+    # And so does relative depth of any encoding (an intrinsics file's "depth_metric": false).
+    generic_scene(tmp_path, depth=np.full((H, W), 90.0, np.float32), depth_name="depth.npy",
+                  intrinsics={**K, "depth_metric": False})
+    (tmp_path / "depth.png").unlink()
+    assert np.allclose(only_scene(tmp_path).depth, 0.8)
+
+
+def test_a_table_plane_that_does_not_fit_the_depth_is_dropped_with_a_warning(tmp_path, caplog):
+    from synthetic import table_scene
+    scene = table_scene(64, 36)
+    write_scene(scene, tmp_path / "s")
+    assert only_scene(tmp_path).meta["table_plane"] == scene.meta["table_plane"]
+    # The same depth at twice the scale, as a wrong --depth-scale gives it: the plane is off.
+    new_run()
+    with caplog.at_level(logging.WARNING, logger="gesdata"):
+        loaded = only_scene(tmp_path, depth_scale=0.002)
+    assert "table_plane" not in loaded.meta
+    assert any(r.getMessage().startswith(str(Path("s") / "meta.json") + ": table_plane ignored (only 0% of")
+               for r in caplog.records), caplog.text
+    for bad in ({"normal": [0, 0, 2], "offset": 0.5}, {"normal": [0, 1], "offset": 0.5}, {"offset": 0.5}, [1, 2]):
+        caplog.clear()
+        new_run()
+        write_json(tmp_path / "s" / "meta.json", {"table_plane": bad})
+        with caplog.at_level(logging.WARNING, logger="gesdata"):
+            assert "table_plane" not in only_scene(tmp_path).meta
+        assert "it is not a unit normal and an offset" in caplog.text, bad
 
 
 def test_8bit_depth_needs_a_stated_scale_and_is_not_metric(tmp_path, caplog):
