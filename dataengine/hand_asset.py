@@ -255,8 +255,11 @@ def asset_skeleton(asset: HandAsset) -> AssetSkeleton:
     verts, faces, weights = weld_seams(np.asarray(asset.mesh.vertices), np.asarray(asset.mesh.faces), asset.weights)
     verts = verts @ to_hand[:3, :3].T + to_hand[:3, 3]
     if bind[J.index("thumb-metacarpal"), 1, 3] < 0:  # thumb on -y: a left hand; mirror it
+        # Points and the joint frames' bone (Z) and back (Y) axes mirror with M; X = Y x Z then
+        # turns the other way (M Y x M Z = -M X), so each frame stays a rotation. (M bind M kept
+        # rotations too, by flipping Y: every joint then bent toward the back of the hand.)
         M = np.diag([1.0, -1.0, 1.0, 1.0])
-        bind = np.einsum("ij,njk,kl->nil", M, bind, M)
+        bind = np.einsum("ij,njk,kl->nil", M, bind, np.diag([-1.0, 1.0, 1.0, 1.0]))
         verts = verts * [1, -1, 1]
         faces = faces[:, ::-1].copy()
     # Outward faces: positive signed volume.

@@ -66,6 +66,20 @@ def test_skin_weights_bind_each_vertex_to_nearby_joints(asset):
         assert len(verts) > 10 and np.median(dist) < 0.012, LM.WEBXR_JOINTS[j]
 
 
+def test_a_left_asset_is_mirrored_into_the_right_hand_the_right_asset_gives():
+    """The two WebXR files are one hand and its mirror image (their rigs differ by a few degrees
+    and millimetres): in our right-hand frame each bone must face the same way, its back (z) out of
+    the back of the hand. A mirror that flipped the frames' y kept them rotations but turned every
+    back axis into the palm, and every finger of a left asset bent backwards."""
+    from dataengine.hand_asset import asset_skeleton
+    right, left = (asset_skeleton(load_hand_asset(shared_path("hands", "webxr_generic_hand", f"{s}.glb")))
+                   for s in ("right", "left"))
+    np.testing.assert_allclose(np.sort(left.vertices, axis=0), np.sort(right.vertices, axis=0), atol=1e-5)
+    for a, b in zip(left.bones, right.bones):
+        assert a.body == b.body and np.linalg.norm(a.pos - b.pos) < 0.008, a.body
+        assert np.linalg.det(a.R) == pytest.approx(1.0) and np.all(np.einsum("ij,ij->j", a.R, b.R) > 0.99), a.body
+
+
 def glb_with(tmp_path, edit) -> str:
     """A copy of the right hand with its glTF JSON changed by `edit`."""
     data = shared_path("hands", "webxr_generic_hand", "right.glb").read_bytes()
