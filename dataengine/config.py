@@ -8,6 +8,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -150,9 +151,7 @@ def _merge(obj, overrides: dict, where: str, path: str = ""):
                 raise UserError(f"{at}: expected true or false, got {value!r}")
             changes[key] = value
         elif isinstance(current, (int, float)):
-            if not _is_number(value):
-                raise UserError(f"{at}: expected a number, got {value!r}")
-            changes[key] = type(current)(value)
+            changes[key] = _number_like(current, value, at)
         elif current is None or isinstance(current, str):   # text, or a path that may be unset
             if not (isinstance(value, str) or (value is None and fields[key].type.endswith("None"))):
                 raise UserError(f"{at}: expected text, got {value!r}")
@@ -163,7 +162,18 @@ def _merge(obj, overrides: dict, where: str, path: str = ""):
 
 
 def _is_number(v) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool)
+    """A finite number (YAML's .inf and .nan are floats that no setting can take)."""
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _number_like(default: int | float, value, where: str) -> int | float:
+    """`value` as the type of `default`: a finite number, and a whole one for a whole-number
+    setting (29.97 for fps is refused, not cut to 29)."""
+    if not _is_number(value):
+        raise UserError(f"{where}: expected a finite number, got {value!r}")
+    if isinstance(default, int) and value != int(value):
+        raise UserError(f"{where}: expected a whole number, got {value!r}")
+    return type(default)(value)
 
 
 def _list_like(default: tuple, value, where: str) -> tuple:
@@ -181,8 +191,8 @@ def _list_like(default: tuple, value, where: str) -> tuple:
         return tuple(value)
     if len(value) != len(default) or not all(_is_number(v) for v in value):
         what = "[low, high]" if len(default) == 2 else f"a list of {len(default)} numbers"
-        raise UserError(f"{where}: expected {what}, got {value!r}")
-    out = tuple(type(d)(v) for d, v in zip(default, value))
+        raise UserError(f"{where}: expected {what} (finite), got {value!r}")
+    out = tuple(_number_like(d, v, where) for d, v in zip(default, value))
     if len(out) == 2 and out[0] > out[1]:
         raise UserError(f"{where}: the low end {out[0]} is above the high end {out[1]}")
     return out

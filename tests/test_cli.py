@@ -210,6 +210,11 @@ def test_bad_config_file_is_named(tmp_path):
     (b"keypoints: bogus\n", "keypoints (--keypoints) must be one of"),
     (b"keypoint_views: 2\n", "keypoint_views must be 1 or 6, got 2"),
     (b"tasks: [grab, 3]\n", "tasks: expected a list of names"),
+    (b"motion: {retries: .inf}\n", "motion.retries: expected a finite number, got inf"),
+    (b"motion: {retries: .nan}\n", "motion.retries: expected a finite number, got nan"),
+    (b"motion: {tau: [.nan, 0.2]}\n", "motion.tau: expected [low, high] (finite), got [nan, 0.2]"),
+    (b"motion: {fps: 29.97}\n", "motion.fps: expected a whole number, got 29.97"),
+    (b"samples_per_scene_block: 0.5\n", "samples_per_scene_block: expected a whole number, got 0.5"),
 ])
 def test_each_bad_setting_in_a_config_file_is_one_line_naming_the_file(tmp_path, text, expected):
     cfg = tmp_path / "gen.yaml"
