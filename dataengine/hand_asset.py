@@ -15,6 +15,7 @@ along the bone toward the fingertip, +Y out of the back of the hand.
 from __future__ import annotations
 
 import base64
+import binascii
 import json
 import struct
 from dataclasses import dataclass
@@ -60,7 +61,7 @@ def load_hand_asset(path: str | Path) -> HandAsset:
     gltf, buffers = _read_gltf(path)
     try:
         return _hand(path, gltf, buffers)
-    except (KeyError, IndexError, TypeError, ValueError) as e:
+    except (KeyError, IndexError, TypeError, ValueError, AttributeError) as e:
         raise UserError(f"{path}: cannot read this glTF ({e!r})") from None
 
 
@@ -83,13 +84,20 @@ def _read_gltf(path: Path) -> tuple[dict, list[bytes]]:
             gltf, chunks = json.loads(data), []
     except (struct.error, UnicodeDecodeError, json.JSONDecodeError) as e:
         raise UserError(f"{path}: not a glTF file ({e})") from None
+    if not isinstance(gltf, dict) or not isinstance(gltf.get("buffers", []), list):
+        raise UserError(f"{path}: not a glTF file (its JSON is not an object with a list of buffers)")
     buffers = []
     for i, buf in enumerate(gltf.get("buffers", [])):
-        uri = buf.get("uri")
+        uri = buf.get("uri") if isinstance(buf, dict) else None
+        if not isinstance(uri, (str, type(None))):
+            raise UserError(f"{path}: buffer {i}'s uri is not text")
         if uri is None:
             buffers.append(chunks[0] if chunks else b"")
         elif uri.startswith("data:"):
-            buffers.append(base64.b64decode(uri.split(",", 1)[1]))
+            try:
+                buffers.append(base64.b64decode(uri.split(",", 1)[1], validate=True))
+            except (IndexError, binascii.Error) as e:
+                raise UserError(f"{path}: buffer {i}'s data: URI is not base64 ({e})") from None
         else:
             try:
                 buffers.append((path.parent / uri).read_bytes())
@@ -135,6 +143,7 @@ def _hand(path: Path, gltf: dict, buffers: list[bytes]) -> HandAsset:
     for j, c in enumerate(column):
         if c >= 0:
             bind[c] = np.linalg.inv(ibm[j])
+    _check_bones(path, bind)
     mesh_index = next((n["mesh"] for n in gltf["nodes"] if n.get("skin") == 0 and "mesh" in n), None)
     if mesh_index is None:
         raise UserError(f"{path}: no mesh node uses the skin")
@@ -170,6 +179,28 @@ def _hand(path: Path, gltf: dict, buffers: list[bytes]) -> HandAsset:
     graph = trimesh.load(path, force="scene", process=False).graph
     rest = np.array([graph[n][0] for n in LM.WEBXR_JOINTS])
     return HandAsset(path, mesh, (w / total).astype(np.float32), bind, rest)
+
+
+def _check_bones(path: Path, bind: np.ndarray) -> None:
+    """Refuse a bind pose that is no hand: a bone of no length (all joints at one point when the
+    inverse bind matrices are missing), or a phalanx off its parent's -Z, the WebXR bone direction,
+    by over 45 degrees (two joints' names swapped: the index tip named as the middle's lay 40-50
+    degrees off; the WebXR hand's bones are within 6 degrees)."""
+    J = LM.WEBXR_JOINTS
+    for j, parent in enumerate(PARENTS):
+        if parent < 0:
+            continue
+        bone = bind[j, :3, 3] - bind[parent, :3, 3]
+        length = float(np.linalg.norm(bone))
+        if not length > 1e-3:
+            raise UserError(f"{path}: joints {J[parent]} and {J[j]} lie {1000 * length:.2g} mm apart in the "
+                            "bind pose (are the skin's inverseBindMatrices missing?)")
+        if parent == 0:     # the wrist's children: its frame need not point along them
+            continue
+        along = -(bind[parent, :3, :3].T @ bone)[2] / length
+        if not along > np.cos(np.radians(45)):
+            raise UserError(f"{path}: {J[j]} lies {np.degrees(np.arccos(np.clip(along, -1, 1))):.0f} degrees off "
+                            f"{J[parent]}'s -Z (the WebXR bone direction): are joint names swapped?")
 
 
 def describe(asset: HandAsset) -> str:

@@ -123,6 +123,42 @@ def test_a_file_that_is_no_rigged_hand_is_one_line(tmp_path, content, reason):
     assert result.exit_code == 2 and str(path) in line and reason in line
 
 
+def swap_names(a, b):
+    def edit(gltf):
+        for node in gltf["nodes"]:
+            node["name"] = {a: b, b: a}.get(node.get("name"), node.get("name"))
+    return edit
+
+
+def no_inverse_bind_matrices(gltf):
+    del gltf["skins"][0]["inverseBindMatrices"]
+
+
+@pytest.mark.parametrize("edit, reason", [
+    (swap_names("index-finger-tip", "middle-finger-tip"),
+     "index-finger-tip lies 4"),     # 40-50 degrees off index-finger-phalanx-distal's -Z
+    (swap_names("ring-finger-phalanx-distal", "pinky-finger-phalanx-distal"), "are joint names swapped?"),
+    (no_inverse_bind_matrices, "lie 0 mm apart in the bind pose (are the skin's inverseBindMatrices missing?)"),
+])
+def test_a_skeleton_that_is_no_hand_is_one_line(tmp_path, edit, reason):
+    path = glb_with(tmp_path, edit)
+    result = runner.invoke(gesdata, ["hand-asset", path])
+    line = one_error_line(result)
+    assert result.exit_code == 2 and line.startswith(f"error: {path}: ") and reason in line, line
+
+
+@pytest.mark.parametrize("text, reason", [
+    ('[1, 2, 3]', "not a glTF file (its JSON is not an object"),
+    ('{"buffers": [{"uri": "data:application/octet-stream;base64,@@@@"}]}', "buffer 0's data: URI is not base64"),
+    ('{"buffers": [{"uri": 7}]}', "buffer 0's uri is not text"),
+])
+def test_a_gltf_whose_json_or_buffers_are_broken_is_one_line(tmp_path, text, reason):
+    path = tmp_path / "hand.gltf"
+    path.write_text(text)
+    line = one_error_line(runner.invoke(gesdata, ["hand-asset", str(path)]))
+    assert str(path) in line and reason in line, line
+
+
 def test_hand_asset_command_describes_the_hand():
     path = shared_path("hands", "webxr_generic_hand", "right.glb")
     result = runner.invoke(gesdata, ["hand-asset", str(path)])
