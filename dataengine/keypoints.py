@@ -108,6 +108,11 @@ class KeypointTrack:
             if d.get("format") != FILE_FORMAT:
                 raise ValueError(f"format is {d.get('format')!r}, not {FILE_FORMAT!r}")
             F = d["frames"]
+            if not isinstance(F, int) or F < 0:
+                raise ValueError(f"frames is {F!r}, not a count")
+            lengths = {k: len(d[k]) for k in ("detected", "handedness", "score", "pixels", "rel_z")}
+            if any(n != F for n in lengths.values()):
+                raise ValueError(f"{F} frames, but " + ", ".join(f"{n} {k}" for k, n in lengths.items() if n != F))
             if not MIN_FPS <= float(d["fps"]) <= MAX_FPS:
                 raise ValueError(f"fps {d['fps']} is not a frame rate from {MIN_FPS:g} to {MAX_FPS:g}")
             px = np.full((F, LM.COUNT, 2), np.nan, np.float32)

@@ -252,6 +252,18 @@ def test_a_file_that_is_no_keypoints_file_is_one_line(tmp_path, content):
     assert result.exit_code == 2 and f"{path}: not a keypoints file" in one_error_line(result)
 
 
+@pytest.mark.parametrize("key", ["detected", "handedness", "score", "pixels", "rel_z"])
+def test_a_keypoints_file_whose_lists_disagree_with_its_frame_count_is_one_line(tmp_path, key):
+    track, _ = gesture_track(**THREE)
+    d = track.to_dict()
+    d[key] = d[key][:10]
+    path = tmp_path / "kp.json"
+    path.write_text(json.dumps(d))
+    result = runner.invoke(gesdata, ["keyframes", str(path)])
+    line = one_error_line(result)
+    assert result.exit_code == 2 and f"{path}: not a keypoints file" in line and f"10 {key}" in line, line
+
+
 @pytest.mark.parametrize("args, expected", [
     (["--max-samples", "0"], "--max-samples must be at least 1, got 0"),
     (["kp.json"], "not both"),
