@@ -50,7 +50,7 @@ def realism_score(path: str | Path, max_samples: int | None = None, zoom: bool =
         raise UserError(f"--max-samples must be at least 1, got {max_samples}")
     check_views(views)
     ds = open_dataset(path)
-    records, t_mp, size = [], 0.0, None
+    records, t_mp = [], 0.0
     try:
         n = len(ds) if max_samples is None else min(max_samples, len(ds))
         for i in range(n):
@@ -61,7 +61,6 @@ def realism_score(path: str | Path, max_samples: int | None = None, zoom: bool =
             track = extract_keypoints(s.keyframe_images(), static=True, zoom=zoom, refine=refine, views=views,
                                       origin=f"sample {s.label['sample_index']}")
             t_mp += time.perf_counter() - t0
-            size = (track.width, track.height)
             skin = s.label["hand"].get("appearance", {}).get("skin_rgb")
             for j, k in enumerate(kfs):
                 rec = _record(i, s.label["sample_index"], k, side, s.landmarks_px[k], track, j)
@@ -69,7 +68,7 @@ def realism_score(path: str | Path, max_samples: int | None = None, zoom: bool =
                 records.append(rec)
     finally:
         ds.close()
-    return {"summary": {**_summary(records, size, t_mp, path), "zoom": zoom, "refine": refine, "views": views},
+    return {"summary": {**_summary(records, t_mp, path), "zoom": zoom, "refine": refine, "views": views},
             "keyframes": records}
 
 
@@ -78,7 +77,7 @@ ARRAY_FIELDS = ("mediapipe", "offsets")
 
 def _record(position: int, index: int, k: int, side: str, gt: np.ndarray, track, j: int) -> dict:
     rec = {"position": position, "sample": index, "frame": k, "side": side, "detected": bool(track.detected[j]),
-           "hand_size_px": round(float(LM.hand_size(gt)), 2)}
+           "image": f"{track.width}x{track.height}", "hand_size_px": round(float(LM.hand_size(gt)), 2)}
     if not rec["detected"]:
         return rec
     mp = track.pixels[j]
@@ -91,27 +90,31 @@ def _record(position: int, index: int, k: int, side: str, gt: np.ndarray, track,
                handedness_ok=bool(track.handedness[j] == side), mediapipe=mp,
                offsets=np.where(inside[:, None], diff, np.nan))
     rec["error_frac"] = None if rec["error_px"] is None else round(rec["error_px"] / rec["hand_size_px"], 4)
+    # At 1280x720: scaled by the image diagonal, each keyframe by its own image's.
+    rec["error_px_at_1280x720"] = None if rec["error_px"] is None else round(
+        rec["error_px"] * float(np.hypot(1280, 720) / np.hypot(track.width, track.height)), 3)
     palm = float(LM.palm_size(gt))
     rec["error_palm"] = None if rec["error_px"] is None or palm < 1.0 else round(rec["error_px"] / palm, 4)
     return rec
 
 
-def _summary(records: list[dict], size, t_mp: float, path) -> dict:
+def _summary(records: list[dict], t_mp: float, path) -> dict:
     hits = [r for r in records if r["detected"]]
     err = np.array([r["error_px"] for r in hits if r["error_px"] is not None])
+    err_1280 = np.array([r["error_px_at_1280x720"] for r in hits if r["error_px"] is not None])
+    sizes = list(dict.fromkeys(r["image"] for r in records))    # each image size, in order of first use
     frac = np.array([r["error_frac"] for r in hits if r["error_frac"] is not None])
     gerr = np.array([r["gesture_error_px"] for r in hits])
     palm = np.array([r["error_palm"] for r in hits if r.get("error_palm") is not None])
-    scale = float(np.hypot(1280, 720) / np.hypot(*size)) if size else 1.0
 
     def med(a):
         return round(float(np.median(a)), 3) if a.size else None
 
     out = {"path": str(path), "samples": len({r["position"] for r in records}), "keyframes": len(records),
-           "image": f"{size[0]}x{size[1]}" if size else None,
+           "image": ", ".join(sizes) if sizes else None,
            "detection_rate": round(len(hits) / len(records), 4) if records else None,
            "median_error_px": med(err), "p90_error_px": round(float(np.percentile(err, 90)), 3) if err.size else None,
-           "median_error_px_at_1280x720": None if not err.size else round(med(err) * scale, 3),
+           "median_error_px_at_1280x720": med(err_1280),
            "median_error_frac": med(frac), "median_gesture_error_px": med(gerr),
            "mean_error_palm": round(float(palm.mean()), 4) if palm.size else None, "median_error_palm": med(palm),
            "handedness_agreement": round(np.mean([r["handedness_ok"] for r in hits]), 4) if hits else None,

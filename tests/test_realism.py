@@ -16,12 +16,12 @@ from test_cli import one_error_line
 GT = np.stack([np.linspace(100, 300, 21), np.linspace(200, 250, 21)], axis=1)   # a hand 200 px wide
 
 
-def detections(pixels, sides) -> KeypointTrack:
+def detections(pixels, sides, size=(1280, 720)) -> KeypointTrack:
     n = len(pixels)
     found = np.array([p is not None for p in pixels])
     px = np.array([np.full((21, 2), np.nan) if p is None else p for p in pixels], np.float32)
     return KeypointTrack(px, np.zeros((n, 21), np.float32), found, np.array(sides), found.astype(np.float32),
-                         1280, 720, 30.0, "mediapipe")
+                         *size, 30.0, "mediapipe")
 
 
 def test_errors_are_pixels_and_hand_sizes_against_the_exact_landmarks():
@@ -32,7 +32,7 @@ def test_errors_are_pixels_and_hand_sizes_against_the_exact_landmarks():
     assert records[0]["error_palm"] == round(5.0 / palm, 4) and records[2]["error_palm"] == round(10.0 / palm, 4)
     assert records[0]["handedness_ok"] and not records[2]["handedness_ok"]
     assert not records[1]["detected"] and "error_px" not in records[1]
-    summary = _summary(records, (1280, 720), 0.3, "data")
+    summary = _summary(records, 0.3, "data")
     assert summary["detection_rate"] == round(2 / 3, 4)
     assert summary["median_error_px"] == 7.5 and summary["median_error_px_at_1280x720"] == 7.5
     assert summary["handedness_agreement"] == 0.5
@@ -40,13 +40,25 @@ def test_errors_are_pixels_and_hand_sizes_against_the_exact_landmarks():
     assert not summary["meets_goals"]                 # 67 % detected is under the 90 % goal
 
 
+def test_each_keyframe_s_error_is_scaled_to_1280x720_by_its_own_image():
+    """A dataset of two image sizes: the goal's figure scales each keyframe by its own diagonal
+    (it took the last sample's size for all: here 10 and 20 px, not 5 and 10)."""
+    small = _record(0, 0, 0, "right", GT / 2, detections([GT / 2 + (3.0, 4.0)], ["right"], (640, 360)), 0)
+    full = [_record(1, 1, j, "right", GT, detections([GT + (3.0, 4.0)] * 2, ["right"] * 2), j) for j in (0, 1)]
+    for records in ([small, *full], [*full, small]):
+        summary = _summary(records, 0.1, "data")
+        assert summary["median_error_px"] == 5.0 and summary["median_error_px_at_1280x720"] == 5.0
+        assert set(summary["image"].split(", ")) == {"640x360", "1280x720"}
+    assert _summary([small], 0.1, "data")["median_error_px_at_1280x720"] == 10.0
+
+
 def test_detection_is_given_by_quarter_of_skin_tone_darkest_first():
     found = [False, False, True, False, True, False, True, True]
     lum = [0.2, 0.1, 0.3, 0.25, 0.5, 0.6, 0.9, 0.8]
     track = detections([GT if f else None for f in found], ["right" if f else "" for f in found])
     records = [dict(_record(0, 0, j, "right", GT, track, j), skin_luminance=lum[j]) for j in range(8)]
-    assert _summary(records, (1280, 720), 0.1, "data")["detection_by_skin_quarter"] == [0.0, 0.5, 0.5, 1.0]
-    assert _summary(records[:7], (1280, 720), 0.1, "data")["detection_by_skin_quarter"] is None
+    assert _summary(records, 0.1, "data")["detection_by_skin_quarter"] == [0.0, 0.5, 0.5, 1.0]
+    assert _summary(records[:7], 0.1, "data")["detection_by_skin_quarter"] is None
 
 
 def test_landmarks_outside_the_image_do_not_count():
@@ -70,7 +82,7 @@ def test_the_summary_says_which_landmarks_err_and_in_which_direction():
     track = detections([a, b, None], ["right", "right", ""])
     records = [_record(0, 0, 0, "right", GT, track, 0), _record(0, 0, 1, "right", gt_b, track, 1),
                _record(0, 0, 2, "right", GT, track, 2)]
-    summary = _summary(records, (1280, 720), 0.1, "data")
+    summary = _summary(records, 0.1, "data")
     by = summary["median_error_px_by_landmark"]
     assert by[LM.WRIST] == 2.0 and by[16] == 2.0
     assert by[12] == round(float(np.median([np.hypot(10, 2), np.hypot(6, 2)])), 2)
@@ -78,12 +90,12 @@ def test_the_summary_says_which_landmarks_err_and_in_which_direction():
     assert summary["mean_offset_px"] == [round(-16.0 / n, 2), -2.0]
     report = format_report(summary)
     assert f"middle 2.0 2.0 2.0 {by[12]:.1f} |" in report and "dy -2.00 px" in report
-    assert _summary(records[2:], (1280, 720), 0.1, "data")["median_error_px_by_landmark"] is None
+    assert _summary(records[2:], 0.1, "data")["median_error_px_by_landmark"] is None
 
 
 def test_errors_at_another_resolution_are_scaled_to_1280x720():
-    track = detections([GT + (3.0, 4.0)], ["right"])
-    summary = _summary([_record(0, 0, 0, "right", GT, track, 0)], (640, 360), 0.1, "data")
+    track = detections([GT + (3.0, 4.0)], ["right"], (640, 360))
+    summary = _summary([_record(0, 0, 0, "right", GT, track, 0)], 0.1, "data")
     assert summary["median_error_px"] == 5.0 and summary["median_error_px_at_1280x720"] == 10.0
 
 
