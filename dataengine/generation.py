@@ -200,6 +200,13 @@ def _sources_hash(sources: list) -> str:
     return hashlib.sha256("\n".join(r.scene_id for r in sources).encode()).hexdigest()[:16]
 
 
+def _cameras_hash(sources: list) -> str:
+    """What the scenes' pixels are read with besides their files: each real scene's intrinsics and
+    depth_scale (--intrinsics and --depth-scale change them, not the scene ids)."""
+    doc = [[r.scene_id, getattr(r, "intrinsics", None), getattr(r, "depth_scale", None)] for r in sources]
+    return hashlib.sha256(json.dumps(doc, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
 class _Run:
     """Bookkeeping of one output folder: manifest, open shards, resume state."""
 
@@ -209,6 +216,7 @@ class _Run:
         self.writers: dict[str, ShardWriter] = {}
         self.open_first: dict[str, int] = {}
         self.identity = {"config_hash": cfg.hash(), "seed": seed, "scenes_hash": _sources_hash(sources),
+                         "cameras_hash": _cameras_hash(sources),
                          "scenes": str(scenes_arg) if scenes_arg is not None else "builtin:sim",
                          "format": S.FORMAT, "version": S.VERSION}
         if self.manifest_path.exists():
@@ -225,9 +233,13 @@ class _Run:
             m = read_manifest(self.out)
         except UserError as e:
             raise UserError(f"{e}; use a new --out") from None
-        for key in ("config_hash", "seed", "scenes_hash", "version"):
+        for key in ("config_hash", "seed", "scenes_hash", "cameras_hash", "version"):
+            if key == "cameras_hash" and key not in m:   # written since 2026-12; older datasets resume as before
+                continue
             if m.get(key) != self.identity[key]:
-                raise UserError(f"{self.out}: holds a dataset made with a different {key.replace('_', ' ')} "
+                what = ("scene intrinsics or depth scale (--intrinsics, --depth-scale or the scenes' files)"
+                        if key == "cameras_hash" else key.replace("_", " "))
+                raise UserError(f"{self.out}: holds a dataset made with a different {what} "
                                 f"({m.get(key)} there, {self.identity[key]} now); use a new --out to start another")
         listed = {sh["file"] for sh in m["shards"]}
         for p in sorted(self.out.glob("*.mcap.partial")):

@@ -168,6 +168,10 @@ def test_rerun_with_other_settings_is_refused(scenes, dataset):
     from dataengine.errors import UserError
     with pytest.raises(UserError, match="different seed"):
         generate(8, out, scenes=scenes, workers=1, seed=99, config=small_config(), progress=False)
+    # The same scenes read with another depth scale or camera would mix two datasets in one folder.
+    for other in ({"depth_scale": 0.002}, {"intrinsics": {"fx": 300.0, "fy": 300.0, "cx": 239.5, "cy": 134.5}}):
+        with pytest.raises(UserError, match=r"different scene intrinsics or depth scale \(--intrinsics, --depth-scale"):
+            generate(8, out, scenes=scenes, workers=1, seed=3, config=small_config(), progress=False, **other)
 
 
 def test_scenes_that_host_no_gesture_stop_the_run_with_the_reason(scenes, tmp_path, monkeypatch):
