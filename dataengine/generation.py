@@ -478,10 +478,14 @@ def _generate(n, out, scenes, workers, seed, cfg, progress, intrinsics, depth_sc
                     next_index = index + 1
                     if index in run.done:
                         continue
-                    if isinstance(res, Exception):  # a SampleFailure: counted by kind
-                        run.manifest["failures"] += 1
+                    if isinstance(res, Exception):  # a SampleFailure: counted by kind, once per index
                         reasons = run.manifest["failure_reasons"]
-                        reasons[res.kind] = reasons.get(res.kind, 0) + 1
+                        # An index redone after a damaged shard (resume_from went back) fails again.
+                        failed = run.manifest.setdefault("failed_indices", [])
+                        if index not in failed:
+                            failed.append(index)
+                            run.manifest["failures"] += 1
+                            reasons[res.kind] = reasons.get(res.kind, 0) + 1
                         log.debug(str(res))
                         failed_in_a_row += 1
                         if failed_in_a_row >= GIVE_UP_AFTER:

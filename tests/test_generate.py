@@ -288,6 +288,33 @@ def test_a_second_run_into_the_same_folder_is_refused(scenes, tmp_path):
     assert not (tmp_path / "manifest.json").exists()
 
 
+def test_a_failure_redone_after_a_damaged_shard_is_counted_once(scenes, tmp_path, monkeypatch):
+    """A damaged shard sends the run back to its first sample; an index that failed after that
+    point fails again on the way, and was counted twice (manifest failures 2 for 1)."""
+    from dataengine.worker import Engine, SampleFailure
+    make = Engine.make_sample
+
+    def failing(self, scene, index, seed, split="train"):
+        if index == 5:
+            raise SampleFailure(f"index {index} fails", kind="a test failure")
+        return make(self, scene, index, seed, split)
+    monkeypatch.setattr(Engine, "make_sample", failing)
+    cfg = small_config(val_fraction=0.0, max_bytes=150_000)
+    out = tmp_path / "out"
+    generate(10, out, scenes=scenes, workers=1, seed=5, config=cfg, progress=False)
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["failure_reasons"]["a test failure"] == 1
+    first = min(manifest["shards"], key=lambda sh: min(sh["samples"]))
+    assert min(first["samples"]) < 5, manifest["shards"]
+    path = out / first["file"]
+    path.write_bytes(path.read_bytes()[:1000])
+    # Two more samples than before: the run goes back to 0, past the failures, to new indices.
+    report = generate(12, out, scenes=scenes, workers=1, seed=5, config=cfg, progress=False)
+    assert report["samples"] == 12
+    assert report["failures"] == manifest["failures"] and report["failure_reasons"] == manifest["failure_reasons"]
+    assert check(out) == []
+
+
 def test_check_finds_a_truncated_shard(dataset, tmp_path):
     out, _ = dataset
     shard = sorted(out.glob("*.mcap"))[0]
