@@ -142,9 +142,21 @@ def check(path: str | Path, progress: bool = False) -> list[str]:
         manifest = read_manifest(p)
         scenes_by_split: dict[str, set] = {}
         listed = set()
+        holder: dict[int, str] = {}     # sample index -> the shard that lists it
+        totals: dict[str, dict] = {}
         for sh in manifest["shards"]:
             f = p / sh["file"]
             listed.add(sh["file"])
+            if sh["count"] != len(sh["samples"]):
+                problems.append(f"{f}: the manifest says {sh['count']} samples and lists {len(sh['samples'])}")
+            twice = sorted(i for i in sh["samples"] if i in holder)
+            if twice:
+                problems.append(f"{f}: lists sample(s) {_some(set(twice))} that {holder[twice[0]]} lists too")
+            holder.update((i, sh["file"]) for i in sh["samples"])
+            t = totals.setdefault(sh["split"], {"samples": 0, "shards": 0, "bytes": 0})
+            t["samples"] += len(sh["samples"])
+            t["shards"] += 1
+            t["bytes"] += sh["bytes"]
             if not f.exists():
                 problems.append(f"{f}: listed in the manifest but missing")
                 continue
@@ -154,6 +166,10 @@ def check(path: str | Path, progress: bool = False) -> list[str]:
         for f in sorted(p.glob("*.mcap*")):
             if f.name not in listed:
                 problems.append(f"{f}: not in the manifest (unfinished or stray shard)")
+        for split in sorted(set(totals) | set(manifest.get("splits", {}))):
+            said, found = manifest.get("splits", {}).get(split), totals.get(split)
+            if said != found:
+                problems.append(f"{p}: the manifest's {split} split says {said}, its shards add up to {found}")
         if manifest.get("complete") is False:
             problems.append(f"{p}: incomplete: {INCOMPLETE}")
         both = scenes_by_split.get("train", set()) & scenes_by_split.get("val", set())

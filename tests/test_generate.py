@@ -315,6 +315,35 @@ def test_a_failure_redone_after_a_damaged_shard_is_counted_once(scenes, tmp_path
     assert check(out) == []
 
 
+def test_check_finds_a_manifest_that_lists_a_sample_twice_or_miscounts(dataset, tmp_path):
+    """Two datasets merged by hand, or a count edited: the samples decode, but the dataset is not
+    what its manifest says (check passed 12 samples for what were 10, indices 0 and 1 twice)."""
+    import shutil
+    out, _ = dataset
+    assert check(out) == []
+
+    def edited(name, edit):
+        copy = tmp_path / name
+        shutil.copytree(out, copy)
+        m = json.loads((copy / "manifest.json").read_text())
+        edit(copy, m)
+        (copy / "manifest.json").write_text(json.dumps(m))
+        return check(copy)
+
+    def duplicate(copy, m):
+        sh = dict(m["shards"][0], file="train-00099.mcap")
+        shutil.copy(copy / m["shards"][0]["file"], copy / sh["file"])
+        m["shards"].append(sh)
+    problems = edited("twice", duplicate)
+    first = json.loads((out / "manifest.json").read_text())["shards"][0]
+    assert any(p.endswith(f"train-00099.mcap: lists sample(s) {', '.join(map(str, sorted(first['samples'])[:5]))} "
+                          f"that {first['file']} lists too") for p in problems), problems
+    problems = edited("count", lambda copy, m: m["shards"][0].update(count=7))
+    assert any(f"the manifest says 7 samples and lists {first['count']}" in p for p in problems), problems
+    problems = edited("split", lambda copy, m: m["splits"]["train"].update(samples=99))
+    assert any("the manifest's train split says {'samples': 99" in p for p in problems), problems
+
+
 def test_check_finds_a_truncated_shard(dataset, tmp_path):
     out, _ = dataset
     shard = sorted(out.glob("*.mcap"))[0]
