@@ -1,7 +1,9 @@
 """Long work as the user sees it: progress bars with rate and ETA, and a Ctrl-C that stops cleanly."""
 from __future__ import annotations
 
+import ctypes
 import logging
+import os
 import signal
 import threading
 from datetime import timedelta
@@ -53,33 +55,53 @@ def progress_bar(unit: str, enabled: bool = True) -> Progress:
 
 
 class GracefulInterrupt:
-    """Within `with GracefulInterrupt("closing the shards") as stop:`, the first Ctrl-C only sets
-    `stop.asked`, so the work can finish what is in hand and save it; a second one raises
-    KeyboardInterrupt at once. Outside the main thread (where signals cannot be caught) it never
-    asks. Child processes should ignore SIGINT (`ignore_interrupts`) and leave it to the parent."""
+    """Within `with GracefulInterrupt("closing the shards") as stop:`, the first Ctrl-C (SIGINT) or
+    SIGTERM (`kill`, `timeout`, a batch scheduler's stop) only sets `stop.asked`, so the work can
+    finish what is in hand and save it; a second one raises KeyboardInterrupt at once. Outside the
+    main thread (where signals cannot be caught) it never asks. Child processes should ignore both
+    (`ignore_interrupts`) and leave them to the parent."""
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
     def __init__(self, doing: str, at_once: str = "stop at once"):
         self.doing, self.at_once = doing, at_once
         self.asked = False
-        self._old = None
+        self._old: dict = {}
 
     def __enter__(self):
         if threading.current_thread() is threading.main_thread():
-            self._old = signal.signal(signal.SIGINT, self._handle)
+            self._old = {s: signal.signal(s, self._handle) for s in self.SIGNALS}
         return self
 
     def _handle(self, signum, frame):
         if self.asked:
             raise KeyboardInterrupt
         self.asked = True
-        logging.getLogger("gesdata").warning(f"interrupted: {self.doing} (Ctrl-C again to {self.at_once})")
+        what = "interrupted" if signum == signal.SIGINT else f"stopped by {signal.Signals(signum).name}"
+        logging.getLogger("gesdata").warning(f"{what}: {self.doing} (Ctrl-C or the signal again to {self.at_once})")
 
     def __exit__(self, *exc):
-        if self._old is not None:
-            signal.signal(signal.SIGINT, self._old)
+        for s, old in self._old.items():
+            signal.signal(s, old)
         return False
 
 
+PR_SET_PDEATHSIG = 1   # linux/prctl.h
+
+
 def ignore_interrupts(*_) -> None:
-    """For worker processes: Ctrl-C in a terminal reaches the whole process group; the parent acts."""
+    """For worker processes: Ctrl-C in a terminal (and a SIGTERM to the process group) reaches every
+    process; the parent acts, and the workers finish the job in hand for it. On Linux a worker is
+    also killed when its parent ends, however it ends (kill -9, the OOM killer): it would otherwise
+    run on as an orphan, holding its memory (about 550 MB for a generate worker)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    parent = os.getppid()
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        if libc.prctl(PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0) != 0:
+            return
+    except (OSError, AttributeError):   # not Linux: the worker ends when its pipe to the pool closes
+        return
+    if os.getppid() != parent:          # the parent ended before the request took hold
+        os._exit(1)

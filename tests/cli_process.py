@@ -26,16 +26,41 @@ def run_cli(app: str, args: list, timeout: float = 300) -> subprocess.CompletedP
     return subprocess.run(_command(app, args), capture_output=True, text=True, timeout=timeout, env=_env())
 
 
-def interrupt_cli(app: str, args: list, ready, timeout: float = 180) -> tuple[int, str]:
-    """Start `app args`, wait until `ready()` is true, send one SIGINT; its exit code and stderr."""
+def interrupt_cli(app: str, args: list, ready, timeout: float = 180, sig=signal.SIGINT,
+                  seen: list | None = None) -> tuple[int, str]:
+    """Start `app args`, wait until `ready()` is true, send one `sig`; its exit code and stderr.
+    `seen` gets the pids of its child processes at that moment."""
     proc = subprocess.Popen(_command(app, args), stderr=subprocess.PIPE, text=True, env=_env())
     try:
         deadline = time.time() + timeout
         while time.time() < deadline and proc.poll() is None and not ready():
             time.sleep(0.02)
         assert proc.poll() is None, f"{app} ended before it could be interrupted"
-        proc.send_signal(signal.SIGINT)
+        if seen is not None:
+            seen += children(proc.pid)
+        proc.send_signal(sig)
         _, err = proc.communicate(timeout=timeout)
     finally:
         proc.kill()
     return proc.returncode, err
+
+
+def children(pid: int) -> list[int]:
+    """The live child processes of `pid` (Linux /proc)."""
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid and fields[0] != "Z":
+            out.append(int(stat.parent.name))
+    return out
+
+
+def alive(pid: int) -> bool:
+    """Whether `pid` is a process that has not ended (a zombie has)."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False

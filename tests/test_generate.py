@@ -279,6 +279,31 @@ def test_ctrl_c_closes_the_shards_and_says_how_many_samples_are_kept(scenes, tmp
     assert resumed == expected and all(stopped[i] == expected[i] for i in stopped)
 
 
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="worker lifetimes are checked through /proc")
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGKILL])
+def test_a_stopped_or_killed_run_leaves_no_worker_running(scenes, tmp_path, sig):
+    """SIGTERM (kill, timeout, a scheduler) closes the shards as Ctrl-C does; after SIGKILL (or the
+    OOM killer) the workers die with the parent. Both were left running as orphans (~550 MB each)."""
+    from cli_process import alive
+    cfg = tmp_path / "gen.yaml"
+    cfg.write_text("samples_per_scene_block: 2\nshard: {val_fraction: 0.34}\nrender: {video: false}\n")
+    out = tmp_path / "out"
+    workers: list[int] = []
+    code, err = interrupt_cli("gesdata", ["generate", "--n", 32, "--out", out, "--scenes", scenes, "--seed", 5,
+                                          "--workers", 2, "--config", cfg, "--quiet"],
+                              ready=lambda: list(out.glob("*.partial")), sig=sig, seen=workers)
+    assert len(workers) >= 2, workers          # the two workers (and multiprocessing's resource tracker)
+    if sig == signal.SIGTERM:
+        assert code == 2 and "stopped by SIGTERM: closing the shards" in err and "interrupted; " in err, err
+        assert not list(out.glob("*.partial"))
+    else:
+        assert code == -signal.SIGKILL
+    deadline = time.time() + 20
+    while time.time() < deadline and any(alive(p) for p in workers):
+        time.sleep(0.1)
+    assert not any(alive(p) for p in workers), [p for p in workers if alive(p)]
+
+
 def test_a_second_run_into_the_same_folder_is_refused(scenes, tmp_path):
     from dataengine.errors import UserError
     from dataengine.generation import _only_run_in
