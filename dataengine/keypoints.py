@@ -441,22 +441,40 @@ def _video(path: Path) -> tuple[Iterator[np.ndarray | None], float, bool]:
         container.close()
         raise UserError(f"{path}: has no video stream ({'only ' + has if has else 'no streams at all'})")
     stream = container.streams.video[0]
-    fps = float(stream.average_rate or stream.guessed_rate or 30)
+    fps = float(stream.guessed_rate or stream.average_rate or 30)   # the nominal rate: the average is lower where frames are lost
+
+    # Frame k is where its timestamp puts it: a damaged packet may raise, or decode to nothing
+    # without a word (6 of 16 in a review helper's file), so counting packets slid every later
+    # frame early. Frames lost to damage, and missing at the end (the stream's frame count), are None.
+    start = stream.start_time
+    total = stream.frames or 0
 
     def frames():
-        bad = 0
+        bad, lost, k = 0, 0, 0
+        first = start
         with container:
             for packet in container.demux(stream):
                 try:
                     decoded = packet.decode()
                 except av.error.FFmpegError:
                     bad += 1
-                    yield None  # a damaged packet: about one frame lost, the timeline kept
                     continue
                 for f in decoded:
+                    if f.pts is not None and f.time_base is not None:
+                        first = f.pts if first is None else first
+                        at = int(round(float((f.pts - first) * f.time_base) * fps))
+                        while k < at:
+                            yield None
+                            k, lost = k + 1, lost + 1
                     yield f.to_ndarray(format="rgb24")
-        if bad:
-            log.warning(f"{path}: {bad} damaged packet(s); their frames count as frames without a hand")
+                    k += 1
+            while k < total:
+                yield None
+                k, lost = k + 1, lost + 1
+        if bad or lost:   # once, though `gesdata keyframes` reads a video twice (keypoints, image motion)
+            from dataengine.scenes import warn_once
+            warn_once(f"{path}: {bad} damaged packet(s), {lost} frame(s) lost; those count as frames without "
+                      "a hand, in their place")
     return frames(), fps, True
 
 

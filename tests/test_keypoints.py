@@ -342,6 +342,31 @@ def test_fps_sets_the_rate_of_a_frame_folder_and_is_refused_outside_a_camera_s_r
     assert not (tmp_path / "kp.json").exists()
 
 
+def test_frames_lost_from_a_video_keep_the_later_frames_in_their_place(tmp_path, caplog):
+    """Packets 10-14 of 40 lost (intra-only, so the rest decode): the frames after them are still
+    frames 15-39 by their timestamps, not 10-34 (a damaged packet may decode to nothing at all)."""
+    path = tmp_path / "lost.mp4"
+    with av.open(str(path), "w") as c:
+        s = c.add_stream("libx264", rate=30)
+        s.height, s.width, s.pix_fmt = 32, 32, "yuv420p"
+        s.codec_context.gop_size = 1
+        s.options = {"tune": "zerolatency"}
+        for k in range(40):
+            for pkt in s.encode(av.VideoFrame.from_ndarray(np.full((32, 32, 3), 5 * k, np.uint8), format="rgb24")):
+                if not 10 <= k < 15:
+                    c.mux(pkt)
+        for pkt in s.encode():
+            c.mux(pkt)
+    frames, fps, is_video = read_frames(path)
+    frames = list(frames)
+    assert len(frames) == 40 and is_video and fps == 30
+    assert [k for k, f in enumerate(frames) if f is None] == list(range(10, 15))
+    levels = [float(f.mean()) for f in frames if f is not None]
+    expected = [5.0 * k for k in range(40) if not 10 <= k < 15]
+    assert np.allclose(levels, expected, atol=3), levels
+    assert "0 damaged packet(s), 5 frame(s) lost" in caplog.text
+
+
 def test_a_video_keeps_its_own_rate_whatever_fps_says(tmp_path, caplog):
     video = write_video(tmp_path / "v.mp4", [np.zeros((16, 16, 3), np.uint8)] * 3, fps=25)
     assert read_frames(video, fps=12)[1] == 25
