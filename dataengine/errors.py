@@ -1,6 +1,9 @@
 """Errors that are the user's to fix: the CLI prints them as one line and exits non-zero."""
 from __future__ import annotations
 
+import os
+import sys
+from contextlib import contextmanager
 from pathlib import Path
 
 
@@ -23,3 +26,21 @@ def writable_folder(out: str | Path, what: str) -> Path:
     except OSError as e:
         raise UserError(f"{out}: {what} ({e.strerror})") from None
     return out
+
+
+@contextmanager
+def quiet_native_stderr():
+    """Silence what native code writes to fd 2 while it runs, so a command prints its one line:
+    MediaPipe's TFLite and absl notices on every graph start, libpng's own 'PNG input buffer is
+    incomplete' before OpenCV returns nothing for a cut-off PNG. No environment variable turns
+    them off; what the error means is said by the caller."""
+    sys.stderr.flush()
+    saved = os.dup(2)
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, 2)
+        yield
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+        os.close(devnull)

@@ -19,17 +19,22 @@ from schemas.answer import parse_answer
 from schemas.scene import Intrinsics
 
 
-def open_dataset(path: str | Path) -> Dataset:
+def dataset_path(path: str | Path) -> Path:
+    """A dataset folder, a shard, or a folder's manifest.json (taken as its folder)."""
     p = Path(path)
     if not p.exists():
         raise UserError(f"{p}: no such file or folder")
-    return Dataset(p)
+    return p.parent if p.is_file() and p.name == S.MANIFEST else p
+
+
+def open_dataset(path: str | Path) -> Dataset:
+    return Dataset(dataset_path(path))
 
 
 def summarize(path: str | Path) -> dict:
     """Counts and sizes from the manifest (or the shard) and the labels."""
     ds = open_dataset(path)
-    tasks, splits, frames, scenes = Counter(), Counter(), [], set()
+    tasks, splits, frames, scenes, rates = Counter(), Counter(), [], set(), Counter()
     try:
         for i in range(len(ds)):
             label = ds[i].label
@@ -37,13 +42,14 @@ def summarize(path: str | Path) -> dict:
             splits[label["split"]] += 1
             frames.append(label["num_frames"])
             scenes.add(label["scene_id"])
+            rates[label["fps"]] += 1
     finally:
         ds.close()
     size = sum(p.stat().st_size for p in ds.shard_paths)
     return {"path": str(path), "format": f"{S.FORMAT} v{S.VERSION}", "samples": len(ds),
             "shards": len(ds.shard_paths), "tasks": dict(tasks), "splits": dict(splits), "scenes": len(scenes),
             "frames": int(sum(frames)), "mean_frames": float(np.mean(frames)) if frames else 0.0,
-            "bytes": size, "mb_per_sample": size / max(len(ds), 1) / 1e6,
+            "fps": sorted(rates), "bytes": size, "mb_per_sample": size / max(len(ds), 1) / 1e6,
             "config_hash": (ds.manifest or {}).get("config_hash"),
             "complete": None if ds.manifest is None else ds.manifest.get("complete", True)}
 
@@ -134,9 +140,7 @@ INCOMPLETE = ("the last `gesdata generate` into it stopped before its --n (the s
 
 def check(path: str | Path, progress: bool = False) -> list[str]:
     """All problems found in a dataset folder or shard; empty means it is sound."""
-    p = Path(path)
-    if not p.exists():
-        raise UserError(f"{p}: no such file or folder")
+    p = dataset_path(path)
     problems = []
     if p.is_dir():
         manifest = read_manifest(p)
@@ -333,8 +337,8 @@ def write_png(out: str | Path, rgb: np.ndarray) -> Path:
         ok = cv2.imwrite(str(out), rgb[:, :, ::-1])
     except (OSError, cv2.error) as e:
         raise UserError(f"{out}: cannot write ({e})") from None
-    if not ok:
-        raise UserError(f"{out}: cannot write an image there (is the extension .png?)")
+    if not ok:   # the suffix is checked: the folder is not writable (OpenCV does not say why)
+        raise UserError(f"{out}: cannot write the image (is its folder writable?)")
     return out
 
 
@@ -379,7 +383,8 @@ def format_summary(summary: dict) -> str:
     lines = [f"{summary['path']}: {summary['samples']} samples in {summary['shards']} shard(s), {summary['format']}",
              f"  splits: {json.dumps(summary['splits'])}   scenes: {summary['scenes']}",
              f"  tasks: {json.dumps(summary['tasks'])}",
-             f"  frames: {summary['frames']} ({summary['mean_frames']:.1f} per sample at 30 fps)",
+             f"  frames: {summary['frames']} ({summary['mean_frames']:.1f} per sample at "
+             f"{' / '.join(f'{r:g}' for r in summary['fps']) or '-'} fps)",
              f"  size: {summary['bytes'] / 1e6:.1f} MB ({summary['mb_per_sample']:.2f} MB per sample)"]
     if summary.get("config_hash"):
         lines.append(f"  config hash: {summary['config_hash']}")

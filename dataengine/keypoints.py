@@ -19,11 +19,8 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 import re
-import sys
 from collections.abc import Iterable, Iterator
-from contextlib import contextmanager
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
@@ -31,7 +28,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from dataengine.errors import UserError
+from dataengine.errors import UserError, quiet_native_stderr
 from schemas import landmarks as LM
 
 log = logging.getLogger("gesdata")
@@ -133,21 +130,6 @@ class KeypointTrack:
 
 # --- MediaPipe ---------------------------------------------------------------------------------
 
-@contextmanager
-def _quiet_native_stderr():
-    """Silence what MediaPipe's C++ side writes to fd 2 (TFLite and absl notices on every graph
-    start) so a command prints its one line; no environment variable turns them off."""
-    sys.stderr.flush()
-    saved = os.dup(2)
-    devnull = os.open(os.devnull, os.O_WRONLY)
-    try:
-        os.dup2(devnull, 2)
-        yield
-    finally:
-        os.dup2(saved, 2)
-        os.close(saved)
-        os.close(devnull)
-
 
 def _solutions():
     try:
@@ -174,7 +156,7 @@ def _hands(static: bool, model_complexity: int, min_detection: float, min_tracki
     as they start: a first image, blank, waits for that while the notices are silenced.
     """
     hands = _solutions()
-    with _quiet_native_stderr():
+    with quiet_native_stderr():
         graph = hands.Hands(static_image_mode=static, max_num_hands=1, model_complexity=model_complexity,
                             min_detection_confidence=min_detection, min_tracking_confidence=min_tracking)
         graph.process(_BLANK)
@@ -189,7 +171,7 @@ def _restart(graph) -> None:
     models print again as they start, after it returns (while a video's first frame decoded,
     `gesdata keypoints` printed two TFLite notices): a blank image waits for them, silenced,
     and being without a hand it starts no track either."""
-    with _quiet_native_stderr():
+    with quiet_native_stderr():
         graph.reset()
         graph.process(_BLANK)
 
@@ -249,7 +231,7 @@ def read_view(graph, img: np.ndarray, box: tuple[int, int, int], mirror: bool, d
     turn = cv2.getRotationMatrix2D((s / 2, s / 2), degrees, 1.0)
     view = (cv2.warpAffine(view, turn, (s, s), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
             if degrees else np.ascontiguousarray(view))
-    with _quiet_native_stderr():
+    with quiet_native_stderr():
         found = _first_hand(graph.process(view))
     if found is None:
         return None
@@ -324,20 +306,20 @@ def extract_keypoints(frames: Iterable[np.ndarray | None], *, static: bool = Fal
                 raise UserError(f"{origin or 'frames'}: frame {k} is {img.shape[1]}x{img.shape[0]} but the first "
                                 f"is {width}x{height} {ONE_SIZE}")
             img = np.ascontiguousarray(img, dtype=np.uint8)
-            with _quiet_native_stderr():
+            with quiet_native_stderr():
                 found = _first_hand(hands.process(img))
             box = (0, 0, width, height)
             if found is None and zoom:
                 # Static: nothing from the image before, so an image reads the same whatever its neighbours.
                 for x0, y0, s in zoom_boxes(width, height, None if static else last):
-                    with _quiet_native_stderr():
+                    with quiet_native_stderr():
                         found = _first_hand(closer.process(np.ascontiguousarray(img[y0:y0 + s, x0:x0 + s])))
                     if found is not None:
                         box = (x0, y0, s, s)
                         break
             if found is not None and refine:
                 rx0, ry0, s = refine_box(width, height, _frame_pixels(found[0], box))
-                with _quiet_native_stderr():
+                with quiet_native_stderr():
                     again = _first_hand(closer.process(np.ascontiguousarray(img[ry0:ry0 + s, rx0:rx0 + s])))
                 if again is not None:
                     found, box = again, (rx0, ry0, s, s)

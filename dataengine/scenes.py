@@ -32,7 +32,7 @@ import numpy as np
 import yaml
 
 from dataengine.composite import jpeg_settings
-from dataengine.errors import SceneError, UserError
+from dataengine.errors import SceneError, UserError, quiet_native_stderr
 from dataengine.geometry import backproject_depth
 from schemas.scene import Candidate, Intrinsics, Scene, default_role
 
@@ -531,7 +531,8 @@ def read_image(path: Path, flags: int) -> np.ndarray:
     img = None
     if data:
         try:
-            img = cv2.imdecode(np.frombuffer(data, np.uint8), flags)
+            with quiet_native_stderr():   # libpng's own line for a cut-off file: the error below says it
+                img = cv2.imdecode(np.frombuffer(data, np.uint8), flags)
         except cv2.error:
             img = None
     if img is None or img.size == 0:

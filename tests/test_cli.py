@@ -123,6 +123,30 @@ def test_bad_scene_among_good_ones_is_skipped_with_a_count(tmp_path):
     assert "2 samples" in result.output and "1 scene(s) were skipped" in result.output   # and again at the end
 
 
+def test_a_cut_off_png_is_one_line_with_nothing_from_libpng(tmp_path):
+    """libpng wrote its own 'PNG input buffer is incomplete' to fd 2 before the clear line (a
+    subprocess: CliRunner does not see native writes)."""
+    folder = good_scene(tmp_path / "rgbd")
+    data = (folder / "color.png").read_bytes()
+    (folder / "color.png").write_bytes(data[: len(data) // 2])
+    result = run_cli("gesdata", generate_args(tmp_path / "rgbd", tmp_path / "out"))
+    assert result.returncode == 2 and "libpng" not in result.stderr, result.stderr
+    assert len(result.stderr.splitlines()) == 1 and "color.png: not a readable image" in result.stderr, result.stderr
+
+
+def test_inspect_reads_a_folder_s_manifest_as_the_folder_and_says_its_frame_rate(tmp_path):
+    cfg = tmp_path / "gen.yaml"
+    cfg.write_text("motion: {fps: 15}\n")
+    scenes = make_scenes(tmp_path / "rgbd", n=1)
+    assert run(*generate_args(scenes, tmp_path / "out", n=1), "--no-video", "--config", cfg).exit_code == 0
+    result = run("inspect", tmp_path / "out" / "manifest.json")
+    assert result.exit_code == 0 and "per sample at 15 fps)" in result.output, result.output
+    assert run("inspect", tmp_path / "out" / "manifest.json", "--check").exit_code == 0
+    result = run("inspect", tmp_path / "out", "--sheet", "/proc/sheet.png")
+    assert result.exit_code == 2 and one_error_line(result) == \
+        "error: /proc/sheet.png: cannot write the image (is its folder writable?)"
+
+
 def test_inspect_on_a_truncated_shard_is_one_line(tmp_path):
     scenes = make_scenes(tmp_path / "rgbd", n=1)
     assert run(*generate_args(scenes, tmp_path / "out", n=2)).exit_code == 0
