@@ -22,6 +22,7 @@ import re
 import time
 from collections import deque
 from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -458,20 +459,30 @@ def _generate(n, out, scenes, workers, seed, cfg, progress, intrinsics, depth_sc
     in_flight = 0                 # new samples the pending jobs can give, all told
     next_index = start
     gave_up = None
+    broken = False        # a worker died (killed, out of memory): the samples written are whole
     interrupt = GracefulInterrupt("closing the shards", "stop at once and drop the open ones")
     try:
         with bar, interrupt:
             # The first samples come with the first whole scene block, after the workers start.
             task = bar.add_task("starting", total=n, completed=written, resumed_from=written)
             while written < n and not interrupt.asked and gave_up is None:
-                while len(pending) < max(2, 2 * workers) and (need := n - written - in_flight) > 0:
+                while not broken and len(pending) < max(2, 2 * workers) and (need := n - written - in_flight) > 0:
                     job = next_job(min(need, -(-(n - written) // workers)))
                     new = sum(i not in run.done for i in job[1])
-                    pending.append((pool.submit(_work, job) if pool else job, new))
+                    try:
+                        pending.append((pool.submit(_work, job) if pool else job, new))
+                    except BrokenProcessPool:
+                        broken = True
                     in_flight += new
+                if broken:
+                    break
                 head, new = pending.popleft()
                 in_flight -= new
-                results = head.result() if pool else _work(head)
+                try:
+                    results = head.result() if pool else _work(head)
+                except BrokenProcessPool:   # a later submit would raise it too: stop here
+                    broken = True
+                    break
                 for index, res in results:
                     if interrupt.asked:
                         break
@@ -524,6 +535,8 @@ def _generate(n, out, scenes, workers, seed, cfg, progress, intrinsics, depth_sc
             for f, _ in pending:
                 f.cancel()
             pool.shutdown(wait=True, cancel_futures=True)
+    if broken:
+        raise UserError(run.stopped("a worker process died: killed, or out of memory? Fewer --workers use less"))
     if gave_up is not None:
         raise UserError(f"{gave_up}. {run.on_disk()} samples are on disk")
     if interrupt.asked:

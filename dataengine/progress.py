@@ -77,8 +77,11 @@ class GracefulInterrupt:
         if self.asked:
             raise KeyboardInterrupt
         self.asked = True
-        what = "interrupted" if signum == signal.SIGINT else f"stopped by {signal.Signals(signum).name}"
-        logging.getLogger("gesdata").warning(f"{what}: {self.doing} (Ctrl-C or the signal again to {self.at_once})")
+        if signum == signal.SIGINT:
+            what, again = "interrupted", "Ctrl-C again"
+        else:
+            what, again = f"stopped by {signal.Signals(signum).name}", "a second signal or Ctrl-C"
+        logging.getLogger("gesdata").warning(f"{what}: {self.doing} ({again} to {self.at_once})")
 
     def __exit__(self, *exc):
         for s, old in self._old.items():
@@ -90,18 +93,19 @@ PR_SET_PDEATHSIG = 1   # linux/prctl.h
 
 
 def ignore_interrupts(*_) -> None:
-    """For worker processes: Ctrl-C in a terminal (and a SIGTERM to the process group) reaches every
-    process; the parent acts, and the workers finish the job in hand for it. On Linux a worker is
-    also killed when its parent ends, however it ends (kill -9, the OOM killer): it would otherwise
-    run on as an orphan, holding its memory (about 550 MB for a generate worker)."""
+    """For worker processes: Ctrl-C in a terminal reaches the whole process group; the parent acts,
+    and the workers finish the job in hand for it. SIGTERM keeps its default: a pool ends its other
+    workers with it when one dies. On Linux a worker is also killed when its parent ends, however it
+    ends (kill -9, the OOM killer): it would otherwise run on as an orphan, holding its memory
+    (about 550 MB for a generate worker)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    signal.signal(signal.SIGTERM, signal.SIG_IGN)
-    parent = os.getppid()
+    import multiprocessing
+    parent = multiprocessing.parent_process()
     try:
         libc = ctypes.CDLL(None, use_errno=True)
         if libc.prctl(PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0) != 0:
             return
-    except (OSError, AttributeError):   # not Linux: the worker ends when its pipe to the pool closes
+    except (OSError, AttributeError, TypeError):   # not Linux: the worker ends when its pipe to the pool closes
         return
-    if os.getppid() != parent:          # the parent ended before the request took hold
+    if parent is not None and os.getppid() != parent.pid:   # the parent ended before the request took hold
         os._exit(1)

@@ -29,7 +29,7 @@ def run_cli(app: str, args: list, timeout: float = 300) -> subprocess.CompletedP
 def interrupt_cli(app: str, args: list, ready, timeout: float = 180, sig=signal.SIGINT,
                   seen: list | None = None) -> tuple[int, str]:
     """Start `app args`, wait until `ready()` is true, send one `sig`; its exit code and stderr.
-    `seen` gets the pids of its child processes at that moment."""
+    `seen` gets the pids of its pool workers (`pool_workers`) at that moment."""
     proc = subprocess.Popen(_command(app, args), stderr=subprocess.PIPE, text=True, env=_env())
     try:
         deadline = time.time() + timeout
@@ -37,7 +37,7 @@ def interrupt_cli(app: str, args: list, ready, timeout: float = 180, sig=signal.
             time.sleep(0.02)
         assert proc.poll() is None, f"{app} ended before it could be interrupted"
         if seen is not None:
-            seen += children(proc.pid)
+            seen += pool_workers(children(proc.pid))
         proc.send_signal(sig)
         _, err = proc.communicate(timeout=timeout)
     finally:
@@ -55,6 +55,18 @@ def children(pid: int) -> list[int]:
             continue
         if int(fields[1]) == pid and fields[0] != "Z":
             out.append(int(stat.parent.name))
+    return out
+
+
+def pool_workers(pids: list[int]) -> list[int]:
+    """Those of `pids` that are multiprocessing spawn workers (not its resource tracker)."""
+    out = []
+    for pid in pids:
+        try:
+            if b"spawn_main" in Path(f"/proc/{pid}/cmdline").read_bytes():
+                out.append(pid)
+        except OSError:
+            pass
     return out
 
 

@@ -292,7 +292,7 @@ def test_a_stopped_or_killed_run_leaves_no_worker_running(scenes, tmp_path, sig)
     code, err = interrupt_cli("gesdata", ["generate", "--n", 32, "--out", out, "--scenes", scenes, "--seed", 5,
                                           "--workers", 2, "--config", cfg, "--quiet"],
                               ready=lambda: list(out.glob("*.partial")), sig=sig, seen=workers)
-    assert len(workers) >= 2, workers          # the two workers (and multiprocessing's resource tracker)
+    assert len(workers) == 2, workers
     if sig == signal.SIGTERM:
         assert code == 2 and "stopped by SIGTERM: closing the shards" in err and "interrupted; " in err, err
         assert not list(out.glob("*.partial"))
@@ -302,6 +302,34 @@ def test_a_stopped_or_killed_run_leaves_no_worker_running(scenes, tmp_path, sig)
     while time.time() < deadline and any(alive(p) for p in workers):
         time.sleep(0.1)
     assert not any(alive(p) for p in workers), [p for p in workers if alive(p)]
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="worker processes are found through /proc")
+def test_a_worker_that_dies_ends_the_run_with_its_shards_closed(scenes, tmp_path):
+    """One worker killed (the OOM killer's way): the pool ends the others, and the run closes what
+    it has and says so. When workers ignored SIGTERM, the pool's shutdown waited on them forever."""
+    from cli_process import _command, _env, children, pool_workers
+    cfg = tmp_path / "gen.yaml"
+    cfg.write_text("samples_per_scene_block: 2\nshard: {val_fraction: 0.34}\nrender: {video: false}\n")
+    out = tmp_path / "out"
+    args = ["generate", "--n", 32, "--out", out, "--scenes", scenes, "--seed", 5, "--workers", 2, "--config", cfg,
+            "--quiet"]
+    proc = subprocess.Popen(_command("gesdata", args), stderr=subprocess.PIPE, text=True, env=_env())
+    try:
+        deadline = time.time() + 120
+        while time.time() < deadline and proc.poll() is None and not list(out.glob("*.partial")):
+            time.sleep(0.02)
+        workers = pool_workers(children(proc.pid))
+        assert proc.poll() is None and len(workers) == 2, workers
+        os.kill(workers[0], signal.SIGKILL)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        proc.kill()
+    assert proc.returncode == 2 and "Traceback" not in err, err
+    assert "a worker process died: killed, or out of memory?" in err and "samples are on disk" in err, err
+    assert not list(out.glob("*.partial"))
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert not manifest["complete"] and check(out) and all("incomplete" in p for p in check(out))
 
 
 def test_a_second_run_into_the_same_folder_is_refused(scenes, tmp_path):
