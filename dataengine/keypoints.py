@@ -17,6 +17,7 @@ the frames are mirrored.
 """
 from __future__ import annotations
 
+import bisect
 import json
 import logging
 import re
@@ -423,34 +424,33 @@ def _video(path: Path) -> tuple[Iterator[np.ndarray | None], float, bool]:
         container.close()
         raise UserError(f"{path}: has no video stream ({'only ' + has if has else 'no streams at all'})")
     stream = container.streams.video[0]
-    fps = float(stream.guessed_rate or stream.average_rate or 30)   # the nominal rate: the average is lower where frames are lost
-
-    # Frame k is where its timestamp puts it: a damaged packet may raise, or decode to nothing
-    # without a word (6 of 16 in a review helper's file), so counting packets slid every later
-    # frame early. Frames lost to damage, and missing at the end (the stream's frame count), are None.
-    start = stream.start_time
-    total = stream.frames or 0
+    fps = float(stream.average_rate or stream.guessed_rate or 30)
+    # Frame k is the k-th presentation time among the stream's packets: a damaged packet may raise,
+    # or decode to nothing without a word (6 of 16 in a review helper's file), so counting decoded
+    # frames slid every later one early; a packet keeps its timestamp whatever its data. Ranking
+    # packets, not times at a guessed rate, keeps variable-rate video whole. Frames lost to damage
+    # are None, in their place.
 
     def frames():
         bad, lost, k = 0, 0, 0
-        first = start
+        times: list[int] = []    # the packets' pts so far, sorted
         with container:
             for packet in container.demux(stream):
+                if packet.pts is not None:
+                    bisect.insort(times, packet.pts)
                 try:
                     decoded = packet.decode()
                 except av.error.FFmpegError:
                     bad += 1
                     continue
                 for f in decoded:
-                    if f.pts is not None and f.time_base is not None:
-                        first = f.pts if first is None else first
-                        at = int(round(float((f.pts - first) * f.time_base) * fps))
-                        while k < at:
-                            yield None
-                            k, lost = k + 1, lost + 1
+                    at = bisect.bisect_left(times, f.pts) if f.pts is not None else k
+                    while k < at:
+                        yield None
+                        k, lost = k + 1, lost + 1
                     yield f.to_ndarray(format="rgb24")
                     k += 1
-            while k < total:
+            while k < len(times):
                 yield None
                 k, lost = k + 1, lost + 1
         if bad or lost:   # once, though `gesdata keyframes` reads a video twice (keypoints, image motion)

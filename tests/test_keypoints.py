@@ -4,6 +4,7 @@ Tests that run MediaPipe skip with the reason when it is not installed; the phot
 ones (skipped when absent). Bad input gives one line naming the file and a non-zero exit.
 """
 import sys
+from fractions import Fraction
 import time
 from types import SimpleNamespace
 
@@ -343,9 +344,9 @@ def test_fps_sets_the_rate_of_a_frame_folder_and_is_refused_outside_a_camera_s_r
 
 
 def test_frames_lost_from_a_video_keep_the_later_frames_in_their_place(tmp_path, caplog):
-    """Packets 10-14 of 40 lost (intra-only, so the rest decode): the frames after them are still
-    frames 15-39 by their timestamps, not 10-34 (a damaged packet may decode to nothing at all)."""
-    path = tmp_path / "lost.mp4"
+    """Packets 10-14 of 40 damaged (their data garbage, their timestamps kept; intra-only, so the
+    rest decode): the frames after them are still frames 15-39, not 10-34."""
+    path = tmp_path / "damaged.mp4"
     with av.open(str(path), "w") as c:
         s = c.add_stream("libx264", rate=30)
         s.height, s.width, s.pix_fmt = 32, 32, "yuv420p"
@@ -353,18 +354,45 @@ def test_frames_lost_from_a_video_keep_the_later_frames_in_their_place(tmp_path,
         s.options = {"tune": "zerolatency"}
         for k in range(40):
             for pkt in s.encode(av.VideoFrame.from_ndarray(np.full((32, 32, 3), 5 * k, np.uint8), format="rgb24")):
-                if not 10 <= k < 15:
-                    c.mux(pkt)
+                c.mux(pkt)
         for pkt in s.encode():
             c.mux(pkt)
+    with av.open(str(path)) as c:     # where frames 10-14 lie in the file (the index stays intact)
+        spans = [(p.pos, p.size) for p in c.demux(c.streams.video[0]) if p.size and 10 <= p.pts // 512 < 15]
+    data = bytearray(path.read_bytes())
+    for pos, size in spans:
+        data[pos:pos + size] = bytes(size)       # zeros: no NAL unit left
+    path.write_bytes(bytes(data))
     frames, fps, is_video = read_frames(path)
     frames = list(frames)
     assert len(frames) == 40 and is_video and fps == 30
     assert [k for k, f in enumerate(frames) if f is None] == list(range(10, 15))
     levels = [float(f.mean()) for f in frames if f is not None]
-    expected = [5.0 * k for k in range(40) if not 10 <= k < 15]
-    assert np.allclose(levels, expected, atol=3), levels
-    assert "0 damaged packet(s), 5 frame(s) lost" in caplog.text
+    assert np.allclose(levels, [5.0 * k for k in range(40) if not 10 <= k < 15], atol=3), levels
+    assert "5 frame(s) lost; those count as frames without a hand, in their place" in caplog.text
+
+
+def test_a_variable_rate_video_keeps_every_frame_and_no_gap(tmp_path, caplog):
+    """Frames 1/30, 1/24 and 1/20 s apart (a phone in low light): as many frames as were written,
+    none counted lost (placed at a guessed fixed rate, 150 frames read as 758, 608 of them None)."""
+    path = tmp_path / "vfr.mp4"
+    with av.open(str(path), "w") as c:
+        s = c.add_stream("libx264", rate=30)
+        s.height, s.width, s.pix_fmt = 32, 32, "yuv420p"
+        s.codec_context.time_base = Fraction(1, 1200)
+        t = 0
+        for k in range(60):
+            frame = av.VideoFrame.from_ndarray(np.full((32, 32, 3), 4 * k, np.uint8), format="rgb24")
+            frame.pts, frame.time_base = t, Fraction(1, 1200)
+            t += (40, 50, 60)[k % 3]
+            for pkt in s.encode(frame):
+                c.mux(pkt)
+        for pkt in s.encode():
+            c.mux(pkt)
+    frames = list(read_frames(path)[0])
+    assert len(frames) == 60 and all(f is not None for f in frames)
+    assert np.allclose([f.mean() for f in frames], [4.0 * k for k in range(60)], atol=3)
+    assert "lost" not in caplog.text
 
 
 def test_a_video_keeps_its_own_rate_whatever_fps_says(tmp_path, caplog):
