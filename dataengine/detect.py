@@ -29,7 +29,7 @@ from dataengine.annotations import CocoIndex, load_annotated, read_object_mask
 from dataengine.errors import SceneError, UserError, writable_folder
 from dataengine.inspect import caption, put_label, tile_grid, write_png
 from dataengine.progress import progress_bar
-from dataengine.scenes import discover, show_path, sidecar, write_candidates
+from dataengine.scenes import DETECTED_BY, candidates_source, discover, show_path, sidecar, write_candidates
 from dataengine.tabletop_detector import TabletopConfig, tabletop
 from schemas.scene import Candidate, Scene, default_role
 
@@ -246,6 +246,8 @@ def detect_folder(scenes, method: str = "auto", *, labels: str | None = None, we
 
 def _one_scene(ref, method, labels, weights, coco, out, evaluate_only, overwrite, config
                ) -> tuple[SceneResult, np.ndarray]:
+    if evaluate_only and ref.boxes and (candidates_source(ref.boxes) or "").startswith(DETECTED_BY):
+        ref = dataclasses.replace(ref, boxes=None)   # a detector's own output is no ground truth
     scene, source = load_annotated(ref, coco)
     truth, kind = None, None
     if evaluate_only:
@@ -259,13 +261,15 @@ def _one_scene(ref, method, labels, weights, coco, out, evaluate_only, overwrite
     if truth is not None:
         result.counts = evaluate(found, truth, complete=kind == "annotations")
     if not evaluate_only:
-        result.written = _write_found(ref, found, source if used == "annotations" else None, out, overwrite)
+        result.written = _write_found(ref, found, source if used == "annotations" else None, out, overwrite,
+                                      None if used == "annotations" else f"{DETECTED_BY} ({used})")
     return result, draw_candidates(scene, found, truth)
 
 
-def _write_found(ref, found: list[Candidate], source: Path | None, out, overwrite: bool) -> str | None:
-    """Write a scene's candidates where they belong (see detect_folder); None when they are the
-    annotations of that very file already."""
+def _write_found(ref, found: list[Candidate], source: Path | None, out, overwrite: bool,
+                maker: str | None = None) -> str | None:
+    """Write a scene's candidates where they belong (see detect_folder), saying which detector
+    made them (`maker`); None when they are the annotations of that very file already."""
     dest = Path(out) / f"{ref.scene_id}.boxes.json" if out is not None else sidecar(ref, "boxes.json")
     if source == dest:
         return None
@@ -273,7 +277,7 @@ def _write_found(ref, found: list[Candidate], source: Path | None, out, overwrit
         raise SceneError(f"{show_path(dest)} exists (its annotations?); pass --overwrite to replace "
                          "it or --out to write elsewhere")
     try:
-        write_candidates(dest, found)
+        write_candidates(dest, found, maker)
     except OSError as e:
         advice = "" if out is not None else "; pass --out"
         raise SceneError(f"{show_path(dest)}: cannot write ({e.strerror}){advice}") from None

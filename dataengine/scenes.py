@@ -446,7 +446,7 @@ def read_depth(path: Path, depth_scale: float | None, metric: bool = True) -> tu
         raise SceneError(f"{show_path(path)}: depth has shape {raw.shape}, expected one channel (H×W)")
     if raw.dtype.kind == "f":
         depth = raw.astype(np.float32)
-        unit = "(float depth is metres)"
+        unit = "(float depth is metres)" if metric else "(float, in relative units)"
     elif raw.dtype.kind in "ui":
         if raw.dtype.itemsize == 1:
             if depth_scale is None:
@@ -471,9 +471,11 @@ def read_depth(path: Path, depth_scale: float | None, metric: bool = True) -> tu
                              f"camera is {lo:g}-{hi:g} m from the table{_unit_hint(median, raw.dtype.kind == 'f', depth_scale)}")
         factor = RELATIVE_DEPTH_MEDIAN / median
         depth *= np.float32(factor)
-        warn_once(f"{show_path(path)}: relative depth with a median of {median:.3g} m {unit}, scaled by "
-                  f"{factor:.3g} to a median of {RELATIVE_DEPTH_MEDIAN:g} m, a typical tabletop distance "
-                  "(state depth_scale in metres per unit to set the scale)")
+        how = ("save it in metres (float) or millimetres (16-bit) to set the scale" if raw.dtype.kind == "f"
+               else "state depth_scale in metres per unit to set the scale")
+        warn_once(f"{show_path(path)}: relative depth with a median of {median:.3g}{' m' if raw.dtype.kind != 'f' else ''} "
+                  f"{unit}, scaled by {factor:.3g} to a median of {RELATIVE_DEPTH_MEDIAN:g} m, a typical tabletop "
+                  f"distance ({how})")
     return depth, metric
 
 
@@ -612,8 +614,18 @@ def read_candidates(path) -> list[Candidate]:
     return candidates
 
 
-def write_candidates(path, candidates: list[Candidate]) -> None:
+DETECTED_BY = "gesdata detect"   # how a candidates file's "source" starts when a detector wrote it
+
+
+def candidates_source(path) -> str | None:
+    """A candidates file's "source" (who wrote it), None when it names none (annotations)."""
+    doc = read_document(Path(path))
+    return doc.get("source") if isinstance(doc, dict) else None
+
+
+def write_candidates(path, candidates: list[Candidate], source: str | None = None) -> None:
     """Write a candidates file (and each mask as a PNG under masks/ beside it), each atomically.
+    `source` says who made the candidates (`DETECTED_BY` for a detector), for `detect --eval`.
 
     A mask is masks/<i>.png for boxes.json and masks/<NAME>.<i>.png for NAME.boxes.json, so
     sidecar files in one folder do not overwrite each other's masks.
@@ -628,7 +640,7 @@ def write_candidates(path, candidates: list[Candidate]) -> None:
             item["mask"] = f"masks/{prefix}{i}.png"
             _write_atomic(path.parent / item["mask"], _png(c.mask.astype(np.uint8) * 255))
         items.append(item)
-    doc = {"version": 1, "candidates": items}
+    doc = {"version": 1, **({"source": source} if source else {}), "candidates": items}
     validate(doc, "boxes_file", path)  # what we write, we can read back
     _write_atomic(path, _json(doc))
 

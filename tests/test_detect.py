@@ -475,6 +475,28 @@ def test_eval_counts_recall_and_precision_against_the_annotations(tmp_path):
     assert len(read_candidates(tmp_path / "rgbd" / "a" / "boxes.json")) == 4   # the truth is untouched
 
 
+def test_eval_never_scores_the_detector_against_its_own_candidates(tmp_path):
+    """`detect` then `detect --eval` (the README's order): the first run's boxes file beside each
+    scene was taken as the annotations, and the detector scored 100 % against itself."""
+    scene = table_scene(320, 180, scene_id="a")
+    folder = tmp_path / "rgbd"                                  # the pairs layout, ClearGrasp's
+    folder.mkdir()
+    cv2.imwrite(str(folder / "000001-color.png"), scene.rgb[:, :, ::-1])
+    cv2.imwrite(str(folder / "000001-depth.png"), np.round(scene.depth * 1000).astype(np.uint16))
+    K = scene.intrinsics
+    (folder / "intrinsics.json").write_text(json.dumps({"fx": K.fx, "fy": K.fy, "cx": K.cx, "cy": K.cy}))
+    mask = np.zeros((180, 320), np.uint8)
+    x0, y0, x1, y1 = (int(v) for v in scene.candidates[0].box)
+    mask[y0:y1, x0:x1] = 255                                    # one object's mask: truth for recall
+    cv2.imwrite(str(folder / "000001-mask.png"), mask)
+    assert run_cli("detect", "--scenes", folder, "--quiet").exit_code == 0
+    written = json.loads((folder / "000001.boxes.json").read_text())
+    assert written["source"] == "gesdata detect (tabletop)" and len(written["candidates"]) == 3
+    result = run_cli("detect", "--scenes", folder, "--eval", "--quiet")
+    assert result.exit_code == 0, result.stderr
+    assert "recall 100.0% (1/1), precision not measured" in result.output, result.output
+
+
 def test_eval_against_a_scene_mask_gives_recall_only():
     truth = [Candidate("masked object", (0, 0, 10, 10)), Candidate("masked object", (50, 50, 60, 60))]
     counts = evaluate([Candidate("x", (0, 0, 10, 11)), Candidate("y", (100, 0, 110, 10))], truth,

@@ -315,7 +315,12 @@ def test_relative_depth_far_from_a_tabletop_s_range_is_scaled_to_one_with_a_warn
     generic_scene(tmp_path, depth=np.full((H, W), 90.0, np.float32), depth_name="depth.npy",
                   intrinsics={**K, "depth_metric": False})
     (tmp_path / "depth.png").unlink()
-    assert np.allclose(only_scene(tmp_path).depth, 0.8)
+    caplog.clear()
+    with caplog.at_level(logging.WARNING, logger="gesdata"):
+        assert np.allclose(only_scene(tmp_path).depth, 0.8)
+    assert ("depth.npy: relative depth with a median of 90 (float, in relative units), scaled by 0.00889 to a "
+            "median of 0.8 m, a typical tabletop distance (save it in metres (float) or millimetres (16-bit) to set "
+            "the scale)") in caplog.text, caplog.text
 
 
 def test_a_table_plane_that_does_not_fit_the_depth_is_dropped_with_a_warning(tmp_path, caplog):
