@@ -162,15 +162,22 @@ def _merge(obj, overrides: dict, where: str, path: str = ""):
 
 
 def _is_number(v) -> bool:
-    """A finite number (YAML's .inf and .nan are floats that no setting can take)."""
-    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+    """A finite number (YAML's .inf and .nan are floats that no setting can take; an integer too
+    large for a float is no setting's either)."""
+    if not isinstance(v, (int, float)) or isinstance(v, bool):
+        return False
+    try:
+        return math.isfinite(v)
+    except OverflowError:
+        return False
 
 
 def _number_like(default: int | float, value, where: str) -> int | float:
     """`value` as the type of `default`: a finite number, and a whole one for a whole-number
     setting (29.97 for fps is refused, not cut to 29)."""
     if not _is_number(value):
-        raise UserError(f"{where}: expected a finite number, got {value!r}")
+        shown = repr(value) if len(repr(value)) <= 40 else repr(value)[:37] + "..."
+        raise UserError(f"{where}: expected a finite number, got {shown}")
     if isinstance(default, int) and value != int(value):
         raise UserError(f"{where}: expected a whole number, got {value!r}")
     return type(default)(value)
@@ -191,7 +198,7 @@ def _list_like(default: tuple, value, where: str) -> tuple:
         return tuple(value)
     if len(value) != len(default) or not all(_is_number(v) for v in value):
         what = "[low, high]" if len(default) == 2 else f"a list of {len(default)} numbers"
-        raise UserError(f"{where}: expected {what} (finite), got {value!r}")
+        raise UserError(f"{where}: expected {what} of finite numbers, got {value!r}")
     out = tuple(_number_like(d, v, where) for d, v in zip(default, value))
     if len(out) == 2 and out[0] > out[1]:
         raise UserError(f"{where}: the low end {out[0]} is above the high end {out[1]}")

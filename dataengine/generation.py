@@ -202,9 +202,11 @@ def _sources_hash(sources: list) -> str:
 
 
 def _cameras_hash(sources: list) -> str:
-    """What the scenes' pixels are read with besides their files: each real scene's intrinsics and
-    depth_scale (--intrinsics and --depth-scale change them, not the scene ids)."""
-    doc = [[r.scene_id, getattr(r, "intrinsics", None), getattr(r, "depth_scale", None)] for r in sources]
+    """What the scenes' pixels are read with besides their files: each real scene's intrinsics,
+    depth_scale and whether its depth is metric (--intrinsics and --depth-scale change them, not
+    the scene ids)."""
+    doc = [[r.scene_id, getattr(r, "intrinsics", None), getattr(r, "depth_scale", None),
+            getattr(r, "extra", {}).get("depth_metric", True)] for r in sources]
     return hashlib.sha256(json.dumps(doc, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 

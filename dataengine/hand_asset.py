@@ -95,7 +95,7 @@ def _read_gltf(path: Path) -> tuple[dict, list[bytes]]:
             buffers.append(chunks[0] if chunks else b"")
         elif uri.startswith("data:"):
             try:
-                buffers.append(base64.b64decode(uri.split(",", 1)[1], validate=True))
+                buffers.append(base64.b64decode("".join(uri.split(",", 1)[1].split()), validate=True))
             except (IndexError, binascii.Error) as e:
                 raise UserError(f"{path}: buffer {i}'s data: URI is not base64 ({e})") from None
         else:
@@ -187,6 +187,10 @@ def _check_bones(path: Path, bind: np.ndarray) -> None:
     by over 45 degrees (two joints' names swapped: the index tip named as the middle's lay 40-50
     degrees off; the WebXR hand's bones are within 6 degrees)."""
     J = LM.WEBXR_JOINTS
+    scale = np.linalg.norm(bind[:, :3, :3], axis=1)          # each joint frame's axis lengths
+    if np.abs(scale - 1).max() > 0.01:
+        raise UserError(f"{path}: the bind matrices carry a scale of {float(np.median(scale)):.3g} (joint frames "
+                        "must be rotations); apply the armature's scale before export")
     for j, parent in enumerate(PARENTS):
         if parent < 0:
             continue

@@ -106,7 +106,7 @@ class KeypointTrack:
             if d.get("format") != FILE_FORMAT:
                 raise ValueError(f"format is {d.get('format')!r}, not {FILE_FORMAT!r}")
             F = d["frames"]
-            if not isinstance(F, int) or F < 0:
+            if not isinstance(F, int) or isinstance(F, bool) or F < 0:
                 raise ValueError(f"frames is {F!r}, not a count")
             lengths = {k: len(d[k]) for k in ("detected", "handedness", "score", "pixels", "rel_z")}
             if any(n != F for n in lengths.values()):

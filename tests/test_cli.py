@@ -134,7 +134,7 @@ def test_a_cut_off_png_is_one_line_with_nothing_from_libpng(tmp_path):
     assert len(result.stderr.splitlines()) == 1 and "color.png: not a readable image" in result.stderr, result.stderr
 
 
-def test_inspect_reads_a_folder_s_manifest_as_the_folder_and_says_its_frame_rate(tmp_path):
+def test_inspect_reads_a_folder_s_manifest_as_the_folder_and_says_its_frame_rate(tmp_path, monkeypatch):
     cfg = tmp_path / "gen.yaml"
     cfg.write_text("motion: {fps: 15}\n")
     scenes = make_scenes(tmp_path / "rgbd", n=1)
@@ -142,9 +142,12 @@ def test_inspect_reads_a_folder_s_manifest_as_the_folder_and_says_its_frame_rate
     result = run("inspect", tmp_path / "out" / "manifest.json")
     assert result.exit_code == 0 and "per sample at 15 fps)" in result.output, result.output
     assert run("inspect", tmp_path / "out" / "manifest.json", "--check").exit_code == 0
-    result = run("inspect", tmp_path / "out", "--sheet", "/proc/sheet.png")
+    import dataengine.inspect
+    monkeypatch.setattr(dataengine.inspect.cv2, "imwrite", lambda *a, **k: False)   # as into /proc
+    sheet = tmp_path / "sheet.png"
+    result = run("inspect", tmp_path / "out", "--sheet", sheet)
     assert result.exit_code == 2 and one_error_line(result) == \
-        "error: /proc/sheet.png: cannot write the image (is its folder writable?)"
+        f"error: {sheet}: cannot write the image (is its folder writable?)"
 
 
 def test_inspect_on_a_truncated_shard_is_one_line(tmp_path):
@@ -236,7 +239,8 @@ def test_bad_config_file_is_named(tmp_path):
     (b"tasks: [grab, 3]\n", "tasks: expected a list of names"),
     (b"motion: {retries: .inf}\n", "motion.retries: expected a finite number, got inf"),
     (b"motion: {retries: .nan}\n", "motion.retries: expected a finite number, got nan"),
-    (b"motion: {tau: [.nan, 0.2]}\n", "motion.tau: expected [low, high] (finite), got [nan, 0.2]"),
+    (b"motion: {tau: [.nan, 0.2]}\n", "motion.tau: expected [low, high] of finite numbers, got [nan, 0.2]"),
+    (b"motion: {retries: 1" + b"0" * 400 + b"}\n", "motion.retries: expected a finite number, got 1000"),
     (b"motion: {fps: 29.97}\n", "motion.fps: expected a whole number, got 29.97"),
     (b"samples_per_scene_block: 0.5\n", "samples_per_scene_block: expected a whole number, got 0.5"),
 ])

@@ -147,6 +147,18 @@ def test_a_skeleton_that_is_no_hand_is_one_line(tmp_path, edit, reason):
     assert result.exit_code == 2 and line.startswith(f"error: {path}: ") and reason in line, line
 
 
+def test_bind_matrices_with_a_scale_are_said_to_be_so_not_swapped_joints():
+    """An armature exported at scale 0.01 (FBX to glTF): its joint frames are no rotations, which
+    the bone-direction check read as 'lies 89 degrees off: are joint names swapped?'."""
+    from dataengine.hand_asset import _check_bones
+    bind = load_hand_asset(shared_path("hands", "webxr_generic_hand", "right.glb")).bind.copy()
+    _check_bones("hand.glb", bind)
+    bind[:, :3, :3] *= 0.01
+    with pytest.raises(UserError, match=r"^hand.glb: the bind matrices carry a scale of 0.01 \(joint frames must be "
+                                        r"rotations\); apply the armature's scale before export$"):
+        _check_bones("hand.glb", bind)
+
+
 @pytest.mark.parametrize("text, reason", [
     ('[1, 2, 3]', "not a glTF file (its JSON is not an object"),
     ('{"buffers": [{"uri": "data:application/octet-stream;base64,@@@@"}]}', "buffer 0's data: URI is not base64"),
