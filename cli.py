@@ -400,7 +400,8 @@ def stage1(
     data: Optional[Path] = typer.Option(None, "--data", help="Dataset folder from `gesdata generate` (train/val "
                                         "by scene from its manifest)."),
     out: Path = typer.Option(..., "--out", help="Run folder: checkpoints/, log.jsonl, loss.png."),
-    preset: str = typer.Option("sim-cpu", "--preset", help="Named settings: sim-cpu, sim-gpu, tiny."),
+    preset: Optional[str] = typer.Option(None, "--preset", help="Named settings: sim-cpu, sim-gpu, tiny.  "
+                                         "[default: sim-cpu]"),
     config: Optional[Path] = typer.Option(None, "--config", help="YAML/JSON file over the preset "
                                           "(trainer/config.py names every setting; model ones under `model:`)."),
     resume: bool = typer.Option(False, "--resume", help="Continue the run in --out exactly where it stopped."),
@@ -412,7 +413,8 @@ def stage1(
     workers: Optional[int] = typer.Option(None, "--workers", help="DataLoader worker processes."),
     device: Optional[str] = typer.Option(None, "--device", help="auto, cpu, cuda, cuda:N."),
     precision: Optional[str] = typer.Option(None, "--precision", help="auto (bf16 on CUDA), fp32, bf16."),
-    max_minutes: Optional[float] = typer.Option(None, "--max-minutes", help="Stop and save after this long."),
+    max_minutes: Optional[float] = typer.Option(None, "--max-minutes", help="Stop and save after this long (0: no "
+                                                "limit; the sim-cpu preset stops at 60)."),
     save_every: Optional[int] = typer.Option(None, "--save-every", help="Checkpoint every N steps."),
     val_every: Optional[int] = typer.Option(None, "--val-every", help="Held-out loss every N steps (0: never)."),
     tasks: Optional[List[str]] = typer.Option(None, "--tasks", metavar="TASK", help="Train on these tasks only "
@@ -432,16 +434,28 @@ def stage1(
     """Train the intent model VLM_int (stage 1) on data-engine shards."""
     from trainer import train as T
     from trainer.config import stage1_config
+    from dataengine.errors import UserError
     if resume:
+        # The run goes on as it was set up (same batches and schedule); only its end may move.
+        given = [flag for flag, value in (
+            ("--data", data), ("--preset", preset), ("--config", config), ("--batch-size", batch_size), ("--lr", lr),
+            ("--warmup", warmup), ("--seed", seed), ("--workers", workers), ("--device", device),
+            ("--precision", precision), ("--save-every", save_every), ("--val-every", val_every),
+            ("--tasks", tasks), ("--backbone", backbone), ("--weights", weights), ("--init", init),
+            ("--input-size", input_size), ("--keyframes", keyframes), ("--bins", bins),
+            ("--no-gesture-mlp", no_gesture_mlp or None), ("--no-augment", no_augment or None),
+            ("--no-depth-input", no_depth_input or None)) if value is not None]
+        if given:
+            raise UserError(f"--resume continues the run in {out} as it was set up; {', '.join(given)} cannot change "
+                            "it (only --steps and --max-minutes can). Start a new run with --init to change them")
         result = T.resume(out, steps=steps, max_minutes=max_minutes, progress=not quiet)
     else:
-        from dataengine.errors import UserError
         if data is None:
             raise UserError("--data is required for a new run")
         model = {"backbone": backbone, "input_size": _input_size(input_size), "max_keyframes": keyframes,
                  "num_bins": bins, "gesture_tokens": False if no_gesture_mlp else None,
                  "depth_input": False if no_depth_input else None}
-        cfg = stage1_config(preset, config, data=str(data), out=str(out), steps=steps, batch_size=batch_size, lr=lr,
+        cfg = stage1_config(preset or "sim-cpu", config, data=str(data), out=str(out), steps=steps, batch_size=batch_size, lr=lr,
                             warmup=warmup, seed=seed, workers=workers, device=device, precision=precision,
                             max_minutes=max_minutes, save_every=save_every, val_every=val_every,
                             tasks=tuple(tasks) if tasks else None, weights=str(weights) if weights else None,
@@ -449,7 +463,10 @@ def stage1(
         result = T.train(cfg, progress=not quiet)
     if not result["main"]:   # under torchrun rank 0 saves and reports; the other ranks save nothing
         return
-    typer.echo(f"trained {result['steps']} steps in {result['minutes']:.1f} min; checkpoint "
+    limit = result.get("time_limit")
+    stopped = (f" (stopped at its time limit, {limit:g} min: `gestrain stage1 --out {out} --resume --max-minutes M` "
+               "goes on)") if limit else ""
+    typer.echo(f"trained {result['steps']} steps in {result['minutes']:.1f} min{stopped}; checkpoint "
                f"{Path(result['out']) / 'checkpoints' / str(result['last_checkpoint'])}; loss curve "
                f"{Path(result['out']) / 'loss.png'}")
 

@@ -275,6 +275,23 @@ def test_resume_after_the_time_limit_asks_for_more_time_and_drops_rerun_log_rows
         T.resume(run, steps=12)
 
 
+def test_resume_refuses_the_flags_it_cannot_apply_and_a_time_limit_stop_says_so(data, tmp_path):
+    """--resume ran on as set up and silently dropped --lr, --batch-size, --device...; a run that
+    the time limit (sim-cpu's 60 min) stopped said only 'trained 3 steps'."""
+    run = tmp_path / "run"
+    r = CliRunner().invoke(cli.gestrain, ["stage1", "--preset", "tiny", "--data", str(data), "--out", str(run),
+                                          "--steps", "400", "--max-minutes", "0.005", "--quiet"])
+    assert r.exit_code == 0, r.output + (r.stderr or "")
+    steps = int(r.output.split("trained ")[1].split(" ")[0])
+    assert steps < 400 and "(stopped at its time limit, 0.005 min: `gestrain stage1 --out" in r.output, r.output
+    r = CliRunner().invoke(cli.gestrain, ["stage1", "--resume", "--out", str(run), "--steps", "400", "--lr", "0.5",
+                                          "--preset", "sim-gpu", "--no-augment"])
+    line = one_error(r)
+    assert line == (f"error: --resume continues the run in {run} as it was set up; --preset, --lr, --no-augment "
+                    "cannot change it (only --steps and --max-minutes can). Start a new run with --init to "
+                    "change them"), line
+
+
 def test_a_depth_input_model_reads_the_depth_and_refuses_frames_without_it(data, tmp_path):
     """`depth_input`: the ray tokens read the scene depth; training, evaluation and predict give it
     (a sample carries it, a frames folder needs --depth), and the depth does change the answer's

@@ -376,7 +376,8 @@ def _run(cfg: TrainConfig, resume: bool, progress: bool) -> dict:
         raise UserError(f"interrupted at step {step} of {cfg.steps}; checkpoint {out / 'checkpoints' / str(last_good)} "
                         f"saved. `gestrain stage1 --out {out} --resume` continues")
     return {"out": str(out), "steps": step, "minutes": (time.time() - start_time) / 60,
-            "last_checkpoint": last_good, "history": history, "main": main}
+            "last_checkpoint": last_good, "history": history, "main": main,
+            "time_limit": cfg.max_minutes if step < cfg.steps else None}
 
 
 def checkpoint_model_dir(path: str | Path) -> Path:
