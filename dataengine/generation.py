@@ -31,7 +31,7 @@ import numpy as np
 from dataengine.config import GenConfig
 from dataengine.errors import SceneError, UserError, writable_folder
 from dataengine.progress import GracefulInterrupt, ignore_interrupts, progress_bar
-from dataengine.shards import ShardReader, ShardWriter, read_manifest
+from dataengine.shards import ShardReader, ShardWriter, read_manifest, split_totals
 from schemas import shard as S
 
 log = logging.getLogger("gesdata")
@@ -327,13 +327,7 @@ class _Run:
     def _save(self, next_index: int) -> None:
         # Everything before resume_from is on disk in a closed shard, or failed (deterministically).
         self.manifest["resume_from"] = min([next_index] + list(self.open_first.values()))
-        splits = {}
-        for sh in self.manifest["shards"]:
-            sp = splits.setdefault(sh["split"], {"samples": 0, "shards": 0, "bytes": 0})
-            sp["samples"] += sh["count"]
-            sp["shards"] += 1
-            sp["bytes"] += sh["bytes"]
-        self.manifest["splits"] = splits
+        self.manifest["splits"] = split_totals(self.manifest["shards"])
         _write_json_atomic(self.manifest_path, self.manifest)
 
     def abort(self) -> None:

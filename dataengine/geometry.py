@@ -117,6 +117,12 @@ def angle_between(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.degrees(np.arctan2(np.linalg.norm(np.cross(a, b)), np.dot(a, b))))
 
 
+def on_plane(points: np.ndarray, normal: np.ndarray, d: float) -> np.ndarray:
+    """Which points lie on the plane n.p + d = 0: within 1.2 % of its distance from the camera
+    (at least 12 mm), so the same test holds for metric and relative depth."""
+    return np.abs(points @ normal + d) < 0.012 * max(1.0, abs(d))
+
+
 def estimate_table_plane(depth: np.ndarray, K: Intrinsics, rng: np.random.Generator | None = None,
                          min_share: float = 0.15, max_tilt_deg: float = 10.0, min_gap: float = 0.15
                          ) -> tuple[np.ndarray, float]:

@@ -12,7 +12,7 @@ import numpy as np
 
 from dataengine.errors import UserError
 from dataengine.geometry import angle_between, project
-from dataengine.shards import Dataset, Sample, ShardReader, label_schema, read_manifest
+from dataengine.shards import Dataset, Sample, ShardReader, label_schema, read_manifest, split_totals
 from schemas import landmarks as LM
 from schemas import shard as S
 from schemas.answer import parse_answer
@@ -147,7 +147,6 @@ def check(path: str | Path, progress: bool = False) -> list[str]:
         scenes_by_split: dict[str, set] = {}
         listed = set()
         holder: dict[int, str] = {}     # sample index -> the shard that lists it
-        totals: dict[str, dict] = {}
         for sh in manifest["shards"]:
             f = p / sh["file"]
             listed.add(sh["file"])
@@ -157,10 +156,6 @@ def check(path: str | Path, progress: bool = False) -> list[str]:
             if twice:
                 problems.append(f"{f}: lists sample(s) {_some(set(twice))} that {holder[twice[0]]} lists too")
             holder.update((i, sh["file"]) for i in sh["samples"])
-            t = totals.setdefault(sh["split"], {"samples": 0, "shards": 0, "bytes": 0})
-            t["samples"] += len(sh["samples"])
-            t["shards"] += 1
-            t["bytes"] += sh["bytes"]
             if not f.exists():
                 problems.append(f"{f}: listed in the manifest but missing")
                 continue
@@ -170,6 +165,7 @@ def check(path: str | Path, progress: bool = False) -> list[str]:
         for f in sorted(p.glob("*.mcap*")):
             if f.name not in listed:
                 problems.append(f"{f}: not in the manifest (unfinished or stray shard)")
+        totals = split_totals(manifest["shards"])
         for split in sorted(set(totals) | set(manifest.get("splits", {}))):
             said, found = manifest.get("splits", {}).get(split), totals.get(split)
             if said != found:

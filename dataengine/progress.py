@@ -58,8 +58,8 @@ class GracefulInterrupt:
     """Within `with GracefulInterrupt("closing the shards") as stop:`, the first Ctrl-C (SIGINT) or
     SIGTERM (`kill`, `timeout`, a batch scheduler's stop) only sets `stop.asked`, so the work can
     finish what is in hand and save it; a second one raises KeyboardInterrupt at once. Outside the
-    main thread (where signals cannot be caught) it never asks. Child processes should ignore both
-    (`ignore_interrupts`) and leave them to the parent."""
+    main thread (where signals cannot be caught) it never asks. Child processes should ignore SIGINT
+    (`ignore_interrupts`) and leave it to the parent."""
 
     SIGNALS = (signal.SIGINT, signal.SIGTERM)
 

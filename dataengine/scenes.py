@@ -33,7 +33,7 @@ import yaml
 
 from dataengine.composite import jpeg_settings
 from dataengine.errors import SceneError, UserError, quiet_native_stderr
-from dataengine.geometry import backproject_depth
+from dataengine.geometry import backproject_depth, on_plane
 from schemas.scene import Candidate, Intrinsics, Scene, default_role
 
 log = logging.getLogger("gesdata")
@@ -392,7 +392,7 @@ def load_scene(ref: SceneRef) -> Scene:
 
 def _check_table_plane(meta: dict, depth: np.ndarray, K: Intrinsics, where: str) -> None:
     """Drop meta.json's table_plane, with a warning, unless it is a plane of unit normal and
-    offset that a tenth of the valid depth lies on (within the tolerance `Engine.prepare` uses):
+    offset that a tenth of the valid depth lies on (`on_plane`, as `Engine.prepare` tests it):
     one written for other depth (another depth_scale, another frame) would put the hand's table
     where there is none. The engine then finds the plane in the depth itself."""
     plane = meta["table_plane"]
@@ -404,7 +404,7 @@ def _check_table_plane(meta: dict, depth: np.ndarray, K: Intrinsics, where: str)
         ok = False
     if ok:
         pts, _ = backproject_depth(depth, K, stride=max(1, min(depth.shape) // 120))
-        share = float(np.mean(np.abs(pts @ n + d) < 0.012 * max(1.0, abs(d))))
+        share = float(np.mean(on_plane(pts, n, d)))
         if share >= 0.1:
             return
         why = f"only {share:.0%} of the depth lies on it"

@@ -368,6 +368,17 @@ class ShardReader:
                       depth, px, cam, vis)
 
 
+def split_totals(shards: list[dict]) -> dict:
+    """A manifest's "splits" from its shard entries: samples, shards and bytes per split."""
+    splits: dict[str, dict] = {}
+    for sh in shards:
+        sp = splits.setdefault(sh["split"], {"samples": 0, "shards": 0, "bytes": 0})
+        sp["samples"] += sh["count"]
+        sp["shards"] += 1
+        sp["bytes"] += sh["bytes"]
+    return splits
+
+
 def read_manifest(root: str | Path) -> dict:
     if Path(root).is_file():
         raise UserError(f"{root}: a file, not a dataset folder (give the folder `gesdata generate` wrote)")

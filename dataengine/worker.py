@@ -17,7 +17,7 @@ import numpy as np
 from dataengine.composite import (JPEG_GRID, JpegSettings, Look, NoiseTile, composite, match_compression,
                                   scene_noise_sigma, shadow_window)
 from dataengine.config import GenConfig
-from dataengine.geometry import angle_between, backproject_depth, estimate_table_plane, project
+from dataengine.geometry import angle_between, backproject_depth, estimate_table_plane, on_plane, project
 from dataengine.hand import HandModel, sample_hand
 from dataengine.render import Region, RegionRenderer, hand_region
 from dataengine.shards import Sample
@@ -109,7 +109,7 @@ class Engine:
         scene = _even_sized(scene)
         pts, vu = backproject_depth(scene.depth, scene.intrinsics)
         on_table = np.zeros(scene.depth.shape, bool)
-        on_table[vu[:, 0], vu[:, 1]] = np.abs(pts @ up + d) < 0.012 * max(1.0, d)
+        on_table[vu[:, 0], vu[:, 1]] = on_plane(pts, up, d)
         prep = PreparedScene(scene, up, d, encode_depth_png(scene.depth), float(scene.rgb.mean() / 255.0),
                              scene_noise_sigma(scene.rgb), on_table, cv2.cvtColor(scene.rgb, cv2.COLOR_RGB2BGR),
                              occlusion_depth(scene.depth),
