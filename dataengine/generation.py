@@ -84,8 +84,8 @@ def _scene_sources(scenes, cfg: GenConfig, intrinsics, depth_scale, validate: bo
     if scenes is None:
         return [SimSceneRef(j) for j in range(cfg.sim_scenes)], 0
     from dataengine.annotations import load_annotated
-    from dataengine.scenes import discover, new_run, write_candidates
-    from dataengine.targets import feasible_tasks
+    from dataengine.scenes import DETECTED_BY, discover, new_run, show_path, warn_once, write_candidates
+    from dataengine.targets import feasible_tasks, why_no_task
     from dataengine.tabletop_detector import tabletop
     new_run()
     refs, problems = discover(scenes, intrinsics=intrinsics, depth_scale=depth_scale)
@@ -104,13 +104,16 @@ def _scene_sources(scenes, cfg: GenConfig, intrinsics, depth_scale, validate: bo
                                 "run `gesdata detect`, or leave --detect at auto)")
                 continue
             if not feasible_tasks(scene, cfg.tasks, cfg.target, table_places=cfg.target.table_spots):
-                problems.append(f"skipping scene {ref.scene_id}: its candidates fit none of the tasks "
-                                f"{', '.join(cfg.tasks)}")
+                problems.append(f"skipping scene {ref.scene_id}: its candidates fit none of the tasks: "
+                                f"{why_no_task(scene, cfg.tasks, cfg.target, cfg.target.table_spots)}")
                 continue
+            if scene.width % 2 or scene.height % 2:
+                warn_once(f"{show_path(ref.color)}: {scene.width}x{scene.height} is cut to {scene.width // 2 * 2}x"
+                          f"{scene.height // 2 * 2} in the samples (H.264 needs an even frame size; cx, cy kept)")
             own_file = Path(ref.boxes) if ref.boxes else None
             if source is None or source != own_file:
                 path = detected / f"{ref.scene_id}.boxes.json"
-                write_candidates(path, scene.candidates)
+                write_candidates(path, scene.candidates, None if source is not None else f"{DETECTED_BY} (tabletop)")
                 ref = dataclasses.replace(ref, boxes=str(path))
         usable.append(ref)
     if not usable and len(problems) == 1:   # one scene, one reason: that is the error (not "skipped")
@@ -379,9 +382,15 @@ GIVE_UP_AFTER = 500
 
 
 def generate(n: int, out: str | Path, scenes: str | Path | None = None, workers: int | None = None,
-             seed: int = 0, config: GenConfig | None = None, progress: bool = True,
+             seed: int = 0, config: GenConfig | str | Path | None = None, progress: bool = True,
              intrinsics=None, depth_scale=None, detect: str = "auto") -> dict:
-    """Make a dataset of n samples in `out` (or continue one there). Returns a report dict."""
+    """Make a dataset of n samples in `out` (or continue one there). Returns a report dict.
+    `config`: a `GenConfig` (`load_config`), or the path of a YAML/JSON file as --config takes."""
+    if isinstance(config, (str, Path)):
+        from dataengine.config import load_config
+        config = load_config(config)
+    elif config is not None and not isinstance(config, GenConfig):
+        raise UserError(f"config must be a GenConfig or a file path, got {type(config).__name__}")
     cfg = config or GenConfig()
     if n <= 0:
         raise UserError(f"--n must be positive, got {n}")

@@ -603,6 +603,9 @@ def read_candidates(path) -> list[Candidate]:
     for i, item in enumerate(items):
         if not all(math.isfinite(b) for b in item["box"]):
             raise SceneError(f"{show_path(path)}: candidate {i} box {item['box']} is not finite")
+        if ";" in item["label"] or not item["label"].isprintable():
+            raise SceneError(f"{show_path(path)}: candidate {i} label {item['label']!r} holds a ';' or a control "
+                             "character (';' separates the answer's clauses)")
         mask = None
         if "mask" in item:
             mask_path = path.parent / item["mask"]

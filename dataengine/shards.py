@@ -220,6 +220,9 @@ class ShardWriter:
             if k in stored:
                 msg = CompressedVideo(frame_id=S.FRAME_ID, data=stored[k], format="h264")
                 self._add(S.VIDEO, t, _stamp(msg, t).SerializeToString())
+            # With each picture stored: a video frame, and a keyframe (a pause frame, which the
+            # video does not store; a --no-video shard's only pictures).
+            if k in stored or k in keyframes:
                 ann = _annotations(t, label, sample.landmarks_px[k], sample.visible[k])
                 self._add(S.ANNOTATIONS, t, ann.SerializeToString())
             if k in keyframes:
@@ -411,13 +414,20 @@ def manifest_problem(m) -> str | None:
 
 
 class Dataset:
-    """The samples of a dataset folder (or of one shard), optionally one split, by sample index."""
+    """The samples of a dataset folder (or of one shard), optionally one split, in sample-index
+    order: `ds[i]` is the i-th sample on disk, whose `label["sample_index"]` is i only where no
+    index before it failed (failed indices leave no sample)."""
 
     def __init__(self, path: str | Path, split: str | None = None):
         self.root = Path(path)
+        if split is not None and split not in ("train", "val"):
+            raise UserError(f"split must be train or val, got {split!r}")
         if self.root.is_file():
             with ShardReader(self.root) as r:
                 self._entries = [(self.root, i) for i in r.sample_indices]
+            held = self.root.name.split("-")[0]          # generate names shards SPLIT-NNNNN.mcap
+            if split is not None and held in ("train", "val") and held != split:
+                raise UserError(f"{self.root}: a {held} shard, not {split}")
             self.manifest = None
         else:
             self.manifest = read_manifest(self.root)
@@ -451,7 +461,8 @@ class Dataset:
 
 
 def read_sample(path: str | Path, index: int, split: str | None = None) -> Sample:
-    """The index-th sample of a dataset folder or shard file (by MCAP index, not a scan)."""
+    """The index-th sample (a position, see `Dataset`) of a dataset folder or shard file, read
+    by MCAP index, not a scan."""
     ds = Dataset(path, split)
     try:
         return ds[index]

@@ -146,15 +146,29 @@ def select_targets(scene: Scene, task: str, rng: np.random.Generator, cfg, spot=
     return targets
 
 
+def task_needs(task: str, cfg) -> tuple[int, int, int]:
+    """(objects, places, candidates of any role) a task needs at least (`cfg` a TargetConfig)."""
+    need_obj = {"grab": 1, "grab_and_move": 1, "grab_sequence": cfg.sequence_objects[0], "point": 0}[task]
+    need_place = 1 if task in ("grab_and_move", "grab_sequence") else 0
+    return need_obj, need_place, max(cfg.point_targets[0] if task == "point" else 0, 1)
+
+
 def feasible_tasks(scene: Scene, tasks, cfg, table_places: bool = False) -> list[str]:
     """Tasks this scene's candidates can supply (e.g. no place -> no grab_and_move, unless free
     table spots may serve as places)."""
     n_obj, n_place = len(scene.objects()), len(scene.places()) + (1 if table_places else 0)
-    ok = []
+    return [t for t in tasks if all(have >= need for have, need in
+                                    zip((n_obj, n_place, len(scene.candidates)), task_needs(t, cfg)))]
+
+
+def why_no_task(scene: Scene, tasks, cfg, table_places: bool = False) -> str:
+    """What the scene lacks for each of `tasks`, e.g. "grab_sequence needs 2 objects and 1 place"."""
+    n_obj, n_place = len(scene.objects()), len(scene.places())
+    wants = []
     for t in tasks:
-        need_obj = {"grab": 1, "grab_and_move": 1, "grab_sequence": cfg.sequence_objects[0], "point": 0}[t]
-        need_place = 1 if t in ("grab_and_move", "grab_sequence") else 0
-        need_any = cfg.point_targets[0] if t == "point" else 0
-        if n_obj >= need_obj and n_place >= need_place and len(scene.candidates) >= max(need_any, 1):
-            ok.append(t)
-    return ok
+        obj, place, any_ = task_needs(t, cfg)
+        parts = [f"{obj} object(s)" if obj else "", f"{place} place(s)" if place else "",
+                 f"{any_} candidate(s)" if t == "point" else ""]
+        wants.append(f"{t} needs {' and '.join(x for x in parts if x)}")
+    spots = " (free table spots count as a place)" if table_places else ""
+    return (f"{'; '.join(wants)}; the scene has {n_obj} object(s) and {n_place} place(s){spots}")

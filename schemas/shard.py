@@ -14,7 +14,8 @@ Topics (all in the "camera" frame):
                                                  the depth's own units x 1000 when not metric)
   /camera/calibration  foxglove.CameraCalibration
   /hand/landmarks      JSON, one per frame: the 21 landmarks in pixels and in the camera frame
-  /annotations         foxglove.ImageAnnotations  landmarks, skeleton and targets over the video
+  /annotations         foxglove.ImageAnnotations  landmarks, skeleton and targets, at each video frame
+                                                 and keyframe stored
   /sample/label        JSON, one per sample (schemas/sample_label.schema.json)
 """
 

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
+import dataengine
 from cli import gesdata
 from dataengine.scenes import write_scene
 from cli_process import run_cli
@@ -148,6 +149,24 @@ def test_inspect_reads_a_folder_s_manifest_as_the_folder_and_says_its_frame_rate
     result = run("inspect", tmp_path / "out", "--sheet", sheet)
     assert result.exit_code == 2 and one_error_line(result) == \
         f"error: {sheet}: cannot write the image (is its folder writable?)"
+
+
+def test_a_scene_too_bare_for_the_tasks_says_what_it_lacks(tmp_path):
+    from schemas.scene import OBJECT
+    write_scene(table_scene(320, 180, scene_id="one", objects=[("red block", OBJECT, (0.5, 0.6), (0.08, 0.12), 0.04)]),
+                tmp_path / "rgbd" / "one")
+    result = run(*generate_args(tmp_path / "rgbd", tmp_path / "out"), "--tasks", "grab_sequence")
+    assert result.exit_code == 2 and one_error_line(result).endswith(
+        "its candidates fit none of the tasks: grab_sequence needs 2 object(s) and 1 place(s); the scene has "
+        "1 object(s) and 0 place(s) (free table spots count as a place)"), result.stderr
+
+
+def test_an_odd_sized_scene_is_cut_to_an_even_size_and_says_so(tmp_path):
+    write_scene(table_scene(321, 181, scene_id="odd"), tmp_path / "rgbd" / "odd")
+    result = run(*generate_args(tmp_path / "rgbd", tmp_path / "out"), "--no-video")
+    assert result.exit_code == 0, result.stderr
+    assert "color.png: 321x181 is cut to 320x180 in the samples (H.264 needs an even frame size" in result.stderr
+    assert dataengine.read_sample(tmp_path / "out", 0).intrinsics.width == 320
 
 
 def test_inspect_on_a_truncated_shard_is_one_line(tmp_path):
@@ -490,7 +509,7 @@ def test_a_full_disk_outside_the_shards_is_one_line(tmp_path, monkeypatch):
     import errno
     import dataengine.scenes as scenes_module
 
-    def full(path, candidates):
+    def full(path, candidates, source=None):
         raise OSError(errno.ENOSPC, "No space left on device", str(path))
 
     folder = good_scene(tmp_path / "rgbd")

@@ -163,6 +163,45 @@ def test_rerun_continues_to_n_without_duplicates(scenes, tmp_path):
     assert check(out) == []
 
 
+def test_the_api_takes_a_config_path_and_names_a_wrong_split(scenes, dataset, tmp_path):
+    from dataengine.errors import UserError
+    cfg = tmp_path / "gen.yaml"
+    cfg.write_text("samples_per_scene_block: 2\nshard: {val_fraction: 0.34}\nrender: {video: false}\n")
+    report = dataengine.generate(2, tmp_path / "out", scenes=scenes, workers=1, seed=3, config=str(cfg), progress=False)
+    assert report["samples"] == 2
+    with pytest.raises(UserError, match="config must be a GenConfig or a file path, got dict"):
+        dataengine.generate(2, tmp_path / "out2", scenes=scenes, workers=1, config={"fps": 15}, progress=False)
+    out, _ = dataset
+    with pytest.raises(UserError, match="split must be train or val, got 'test'"):
+        dataengine.read_sample(out, 0, split="test")
+    val = sorted(out.glob("val-*.mcap"))[0]
+    with pytest.raises(UserError, match=f"{val}: a val shard, not train"):
+        dataengine.read_sample(val, 0, split="train")
+    assert dataengine.read_sample(val, 0, split="val").label["split"] == "val"
+
+
+def test_annotations_go_with_every_stored_picture_keyframes_too(dataset, scenes, tmp_path):
+    """Keyframes sit in pauses, where the video stores no frame: they had no annotations, and a
+    --no-video shard (keyframes only) had none at all."""
+    from mcap.reader import make_reader
+    from schemas import shard as S
+
+    def times(shard):
+        by = {}
+        with open(shard, "rb") as f:
+            for _, channel, message in make_reader(f).iter_messages(topics=[S.VIDEO, S.KEYFRAMES, S.ANNOTATIONS]):
+                by.setdefault(channel.topic, set()).add(message.log_time)
+        return by
+
+    out, _ = dataset
+    no_video = tmp_path / "nv"
+    generate(2, no_video, scenes=scenes, workers=1, seed=3,
+             config=load_config(None, samples_per_scene_block=2, render={"video": False}), progress=False)
+    for shard in [*sorted(out.glob("*.mcap")), *sorted(no_video.glob("*.mcap"))]:
+        by = times(shard)
+        assert by[S.KEYFRAMES] and by[S.ANNOTATIONS] == by.get(S.VIDEO, set()) | by[S.KEYFRAMES], shard
+
+
 def test_rerun_with_other_settings_is_refused(scenes, dataset):
     out, _ = dataset
     from dataengine.errors import UserError

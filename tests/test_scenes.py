@@ -323,6 +323,18 @@ def test_relative_depth_far_from_a_tabletop_s_range_is_scaled_to_one_with_a_warn
             "the scale)") in caplog.text, caplog.text
 
 
+@pytest.mark.parametrize("label", ["salt; pepper", "cup\n2"])
+def test_a_label_that_would_break_the_answer_text_is_one_line(tmp_path, label):
+    """'pick salt; pepper (1013, 338) ; place ...' parses as a clause 'pick salt': the scene was
+    used and its answers were unreadable (inspect --check found 3 of 8 afterwards)."""
+    generic_scene(tmp_path)
+    write_json(tmp_path / "boxes.json", {"candidates": [{"label": label, "box": [0, 0, 4, 4]}]})
+    (ref,), _ = discover(tmp_path)
+    with pytest.raises(SceneError, match="holds a ';' or a control character") as e:
+        load_scene(ref)
+    assert names(e, "boxes.json")
+
+
 def test_a_table_plane_that_does_not_fit_the_depth_is_dropped_with_a_warning(tmp_path, caplog):
     from synthetic import table_scene
     scene = table_scene(64, 36)
