@@ -23,6 +23,7 @@ from foxglove_schemas_protobuf.CompressedVideo_pb2 import CompressedVideo
 from foxglove_schemas_protobuf.ImageAnnotations_pb2 import ImageAnnotations
 from foxglove_schemas_protobuf.Point2_pb2 import Point2
 from foxglove_schemas_protobuf.PointsAnnotation_pb2 import PointsAnnotation
+from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
 from google.protobuf.message import DecodeError
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
@@ -61,7 +62,7 @@ class Sample:
     label: dict
     video: list[tuple[int, bytes]]          # (frame index, H.264 packet) for frames that change
     keyframes: list[tuple[int, bytes]]      # (frame index, JPEG), one per pause
-    depth_png: bytes                        # scene depth, uint16 PNG, DEPTH_UNITS_PER_METRE units/m
+    depth_mm: np.ndarray                    # (H, W) uint16 scene depth, DEPTH_UNITS_PER_METRE units/m
     landmarks_px: np.ndarray                # (F, 21, 2) float32
     landmarks_cam: np.ndarray               # (F, 21, 3) float32
     visible: np.ndarray                     # (F, 21) bool
@@ -73,8 +74,7 @@ class Sample:
 
     def depth(self) -> np.ndarray:
         """The scene depth, float32 metres (or the depth's own units), 0 = missing."""
-        raw = cv2.imdecode(np.frombuffer(self.depth_png, np.uint8), cv2.IMREAD_UNCHANGED)
-        return raw.astype(np.float32) / S.DEPTH_UNITS_PER_METRE
+        return self.depth_mm.astype(np.float32) / S.DEPTH_UNITS_PER_METRE
 
     def frames(self) -> list[np.ndarray]:
         """All `num_frames` RGB frames; a frame that was not stored repeats the previous one."""
@@ -102,6 +102,19 @@ class Sample:
 
 
 # --- writing -----------------------------------------------------------------------------------
+
+def _read_depth(schema: str, data: bytes) -> np.ndarray:
+    """A /camera/depth message as (H, W) uint16: RawImage 16UC1 (format v2), or the 16-bit PNG
+    CompressedImage of v1 shards."""
+    if schema == "foxglove.RawImage":
+        img = RawImage()
+        img.ParseFromString(data)
+        rows = np.frombuffer(img.data, np.uint8).reshape(img.height, img.step)
+        return rows[:, :2 * img.width].view("<u2").astype(np.uint16)
+    img = CompressedImage()
+    img.ParseFromString(data)
+    return cv2.imdecode(np.frombuffer(img.data, np.uint8), cv2.IMREAD_UNCHANGED)
+
 
 def _stamp(msg, t_ns: int):
     msg.timestamp.seconds, msg.timestamp.nanos = divmod(int(t_ns), 1_000_000_000)
@@ -177,7 +190,7 @@ class ShardWriter:
         self.clock = S.FIRST_SAMPLE_NS
         self.samples: list[tuple[int, int, int]] = []   # (sample index, start_ns, end_ns)
         ch = {}
-        for topic, cls in ((S.VIDEO, CompressedVideo), (S.KEYFRAMES, CompressedImage), (S.DEPTH, CompressedImage),
+        for topic, cls in ((S.VIDEO, CompressedVideo), (S.KEYFRAMES, CompressedImage), (S.DEPTH, RawImage),
                            (S.CALIBRATION, CameraCalibration), (S.ANNOTATIONS, ImageAnnotations)):
             sid = self._schema(cls)
             ch[topic] = self._w.register_channel(topic, "protobuf", sid)
@@ -211,7 +224,12 @@ class ShardWriter:
                                 D=[0.0] * 5, K=K.K.reshape(-1).tolist(), R=np.eye(3).reshape(-1).tolist(),
                                 P=np.hstack([K.K, np.zeros((3, 1))]).reshape(-1).tolist())
         self._add(S.CALIBRATION, start, _stamp(cal, start).SerializeToString())
-        depth = CompressedImage(frame_id=S.FRAME_ID, format="png", data=sample.depth_png)
+        # Raw 16UC1, which Foxglove shows with its depth colour maps: it decodes a CompressedImage
+        # PNG through the browser, to 8 bits (depth in millimetres came out near black). In the
+        # zstd chunk it takes about the room the PNG did (70 against 93 kB on the built-in scenes).
+        mm = np.ascontiguousarray(sample.depth_mm, dtype="<u2")
+        depth = RawImage(frame_id=S.FRAME_ID, width=mm.shape[1], height=mm.shape[0], encoding="16UC1",
+                         step=2 * mm.shape[1], data=mm.tobytes())
         self._add(S.DEPTH, start, _stamp(depth, start).SerializeToString())
         stored = dict(sample.video)
         keyframes = dict(sample.keyframes)
@@ -293,10 +311,10 @@ class ShardReader:
             raise UserError(f"{self.path}: not a gesvla shard (no summary or no {S.META_SAMPLES} record; "
                             "truncated, or written by another tool)")
         fmt = meta[S.META_FORMAT]
-        if fmt.get("format") != S.FORMAT or fmt.get("version") != str(S.VERSION):
+        if fmt.get("format") != S.FORMAT or fmt.get("version") not in S.READABLE_VERSIONS:
             self._f.close()
             raise UserError(f"{self.path}: shard format {fmt.get('format')} v{fmt.get('version')}, "
-                            f"this reader reads {S.FORMAT} v{S.VERSION}")
+                            f"this reader reads {S.FORMAT} {', '.join('v' + v for v in S.READABLE_VERSIONS)}")
         self.config_hash = fmt.get("config_hash", "")
         self.summary = summary
         ranges = sorted((int(k), *map(int, v.split())) for k, v in meta[S.META_SAMPLES].items())
@@ -329,17 +347,15 @@ class ShardReader:
                             f"{f'{min(held)}..{max(held)}' if held else 'none'}): the dataset's manifest "
                             "does not match this shard")
         start, end = self._ranges[sample_index]
-        label, depth, video, keyframes = None, b"", [], []
+        label, depth, video, keyframes = None, None, [], []
         lms: dict[int, dict] = {}
         try:
-            for _, channel, msg in self._r.iter_messages(starting_at=start, ending_at=end):
+            for schema, channel, msg in self._r.iter_messages(starting_at=start, ending_at=end):
                 topic = channel.topic
                 if topic == S.LABEL:
                     label = json.loads(msg.data)
                 elif topic == S.DEPTH:
-                    img = CompressedImage()
-                    img.ParseFromString(msg.data)
-                    depth = img.data
+                    depth = _read_depth(schema.name, msg.data)
                 elif topic in (S.VIDEO, S.KEYFRAMES, S.LANDMARKS):
                     if topic == S.LANDMARKS:
                         d = json.loads(msg.data)

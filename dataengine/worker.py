@@ -49,7 +49,7 @@ class PreparedScene:
     scene: Scene
     up: np.ndarray            # table normal, camera frame, toward the camera
     plane_d: float
-    depth_png: bytes
+    depth_mm: np.ndarray      # H×W uint16, the depth as the shard stores it (`depth_units`)
     brightness: float
     noise_sigma: float        # the camera's sensor noise, estimated from the image
     on_table: np.ndarray      # H×W bool: pixels that see the table plane (for shadows)
@@ -63,11 +63,9 @@ def sample_seed(dataset_seed: int, index: int) -> int:
     return int(np.random.SeedSequence([dataset_seed, index]).generate_state(1, np.uint32)[0])
 
 
-def encode_depth_png(depth: np.ndarray) -> bytes:
-    mm = np.clip(np.round(depth * S.DEPTH_UNITS_PER_METRE), 0, 65535).astype(np.uint16)
-    ok, buf = cv2.imencode(".png", mm, [cv2.IMWRITE_PNG_COMPRESSION, 3])
-    assert ok
-    return buf.tobytes()
+def depth_units(depth: np.ndarray) -> np.ndarray:
+    """Depth in metres (or its own units) as the shard stores it: uint16 DEPTH_UNITS_PER_METRE."""
+    return np.clip(np.round(depth * S.DEPTH_UNITS_PER_METRE), 0, 65535).astype(np.uint16)
 
 
 NOISE_SEED = 20240607
@@ -110,7 +108,7 @@ class Engine:
         pts, vu = backproject_depth(scene.depth, scene.intrinsics)
         on_table = np.zeros(scene.depth.shape, bool)
         on_table[vu[:, 0], vu[:, 1]] = on_plane(pts, up, d)
-        prep = PreparedScene(scene, up, d, encode_depth_png(scene.depth), float(scene.rgb.mean() / 255.0),
+        prep = PreparedScene(scene, up, d, depth_units(scene.depth), float(scene.rgb.mean() / 255.0),
                              scene_noise_sigma(scene.rgb), on_table, cv2.cvtColor(scene.rgb, cv2.COLOR_RGB2BGR),
                              occlusion_depth(scene.depth),
                              JpegSettings(**scene.meta["jpeg"]) if "jpeg" in scene.meta else None)
@@ -471,7 +469,7 @@ class Engine:
             t_encode += time.perf_counter() - t0
         stats = {"frames": F, "rendered_frames": rendered, "time_hand_render": t_render, "time_encode": t_encode,
                  "mean_region_pixels": region_pixels / max(rendered, 1)}
-        return Sample({}, video, keyframes, prep.depth_png, lm_px, lm_cam, visible, stats)
+        return Sample({}, video, keyframes, prep.depth_mm, lm_px, lm_cam, visible, stats)
 
 
 def _in_view_and_hidden(prep: PreparedScene, points: np.ndarray, uv: np.ndarray, margin: float

@@ -10,8 +10,9 @@ Topics (all in the "camera" frame):
                                                  repeat the last one), each sample opens on an IDR
   /camera/keyframes    foxglove.CompressedImage  JPEG of the frame at each pause (the image the hand
                                                  holds still over a target), at the keyframe's time
-  /camera/depth        foxglove.CompressedImage  the scene depth, 16-bit PNG in millimetres (or in
-                                                 the depth's own units x 1000 when not metric)
+  /camera/depth        foxglove.RawImage         the scene depth, 16UC1 in millimetres (or in the
+                                                 depth's own units x 1000 when not metric); v1
+                                                 shards: a CompressedImage, 16-bit PNG
   /camera/calibration  foxglove.CameraCalibration
   /hand/landmarks      JSON, one per frame: the 21 landmarks in pixels and in the camera frame
   /annotations         foxglove.ImageAnnotations  landmarks, skeleton and targets, at each video frame
@@ -20,7 +21,8 @@ Topics (all in the "camera" frame):
 """
 
 FORMAT = "gesvla-shard"
-VERSION = 1
+VERSION = 2    # 2: depth as RawImage 16UC1 (1: a 16-bit PNG CompressedImage)
+READABLE_VERSIONS = ("1", "2")
 PROFILE = "gesvla"
 
 VIDEO = "/camera/video"
@@ -37,5 +39,5 @@ META_SAMPLES = "gesvla.samples"   # metadata record: sample index -> "start_ns e
 SAMPLE_GAP_NS = 500_000_000       # clock gap between consecutive samples
 FIRST_SAMPLE_NS = 1_000_000_000
 
-DEPTH_UNITS_PER_METRE = 1000.0    # uint16 depth PNG: millimetres
+DEPTH_UNITS_PER_METRE = 1000.0    # uint16 depth: millimetres
 MANIFEST = "manifest.json"

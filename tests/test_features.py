@@ -6,7 +6,7 @@ import pytest
 from dataengine.features import depth_on_hand, gesture_features
 from dataengine.keypoints import HandNotFound, KeypointTrack, extract_keypoints
 from dataengine.shards import Dataset, Sample
-from dataengine.worker import encode_depth_png
+from dataengine.worker import depth_units
 from schemas import gesture as G
 from schemas import landmarks as LM
 from schemas.scene import Intrinsics
@@ -112,7 +112,7 @@ def photo_sample(img: np.ndarray, hand_px: np.ndarray) -> Sample:
     cam = np.zeros((1, 21, 3), np.float32)
     cam[0, :, 2] = np.linspace(0.5, 0.6, 21)
     label = {"sample_index": 7, "num_frames": 1, "keyframes": [0], "intrinsics": k.to_dict()}
-    return Sample(label, [], [(0, jpg.tobytes())], encode_depth_png(np.full((h, w), 0.9, np.float32)),
+    return Sample(label, [], [(0, jpg.tobytes())], depth_units(np.full((h, w), 0.9, np.float32)),
                   hand_px[None].astype(np.float32), cam, np.ones((1, 21), bool))
 
 

@@ -202,6 +202,31 @@ def test_annotations_go_with_every_stored_picture_keyframes_too(dataset, scenes,
         assert by[S.KEYFRAMES] and by[S.ANNOTATIONS] == by.get(S.VIDEO, set()) | by[S.KEYFRAMES], shard
 
 
+def test_the_depth_is_a_16uc1_raw_image_foxglove_can_colour_and_v1_png_depth_still_reads(dataset, tmp_path):
+    """A 16-bit PNG CompressedImage is decoded by the browser to 8 bits in Foxglove (millimetres
+    came out near black); a RawImage 16UC1 gets its depth colour maps. Shards of format v1 read on."""
+    import cv2
+    from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+    from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
+    from mcap.reader import make_reader
+    from dataengine.shards import _read_depth
+    from schemas import shard as S
+    out, _ = dataset
+    shard = sorted(out.glob("*.mcap"))[0]
+    with open(shard, "rb") as f:
+        schema, _, message = next(make_reader(f).iter_messages(topics=[S.DEPTH]))
+    assert schema.name == "foxglove.RawImage"
+    img = RawImage()
+    img.ParseFromString(message.data)
+    sample = ShardReader(shard).read(0)
+    assert (img.encoding, img.width, img.height, img.step) == ("16UC1", sample.intrinsics.width,
+                                                               sample.intrinsics.height, 2 * sample.intrinsics.width)
+    mm = np.frombuffer(img.data, "<u2").reshape(img.height, img.width)
+    assert np.array_equal(mm, sample.depth_mm) and 0.3 < np.median(sample.depth()[sample.depth() > 0]) < 3
+    v1 = CompressedImage(format="png", data=cv2.imencode(".png", mm)[1].tobytes())
+    assert np.array_equal(_read_depth("foxglove.CompressedImage", v1.SerializeToString()), mm)
+
+
 def test_rerun_with_other_settings_is_refused(scenes, dataset):
     out, _ = dataset
     from dataengine.errors import UserError

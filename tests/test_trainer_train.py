@@ -159,7 +159,7 @@ def one_error(r) -> str:
 
 @pytest.mark.parametrize("case,expect", [("missing shard", "listed in the manifest but missing"),
                                          ("corrupt shard", "truncated or corrupt"),
-                                         ("other version", "this reader reads gesvla-shard v1"),
+                                         ("other version", "this reader reads gesvla-shard v1, v2"),
                                          ("empty split", "split has no samples"),
                                          ("other model", "not a gesvla-intent checkpoint"),
                                          ("other keypoints", "come from gt keypoints, not mediapipe"),
@@ -174,7 +174,7 @@ def test_bad_input_gives_one_line_and_a_nonzero_exit(case, expect, data, tmp_pat
     elif case == "corrupt shard":
         shard.write_bytes(shard.read_bytes()[: shard.stat().st_size // 2])
     elif case == "other version":
-        _rewrite_with_version(shard, 2, monkeypatch)
+        _rewrite_with_version(shard, 99, monkeypatch)
         monkeypatch.undo()
     elif case == "empty split":
         T.train(tiny(data, tmp_path / "ckpt", steps=1), progress=False)
