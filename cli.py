@@ -394,14 +394,18 @@ def _input_size(text: str | None):
     return (w, h)
 
 
+# What `stage1 --resume` takes besides the run folder: every other option would change the run.
+RESUME_OPTIONS = ("out", "resume", "steps", "max_minutes", "quiet")
+
+
 @gestrain.command()
 @_user_errors
 def stage1(
+    ctx: typer.Context,
     data: Optional[Path] = typer.Option(None, "--data", help="Dataset folder from `gesdata generate` (train/val "
                                         "by scene from its manifest)."),
     out: Path = typer.Option(..., "--out", help="Run folder: checkpoints/, log.jsonl, loss.png."),
-    preset: Optional[str] = typer.Option(None, "--preset", help="Named settings: sim-cpu, sim-gpu, tiny.  "
-                                         "[default: sim-cpu]"),
+    preset: str = typer.Option("sim-cpu", "--preset", help="Named settings: sim-cpu, sim-gpu, tiny."),
     config: Optional[Path] = typer.Option(None, "--config", help="YAML/JSON file over the preset "
                                           "(trainer/config.py names every setting; model ones under `model:`)."),
     resume: bool = typer.Option(False, "--resume", help="Continue the run in --out exactly where it stopped."),
@@ -437,14 +441,8 @@ def stage1(
     from dataengine.errors import UserError
     if resume:
         # The run goes on as it was set up (same batches and schedule); only its end may move.
-        given = [flag for flag, value in (
-            ("--data", data), ("--preset", preset), ("--config", config), ("--batch-size", batch_size), ("--lr", lr),
-            ("--warmup", warmup), ("--seed", seed), ("--workers", workers), ("--device", device),
-            ("--precision", precision), ("--save-every", save_every), ("--val-every", val_every),
-            ("--tasks", tasks), ("--backbone", backbone), ("--weights", weights), ("--init", init),
-            ("--input-size", input_size), ("--keyframes", keyframes), ("--bins", bins),
-            ("--no-gesture-mlp", no_gesture_mlp or None), ("--no-augment", no_augment or None),
-            ("--no-depth-input", no_depth_input or None)) if value is not None]
+        given = [p.opts[0] for p in ctx.command.params if p.name not in RESUME_OPTIONS
+                 and ctx.get_parameter_source(p.name).name != "DEFAULT"]
         if given:
             raise UserError(f"--resume continues the run in {out} as it was set up; {', '.join(given)} cannot change "
                             "it (only --steps and --max-minutes can). Start a new run with --init to change them")
@@ -455,7 +453,7 @@ def stage1(
         model = {"backbone": backbone, "input_size": _input_size(input_size), "max_keyframes": keyframes,
                  "num_bins": bins, "gesture_tokens": False if no_gesture_mlp else None,
                  "depth_input": False if no_depth_input else None}
-        cfg = stage1_config(preset or "sim-cpu", config, data=str(data), out=str(out), steps=steps, batch_size=batch_size, lr=lr,
+        cfg = stage1_config(preset, config, data=str(data), out=str(out), steps=steps, batch_size=batch_size, lr=lr,
                             warmup=warmup, seed=seed, workers=workers, device=device, precision=precision,
                             max_minutes=max_minutes, save_every=save_every, val_every=val_every,
                             tasks=tuple(tasks) if tasks else None, weights=str(weights) if weights else None,
