@@ -277,7 +277,12 @@ def keypoints(
     fps: Optional[float] = typer.Option(None, "--fps", help=_FPS_HELP),
 ):
     """Hand keypoints with MediaPipe (optional extra `handpose`): 21 landmarks per frame, handedness, score."""
+    from dataengine.errors import UserError, writable_folder
     from dataengine.keypoints import IMAGE_SUFFIXES, keypoints_from_path
+    if out.is_dir():       # before MediaPipe spends its time on the video, not after
+        raise UserError(f"{out}: is a folder; give a file name for the keypoints (.json)")
+    if out.parent.is_dir():
+        writable_folder(out.parent, "cannot write the keypoints here")
     track = keypoints_from_path(source, static=static, fps=fps, zoom=not no_zoom, refine=refine, views=views)
     track.save(out)
     one_image = source.is_file() and source.suffix.lower() in IMAGE_SUFFIXES    # a rate means nothing there
@@ -320,10 +325,11 @@ def keyframes(
             typer.echo(json.dumps(report, indent=1))
             return
         fails = ", ".join(f"{k} {v}" for k, v in sm["failures"].items()) or "none"
-        timing = f", MediaPipe {sm['mediapipe_ms_per_frame']} ms/frame" if sm["mediapipe_ms_per_frame"] else ""
+        # The exact landmarks have a hand on every frame: how often MediaPipe found one is its figure.
+        found = (f"; hand found on {100 * sm['detected_frames']:.1f} % of frames, MediaPipe "
+                 f"{sm['mediapipe_ms_per_frame']} ms/frame" if keypoint_source == "mediapipe" else "")
         typer.echo(f"{evaluate}: {100 * sm['fully_correct']:.1f} % of {sm['samples']} samples fully correct with "
-                   f"{keypoint_source} keypoints (failures: {fails}; hand found on "
-                   f"{100 * sm['detected_frames']:.1f} % of frames{timing})")
+                   f"{keypoint_source} keypoints (failures: {fails}{found})")
         return
     if source is None:
         raise UserError("give keypoints (.json) or a video to select keyframes from, or --eval DATASET")
@@ -338,6 +344,8 @@ def keyframes(
     video = None if is_track or no_image_motion else read_frames(source)[0]
     pauses = KF.find_pauses(track, frames=video)
     frames = KF.keyframes_in(track, pauses, max_keyframes)
+    if not frames and not track.detected.any() and video is None:
+        raise UserError(f"{source}: no hand in any of its {len(track)} frame(s), so no pause to find")
     if not frames:
         raise UserError(f"{source}: the hand never pauses (no keyframe in {len(track)} frame(s))")
     typer.echo(json.dumps({"keyframes": frames, "pauses": pauses}) if as_json

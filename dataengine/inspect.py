@@ -27,8 +27,15 @@ def dataset_path(path: str | Path) -> Path:
     return p.parent if p.is_file() and p.name == S.MANIFEST else p
 
 
-def open_dataset(path: str | Path) -> Dataset:
-    return Dataset(dataset_path(path))
+def open_dataset(path: str | Path, purpose: str | None = None) -> Dataset:
+    """The dataset at `path`; with a `purpose` ("to score"), one with no samples is an error."""
+    ds = Dataset(dataset_path(path))
+    if purpose is not None and len(ds) == 0:
+        ds.close()
+        complete = (ds.manifest or {}).get("complete", True)
+        raise UserError(f"{path}: the dataset has no samples {purpose}"
+                        + ("" if complete else " (its run ended before the first was written)"))
+    return ds
 
 
 def summarize(path: str | Path) -> dict:
@@ -37,7 +44,7 @@ def summarize(path: str | Path) -> dict:
     tasks, splits, frames, scenes, rates = Counter(), Counter(), [], set(), Counter()
     try:
         for i in range(len(ds)):
-            label = ds[i].label
+            label = ds.label(i)
             tasks[label["task"]] += 1
             splits[label["split"]] += 1
             frames.append(label["num_frames"])
@@ -46,7 +53,7 @@ def summarize(path: str | Path) -> dict:
     finally:
         ds.close()
     size = sum(p.stat().st_size for p in ds.shard_paths)
-    return {"path": str(path), "format": f"{S.FORMAT} v{S.VERSION}", "samples": len(ds),
+    return {"path": str(path), "format": f"{S.FORMAT} v{ds.version}", "samples": len(ds),
             "shards": len(ds.shard_paths), "tasks": dict(tasks), "splits": dict(splits), "scenes": len(scenes),
             "frames": int(sum(frames)), "mean_frames": float(np.mean(frames)) if frames else 0.0,
             "fps": sorted(rates), "bytes": size, "mb_per_sample": size / max(len(ds), 1) / 1e6,
@@ -342,7 +349,7 @@ def write_video(path: str | Path, out: str | Path, index: int = 0, overlay: bool
     """One sample as an MP4 (H.264) at its own frame rate, with landmarks and targets drawn."""
     import av
     out = video_path(out)
-    ds = open_dataset(path)
+    ds = open_dataset(path, "to make a video of")
     try:
         if not 0 <= index < len(ds):
             raise UserError(f"{path}: --sample {index} is not a sample position here (0..{len(ds) - 1})")

@@ -253,7 +253,7 @@ def evaluate_keyframes(path, keypoints: str = "gt", max_samples: int | None = No
     check_keypoint_source(keypoints)
     if max_samples is not None and max_samples < 1:
         raise UserError(f"--max-samples must be at least 1, got {max_samples}")
-    ds = open_dataset(path)
+    ds = open_dataset(path, "to score keyframes on")
     rows, frames, t_mp = [], 0, 0.0
     try:
         n = len(ds) if max_samples is None else min(max_samples, len(ds))

@@ -111,6 +111,10 @@ class KeypointTrack:
             lengths = {k: len(d[k]) for k in ("detected", "handedness", "score", "pixels", "rel_z")}
             if any(n != F for n in lengths.values()):
                 raise ValueError(f"{F} frames, but " + ", ".join(f"{n} {k}" for k, n in lengths.items() if n != F))
+            if not all(isinstance(x, bool) for x in d["detected"]):
+                raise ValueError("detected holds something other than true and false")
+            if any(x and p is None for x, p in zip(d["detected"], d["pixels"])):
+                raise ValueError("a frame marked detected has no pixels")
             if not MIN_FPS <= float(d["fps"]) <= MAX_FPS:
                 raise ValueError(f"fps {d['fps']} is not a frame rate from {MIN_FPS:g} to {MAX_FPS:g}")
             px = np.full((F, LM.COUNT, 2), np.nan, np.float32)
@@ -140,9 +144,14 @@ def _solutions():
     return hands
 
 
+def require_mediapipe() -> None:
+    """A UserError with the install hint unless MediaPipe imports."""
+    _solutions()
+
+
 def mediapipe_available() -> bool:
     try:
-        _solutions()
+        require_mediapipe()
     except UserError:
         return False
     return True

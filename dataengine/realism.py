@@ -49,7 +49,7 @@ def realism_score(path: str | Path, max_samples: int | None = None, zoom: bool =
     if max_samples is not None and max_samples < 1:
         raise UserError(f"--max-samples must be at least 1, got {max_samples}")
     check_views(views)
-    ds = open_dataset(path)
+    ds = open_dataset(path, "to score")
     records, t_mp = [], 0.0
     try:
         n = len(ds) if max_samples is None else min(max_samples, len(ds))

@@ -316,6 +316,7 @@ class ShardReader:
             raise UserError(f"{self.path}: shard format {fmt.get('format')} v{fmt.get('version')}, "
                             f"this reader reads {S.FORMAT} {', '.join('v' + v for v in S.READABLE_VERSIONS)}")
         self.config_hash = fmt.get("config_hash", "")
+        self.version = fmt["version"]
         self.summary = summary
         ranges = sorted((int(k), *map(int, v.split())) for k, v in meta[S.META_SAMPLES].items())
         self.sample_indices = [i for i, _, _ in ranges]
@@ -339,14 +340,27 @@ class ShardReader:
             raise IndexError(f"{self.path}: sample {position} out of range (shard holds {len(self)})")
         return self.read_index(self.sample_indices[position])
 
-    def read_index(self, sample_index: int) -> Sample:
-        """The sample with this global sample index."""
+    def _range(self, sample_index: int) -> tuple[int, int]:
         if sample_index not in self._ranges:   # a manifest that lists samples its shard lacks
             held = self.sample_indices
             raise UserError(f"{self.path}: holds no sample {sample_index} (it holds "
                             f"{f'{min(held)}..{max(held)}' if held else 'none'}): the dataset's manifest "
                             "does not match this shard")
-        start, end = self._ranges[sample_index]
+        return self._ranges[sample_index]
+
+    def read_label(self, sample_index: int) -> dict:
+        """The label of the sample with this global sample index, without decoding the rest."""
+        start, end = self._range(sample_index)
+        try:
+            for _, _, msg in self._r.iter_messages(topics=[S.LABEL], starting_at=start, ending_at=end):
+                return json.loads(msg.data)
+        except _DAMAGED as e:
+            raise UserError(f"{self.path}: sample {sample_index} cannot be read ({_why(e)})") from None
+        raise UserError(f"{self.path}: sample {sample_index} has no label message")
+
+    def read_index(self, sample_index: int) -> Sample:
+        """The sample with this global sample index."""
+        start, end = self._range(sample_index)
         label, depth, video, keyframes = None, None, [], []
         lms: dict[int, dict] = {}
         try:
@@ -458,13 +472,31 @@ class Dataset:
     def __len__(self) -> int:
         return len(self._entries)
 
-    def __getitem__(self, i: int) -> Sample:
+    def _at(self, i: int) -> tuple[ShardReader, int]:
+        """The open reader of the i-th sample's shard, and the sample's index."""
         if not -len(self) <= i < len(self):
             raise IndexError(f"sample {i} out of range ({len(self)} samples)")
         path, index = self._entries[i]
         if path not in self._readers:
             self._readers[path] = ShardReader(path)
-        return self._readers[path].read_index(index)
+        return self._readers[path], index
+
+    def __getitem__(self, i: int) -> Sample:
+        reader, index = self._at(i)
+        return reader.read_index(index)
+
+    def label(self, i: int) -> dict:
+        """The i-th sample's label alone (a summary over many samples need not decode them)."""
+        reader, index = self._at(i)
+        return reader.read_label(index)
+
+    @property
+    def version(self) -> str:
+        """The format version: the manifest's, or the shard's for a shard on its own."""
+        if self.manifest is not None:
+            return str(self.manifest["version"])
+        with ShardReader(self.root) as r:
+            return r.version
 
     @property
     def shard_paths(self) -> list[Path]:

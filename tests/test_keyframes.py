@@ -196,8 +196,32 @@ def test_keyframes_eval_command_reports_the_accuracy(small_dataset):
     result = runner.invoke(gesdata, ["keyframes", "--eval", str(small_dataset), "--keypoints", "gt"])
     assert result.exit_code == 0, result.output
     assert "100.0 % of 6 samples fully correct with gt keypoints" in result.output
+    assert "hand found on" not in result.output        # the exact landmarks are on every frame
     bad = runner.invoke(gesdata, ["keyframes", "--eval", str(small_dataset), "--keypoints", "openpose"])
     assert bad.exit_code == 2 and "--keypoints must be one of gt, mediapipe" in one_error_line(bad)
+
+
+def empty_dataset(small_dataset, folder):
+    """A dataset whose run stopped before its first sample: a manifest and no shard."""
+    manifest = json.loads((small_dataset / "manifest.json").read_text())
+    folder.mkdir()
+    (folder / "manifest.json").write_text(json.dumps({**manifest, "shards": [], "splits": {}, "complete": False}))
+    return folder
+
+
+@pytest.mark.parametrize("command", [["keyframes", "--eval"], ["keyframes", "--json", "--eval"], ["realism"],
+                                     ["realism", "--sheet", "{tmp}/worst.png"], ["inspect", "--video", "{tmp}/v.mp4"]])
+def test_scoring_or_showing_a_dataset_with_no_samples_is_one_line(small_dataset, tmp_path, command):
+    """keyframes --eval failed with a TypeError, realism --sheet with max() of an empty sequence,
+    and realism alone printed a report of "None px"."""
+    empty = empty_dataset(small_dataset, tmp_path / "empty")
+    args = [a.format(tmp=tmp_path) for a in command]
+    args = args + [str(empty)] if command[0] != "inspect" else [args[0], str(empty), *args[1:]]
+    result = runner.invoke(gesdata, args)
+    line = one_error_line(result)
+    assert result.exit_code == 2 and line.startswith(f"error: {empty}: the dataset has no samples to "), line
+    assert line.endswith("(its run ended before the first was written)"), line
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["empty"]
 
 
 def test_keyframes_of_a_keypoints_file_and_a_hand_that_never_pauses(tmp_path):
@@ -211,6 +235,32 @@ def test_keyframes_of_a_keypoints_file_and_a_hand_that_never_pauses(tmp_path):
     assert result.exit_code == 2
     assert one_error_line(result) == (f"error: {tmp_path / 'drift.json'}: the hand never pauses "
                                       f"(no keyframe in {len(track)} frame(s))")
+
+
+def test_a_keypoints_file_with_no_hand_says_so_not_that_the_hand_never_pauses(tmp_path):
+    track, _ = gesture_track(**THREE)
+    d = track.to_dict()
+    d["detected"] = [False] * len(track)
+    d["pixels"] = [None] * len(track)
+    path = tmp_path / "kp.json"
+    path.write_text(json.dumps(d))
+    result = runner.invoke(gesdata, ["keyframes", str(path)])
+    assert result.exit_code == 2
+    assert one_error_line(result) == f"error: {path}: no hand in any of its {len(track)} frame(s), so no pause to find"
+
+
+@pytest.mark.parametrize("edit, reason", [
+    (lambda d: d.update(detected=["no"] * d["frames"]), "detected holds something other than true and false"),
+    (lambda d: d["pixels"].__setitem__(3, None), "a frame marked detected has no pixels")])
+def test_a_keypoints_file_whose_detections_are_not_booleans_with_pixels_is_one_line(tmp_path, edit, reason):
+    """"detected": ["no", ...] was read as a hand on every frame."""
+    track, _ = gesture_track(**THREE)
+    d = track.to_dict()
+    edit(d)
+    path = tmp_path / "kp.json"
+    path.write_text(json.dumps(d))
+    line = one_error_line(runner.invoke(gesdata, ["keyframes", str(path)]))
+    assert line == f"error: {path}: not a keypoints file written by `gesdata keypoints` ({reason})", line
 
 
 @pytest.mark.parametrize("n", [0, -1])

@@ -447,3 +447,15 @@ def test_mediapipe_and_mujoco_share_a_process():
         engine.close()
     assert [b for _, b in after.keyframes] == [b for _, b in before.keyframes]
     assert [p for _, p in after.video] == [p for _, p in before.video]
+
+
+def test_an_output_that_is_a_folder_is_refused_before_mediapipe_runs(tmp_path, monkeypatch):
+    """It failed only after MediaPipe had read the whole video."""
+    import dataengine.keypoints as keypoints
+    ran = []
+    monkeypatch.setattr(keypoints, "keypoints_from_path", lambda *a, **k: ran.append(1))
+    cv2.imwrite(str(tmp_path / "a.png"), np.zeros((20, 20, 3), np.uint8))
+    (tmp_path / "kp").mkdir()
+    result = runner.invoke(gesdata, ["keypoints", str(tmp_path / "a.png"), "--out", str(tmp_path / "kp")])
+    assert result.exit_code == 2 and not ran
+    assert one_error_line(result) == f"error: {tmp_path / 'kp'}: is a folder; give a file name for the keypoints (.json)"
