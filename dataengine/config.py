@@ -264,7 +264,10 @@ def validate(cfg: GenConfig) -> None:
               "target.point_targets")
     _at_least(cfg, 0, "target.depth_window")
     _at_least(cfg, 0.0, "motion.tau", "motion.table_clearance", "motion.min_camera_distance", "motion.lift_height",
-              "render.camera_blur", "render.shutter", "render.shadow")
+              "render.camera_blur")
+    for key in ("render.shutter", "render.shadow"):   # fractions: of the frame time, an opacity
+        if not all(0 <= v <= 1 for v in _get(cfg, key)):
+            raise UserError(f"{key} must be in [0, 1], got {_get(cfg, key)}")
     _above(cfg, 0.0, "motion.approach_length", "motion.approach_speed", "motion.transfer_speed",
            "motion.duration_limits", "motion.pause", "motion.origin_distance", "hand.scale", "hand.finger_length",
            "hand.finger_width", "hand.palm_width")

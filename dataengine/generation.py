@@ -154,11 +154,13 @@ def _init_worker(cfg: GenConfig, sources: list) -> None:
     _ENGINE.forget_scenes()
 
 
-def _init_pool_worker(cfg: GenConfig, sources: list) -> None:
+def _init_pool_worker(cfg: GenConfig, sources: list, started) -> None:
     ignore_interrupts()     # Ctrl-C is the parent's: it finishes the samples in hand and closes the shards
     from dataengine import scenes
     scenes.new_run(quiet=True)      # the parent has given each scene's warnings
     _init_worker(cfg, sources)
+    with started.get_lock():        # the parent tells a worker that never started from one that died
+        started.value += 1
 
 
 def _load_cached(ref):
@@ -213,6 +215,22 @@ def _cameras_hash(sources: list) -> str:
     return hashlib.sha256(json.dumps(doc, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
+def _changed_settings(before, now: dict, most: int = 4) -> str:
+    """'; changed: a, b.c' for the settings (dotted keys) that differ between two config dicts."""
+    if not isinstance(before, dict):
+        return ""
+    def flat(d, prefix=""):
+        out = {}
+        for k, v in d.items():
+            out.update(flat(v, f"{prefix}{k}.") if isinstance(v, dict) else {f"{prefix}{k}": v})
+        return out
+    a, b = flat(before), flat(json.loads(json.dumps(now)))   # lists as JSON gives them, as in the manifest
+    keys = sorted(k for k in a.keys() | b.keys() if a.get(k) != b.get(k))
+    if not keys:
+        return ""
+    return "; changed: " + ", ".join(keys[:most]) + (f" and {len(keys) - most} more" if len(keys) > most else "")
+
+
 class _Run:
     """Bookkeeping of one output folder: manifest, open shards, resume state."""
 
@@ -245,8 +263,10 @@ class _Run:
             if m.get(key) != self.identity[key]:
                 what = ("scene intrinsics or depth scale (--intrinsics, --depth-scale or the scenes' files)"
                         if key == "cameras_hash" else key.replace("_", " "))
+                changed = _changed_settings(m.get("config"), self.cfg.to_dict()) if key == "config_hash" else ""
                 raise UserError(f"{self.out}: holds a dataset made with a different {what} "
-                                f"({m.get(key)} there, {self.identity[key]} now); use a new --out to start another")
+                                f"({m.get(key)} there, {self.identity[key]} now{changed}); use a new --out "
+                                "to start another")
         listed = {sh["file"] for sh in m["shards"]}
         for p in sorted(self.out.glob("*.mcap.partial")):
             log.warning(f"removing unfinished shard {p.name} (its samples will be made again)")
@@ -355,25 +375,33 @@ LOCK = ".gesdata.lock"
 @contextlib.contextmanager
 def _only_run_in(out: Path):
     """Hold OUT/.gesdata.lock for the run: a second run into the same folder would write the
-    same shard files."""
-    f = open(out / LOCK, "a+")
-    try:
+    same shard files. Only the holder removes the file (when the run left nothing else), while it
+    still holds it: a refused run removed a live run's lock, and a third run then wrote beside it."""
+    path = out / LOCK
+    while True:
+        f = open(path, "a+")
         try:
             fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             f.seek(0)
             pid = f.read().strip()
+            f.close()
             raise UserError(f"{out}: another gesdata generate is writing here{f' (pid {pid})' if pid else ''}; "
                             "wait for it or use another --out") from None
+        with contextlib.suppress(FileNotFoundError):
+            if os.stat(path).st_ino == os.fstat(f.fileno()).st_ino:
+                break        # the file still there is the one locked (its last holder removes it)
+        f.close()
+    try:
         f.seek(0)
         f.truncate()
         f.write(str(os.getpid()))
         f.flush()
         yield
     finally:
-        f.close()
         if os.listdir(out) == [LOCK]:     # a run refused before it wrote anything leaves nothing
-            (out / LOCK).unlink(missing_ok=True)
+            path.unlink(missing_ok=True)
+        f.close()
 
 
 # This many sample indices failing in a row means the scenes cannot host what the config asks for:
@@ -399,6 +427,13 @@ def generate(n: int, out: str | Path, scenes: str | Path | None = None, workers:
     workers = workers or os.cpu_count() or 1
     if workers < 1:
         raise UserError(f"--workers must be at least 1 (or 0 for one per CPU core), got {workers}")
+    if scenes is None and (intrinsics is not None or depth_scale is not None):
+        flags = " and ".join(f for f, v in (("--intrinsics", intrinsics), ("--depth-scale", depth_scale)) if v is not None)
+        raise UserError(f"{flags} describe the camera of --scenes folders; the built-in scenes have their own "
+                        "exact camera (give --scenes DIR, or leave the flag out)")
+    if cfg.keypoints == "mediapipe":   # here, not in every worker after a first sample was drawn
+        from dataengine.keypoints import require_mediapipe
+        require_mediapipe()
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise UserError(f"{out}: is a file, not a dataset folder")
@@ -437,15 +472,20 @@ def _generate(n, out, scenes, workers, seed, cfg, progress, intrinsics, depth_sc
     cursor = start            # the next sample index to hand out
 
     def next_job(size: int):
-        """Up to `size` indices from the cursor on, inside one block (block k is scene perm[k]).
-        A block is one job while more samples are needed than it holds; near the end, jobs hold
-        only what is still needed, spread over the workers, so no worker makes samples the run
-        then throws away (a 1-sample run made a whole block of 16 before)."""
+        """Up to `size` indices not yet on disk from the cursor on, inside one block (block k is
+        scene perm[k]). A block is one job while more samples are needed than it holds; near the
+        end, jobs hold only what is still needed, spread over the workers, so no worker makes
+        samples the run then throws away (a 1-sample run made a whole block of 16 before; a run
+        after a damaged shard was redone made every later sample on disk again)."""
         nonlocal cursor
-        block = cursor // B
+        indices = []
+        while not indices:
+            block = cursor // B
+            while cursor < (block + 1) * B and len(indices) < size:
+                if cursor not in run.done:
+                    indices.append(cursor)
+                cursor += 1
         pos = int(perm[block % len(sources)])
-        indices = list(range(cursor, min((block + 1) * B, cursor + size)))
-        cursor = indices[-1] + 1
         return pos, indices, seed, [splits[pos]] * len(indices)
 
     stats = {"frames": 0, "rendered_frames": 0, "time_hand_render": 0.0, "time_encode": 0.0, "time_total": 0.0,
@@ -456,8 +496,10 @@ def _generate(n, out, scenes, workers, seed, cfg, progress, intrinsics, depth_sc
     bar = progress_bar("samples", progress)
     pool = None
     if workers > 1:
-        pool = ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"),
-                                   initializer=_init_pool_worker, initargs=(cfg, sources))
+        ctx = mp.get_context("spawn")
+        started = ctx.Value("i", 0)     # workers whose engine is built
+        pool = ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_pool_worker,
+                                   initargs=(cfg, sources, started))
     else:
         _init_worker(cfg, sources)
     pending: deque = deque()      # (job or its future, how many new samples it can give)
@@ -540,6 +582,13 @@ def _generate(n, out, scenes, workers, seed, cfg, progress, intrinsics, depth_sc
             for f, _ in pending:
                 f.cancel()
             pool.shutdown(wait=True, cancel_futures=True)
+    if broken and started.value == 0:
+        # Before any engine was built: most often a script that calls generate() at import time,
+        # which each spawned worker runs again, or an engine that cannot start (its error is above).
+        raise UserError(run.stopped(
+            "the worker processes ended while starting, before any made a sample; their own error is "
+            "printed above. A script that calls dataengine.generate must call it under "
+            "`if __name__ == \"__main__\":`, since workers are spawned and import the script again"))
     if broken:
         raise UserError(run.stopped("a worker process died: killed, or out of memory? Fewer --workers use less"))
     if gave_up is not None:

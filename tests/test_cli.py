@@ -262,6 +262,8 @@ def test_bad_config_file_is_named(tmp_path):
     (b"motion: {retries: 1" + b"0" * 400 + b"}\n", "motion.retries: expected a finite number, got 1000"),
     (b"motion: {fps: 29.97}\n", "motion.fps: expected a whole number, got 29.97"),
     (b"samples_per_scene_block: 0.5\n", "samples_per_scene_block: expected a whole number, got 0.5"),
+    (b"render: {shadow: [5.0, 5.0]}\n", "render.shadow must be in [0, 1], got (5.0, 5.0)"),
+    (b"render: {shutter: [0.5, 5.0]}\n", "render.shutter must be in [0, 1], got (0.5, 5.0)"),
 ])
 def test_each_bad_setting_in_a_config_file_is_one_line_naming_the_file(tmp_path, text, expected):
     cfg = tmp_path / "gen.yaml"
@@ -270,6 +272,32 @@ def test_each_bad_setting_in_a_config_file_is_one_line_naming_the_file(tmp_path,
     result = run("generate", "--n", 1, "--out", out, "--config", cfg, "--workers", 1, "--quiet")
     line = one_error_line(result)
     assert result.exit_code == 2 and line.startswith(f"error: {cfg}: ") and expected in line, line
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("flags, named", [(["--intrinsics", "100,100,10,10"], "--intrinsics"),
+                                          (["--depth-scale", "5"], "--depth-scale"),
+                                          (["--intrinsics", "100,100,10,10", "--depth-scale", "5"],
+                                           "--intrinsics and --depth-scale")])
+def test_camera_flags_without_scene_folders_are_refused_not_ignored(tmp_path, flags, named):
+    out = tmp_path / "out"
+    result = run("generate", "--n", 1, "--out", out, "--sim-scenes", 1, "--workers", 1, "--quiet", *flags)
+    assert result.exit_code == 2 and one_error_line(result).startswith(
+        f"error: {named} describe the camera of --scenes folders"), result.output
+    assert not out.exists()
+
+
+def test_keypoints_from_mediapipe_without_it_installed_is_refused_before_anything_is_made(tmp_path, monkeypatch):
+    """The install hint came after a first sample had been drawn, leaving a 0-sample dataset."""
+    from dataengine import keypoints
+    from dataengine.errors import UserError
+
+    def missing():
+        raise UserError(keypoints.INSTALL_HINT)
+    monkeypatch.setattr(keypoints, "_solutions", missing)
+    out = tmp_path / "out"
+    result = run("generate", "--n", 1, "--out", out, "--keypoints", "mediapipe", "--workers", 1, "--quiet")
+    assert result.exit_code == 2 and one_error_line(result) == f"error: {keypoints.INSTALL_HINT}"
     assert not out.exists()
 
 

@@ -58,6 +58,23 @@ def dataset(scenes, tmp_path_factory):
     return out, report
 
 
+def test_the_summary_reads_labels_alone_and_says_the_dataset_s_own_format_version(dataset, tmp_path):
+    import shutil
+    from dataengine.inspect import summarize
+    out, _ = dataset
+    ds = Dataset(out)
+    try:
+        assert [ds.label(i) for i in range(len(ds))] == [ds[i].label for i in range(len(ds))]
+    finally:
+        ds.close()
+    assert summarize(out)["format"] == "gesvla-shard v2" == summarize(ds.shard_paths[0])["format"]
+    old = tmp_path / "v1"        # it said the reader's version, v2, of a v1 dataset
+    shutil.copytree(out, old)
+    manifest = json.loads((old / "manifest.json").read_text())
+    (old / "manifest.json").write_text(json.dumps({**manifest, "version": 1}))
+    assert summarize(old)["format"] == "gesvla-shard v1" and summarize(old)["samples"] == 8
+
+
 def test_generate_writes_a_dataset_that_checks_clean(dataset):
     out, report = dataset
     assert report["samples"] == 8 and report["made_now"] == 8
@@ -236,6 +253,12 @@ def test_rerun_with_other_settings_is_refused(scenes, dataset):
     for other in ({"depth_scale": 0.002}, {"intrinsics": {"fx": 300.0, "fy": 300.0, "cx": 239.5, "cy": 134.5}}):
         with pytest.raises(UserError, match=r"different scene intrinsics or depth scale \(--intrinsics, --depth-scale"):
             generate(8, out, scenes=scenes, workers=1, seed=3, config=small_config(), progress=False, **other)
+    # Another config says which settings differ, not only that two hashes do.
+    other = load_config(None, samples_per_scene_block=2, shard={"val_fraction": 0.34}, tasks=("grab",),
+                        render={"video": False})
+    with pytest.raises(UserError, match=r"different config hash \(\w+ there, \w+ now; changed: render.video, "
+                                        r"tasks\); use a new --out"):
+        generate(8, out, scenes=scenes, workers=1, seed=3, config=other, progress=False)
 
 
 def test_scenes_that_host_no_gesture_stop_the_run_with_the_reason(scenes, tmp_path, monkeypatch):
@@ -376,7 +399,8 @@ def test_a_worker_that_dies_ends_the_run_with_its_shards_closed(scenes, tmp_path
     cfg = tmp_path / "gen.yaml"
     cfg.write_text("samples_per_scene_block: 2\nshard: {val_fraction: 0.34}\nrender: {video: false}\n")
     out = tmp_path / "out"
-    args = ["generate", "--n", 32, "--out", out, "--scenes", scenes, "--seed", 5, "--workers", 2, "--config", cfg,
+    # Far more samples than are made before the kill: a short run could end first on a busy machine.
+    args = ["generate", "--n", 2000, "--out", out, "--scenes", scenes, "--seed", 5, "--workers", 2, "--config", cfg,
             "--quiet"]
     proc = subprocess.Popen(_command("gesdata", args), stderr=subprocess.PIPE, text=True, env=_env())
     try:
@@ -396,13 +420,31 @@ def test_a_worker_that_dies_ends_the_run_with_its_shards_closed(scenes, tmp_path
     assert not manifest["complete"] and check(out) and all("incomplete" in p for p in check(out))
 
 
+def test_a_script_without_a_main_guard_is_told_why_its_workers_ended(scenes, tmp_path):
+    """Spawned workers import the calling script again; one that calls generate() at import time
+    kills them before they start. The run says so instead of blaming the OOM killer."""
+    from cli_process import _env
+    script = tmp_path / "make_data.py"
+    script.write_text("import dataengine\n"
+                      f"dataengine.generate(4, {str(tmp_path / 'out')!r}, scenes={str(scenes)!r}, workers=2)\n")
+    res = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=180, env=_env())
+    last = res.stderr.strip().splitlines()[-1]
+    assert res.returncode != 0 and "ended while starting" in last, res.stderr
+    assert 'if __name__ == "__main__":' in last and "out of memory" not in last, last
+    assert not list((tmp_path / "out").glob("*.mcap"))
+
+
 def test_a_second_run_into_the_same_folder_is_refused(scenes, tmp_path):
     from dataengine.errors import UserError
     from dataengine.generation import _only_run_in
     with _only_run_in(tmp_path):
-        with pytest.raises(UserError, match="another gesdata generate is writing here"):
-            generate(1, tmp_path, scenes=scenes, workers=1, config=small_config(), progress=False)
+        # Twice: a refused run removed the lock of the run still holding it, and the next got in.
+        for _ in range(2):
+            with pytest.raises(UserError, match="another gesdata generate is writing here"):
+                generate(1, tmp_path, scenes=scenes, workers=1, config=small_config(), progress=False)
+            assert os.listdir(tmp_path) == [".gesdata.lock"]
     assert not (tmp_path / "manifest.json").exists()
+    assert not os.listdir(tmp_path)        # the holder, having written nothing, leaves nothing
 
 
 def test_a_failure_redone_after_a_damaged_shard_is_counted_once(scenes, tmp_path, monkeypatch):
@@ -429,6 +471,20 @@ def test_a_failure_redone_after_a_damaged_shard_is_counted_once(scenes, tmp_path
     report = generate(12, out, scenes=scenes, workers=1, seed=5, config=cfg, progress=False)
     assert report["samples"] == 12
     assert report["failures"] == manifest["failures"] and report["failure_reasons"] == manifest["failure_reasons"]
+    assert check(out) == []
+    # Damaged again and redone at the same n, then extended: each sample is made once. Samples on
+    # disk were made again and thrown away on the way back from the damaged shard, and by every
+    # later run (the redoing run ended at the damaged shard's last sample: its resume point).
+    made = []
+    monkeypatch.setattr(Engine, "make_sample", lambda self, scene, index, *a, **k: made.append(index) or
+                        failing(self, scene, index, *a, **k))
+    on_disk = {i for sh in json.loads((out / "manifest.json").read_text())["shards"] for i in sh["samples"]}
+    path.write_bytes(path.read_bytes()[:1000])
+    generate(12, out, scenes=scenes, workers=1, seed=5, config=cfg, progress=False)
+    assert sorted(made) == sorted(first["samples"]), (made, first)
+    made.clear()
+    generate(13, out, scenes=scenes, workers=1, seed=5, config=cfg, progress=False)
+    assert made and not set(made) & on_disk and len(made) == len(set(made)), (made, on_disk)
     assert check(out) == []
 
 
