@@ -23,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 import trimesh
+import urllib.parse
 
 from dataengine.errors import UserError
 from schemas import landmarks as LM
@@ -99,8 +100,8 @@ def _read_gltf(path: Path) -> tuple[dict, list[bytes]]:
             except (IndexError, binascii.Error) as e:
                 raise UserError(f"{path}: buffer {i}'s data: URI is not base64 ({e})") from None
         else:
-            try:
-                buffers.append((path.parent / uri).read_bytes())
+            try:   # a relative URI (RFC 3986): "my%20hand.bin" is the file "my hand.bin"
+                buffers.append((path.parent / urllib.parse.unquote(uri)).read_bytes())
             except OSError as e:
                 raise UserError(f"{path}: buffer {i} ({uri}) cannot be read ({e.strerror})") from None
     return gltf, buffers
@@ -117,6 +118,9 @@ def _accessor(gltf: dict, buffers: list[bytes], index: int) -> np.ndarray:
     buf = buffers[view["buffer"]]
     start = view.get("byteOffset", 0) + acc.get("byteOffset", 0)
     stride = view.get("byteStride", dtype.itemsize * width)
+    if count > 0 and start + stride * (count - 1) + dtype.itemsize * width > len(buf):
+        raise ValueError(f"accessor {index} reads past the end of buffer {view['buffer']} ({len(buf)} bytes): "
+                         "is the file cut short?")
     rows = np.ndarray((count, width), dtype, buffer=buf, offset=start, strides=(stride, dtype.itemsize))
     out = rows.astype(np.float64)
     if acc.get("normalized") and dtype.kind in "ui":
@@ -176,9 +180,43 @@ def _hand(path: Path, gltf: dict, buffers: list[bytes]) -> HandAsset:
     if np.any(total <= 0):
         raise UserError(f"{path}: {int(np.sum(total <= 0))} vertices carry no weight on any WebXR joint")
     mesh = trimesh.Trimesh(np.concatenate(vertices), np.concatenate(faces), process=False)
-    graph = trimesh.load(path, force="scene", process=False).graph
-    rest = np.array([graph[n][0] for n in LM.WEBXR_JOINTS])
+    world = _node_world(path, gltf)
+    rest = np.array([world[skin["joints"][names.index(n)]] for n in LM.WEBXR_JOINTS])
     return HandAsset(path, mesh, (w / total).astype(np.float32), bind, rest)
+
+
+def _node_world(path: Path, gltf: dict) -> np.ndarray:
+    """Every node's transform in the file's world frame: (nodes, 4, 4), parents before children
+    (the glTF node hierarchy; a node's local transform is its `matrix` or its T * R * S)."""
+    nodes = gltf["nodes"]
+    parent = [-1] * len(nodes)
+    for i, node in enumerate(nodes):
+        for c in node.get("children", []):
+            if parent[c] >= 0:
+                raise UserError(f"{path}: node {c} has two parents, so it is no tree")
+            parent[c] = i
+    world = np.full((len(nodes), 4, 4), np.nan)
+
+    def place(i: int, depth: int = 0) -> np.ndarray:
+        if not np.isnan(world[i, 0, 0]):
+            return world[i]
+        if depth > len(nodes):
+            raise UserError(f"{path}: the node hierarchy has a cycle")
+        node = nodes[i]
+        if "matrix" in node:
+            local = np.asarray(node["matrix"], float).reshape(4, 4).T   # column-major
+        else:
+            x, y, z, w = node.get("rotation", (0.0, 0.0, 0.0, 1.0))
+            local = np.eye(4)
+            local[:3, :3] = trimesh.transformations.quaternion_matrix((w, x, y, z))[:3, :3] * \
+                np.asarray(node.get("scale", (1.0, 1.0, 1.0)), float)
+            local[:3, 3] = node.get("translation", (0.0, 0.0, 0.0))
+        world[i] = local if parent[i] < 0 else place(parent[i], depth + 1) @ local
+        return world[i]
+
+    for i in range(len(nodes)):
+        place(i)
+    return world
 
 
 def _check_bones(path: Path, bind: np.ndarray) -> None:

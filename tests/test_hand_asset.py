@@ -171,6 +171,42 @@ def test_a_gltf_whose_json_or_buffers_are_broken_is_one_line(tmp_path, text, rea
     assert str(path) in line and reason in line, line
 
 
+def gltf_with_external_buffer(tmp_path, file_name: str, uri: str, edit=None):
+    """The right hand as a .gltf whose buffer is the file `file_name`, referred to as `uri`."""
+    data = shared_path("hands", "webxr_generic_hand", "right.glb").read_bytes()
+    (n,) = struct.unpack_from("<I", data, 12)
+    gltf = json.loads(data[20:20 + n])
+    (length,) = struct.unpack_from("<I", data, 20 + n)
+    (tmp_path / file_name).write_bytes(data[20 + n + 8:20 + n + 8 + length])
+    gltf["buffers"] = [{"uri": uri, "byteLength": length}]
+    if edit:
+        edit(gltf)
+    path = tmp_path / "hand.gltf"
+    path.write_text(json.dumps(gltf))
+    return path
+
+
+def test_a_buffer_uri_is_percent_decoded_and_the_pose_needs_no_scene_list(tmp_path):
+    """A buffer URI is an RFC 3986 reference: Blender writes "my%20hand.bin" for "my hand.bin". The
+    node pose comes from the node tree itself, so a file whose scene lists no nodes still loads
+    (trimesh's scene graph had said "No path from world->wrist")."""
+    ref = load_hand_asset(shared_path("hands", "webxr_generic_hand", "right.glb"))
+    def no_scene(gltf):
+        gltf.pop("scenes", None), gltf.pop("scene", None)
+    for edit in (None, no_scene):
+        asset = load_hand_asset(gltf_with_external_buffer(tmp_path, "my hand.bin", "my%20hand.bin", edit))
+        np.testing.assert_allclose(asset.rest, ref.rest, atol=1e-6)
+        np.testing.assert_allclose(asset.bind, ref.bind, atol=1e-6)
+
+
+def test_a_buffer_cut_short_is_said_to_be_so(tmp_path):
+    path = gltf_with_external_buffer(tmp_path, "hand.bin", "hand.bin")
+    full = (tmp_path / "hand.bin").read_bytes()
+    (tmp_path / "hand.bin").write_bytes(full[:len(full) // 2])
+    line = one_error_line(runner.invoke(gesdata, ["hand-asset", str(path)]))
+    assert str(path) in line and "reads past the end of buffer 0" in line and "cut short?" in line, line
+
+
 def test_hand_asset_command_describes_the_hand():
     path = shared_path("hands", "webxr_generic_hand", "right.glb")
     result = runner.invoke(gesdata, ["hand-asset", str(path)])
