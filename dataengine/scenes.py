@@ -147,9 +147,18 @@ class _Discovery:
         self._cameras: dict[Path, tuple[dict, float | None, bool] | SceneError] = {}
 
     def walk(self) -> None:
-        for folder, dirs, files in os.walk(self.root):
+        # Linked folders are entered (a set assembled from links was skipped without a word), each
+        # real folder once, so a link back up the tree cannot loop.
+        seen = {os.path.realpath(self.root)}
+        for folder, dirs, files in os.walk(self.root, followlinks=True):
             folder = Path(folder)
-            dirs[:] = sorted(d for d in dirs if not d.startswith("."))
+            kept = []
+            for d in sorted(d for d in dirs if not d.startswith(".")):
+                real = os.path.realpath(folder / d)
+                if real not in seen:
+                    seen.add(real)
+                    kept.append(d)
+            dirs[:] = kept
             files = sorted(f for f in files if not f.startswith("."))
             files = self._single_view(folder, files, "generic", COLOR_TOKENS, DEPTH_TOKENS)
             files = self._single_view(folder, files, "episode", (EPISODE_COLOR,), (EPISODE_DEPTH,))
@@ -711,6 +720,20 @@ def _json(doc) -> bytes:
 # files in general
 
 
+class _CalibrationLoader(yaml.SafeLoader):
+    """PyYAML's safe loader, also reading OpenCV's `cv2.FileStorage` YAML: its matrices are tagged
+    `!!opencv-matrix` (a mapping of rows, cols, dt, data, as ROS calibration files hold untagged)."""
+
+
+_CalibrationLoader.add_constructor("tag:yaml.org,2002:opencv-matrix",
+                                   lambda loader, node: loader.construct_mapping(node, deep=True))
+
+
+def _yaml_directive(text: str) -> str:
+    """OpenCV before 4.x wrote `%YAML:1.0`, which YAML (and PyYAML) spell `%YAML 1.0`."""
+    return re.sub(r"\A%YAML:(\d+\.\d+)", r"%YAML \1", text)
+
+
 def read_document(path: Path):
     """A JSON or YAML file (by extension) as Python data; SceneError naming the file otherwise."""
     try:
@@ -721,7 +744,7 @@ def read_document(path: Path):
         raise SceneError(f"{show_path(path)}: not a text file (expected UTF-8 JSON or YAML)") from None
     is_json = path.suffix.lower() == ".json"
     try:
-        return json.loads(text) if is_json else yaml.safe_load(text)
+        return json.loads(text) if is_json else yaml.load(_yaml_directive(text), _CalibrationLoader)
     except (json.JSONDecodeError, yaml.YAMLError) as e:
         problem = " ".join(str(e).split())
         raise SceneError(f"{show_path(path)}: not valid {'JSON' if is_json else 'YAML'}: {problem}") from None

@@ -257,6 +257,18 @@ def test_hidden_folders_are_not_searched(tmp_path):
     assert [r.scene_id for r in refs] == [f"{tmp_path.name}/a"]
 
 
+def test_linked_folders_are_searched_each_real_folder_once(tmp_path):
+    """A set assembled from links was skipped without a word; a link back up must not loop."""
+    root = tmp_path / "rgbd"
+    generic_scene(root / "a")
+    generic_scene(tmp_path / "elsewhere" / "b")
+    (root / "link_b").symlink_to(tmp_path / "elsewhere" / "b", target_is_directory=True)
+    (root / "same_as_a").symlink_to(root / "a", target_is_directory=True)
+    (root / "loop").symlink_to(root, target_is_directory=True)
+    refs, warnings = discover(root)
+    assert [r.scene_id for r in refs] == ["rgbd/a", "rgbd/link_b"] and warnings == []
+
+
 def test_scene_refs_pickle_for_worker_processes(tmp_path):
     generic_scene(tmp_path / "a")
     refs, _ = discover(tmp_path)
@@ -427,10 +439,24 @@ def test_corrupt_exr_is_a_scene_error_naming_the_file(tmp_path):
     ("intrinsics.json", json.dumps({"K": [100, 0, 3.5, 0, 101, 2.5, 0, 0, 1]})),
     ("intrinsics.yaml", "image_width: 8\nimage_height: 6\ncamera_matrix:\n  rows: 3\n  cols: 3\n"
                         "  data: [100, 0, 3.5, 0, 101, 2.5, 0, 0, 1]\n"),
+    # OpenCV 3's cv2.FileStorage: its own directive spelling and a tagged matrix
+    ("intrinsics.yml", "%YAML:1.0\n---\nimage_width: 8\nimage_height: 6\ncamera_matrix: !!opencv-matrix\n"
+                       "   rows: 3\n   cols: 3\n   dt: d\n   data: [ 100., 0., 3.5, 0., 101., 2.5, 0., 0., 1. ]\n"),
 ])
 def test_intrinsics_dialects_give_the_same_camera(tmp_path, name, text):
     generic_scene(tmp_path, intrinsics=None)
     (tmp_path / name).write_text(text)
+    assert only_scene(tmp_path).intrinsics == EXPECTED_K
+
+
+def test_a_calibration_written_by_opencv_file_storage_is_read(tmp_path):
+    """It was refused: "could not determine a constructor for the tag ...opencv-matrix"."""
+    generic_scene(tmp_path, intrinsics=None)
+    fs = cv2.FileStorage(str(tmp_path / "intrinsics.yaml"), cv2.FILE_STORAGE_WRITE)
+    fs.write("image_width", W), fs.write("image_height", H)
+    fs.write("camera_matrix", np.array([[100, 0, 3.5], [0, 101, 2.5], [0, 0, 1]], np.float64))
+    fs.release()
+    assert "!!opencv-matrix" in (tmp_path / "intrinsics.yaml").read_text()
     assert only_scene(tmp_path).intrinsics == EXPECTED_K
 
 
