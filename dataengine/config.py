@@ -218,14 +218,23 @@ def load_config(path: str | Path | None = None, **overrides) -> GenConfig:
             raise UserError(f"{p}: not a text file (a config is YAML or JSON)") from None
         except yaml.YAMLError as e:
             raise UserError(f"{p}: not valid YAML ({str(e).splitlines()[0]})") from None
-        cfg = _merge(cfg, data, str(p))
+        cfg = _absolute_asset(_merge(cfg, data, str(p)), p.parent)   # beside the file, as written there
         try:
             validate(cfg)
         except UserError as e:
             raise UserError(f"{p}: {e}") from None
-    cfg = _merge(cfg, {k: v for k, v in overrides.items() if v is not None}, "options")
+    cfg = _absolute_asset(_merge(cfg, {k: v for k, v in overrides.items() if v is not None}, "options"), Path.cwd())
     validate(cfg)
     return cfg
+
+
+def _absolute_asset(cfg: GenConfig, base: Path) -> GenConfig:
+    """A relative hand.asset taken from `base`, stored absolute: the same file then gives the same
+    config hash however it was named (--hand-asset was made absolute, a config's path was not)."""
+    asset = cfg.hand.asset
+    if asset is None or Path(asset).is_absolute():
+        return cfg
+    return dataclasses.replace(cfg, hand=dataclasses.replace(cfg.hand, asset=str((base / asset).resolve())))
 
 
 def validate(cfg: GenConfig) -> None:

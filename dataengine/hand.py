@@ -791,11 +791,12 @@ def palm_rgb(skin_rgb) -> np.ndarray:
 def sample_hand(rng: np.random.Generator, cfg) -> tuple[str, HandShape, HandAppearance, HandPose]:
     """Side, shape, appearance and pointing pose for one sample (`cfg` is a `HandConfig`).
 
-    With cfg.augment False every sample gets the same right hand (the --no-hand-aug ablation).
+    With cfg.augment False every sample gets the same hand (the --no-hand-aug ablation): a right
+    one, or a left one where right_fraction asks for mostly left hands.
     """
     if not cfg.augment:
         shape, appearance, pose = FIXED_HAND
-        return "right", shape, appearance, pose
+        return "right" if cfg.right_fraction >= 0.5 else "left", shape, appearance, pose
     side = "right" if rng.random() < cfg.right_fraction else "left"
     u = rng.uniform
     shape = HandShape(scale=u(*cfg.scale),

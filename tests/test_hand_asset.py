@@ -367,3 +367,22 @@ def test_the_asset_s_cut_end_bends_with_the_forearm_tube_around_it(asset):
         assert np.allclose(on_forearm[:n_mesh][behind], expected[:n_mesh][behind], atol=1e-4)
         assert np.allclose(on_forearm[n_mesh:], expected[n_mesh:], atol=1e-4)    # the tube's own
         assert not on_forearm[:n_mesh][x[:n_mesh] > 0.004].any()                # the hand is not on it
+
+
+def test_a_config_file_s_asset_is_found_beside_it_and_hashes_as_the_flag_does(tmp_path, monkeypatch):
+    """hand.asset in a config was taken from the current folder and stored as written, so the
+    same file given as --hand-asset (made absolute) gave another config hash."""
+    import shutil
+    from dataengine.config import load_config
+    folder = tmp_path / "configs"
+    folder.mkdir()
+    shutil.copy(shared_path("hands", "webxr_generic_hand", "right.glb"), folder / "hand.glb")
+    (folder / "gen.yaml").write_text("hand: {asset: hand.glb}\n")
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    monkeypatch.chdir(elsewhere)
+    from_file = load_config(folder / "gen.yaml")
+    assert from_file.hand.asset == str((folder / "hand.glb").resolve())
+    assert from_file.hash() == load_config(None, hand={"asset": str(folder / "hand.glb")}).hash()
+    monkeypatch.chdir(folder)          # a relative path given in code is the current folder's
+    assert load_config(None, hand={"asset": "hand.glb"}).hash() == from_file.hash()

@@ -359,7 +359,10 @@ def test_sampled_hands_cover_left_and_right_and_skin_range():
     lum = [np.mean(h[2].skin_rgb) for h in hands]
     assert min(lum) < 0.3 and max(lum) > 0.75
     fixed = [sample_hand(rng, HandConfig(augment=False)) for _ in range(5)]
-    assert all(f == fixed[0] for f in fixed)
+    assert all(f == fixed[0] for f in fixed) and fixed[0][0] == "right"
+    # The fixed hand kept right whatever the setting: right_fraction 0 gave right hands.
+    lefts = [sample_hand(rng, HandConfig(augment=False, right_fraction=0.0)) for _ in range(5)]
+    assert all(f == (("left",) + fixed[0][1:]) for f in lefts)
 
 
 def test_window_updates_of_the_video_frame_equal_a_full_conversion():
