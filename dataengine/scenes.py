@@ -269,6 +269,7 @@ class _Discovery:
             intrinsics, depth_scale, metric = camera
         if self.depth_scale is not None:
             depth_scale = self.depth_scale
+        boxes = _any_case(boxes)
         self.refs[scene_id] = SceneRef(
             scene_id=scene_id, layout=layout, color=str(color), depth=str(depth),
             intrinsics=dict(intrinsics),
@@ -279,7 +280,7 @@ class _Discovery:
     def _nearest_intrinsics(self, folder: Path) -> Path | None:
         """The intrinsics file of folder, else of its nearest ancestor up to root."""
         if folder not in self._nearest:
-            here = next((folder / n for n in INTRINSICS_FILES if (folder / n).is_file()), None)
+            here = next((f for n in INTRINSICS_FILES if (f := _any_case(folder / n)).is_file()), None)
             if here is None and folder != self.root:
                 here = self._nearest_intrinsics(folder.parent)
             self._nearest[folder] = here
@@ -301,6 +302,18 @@ def sidecar(ref: SceneRef, name: str) -> Path:
     a colour/depth pair (pairs, split). `sidecar(ref, "boxes.json")` is its candidates file."""
     stem = ref.scene_id.rsplit("/", 1)[-1] if ref.layout in ("pairs", "split") else ""
     return _sidecar(Path(ref.color).parent, stem, name)
+
+
+def _any_case(path: Path) -> Path:
+    """`path`, or where it does not exist the one file in its folder whose name differs only in
+    case (Boxes.json, INTRINSICS.JSON: colour and depth names match in any case too)."""
+    if path.exists():
+        return path
+    try:
+        same = [p for p in path.parent.iterdir() if p.name.lower() == path.name.lower()]
+    except OSError:
+        return path
+    return same[0] if len(same) == 1 else path
 
 
 def _sidecar(folder: Path, stem: str, name: str) -> Path:
@@ -585,10 +598,15 @@ def fit_candidates(candidates: list[Candidate], width: int, height: int, boxes: 
     """Clip boxes to the image; drop, with a warning, those with nothing left inside it."""
     kept = []
     for i, c in enumerate(candidates):
+        shown = "[" + ", ".join(f"{b:g}" for b in c.box) + "]"
+        if c.box[2] <= c.box[0] or c.box[3] <= c.box[1]:
+            warn_once(f"{show_path(boxes)}: candidate {i} ({c.label}) box {shown} has its far corner "
+                      "before its near one (a box is [x0, y0, x1, y1] in pixels, not [x, y, width, height]); dropped")
+            continue
         box = tuple(float(min(max(b, 0), limit))
                     for b, limit in zip(c.box, (width, height, width, height)))
         if box[2] <= box[0] or box[3] <= box[1]:
-            warn_once(f"{show_path(boxes)}: candidate {i} ({c.label}) box {list(c.box)} is empty inside the "
+            warn_once(f"{show_path(boxes)}: candidate {i} ({c.label}) box {shown} is empty inside the "
                       f"{width}x{height} image; dropped")
             continue
         if c.mask is not None and c.mask.shape != (height, width):

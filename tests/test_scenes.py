@@ -500,6 +500,26 @@ def test_boxes_are_clipped_and_empty_ones_dropped(tmp_path, caplog):
     assert any("ghost" in r.getMessage() and "dropped" in r.getMessage() for r in caplog.records)
 
 
+def test_a_reversed_box_is_said_to_be_one_not_empty(tmp_path, caplog):
+    generic_scene(tmp_path)
+    write_json(tmp_path / "boxes.json", [{"label": "cup", "box": [1, 1, 4, 4]}, {"label": "mug", "box": [6, 4, 5, 3]}])
+    with caplog.at_level(logging.WARNING, logger="gesdata"):
+        scene = only_scene(tmp_path)
+    assert [c.label for c in scene.candidates] == ["cup"]
+    assert any("mug) box [6, 4, 5, 3] has its far corner before its near one (a box is [x0, y0, x1, y1]"
+               in r.getMessage() for r in caplog.records), [r.getMessage() for r in caplog.records]
+
+
+def test_candidates_and_intrinsics_files_are_found_in_any_case(tmp_path):
+    """Boxes.json was ignored without a word (and with --detect auto replaced by detections),
+    though COLOR.PNG and DEPTH.PNG were found."""
+    generic_scene(tmp_path, intrinsics=None, color_name="COLOR.PNG", depth_name="Depth.png")
+    write_json(tmp_path / "INTRINSICS.JSON", K)
+    write_json(tmp_path / "Boxes.json", [{"label": "cup", "box": [1, 1, 4, 4]}])
+    scene = only_scene(tmp_path)
+    assert scene.intrinsics == EXPECTED_K and [c.label for c in scene.candidates] == ["cup"]
+
+
 def test_candidate_masks_round_trip_beside_a_sidecar(tmp_path):
     mask = np.zeros((H, W), bool)
     mask[1:3, 2:5] = True
