@@ -9,6 +9,7 @@ import dataclasses
 import hashlib
 import json
 import math
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -93,6 +94,9 @@ class RenderConfig:
 class ShardConfig:
     max_bytes: int = 256 * 1024 * 1024   # rotate shards at about this size
     val_fraction: float = 0.1            # of scenes, chosen by a stable hash of the scene id
+    # A regular expression: scenes whose ids match it alike (its first group, else the whole
+    # match) share a split, e.g. "\\d{9}" for ClearGrasp's opaque and transparent takes of one capture.
+    split_group: str | None = None
 
 
 @dataclass(frozen=True)
@@ -121,11 +125,20 @@ class GenConfig:
         return dataclasses.asdict(self)
 
     def hash(self) -> str:
-        blob = json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":"))
+        d = self.to_dict()
+        # Settings added after datasets were made leave the hash as it was while at their default,
+        # so those datasets still resume.
+        for section, key, default in ADDED_LATER:
+            if d[section].get(key) == default:
+                del d[section][key]
+        blob = json.dumps(d, sort_keys=True, separators=(",", ":"))
         return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
     def task_weight(self, task: str) -> float:
         return self.task_weights[TASKS.index(task)] if task in TASKS else 0.0
+
+
+ADDED_LATER = (("shard", "split_group", None),)   # (section, setting, its default)
 
 
 def _merge(obj, overrides: dict, where: str, path: str = ""):
@@ -249,6 +262,11 @@ def validate(cfg: GenConfig) -> None:
         raise UserError(f"target.jitter must be in [0, 0.5), got {cfg.target.jitter}")
     if not 0 <= cfg.shard.val_fraction < 1:
         raise UserError(f"shard.val_fraction must be in [0, 1), got {cfg.shard.val_fraction}")
+    if cfg.shard.split_group is not None:
+        try:
+            re.compile(cfg.shard.split_group)
+        except re.error as e:
+            raise UserError(f"shard.split_group is not a regular expression ({e}): {cfg.shard.split_group!r}") from None
     from schemas.gesture import SOURCES
     if cfg.keypoints not in SOURCES:
         raise UserError(f"keypoints (--keypoints) must be one of {', '.join(SOURCES)}, got {cfg.keypoints!r}")

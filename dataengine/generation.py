@@ -127,8 +127,12 @@ def _scene_sources(scenes, cfg: GenConfig, intrinsics, depth_scale, validate: bo
     return usable, len(problems)
 
 
-def split_of(scene_id: str, val_fraction: float) -> str:
-    """Stable by scene id: adding scenes never moves an existing one between splits."""
+def split_of(scene_id: str, val_fraction: float, group: str | None = None) -> str:
+    """Stable by scene id: adding scenes never moves an existing one between splits. With `group`
+    (shard.split_group, a regular expression), the part of the id it matches decides instead
+    (its first group, else the whole match), so takes of one capture share a split."""
+    if group is not None and (m := re.search(group, scene_id)):
+        scene_id = m.group(1) if m.re.groups and m.group(1) is not None else m.group(0)
     h = int(hashlib.sha1(scene_id.encode()).hexdigest()[:8], 16) / 0xFFFFFFFF
     return "val" if h < val_fraction else "train"
 
@@ -456,7 +460,8 @@ def generate(n: int, out: str | Path, scenes: str | Path | None = None, workers:
 def _generate(n, out, scenes, workers, seed, cfg, progress, intrinsics, depth_scale, detect) -> dict:
     sources, skipped_scenes = _scene_sources(scenes, cfg, intrinsics, depth_scale, True, detect=detect,
                                              detected=out / DETECTED)
-    splits = [split_of(r.scene_id, cfg.shard.val_fraction) if len(sources) > 1 else "train" for r in sources]
+    splits = [split_of(r.scene_id, cfg.shard.val_fraction, cfg.shard.split_group) if len(sources) > 1 else "train"
+              for r in sources]
     run = _Run(out, cfg, seed, sources, scenes)
     written = len(run.done)
     if written >= n:

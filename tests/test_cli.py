@@ -262,6 +262,7 @@ def test_bad_config_file_is_named(tmp_path):
     (b"motion: {retries: 1" + b"0" * 400 + b"}\n", "motion.retries: expected a finite number, got 1000"),
     (b"motion: {fps: 29.97}\n", "motion.fps: expected a whole number, got 29.97"),
     (b"samples_per_scene_block: 0.5\n", "samples_per_scene_block: expected a whole number, got 0.5"),
+    (b"shard: {split_group: '(unclosed'}\n", "shard.split_group is not a regular expression"),
     (b"render: {shadow: [5.0, 5.0]}\n", "render.shadow must be in [0, 1], got (5.0, 5.0)"),
     (b"render: {shutter: [0.5, 5.0]}\n", "render.shutter must be in [0, 1], got (0.5, 5.0)"),
 ])

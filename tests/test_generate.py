@@ -115,6 +115,24 @@ def test_split_is_by_scene(dataset):
         assert all(split_of(s, 0.34) == split for s in ids)
 
 
+def test_takes_of_one_capture_share_a_split_with_split_group():
+    """ClearGrasp's opaque and transparent takes of one table are two scene ids: 000000153's went
+    to train and to val. shard.split_group decides the split by the part of the id it matches."""
+    ids = [f"cleargrasp/{n:09d}-{take}-img" for n in range(200) for take in ("opaque", "transparent")]
+    apart = sum(split_of(a, 0.3) != split_of(b, 0.3) for a, b in zip(ids[::2], ids[1::2]))
+    assert apart > 20                                      # by id alone, many captures straddle
+    for group in (r"\d{9}", r"/(\d+)-"):
+        splits = [split_of(s, 0.3, group) for s in ids]
+        assert splits[::2] == splits[1::2] and 30 < splits.count("val") / 2 < 90
+    assert split_of("no digits", 0.3, r"\d{9}") == split_of("no digits", 0.3)   # no match: the whole id
+    # The default leaves the config hash of datasets made before the setting as it was.
+    before = load_config(None).to_dict()
+    del before["shard"]["split_group"]
+    blob = json.dumps(before, sort_keys=True, separators=(",", ":")).encode()
+    assert load_config(None).hash() == hashlib.sha256(blob).hexdigest()[:16]
+    assert load_config(None, shard={"split_group": r"\d{9}"}).hash() != load_config(None).hash()
+
+
 def test_read_by_index_matches_and_reads_only_its_chunks(dataset, monkeypatch):
     out, _ = dataset
     shard = sorted(out.glob("train-*.mcap"))[0]
