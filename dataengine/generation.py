@@ -219,6 +219,37 @@ def _cameras_hash(sources: list) -> str:
     return hashlib.sha256(json.dumps(doc, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
+def _canonical(path: Path) -> bytes:
+    """A candidates file's content, whatever its layout on disk (indents, key order)."""
+    raw = path.read_bytes()
+    try:
+        return json.dumps(json.loads(raw), sort_keys=True).encode()
+    except ValueError:
+        return raw
+
+
+def _scene_digests(sources: list) -> dict:
+    """What each real scene's samples are drawn from besides its pixels' reading: its candidates
+    file (its content, as read or as written under detected/) and the sizes of its image files. A scene whose
+    boxes were edited, or whose colour or depth image was replaced, since a dataset was started
+    would mix two versions of it in one dataset. Sizes, not contents, so a large folder costs no
+    image reads; the built-in scenes are made from their seed and have none."""
+    digests = {}
+    for r in sources:
+        if isinstance(r, SimSceneRef):
+            continue
+        h = hashlib.sha256()
+        for path in (r.boxes, r.color, r.depth, r.extra.get("mask")):
+            if not path:
+                h.update(b"-")
+                continue
+            p = Path(path)
+            h.update(_canonical(p) if p == Path(r.boxes or "") else str(p.stat().st_size).encode())
+            h.update(b"\0")
+        digests[r.scene_id] = h.hexdigest()[:12]
+    return digests
+
+
 def _changed_settings(before, now: dict, most: int = 4) -> str:
     """'; changed: a, b.c' for the settings (dotted keys) that differ between two config dicts."""
     if not isinstance(before, dict):
@@ -243,6 +274,7 @@ class _Run:
         self.manifest_path = out / S.MANIFEST
         self.writers: dict[str, ShardWriter] = {}
         self.open_first: dict[str, int] = {}
+        self.digests = _scene_digests(sources)
         self.identity = {"config_hash": cfg.hash(), "seed": seed, "scenes_hash": _sources_hash(sources),
                          "cameras_hash": _cameras_hash(sources),
                          "scenes": str(scenes_arg) if scenes_arg is not None else "builtin:sim",
@@ -252,7 +284,8 @@ class _Run:
         else:
             self.manifest = {**self.identity, "config": cfg.to_dict(), "shards": [], "resume_from": 0,
                              "failures": 0, "failure_reasons": {}, "complete": False,
-                             "splits": {}, "scene_ids": [r.scene_id for r in sources]}
+                             "splits": {}, "scene_ids": [r.scene_id for r in sources],
+                             "scene_digests": self.digests}
         self.done = {i for sh in self.manifest["shards"] for i in sh["samples"]}
         self.count = {sp: sum(1 for sh in self.manifest["shards"] if sh["split"] == sp) for sp in ("train", "val")}
 
@@ -271,6 +304,15 @@ class _Run:
                 raise UserError(f"{self.out}: holds a dataset made with a different {what} "
                                 f"({m.get(key)} there, {self.identity[key]} now{changed}); use a new --out "
                                 "to start another")
+        before = m.get("scene_digests")   # written since 2026-12-17; older datasets resume as before
+        if isinstance(before, dict):
+            changed = sorted(k for k in before if before[k] != self.digests.get(k))
+            if changed:
+                many = f" and {len(changed) - 1} more" if len(changed) > 1 else ""
+                raise UserError(f"{self.out}: holds a dataset made from other versions of its scenes' files: "
+                                f"the candidates file or an image of scene {changed[0]}{many} changed since; "
+                                "use a new --out for the scenes as they are now (or put the old files back)")
+        m["scene_digests"] = self.digests
         listed = {sh["file"] for sh in m["shards"]}
         for p in sorted(self.out.glob("*.mcap.partial")):
             log.warning(f"removing unfinished shard {p.name} (its samples will be made again)")

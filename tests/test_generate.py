@@ -279,6 +279,34 @@ def test_rerun_with_other_settings_is_refused(scenes, dataset):
         generate(8, out, scenes=scenes, workers=1, seed=3, config=other, progress=False)
 
 
+def test_a_scene_whose_boxes_or_images_changed_since_the_dataset_began_is_not_mixed_in(tmp_path):
+    """Resuming after boxes.json was edited (or an image replaced) would put two versions of a
+    scene in one dataset under one config hash; the scene is named and nothing is written."""
+    import json as _json
+    from dataengine.errors import UserError
+    scenes = make_scenes(tmp_path / "rgbd", n=2)
+    out = tmp_path / "data"
+    generate(2, out, scenes=scenes, workers=1, seed=3, config=small_config(), progress=False)
+    assert set(_json.loads((out / "manifest.json").read_text())["scene_digests"]) == {"rgbd/scene0", "rgbd/scene1"}
+    before = shard_digests(out)
+    generate(2, out, scenes=scenes, workers=1, seed=3, config=small_config(), progress=False)  # as it was: fine
+    boxes = scenes / "scene1" / "boxes.json"
+    original = boxes.read_text()
+    doc = _json.loads(original)
+    boxes.write_text(_json.dumps(doc))   # the same boxes written another way: still the same scene
+    generate(2, out, scenes=scenes, workers=1, seed=3, config=small_config(), progress=False)
+    doc["candidates"][0]["box"][0] += 4
+    boxes.write_text(_json.dumps(doc))
+    with pytest.raises(UserError, match=r"data: holds a dataset made from other versions of its scenes' files: the "
+                                        r"candidates file or an image of scene rgbd/scene1 changed since; use a new --out"):
+        generate(4, out, scenes=scenes, workers=1, seed=3, config=small_config(), progress=False)
+    assert shard_digests(out) == before
+    boxes.write_text(original)
+    (scenes / "scene0" / "color.png").write_bytes((scenes / "scene0" / "color.png").read_bytes() + b"\0")
+    with pytest.raises(UserError, match=r"scene rgbd/scene0 changed since"):
+        generate(4, out, scenes=scenes, workers=1, seed=3, config=small_config(), progress=False)
+
+
 def test_scenes_that_host_no_gesture_stop_the_run_with_the_reason(scenes, tmp_path, monkeypatch):
     """Every draw failing must end in one line that says why, counted by kind (no numbers), not
     an endless loop."""
