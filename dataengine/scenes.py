@@ -148,16 +148,26 @@ class _Discovery:
 
     def walk(self) -> None:
         # Linked folders are entered (a set assembled from links was skipped without a word), each
-        # real folder once, so a link back up the tree cannot loop.
-        seen = {os.path.realpath(self.root)}
+        # real folder once, so a link back up the tree cannot loop. A folder of the tree itself is
+        # entered by its own path, never by a link to it, so its scene ids are those it had before
+        # links were followed (a link that sorted first took them, and resuming was refused).
+        tree = {os.path.realpath(self.root)}      # the tree's own folders, links not followed
+        for folder, dirs, _ in os.walk(self.root):
+            dirs[:] = [d for d in dirs if not d.startswith(".") and not os.path.islink(os.path.join(folder, d))]
+            tree.update(os.path.realpath(os.path.join(folder, d)) for d in dirs)
+        seen, linked = set(tree), set()          # linked: folders entered through a link
         for folder, dirs, files in os.walk(self.root, followlinks=True):
-            folder = Path(folder)
+            through_link = folder in linked
             kept = []
             for d in sorted(d for d in dirs if not d.startswith(".")):
-                real = os.path.realpath(folder / d)
-                if real not in seen:
+                path = os.path.join(folder, d)
+                if not through_link and not os.path.islink(path):
+                    kept.append(d)                     # a folder of the tree, by its own path
+                elif (real := os.path.realpath(path)) not in seen:
                     seen.add(real)
+                    linked.add(path)
                     kept.append(d)
+            folder = Path(folder)
             dirs[:] = kept
             files = sorted(f for f in files if not f.startswith("."))
             files = self._single_view(folder, files, "generic", COLOR_TOKENS, DEPTH_TOKENS)
@@ -299,9 +309,11 @@ class _Discovery:
 def sidecar(ref: SceneRef, name: str) -> Path:
     """Where a scene's file called `name` lives, whether or not it exists: beside the colour file,
     as `name` for a folder that is one scene (generic, episode) and as `<scene stem>.name` beside
-    a colour/depth pair (pairs, split). `sidecar(ref, "boxes.json")` is its candidates file."""
+    a colour/depth pair (pairs, split). `sidecar(ref, "boxes.json")` is its candidates file. A
+    file there whose name differs only in case is the one (Boxes.json is read, so it is the file
+    a detector must not write beside)."""
     stem = ref.scene_id.rsplit("/", 1)[-1] if ref.layout in ("pairs", "split") else ""
-    return _sidecar(Path(ref.color).parent, stem, name)
+    return _any_case(_sidecar(Path(ref.color).parent, stem, name))
 
 
 def _any_case(path: Path) -> Path:
@@ -598,8 +610,8 @@ def fit_candidates(candidates: list[Candidate], width: int, height: int, boxes: 
     """Clip boxes to the image; drop, with a warning, those with nothing left inside it."""
     kept = []
     for i, c in enumerate(candidates):
-        shown = "[" + ", ".join(f"{b:g}" for b in c.box) + "]"
-        if c.box[2] <= c.box[0] or c.box[3] <= c.box[1]:
+        shown = "[" + ", ".join(f"{b:.12g}" for b in c.box) + "]"
+        if c.box[2] < c.box[0] or c.box[3] < c.box[1]:
             warn_once(f"{show_path(boxes)}: candidate {i} ({c.label}) box {shown} has its far corner "
                       "before its near one (a box is [x0, y0, x1, y1] in pixels, not [x, y, width, height]); dropped")
             continue
@@ -748,8 +760,10 @@ _CalibrationLoader.add_constructor("tag:yaml.org,2002:opencv-matrix",
 
 
 def _yaml_directive(text: str) -> str:
-    """OpenCV before 4.x wrote `%YAML:1.0`, which YAML (and PyYAML) spell `%YAML 1.0`."""
-    return re.sub(r"\A%YAML:(\d+\.\d+)", r"%YAML \1", text)
+    """OpenCV's FileStorage starts its files with `%YAML:1.0` (YAML spells it `%YAML 1.0`), then
+    `---` since 3.x, nothing in 2.x; PyYAML needs neither, so the directive line goes (and the
+    document keeps its line numbers for error messages, as a blank line)."""
+    return re.sub(r"\A%YAML[: ]\d+\.\d+[^\n]*", "", text)
 
 
 def read_document(path: Path):

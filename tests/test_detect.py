@@ -442,6 +442,20 @@ def test_a_second_run_keeps_the_candidates_files_unless_asked(tmp_path):
     assert forced.exit_code == 0 and len(read_candidates(scenes / "a" / "boxes.json")) == 3
 
 
+def test_a_candidates_file_named_in_another_case_is_the_one_kept_and_overwritten(tmp_path):
+    """Boxes.json is read as the scene's candidates, but the detector wrote a boxes.json beside it,
+    unasked, which then won: the user's boxes were replaced without a word."""
+    scenes = unannotated(tmp_path / "rgbd", "a")
+    mine = scenes / "a" / "Boxes.json"
+    mine.write_text(json.dumps({"candidates": [{"label": "mine", "box": [1, 1, 9, 9]}]}))
+    refused = run_cli("detect", "--scenes", scenes, "--method", "tabletop", "--quiet")
+    assert refused.exit_code == 2 and "Boxes.json exists (its annotations?); pass --overwrite" in refused.stderr
+    assert "boxes.json" not in {p.name for p in (scenes / "a").iterdir()}
+    forced = run_cli("detect", "--scenes", scenes, "--method", "tabletop", "--overwrite", "--quiet")
+    assert forced.exit_code == 0 and "boxes.json" not in {p.name for p in (scenes / "a").iterdir()}
+    assert len(read_candidates(mine)) == 3
+
+
 def test_out_takes_everything_when_the_scenes_are_read_only(tmp_path):
     scenes = unannotated(tmp_path / "rgbd", "a")
     result = run_cli("detect", "--scenes", scenes, "--out", tmp_path / "out", "--quiet")

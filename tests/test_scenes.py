@@ -269,6 +269,21 @@ def test_linked_folders_are_searched_each_real_folder_once(tmp_path):
     assert [r.scene_id for r in refs] == ["rgbd/a", "rgbd/link_b"] and warnings == []
 
 
+def test_a_link_to_a_folder_of_the_tree_never_takes_its_scene_ids(tmp_path):
+    """A link that sorted before the folder it points to took the folder's scenes under its own
+    name (and a dataset made before links were followed could not resume); a linked folder's
+    sub-folders and a root reached through a link are walked as usual."""
+    real = tmp_path / "disk"
+    generic_scene(real / "rgbd" / "scenes" / "kitchen")
+    generic_scene(tmp_path / "outside" / "deep" / "x")
+    (real / "rgbd" / "all_kitchen").symlink_to(real / "rgbd" / "scenes" / "kitchen", target_is_directory=True)
+    (real / "rgbd" / "also").symlink_to(tmp_path / "outside", target_is_directory=True)
+    (tmp_path / "mnt").symlink_to(real, target_is_directory=True)
+    for root in (real / "rgbd", tmp_path / "mnt" / "rgbd"):
+        refs, warnings = discover(root)
+        assert [r.scene_id for r in refs] == ["rgbd/also/deep/x", "rgbd/scenes/kitchen"], root
+
+
 def test_scene_refs_pickle_for_worker_processes(tmp_path):
     generic_scene(tmp_path / "a")
     refs, _ = discover(tmp_path)
@@ -442,6 +457,9 @@ def test_corrupt_exr_is_a_scene_error_naming_the_file(tmp_path):
     # OpenCV 3's cv2.FileStorage: its own directive spelling and a tagged matrix
     ("intrinsics.yml", "%YAML:1.0\n---\nimage_width: 8\nimage_height: 6\ncamera_matrix: !!opencv-matrix\n"
                        "   rows: 3\n   cols: 3\n   dt: d\n   data: [ 100., 0., 3.5, 0., 101., 2.5, 0., 0., 1. ]\n"),
+    # OpenCV 2's wrote no document start after the directive
+    ("intrinsics.yml", "%YAML:1.0\nimage_width: 8\nimage_height: 6\ncamera_matrix: !!opencv-matrix\n"
+                       "   rows: 3\n   cols: 3\n   dt: d\n   data: [ 100., 0., 3.5, 0., 101., 2.5, 0., 0., 1. ]\n"),
 ])
 def test_intrinsics_dialects_give_the_same_camera(tmp_path, name, text):
     generic_scene(tmp_path, intrinsics=None)
@@ -502,12 +520,17 @@ def test_boxes_are_clipped_and_empty_ones_dropped(tmp_path, caplog):
 
 def test_a_reversed_box_is_said_to_be_one_not_empty(tmp_path, caplog):
     generic_scene(tmp_path)
-    write_json(tmp_path / "boxes.json", [{"label": "cup", "box": [1, 1, 4, 4]}, {"label": "mug", "box": [6, 4, 5, 3]}])
+    write_json(tmp_path / "boxes.json", [{"label": "cup", "box": [1, 1, 4, 4]}, {"label": "mug", "box": [6, 4, 5, 3]},
+                                         {"label": "line", "box": [2, 1, 2, 3]}, {"label": "far", "box": [1234567, 1, 1234568.5, 2]}])
     with caplog.at_level(logging.WARNING, logger="gesdata"):
         scene = only_scene(tmp_path)
+    said = [r.getMessage() for r in caplog.records]
     assert [c.label for c in scene.candidates] == ["cup"]
     assert any("mug) box [6, 4, 5, 3] has its far corner before its near one (a box is [x0, y0, x1, y1]"
-               in r.getMessage() for r in caplog.records), [r.getMessage() for r in caplog.records]
+               in m for m in said), said
+    # A box with no width is empty, not reversed; boxes are printed as written, not rounded.
+    assert any("line) box [2, 1, 2, 3] is empty inside the 8x6 image" in m for m in said), said
+    assert any("far) box [1234567, 1, 1234568.5, 2] is empty inside" in m for m in said), said
 
 
 def test_candidates_and_intrinsics_files_are_found_in_any_case(tmp_path):
