@@ -264,9 +264,12 @@ def validate(cfg: GenConfig) -> None:
         raise UserError(f"shard.val_fraction must be in [0, 1), got {cfg.shard.val_fraction}")
     if cfg.shard.split_group is not None:
         try:
-            re.compile(cfg.shard.split_group)
+            empty = re.compile(cfg.shard.split_group).fullmatch("")
         except re.error as e:
-            raise UserError(f"shard.split_group is not a regular expression ({e}): {cfg.shard.split_group!r}") from None
+            raise UserError(f"shard.split_group is not a regular expression ({e}): '{cfg.shard.split_group}'") from None
+        if empty:
+            raise UserError(f"shard.split_group '{cfg.shard.split_group}' matches an empty string, so it would find "
+                            "nothing in most scene ids (write + where it says *, e.g. '\\d+')")
     from schemas.gesture import SOURCES
     if cfg.keypoints not in SOURCES:
         raise UserError(f"keypoints (--keypoints) must be one of {', '.join(SOURCES)}, got {cfg.keypoints!r}")

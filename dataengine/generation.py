@@ -127,14 +127,32 @@ def _scene_sources(scenes, cfg: GenConfig, intrinsics, depth_scale, validate: bo
     return usable, len(problems)
 
 
-def split_of(scene_id: str, val_fraction: float, group: str | None = None) -> str:
-    """Stable by scene id: adding scenes never moves an existing one between splits. With `group`
-    (shard.split_group, a regular expression), the part of the id it matches decides instead
-    (its first group, else the whole match), so takes of one capture share a split."""
+def split_key(scene_id: str, group: str | None = None) -> str:
+    """What decides a scene's split: its id, or with `group` (shard.split_group, a regular
+    expression) the part of the id it matches (its first group, else the whole match), so takes
+    of one capture share a split. An empty match is no match (it would make one group of all)."""
     if group is not None and (m := re.search(group, scene_id)):
-        scene_id = m.group(1) if m.re.groups and m.group(1) is not None else m.group(0)
-    h = int(hashlib.sha1(scene_id.encode()).hexdigest()[:8], 16) / 0xFFFFFFFF
+        part = m.group(1) if m.re.groups and m.group(1) is not None else m.group(0)
+        return part or scene_id
+    return scene_id
+
+
+def split_of(scene_id: str, val_fraction: float, group: str | None = None) -> str:
+    """Stable by scene id (or group, `split_key`): adding scenes never moves one between splits."""
+    h = int(hashlib.sha1(split_key(scene_id, group).encode()).hexdigest()[:8], 16) / 0xFFFFFFFF
     return "val" if h < val_fraction else "train"
+
+
+def scene_splits(sources: list, val_fraction: float, group: str | None = None) -> list[str]:
+    """Each scene's split. Scenes of one group (a single scene, or all takes of one capture under
+    split_group) all train: a dataset with nothing to train on helps no one."""
+    keys = [split_key(r.scene_id, group) for r in sources]
+    if len(set(keys)) > 1:
+        return [split_of(r.scene_id, val_fraction, group) for r in sources]
+    if len(sources) > 1 and val_fraction > 0:
+        log.warning(f"all {len(sources)} scenes are one split group ({keys[0]!r} under shard.split_group "
+                    f"'{group}'), so none is held out for validation")
+    return ["train"] * len(sources)
 
 
 # --- workers -----------------------------------------------------------------------------------
@@ -250,6 +268,35 @@ def _scene_digests(sources: list) -> dict:
     return digests
 
 
+def _asset_digest(cfg: GenConfig) -> str | None:
+    """The content of the --hand-asset glTF (its JSON and buffers, external .bin files too): the
+    config names it by path, and a file replaced under the same name would mix two hands."""
+    if cfg.hand.asset is None:
+        return None
+    from dataengine.hand_asset import _read_gltf
+    gltf, buffers = _read_gltf(Path(cfg.hand.asset))
+    h = hashlib.sha256(json.dumps(gltf, sort_keys=True).encode())
+    for b in buffers:
+        h.update(b"\0" + bytes(b))
+    return h.hexdigest()[:16]
+
+
+def _as_started(cfg: GenConfig, before) -> GenConfig:
+    """`cfg` with hand.asset spelled as the dataset's manifest spells it, where that is a relative
+    path naming the same file from here: config files' assets are stored absolute since
+    2026-12-17, and datasets made before (with the path as written, read from the working
+    folder) resume as they would have then."""
+    old = ((before or {}).get("hand") or {}).get("asset") if isinstance(before, dict) else None
+    now = cfg.hand.asset
+    if not isinstance(old, str) or now is None or old == now or Path(old).is_absolute():
+        return cfg
+    try:
+        same = Path(old).resolve().samefile(now)
+    except OSError:
+        return cfg
+    return dataclasses.replace(cfg, hand=dataclasses.replace(cfg.hand, asset=old)) if same else cfg
+
+
 def _changed_settings(before, now: dict, most: int = 4) -> str:
     """'; changed: a, b.c' for the settings (dotted keys) that differ between two config dicts."""
     if not isinstance(before, dict):
@@ -275,6 +322,7 @@ class _Run:
         self.writers: dict[str, ShardWriter] = {}
         self.open_first: dict[str, int] = {}
         self.digests = _scene_digests(sources)
+        self.asset_digest = _asset_digest(cfg)
         self.identity = {"config_hash": cfg.hash(), "seed": seed, "scenes_hash": _sources_hash(sources),
                          "cameras_hash": _cameras_hash(sources),
                          "scenes": str(scenes_arg) if scenes_arg is not None else "builtin:sim",
@@ -285,7 +333,7 @@ class _Run:
             self.manifest = {**self.identity, "config": cfg.to_dict(), "shards": [], "resume_from": 0,
                              "failures": 0, "failure_reasons": {}, "complete": False,
                              "splits": {}, "scene_ids": [r.scene_id for r in sources],
-                             "scene_digests": self.digests}
+                             "scene_digests": self.digests, "hand_asset_digest": self.asset_digest}
         self.done = {i for sh in self.manifest["shards"] for i in sh["samples"]}
         self.count = {sp: sum(1 for sh in self.manifest["shards"] if sh["split"] == sp) for sp in ("train", "val")}
 
@@ -294,6 +342,8 @@ class _Run:
             m = read_manifest(self.out)
         except UserError as e:
             raise UserError(f"{e}; use a new --out") from None
+        self.cfg = _as_started(self.cfg, m.get("config"))
+        self.identity["config_hash"] = self.cfg.hash()
         for key in ("config_hash", "seed", "scenes_hash", "cameras_hash", "version"):
             if key == "cameras_hash" and key not in m:   # written since 2026-12; older datasets resume as before
                 continue
@@ -313,6 +363,11 @@ class _Run:
                                 f"the candidates file or an image of scene {changed[0]}{many} changed since; "
                                 "use a new --out for the scenes as they are now (or put the old files back)")
         m["scene_digests"] = self.digests
+        if m.get("hand_asset_digest", self.asset_digest) != self.asset_digest:
+            raise UserError(f"{self.out}: holds a dataset made with another version of the hand asset "
+                            f"{self.cfg.hand.asset}: its file changed since; use a new --out for the hand as it "
+                            "is now (or put the old file back)")
+        m["hand_asset_digest"] = self.asset_digest
         listed = {sh["file"] for sh in m["shards"]}
         for p in sorted(self.out.glob("*.mcap.partial")):
             log.warning(f"removing unfinished shard {p.name} (its samples will be made again)")
@@ -502,9 +557,9 @@ def generate(n: int, out: str | Path, scenes: str | Path | None = None, workers:
 def _generate(n, out, scenes, workers, seed, cfg, progress, intrinsics, depth_scale, detect) -> dict:
     sources, skipped_scenes = _scene_sources(scenes, cfg, intrinsics, depth_scale, True, detect=detect,
                                              detected=out / DETECTED)
-    splits = [split_of(r.scene_id, cfg.shard.val_fraction, cfg.shard.split_group) if len(sources) > 1 else "train"
-              for r in sources]
+    splits = scene_splits(sources, cfg.shard.val_fraction, cfg.shard.split_group)
     run = _Run(out, cfg, seed, sources, scenes)
+    cfg = run.cfg    # as the dataset spells it, when resuming one (`_as_started`)
     written = len(run.done)
     if written >= n:
         log.info(f"{out}: already holds {written} samples (asked for {n}); nothing to do")

@@ -440,7 +440,28 @@ def manifest_problem(m) -> str | None:
             and isinstance(sh.get("samples"), list) and isinstance(sh.get("count"), int)
             and isinstance(sh.get("bytes"), int) for sh in m["shards"]):
         return "its shard list is not a list of {file, split, samples, count, bytes}"
+    for sh in m["shards"]:
+        if Path(sh["file"]).name != sh["file"] or sh["file"] in ("", ".", ".."):
+            return f"shard {sh['file']!r} is not a file name in the dataset folder"
+        if sh["split"] not in ("train", "val") or not all(_count(i) for i in sh["samples"]):
+            return f"shard {sh['file']}: its split must be train or val and its samples whole numbers >= 0"
+    if not (_count(m["version"]) and 1 <= m["version"]):
+        return f"version {m['version']!r} is no format version"
+    if m["version"] > S.VERSION:
+        return f"format version {m['version']}, newer than this gesdata's {S.VERSION}: update gesdata"
+    for key in ("resume_from", "failures"):
+        if key in m and not _count(m[key]):
+            return f"{key} {m[key]!r} is not a whole number >= 0"
+    if "failed_indices" in m and not (isinstance(m["failed_indices"], list) and all(map(_count, m["failed_indices"]))):
+        return "failed_indices is not a list of whole numbers >= 0"
+    for key in ("config", "failure_reasons", "splits"):
+        if key in m and not isinstance(m[key], dict):
+            return f"{key} is not an object"
     return None
+
+
+def _count(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool) and v >= 0
 
 
 class Dataset:

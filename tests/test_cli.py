@@ -386,9 +386,26 @@ def test_inspect_outputs_with_bad_arguments_are_one_line(two_samples, tmp_path, 
         assert result.stdout == ""
 
 
+def _manifest(file="train-00000.mcap", split="train", samples=(0,), **fields) -> str:
+    shard = {"file": file, "split": split, "samples": list(samples), "count": len(samples), "bytes": 10}
+    return json.dumps({"format": "gesvla-shard", "version": 2, "config_hash": "a", "shards": [shard],
+                       "resume_from": 1, **fields})
+
+
 @pytest.mark.parametrize("text, expected", [("[1, 2]", "a JSON list, not an object"), ("{}", "no format"),
                                             ('{"format": "x", "version": 1, "config_hash": "a", "shards": [1]}',
-                                             "shard list")])
+                                             "shard list"),
+                                            # hand-edited fields: a traceback from the run's generator, a
+                                            # shard read from outside the folder, a newer format read as this
+                                            (_manifest(resume_from=-5), "resume_from -5 is not a whole number >= 0"),
+                                            (_manifest(failed_indices=[1, "2"]), "failed_indices is not a list"),
+                                            (_manifest(config="x"), "config is not an object"),
+                                            (_manifest(version=99), "format version 99, newer than this gesdata's"),
+                                            (_manifest(version="2"), "version '2' is no format version"),
+                                            (_manifest(file="../other/train-00000.mcap"),
+                                             "shard '../other/train-00000.mcap' is not a file name in the dataset"),
+                                            (_manifest(samples=[0, -1]), "its samples whole numbers >= 0"),
+                                            (_manifest(split="test"), "its split must be train or val")])
 def test_a_manifest_of_the_wrong_shape_is_one_line_for_inspect_and_generate(tmp_path, text, expected):
     (tmp_path / "manifest.json").write_text(text)
     result = run("inspect", tmp_path)

@@ -20,6 +20,7 @@ from dataengine.scenes import write_scene
 from dataengine.shards import Dataset, ShardReader
 from schemas.scene import OBJECT, PLACE
 from cli_process import interrupt_cli
+from shared_data import shared_path
 from synthetic import table_scene
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -118,6 +119,7 @@ def test_split_is_by_scene(dataset):
 def test_takes_of_one_capture_share_a_split_with_split_group():
     """ClearGrasp's opaque and transparent takes of one table are two scene ids: 000000153's went
     to train and to val. shard.split_group decides the split by the part of the id it matches."""
+    from dataengine.errors import UserError
     ids = [f"cleargrasp/{n:09d}-{take}-img" for n in range(200) for take in ("opaque", "transparent")]
     apart = sum(split_of(a, 0.3) != split_of(b, 0.3) for a, b in zip(ids[::2], ids[1::2]))
     assert apart > 20                                      # by id alone, many captures straddle
@@ -125,12 +127,36 @@ def test_takes_of_one_capture_share_a_split_with_split_group():
         splits = [split_of(s, 0.3, group) for s in ids]
         assert splits[::2] == splits[1::2] and 30 < splits.count("val") / 2 < 90
     assert split_of("no digits", 0.3, r"\d{9}") == split_of("no digits", 0.3)   # no match: the whole id
-    # The default leaves the config hash of datasets made before the setting as it was.
+    # An empty match (\d* at the start of most ids) made one group of every scene: it is no match,
+    # and a config with such a pattern is refused.
+    assert [split_of(s, 0.3, r"\d*") for s in ids] == [split_of(s, 0.3) for s in ids]
+    with pytest.raises(UserError, match=r"shard.split_group '\(\\d\+\)\?' matches an empty string"):
+        load_config(None, shard={"split_group": r"(\d+)?"})
+    # The default leaves the config hash of datasets made before the setting as it was: the
+    # hashes the code before it gave.
     before = load_config(None).to_dict()
     del before["shard"]["split_group"]
     blob = json.dumps(before, sort_keys=True, separators=(",", ":")).encode()
-    assert load_config(None).hash() == hashlib.sha256(blob).hexdigest()[:16]
+    assert load_config(None).hash() == hashlib.sha256(blob).hexdigest()[:16] == "014cc2780b5855f6"
+    assert small_config().hash() == "a1221c2a2d1a0a79"
     assert load_config(None, shard={"split_group": r"\d{9}"}).hash() != load_config(None).hash()
+
+
+def test_scenes_of_one_split_group_all_train_and_the_run_says_none_is_held_out(caplog):
+    """Two takes of one capture (or a group pattern every id shares) went all to val or all to
+    train by chance, and an all-val dataset has nothing to train on."""
+    import logging
+    from types import SimpleNamespace
+    from dataengine.generation import scene_splits
+    takes = [SimpleNamespace(scene_id=f"cg/000000153-{t}-img") for t in ("opaque", "transparent")]
+    assert split_of("cg/000000153-opaque-img", 0.99, r"\d{9}") == "val"
+    with caplog.at_level(logging.WARNING, logger="gesdata"):
+        assert scene_splits(takes, 0.99, r"\d{9}") == ["train", "train"]
+    assert any("all 2 scenes are one split group ('000000153' under shard.split_group" in r.getMessage()
+               for r in caplog.records)
+    assert scene_splits(takes, 0.99) == [split_of(r.scene_id, 0.99) for r in takes]   # two groups by id
+    other = takes + [SimpleNamespace(scene_id="cg/000000154-opaque-img")]
+    assert scene_splits(other, 0.3, r"\d{9}") == [split_of(r.scene_id, 0.3, r"\d{9}") for r in other]
 
 
 def test_read_by_index_matches_and_reads_only_its_chunks(dataset, monkeypatch):
@@ -305,6 +331,30 @@ def test_a_scene_whose_boxes_or_images_changed_since_the_dataset_began_is_not_mi
     (scenes / "scene0" / "color.png").write_bytes((scenes / "scene0" / "color.png").read_bytes() + b"\0")
     with pytest.raises(UserError, match=r"scene rgbd/scene0 changed since"):
         generate(4, out, scenes=scenes, workers=1, seed=3, config=small_config(), progress=False)
+
+
+def test_a_hand_asset_file_changed_since_is_refused_and_a_relative_spelling_of_before_resumes(tmp_path, monkeypatch):
+    """The config names the asset by path: another hand copied over the file was mixed in. And a
+    dataset made before a config's relative hand.asset was stored absolute resumes."""
+    import dataclasses
+    import shutil
+    from dataengine.errors import UserError
+    hands = shared_path("hands", "webxr_generic_hand")
+    monkeypatch.chdir(tmp_path)
+    shutil.copy(hands / "right.glb", "hand.glb")
+    Path("gen.yaml").write_text("hand: {asset: hand.glb}\nrender: {video: false}\nsamples_per_scene_block: 2\n")
+    cfg = load_config("gen.yaml", sim_scenes=1)
+    assert cfg.hand.asset == str(tmp_path / "hand.glb")
+    as_before = dataclasses.replace(cfg, hand=dataclasses.replace(cfg.hand, asset="hand.glb"))
+    generate(1, "ds", workers=1, seed=2, config=as_before, progress=False)
+    generate(2, "ds", workers=1, seed=2, config=cfg, progress=False)
+    ds = Dataset("ds")
+    assert len(ds) == 2 and {ds.label(i)["config_hash"] for i in range(2)} == {as_before.hash()}
+    ds.close()
+    shutil.copy(hands / "left.glb", "hand.glb")
+    with pytest.raises(UserError, match=r"ds: holds a dataset made with another version of the hand asset "
+                                        r"hand.glb: its file changed since; use a new --out"):
+        generate(3, "ds", workers=1, seed=2, config=cfg, progress=False)
 
 
 def test_scenes_that_host_no_gesture_stop_the_run_with_the_reason(scenes, tmp_path, monkeypatch):
