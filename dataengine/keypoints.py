@@ -117,13 +117,22 @@ class KeypointTrack:
                 raise ValueError("a frame marked detected has no pixels")
             if not MIN_FPS <= float(d["fps"]) <= MAX_FPS:
                 raise ValueError(f"fps {d['fps']} is not a frame rate from {MIN_FPS:g} to {MAX_FPS:g}")
+            for key in ("width", "height"):
+                if not isinstance(d[key], int) or isinstance(d[key], bool) or d[key] < 1:
+                    raise ValueError(f"{key} is {d[key]!r}, not a size in pixels")
             px = np.full((F, LM.COUNT, 2), np.nan, np.float32)
             z = np.full((F, LM.COUNT), np.nan, np.float32)
-            for k in range(F):
-                if d["pixels"][k] is not None:
-                    px[k] = d["pixels"][k]
-                if d["rel_z"][k] is not None:
-                    z[k] = d["rel_z"][k]
+            for k in range(F):   # whole rows only: one landmark was spread over all 21 before
+                for key, out, shape in (("pixels", px, (LM.COUNT, 2)), ("rel_z", z, (LM.COUNT,))):
+                    if d[key][k] is None:
+                        continue
+                    row = np.asarray(d[key][k], np.float32)
+                    if row.shape != shape:
+                        raise ValueError(f"frame {k}'s {key} has shape {list(row.shape)}, not {list(shape)} "
+                                         f"({LM.COUNT} landmarks)")
+                    if key == "pixels" and d["detected"][k] and not np.isfinite(row).all():
+                        raise ValueError(f"frame {k} is marked detected but its pixels are not all numbers")
+                    out[k] = row
             return cls(px, z, np.array(d["detected"], bool), np.array(d["handedness"]),
                        np.array(d["score"], np.float32), int(d["width"]), int(d["height"]), float(d["fps"]),
                        d["method"], d.get("origin", str(path)))

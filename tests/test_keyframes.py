@@ -251,7 +251,11 @@ def test_a_keypoints_file_with_no_hand_says_so_not_that_the_hand_never_pauses(tm
 
 @pytest.mark.parametrize("edit, reason", [
     (lambda d: d.update(detected=["no"] * d["frames"]), "detected holds something other than true and false"),
-    (lambda d: d["pixels"].__setitem__(3, None), "a frame marked detected has no pixels")])
+    (lambda d: d["pixels"].__setitem__(3, None), "a frame marked detected has no pixels"),
+    # one landmark was spread over all 21, a NaN read as a hand: another answer, exit 0
+    (lambda d: d["pixels"].__setitem__(3, [[1, 2]]), "frame 3's pixels has shape [1, 2], not [21, 2] (21 landmarks)"),
+    (lambda d: d["pixels"][3][0].__setitem__(0, float("nan")), "frame 3 is marked detected but its pixels are not all numbers"),
+    (lambda d: d.update(width=-1), "width is -1, not a size in pixels")])
 def test_a_keypoints_file_whose_detections_are_not_booleans_with_pixels_is_one_line(tmp_path, edit, reason):
     """"detected": ["no", ...] was read as a hand on every frame."""
     track, _ = gesture_track(**THREE)
