@@ -449,6 +449,7 @@ def stage1(
     from dataengine.errors import UserError
     if resume:
         # The run goes on as it was set up (same batches and schedule); only its end may move.
+        T.require_run(Path(out))
         given = [p.opts[0] for p in ctx.command.params if p.name not in RESUME_OPTIONS
                  and ctx.get_parameter_source(p.name).name != "DEFAULT"]
         if given:

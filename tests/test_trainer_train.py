@@ -248,7 +248,18 @@ def test_a_new_run_refuses_a_folder_that_holds_one(data, tmp_path):
                                              ({"tasks": "grab_and_move"}, "tasks must be a list"),
                                              ({"tasks": ["grab", "juggle"]}, "unknown task(s) juggle"),
                                              ({"save_every": 0}, "save_every must be a whole number >= 1"),
-                                             ({"steps": "abc"}, "steps must be a whole number >= 1")])
+                                             ({"steps": "abc"}, "steps must be a whole number >= 1"),
+                                             # model shapes: tracebacks from torch, or a model of width 0 trained
+                                             ({"model": {"d_model": -4}}, "model.d_model must be a whole number >= 1, got -4"),
+                                             ({"model": {"d_model": 0}}, "model.d_model must be a whole number >= 1, got 0"),
+                                             ({"model": {"gesture_hidden": -1}}, "model.gesture_hidden must be a whole"),
+                                             ({"model": {"n_layers": 0}}, "model.n_layers must be a whole number >= 1"),
+                                             ({"model": {"cnn_channels": [0, 0, 0]}}, "model.cnn_channels must be a list"),
+                                             ({"model": {"ray_samples": [0.03, "x"]}}, "model.ray_samples must be a list"),
+                                             ({"model": {"dropout": 1.5}}, "model.dropout must be a number in [0, 1)"),
+                                             ({"model": {"n_heads": 5}}, "model.d_model 64 is not a multiple of n_heads 5"),
+                                             ({"model": {"max_keyframes": 0}},
+                                              "model.max_keyframes (--keyframes) must be a whole number >= 1")])
 def test_a_bad_config_file_is_one_line_naming_it(settings, expect, data, tmp_path):
     f = tmp_path / "s1.json"
     f.write_text(json.dumps(settings))
@@ -256,6 +267,7 @@ def test_a_bad_config_file_is_one_line_naming_it(settings, expect, data, tmp_pat
                                           "--out", str(tmp_path / "run"), "--quiet"])
     line = one_error(r)
     assert str(f) in line and expect in line
+    assert not (tmp_path / "run").exists()
 
 
 def test_resume_after_the_time_limit_asks_for_more_time_and_drops_rerun_log_rows(data, tmp_path):
@@ -290,6 +302,20 @@ def test_resume_refuses_the_flags_it_cannot_apply_and_a_time_limit_stop_says_so(
     assert line == (f"error: --resume continues the run in {run} as it was set up; --preset, --lr, --no-augment "
                     "cannot change it (only --steps and --max-minutes can). Start a new run with --init to "
                     "change them"), line
+    # No run there: that is what is wrong, not the flags given with --resume.
+    r = CliRunner().invoke(cli.gestrain, ["stage1", "--resume", "--out", str(tmp_path / "nope"), "--data", str(data)])
+    assert one_error(r) == f"error: {tmp_path / 'nope'}: nothing to resume (no checkpoints/last or train_config.json)"
+
+
+def test_a_dataset_with_no_val_samples_trains_and_says_there_is_no_validation(tmp_path, caplog):
+    """--val-every on a one-scene dataset (all train) gave no validation loss and no word why."""
+    import logging
+    out = tmp_path / "one"
+    dataengine.generate(n=4, out=out, workers=1, seed=0, progress=False,
+                        config=load_config(None, sim_scenes=1, samples_per_scene_block=4, render={"video": False}))
+    with caplog.at_level(logging.WARNING, logger="gesdata"):
+        T.train(tiny(out, tmp_path / "run", steps=1, val_every=1, batch_size=2), progress=False)
+    assert any(f"{out}: no val samples, so no validation loss is computed" in r.getMessage() for r in caplog.records)
 
 
 def test_a_depth_input_model_reads_the_depth_and_refuses_frames_without_it(data, tmp_path):

@@ -121,6 +121,11 @@ def build(d: dict, where: str = "settings") -> TrainConfig:
     aug = d.get("augment", {})
     try:
         kw["model"] = IntentConfig(**m)
+    except UserError as e:               # IntentConfig says which setting; this says where it was
+        raise UserError(f"{where}: model.{e}") from None
+    except TypeError as e:
+        raise UserError(f"{where}: {e}") from None
+    try:
         kw["augment"] = None if aug in (None, False) else Augment(**({} if aug is True else aug))
         cfg = TrainConfig(**kw)
     except TypeError as e:                 # e.g. `augment: {foo: 1}` or `augment: yes please`

@@ -181,13 +181,18 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict:
     return _run(cfg, resume=False, progress=progress)
 
 
+def require_run(out: Path) -> None:
+    """A run folder `resume` can continue, else one line saying why not."""
+    if not (out / "checkpoints" / "last").exists() or not (out / "train_config.json").exists():
+        raise UserError(f"{out}: nothing to resume (no checkpoints/last or train_config.json)")
+
+
 def resume(out: str | Path, steps: int | None = None, max_minutes: float | None = None,
            progress: bool = True) -> dict:
     """Continue the run in `out` from checkpoints/last with its saved settings (optionally a new
     total step count or time limit)."""
     out = Path(out)
-    if not (out / "checkpoints" / "last").exists() or not (out / "train_config.json").exists():
-        raise UserError(f"{out}: nothing to resume (no checkpoints/last or train_config.json)")
+    require_run(out)
     saved = json.loads((out / "train_config.json").read_text())
     over = {k: v for k, v in (("steps", steps), ("max_minutes", max_minutes)) if v is not None}
     return _run(build({**saved, **over, "out": str(out)}, str(out / "train_config.json")), resume=True,
@@ -240,6 +245,9 @@ def _run(cfg: TrainConfig, resume: bool, progress: bool) -> dict:
     if cfg.val_samples:
         keep = set(np.random.default_rng(cfg.seed).permutation(len(val_set))[:cfg.val_samples].tolist())
         val_batches = [b for b in ([j for j in b if j in keep] for b in val_batches) if b]
+    if cfg.val_every and not val_batches and main:
+        log.warning(f"{cfg.data}: no val samples{' of the selected tasks' if cfg.tasks else ''}, so no validation "
+                    "loss is computed (a dataset of one scene, or one split group, is all train)")
 
     decay, no_decay = [], []
     for name, p in model.named_parameters():

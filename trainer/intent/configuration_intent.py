@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -44,13 +45,35 @@ class IntentConfig:
     paligemma: dict = field(default_factory=dict)
 
     def __post_init__(self):
+        """Messages start with the setting's name (`build` prefixes the file and "model.")."""
         if self.backbone not in BACKBONES:
             raise UserError(f"backbone {self.backbone!r}: known backbones are {', '.join(BACKBONES)}")
+        whole = lambda v: isinstance(v, int) and not isinstance(v, bool)   # noqa: E731
+        number = lambda v: isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)  # noqa: E731
+        for name in ("d_model", "n_layers", "n_heads", "gesture_hidden", "max_keyframes", "max_targets", "max_answer"):
+            v = getattr(self, name)
+            if not whole(v) or v < (3 if name == "max_answer" else 1):
+                shown = "max_keyframes (--keyframes)" if name == "max_keyframes" else name
+                raise UserError(f"{shown} must be a whole number >= {3 if name == 'max_answer' else 1}, got {v!r}")
+        if not whole(self.fourier_freqs) or self.fourier_freqs < 0:
+            raise UserError(f"fourier_freqs must be a whole number >= 0, got {self.fourier_freqs!r}")
+        if not (isinstance(self.cnn_channels, tuple) and self.cnn_channels
+                and all(whole(c) and c >= 1 for c in self.cnn_channels)):
+            raise UserError(f"cnn_channels must be a list of whole numbers >= 1 (one per CNN stage), "
+                            f"got {self.cnn_channels!r}")
+        if not (isinstance(self.ray_samples, tuple) and all(number(r) and r > 0 for r in self.ray_samples)):
+            raise UserError(f"ray_samples must be a list of distances in metres above 0 (or [] for none), "
+                            f"got {self.ray_samples!r}")
+        for name, ok, what in (("mlp_ratio", lambda v: v > 0, "above 0"), ("dropout", lambda v: 0 <= v < 1, "in [0, 1)"),
+                               ("depth_loss", lambda v: v >= 0, ">= 0")):
+            v = getattr(self, name)
+            if not number(v) or not ok(v):
+                raise UserError(f"{name} must be a number {what}, got {v!r}")
         if self.backbone == "small" and self.d_model % self.n_heads:
             raise UserError(f"d_model {self.d_model} is not a multiple of n_heads {self.n_heads}")
-        if self.max_keyframes < 1 or self.max_targets < self.max_keyframes:
-            raise UserError(f"need 1 <= max_keyframes (--keyframes) <= max_targets, got {self.max_keyframes}, "
-                            f"{self.max_targets}")
+        if self.max_targets < self.max_keyframes:
+            raise UserError(f"max_keyframes (--keyframes) {self.max_keyframes} is above max_targets "
+                            f"{self.max_targets}: a keyframe is read per target")
 
     @property
     def patch_stride(self) -> int:
