@@ -158,8 +158,8 @@ class _Discovery:
         seen, linked = set(tree), set()          # linked: folders entered through a link
         for folder, dirs, files in os.walk(self.root, followlinks=True):
             through_link = folder in linked
-            kept = []
-            for d in sorted(d for d in dirs if not d.startswith(".")):
+            kept, visible = [], sorted(d for d in dirs if not d.startswith("."))
+            for d in visible:
                 path = os.path.join(folder, d)
                 if not through_link and not os.path.islink(path):
                     kept.append(d)                     # a folder of the tree, by its own path
@@ -168,13 +168,14 @@ class _Discovery:
                     linked.add(path)
                     kept.append(d)
             folder = Path(folder)
-            dirs[:] = kept
             files = sorted(f for f in files if not f.startswith("."))
             files = self._single_view(folder, files, "generic", COLOR_TOKENS, DEPTH_TOKENS)
             files = self._single_view(folder, files, "episode", (EPISODE_COLOR,), (EPISODE_DEPTH,))
             self._pairs(folder, files)
-            paired = self._split(folder, dirs)
-            dirs[:] = [d for d in dirs if d not in paired]
+            # A colour or depth folder that is a link into the tree still pairs here (it is read
+            # as this folder's), though the walk does not enter it.
+            paired = self._split(folder, visible)
+            dirs[:] = [d for d in kept if d not in paired]
 
     def _single_view(self, folder: Path, files: list[str], layout: str,
                      color_stems: tuple[str, ...], depth_stems: tuple[str, ...]) -> list[str]:

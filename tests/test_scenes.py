@@ -6,6 +6,7 @@ present (../shared next to the repo root, or $GESVLA_SHARED) and skipped otherwi
 from __future__ import annotations
 
 import json
+import os
 import logging
 import pickle
 from pathlib import Path
@@ -282,6 +283,21 @@ def test_a_link_to_a_folder_of_the_tree_never_takes_its_scene_ids(tmp_path):
     for root in (real / "rgbd", tmp_path / "mnt" / "rgbd"):
         refs, warnings = discover(root)
         assert [r.scene_id for r in refs] == ["rgbd/also/deep/x", "rgbd/scenes/kitchen"], root
+
+
+def test_a_depth_folder_linked_into_the_tree_still_pairs_with_its_colour_folder(tmp_path):
+    """Side-by-side colour and depth folders (OSD's layout) where the depth folder is a link to
+    another folder of the tree: the link was dropped before pairing, and no scene was found."""
+    root = tmp_path / "osd"
+    generic_scene(tmp_path / "tmp")
+    (root / "a" / "image_color").mkdir(parents=True)
+    (root / "z" / "store").mkdir(parents=True)
+    os.replace(tmp_path / "tmp" / "color.png", root / "a" / "image_color" / "s1.png")
+    os.replace(tmp_path / "tmp" / "depth.png", root / "z" / "store" / "s1.png")
+    os.replace(tmp_path / "tmp" / "intrinsics.json", root / "intrinsics.json")
+    (root / "a" / "disparity").symlink_to(root / "z" / "store", target_is_directory=True)
+    refs, _ = discover(root)
+    assert [(r.scene_id, Path(r.depth).parent.name) for r in refs] == [("osd/a/image_color/s1", "disparity")]
 
 
 def test_scene_refs_pickle_for_worker_processes(tmp_path):
