@@ -264,12 +264,9 @@ def validate(cfg: GenConfig) -> None:
         raise UserError(f"shard.val_fraction must be in [0, 1), got {cfg.shard.val_fraction}")
     if cfg.shard.split_group is not None:
         try:
-            empty = re.compile(cfg.shard.split_group).fullmatch("")
+            re.compile(cfg.shard.split_group)
         except re.error as e:
             raise UserError(f"shard.split_group is not a regular expression ({e}): '{cfg.shard.split_group}'") from None
-        if empty:
-            raise UserError(f"shard.split_group '{cfg.shard.split_group}' matches an empty string, so it would find "
-                            "nothing in most scene ids (write + where it says *, e.g. '\\d+')")
     from schemas.gesture import SOURCES
     if cfg.keypoints not in SOURCES:
         raise UserError(f"keypoints (--keypoints) must be one of {', '.join(SOURCES)}, got {cfg.keypoints!r}")

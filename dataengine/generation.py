@@ -246,12 +246,28 @@ def _canonical(path: Path) -> bytes:
         return raw
 
 
+SAMPLED = 4096   # bytes read from the start, middle and end of each image file
+
+
+def _sampled(path: Path) -> bytes:
+    """An image file's size and three 4 KiB samples of its bytes: a depth .npy (or raw EXR) of
+    one resolution always has one size, but another capture differs in its first rows."""
+    size = path.stat().st_size
+    with open(path, "rb") as f:
+        parts = []
+        for at in sorted({0, max(size // 2 - SAMPLED // 2, 0), max(size - SAMPLED, 0)}):
+            f.seek(at)
+            parts.append(f.read(SAMPLED))
+    return str(size).encode() + b"".join(parts)
+
+
 def _scene_digests(sources: list) -> dict:
     """What each real scene's samples are drawn from besides its pixels' reading: its candidates
-    file (its content, as read or as written under detected/) and the sizes of its image files. A scene whose
-    boxes were edited, or whose colour or depth image was replaced, since a dataset was started
-    would mix two versions of it in one dataset. Sizes, not contents, so a large folder costs no
-    image reads; the built-in scenes are made from their seed and have none."""
+    file (its content, as read or as written under detected/) and samples of its image files
+    (`_sampled`). A scene whose boxes were edited, or whose colour or depth image was replaced,
+    since a dataset was started would mix two versions of it in one dataset. Samples, not whole
+    images, so a large folder costs 24 KiB of reads a scene; the built-in scenes are made from
+    their seed and have none."""
     digests = {}
     for r in sources:
         if isinstance(r, SimSceneRef):
@@ -262,7 +278,7 @@ def _scene_digests(sources: list) -> dict:
                 h.update(b"-")
                 continue
             p = Path(path)
-            h.update(_canonical(p) if p == Path(r.boxes or "") else str(p.stat().st_size).encode())
+            h.update(_canonical(p) if p == Path(r.boxes or "") else _sampled(p))
             h.update(b"\0")
         digests[r.scene_id] = h.hexdigest()[:12]
     return digests

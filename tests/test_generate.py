@@ -127,11 +127,12 @@ def test_takes_of_one_capture_share_a_split_with_split_group():
         splits = [split_of(s, 0.3, group) for s in ids]
         assert splits[::2] == splits[1::2] and 30 < splits.count("val") / 2 < 90
     assert split_of("no digits", 0.3, r"\d{9}") == split_of("no digits", 0.3)   # no match: the whole id
-    # An empty match (\d* at the start of most ids) made one group of every scene: it is no match,
-    # and a config with such a pattern is refused.
+    # An empty match (\d* at the start of most ids) made one group of every scene: it is no match;
+    # a pattern that can match nothing but does match here groups as any other.
     assert [split_of(s, 0.3, r"\d*") for s in ids] == [split_of(s, 0.3) for s in ids]
-    with pytest.raises(UserError, match=r"shard.split_group '\(\\d\+\)\?' matches an empty string"):
-        load_config(None, shard={"split_group": r"(\d+)?"})
+    splits = [split_of(s, 0.3, r"[^-]*") for s in ids]
+    assert load_config(None, shard={"split_group": r"[^-]*"}).shard.split_group == r"[^-]*"
+    assert splits[::2] == splits[1::2] and 30 < splits.count("val") / 2 < 90
     # The default leaves the config hash of datasets made before the setting as it was: the
     # hashes the code before it gave.
     before = load_config(None).to_dict()
@@ -310,7 +311,11 @@ def test_a_scene_whose_boxes_or_images_changed_since_the_dataset_began_is_not_mi
     scene in one dataset under one config hash; the scene is named and nothing is written."""
     import json as _json
     from dataengine.errors import UserError
+    import cv2
     scenes = make_scenes(tmp_path / "rgbd", n=2)
+    png = scenes / "scene1" / "depth.png"    # as metres in .npy: every such file of one resolution has one size
+    np.save(scenes / "scene1" / "depth.npy", cv2.imread(str(png), cv2.IMREAD_UNCHANGED).astype(np.float32) / 1000)
+    png.unlink()
     out = tmp_path / "data"
     generate(2, out, scenes=scenes, workers=1, seed=3, config=small_config(), progress=False)
     assert set(_json.loads((out / "manifest.json").read_text())["scene_digests"]) == {"rgbd/scene0", "rgbd/scene1"}
@@ -328,9 +333,18 @@ def test_a_scene_whose_boxes_or_images_changed_since_the_dataset_began_is_not_mi
         generate(4, out, scenes=scenes, workers=1, seed=3, config=small_config(), progress=False)
     assert shard_digests(out) == before
     boxes.write_text(original)
-    (scenes / "scene0" / "color.png").write_bytes((scenes / "scene0" / "color.png").read_bytes() + b"\0")
+    color = (scenes / "scene0" / "color.png").read_bytes()
+    (scenes / "scene0" / "color.png").write_bytes(color + b"\0")
     with pytest.raises(UserError, match=r"scene rgbd/scene0 changed since"):
         generate(4, out, scenes=scenes, workers=1, seed=3, config=small_config(), progress=False)
+    (scenes / "scene0" / "color.png").write_bytes(color)
+    # Another depth image of the same size is seen too.
+    depth = np.load(scenes / "scene1" / "depth.npy")
+    depth[depth.shape[0] // 2, depth.shape[1] // 2] += 0.01
+    np.save(scenes / "scene1" / "depth.npy", depth)
+    with pytest.raises(UserError, match=r"scene rgbd/scene1 changed since"):
+        generate(4, out, scenes=scenes, workers=1, seed=3, config=small_config(), progress=False)
+    assert shard_digests(out) == before
 
 
 def test_a_hand_asset_file_changed_since_is_refused_and_a_relative_spelling_of_before_resumes(tmp_path, monkeypatch):
