@@ -374,3 +374,15 @@ def test_ctrl_c_saves_a_checkpoint_that_resume_continues(data, tmp_path):
     state = json.loads((run / "checkpoints" / "last" / "training_state" / "training_step.json").read_text())
     assert state["step"] == step
     assert T.resume(run, steps=step + 2, progress=False)["steps"] == step + 2
+
+
+def test_a_checkpoint_config_with_a_bad_shape_names_the_file(tmp_path):
+    """eval-intent or predict on a damaged config.json said only "d_model must be ..."."""
+    from trainer.intent.configuration_intent import MODEL_TYPE, IntentConfig
+    path = tmp_path / "config.json"
+    path.write_text(json.dumps({"model_type": MODEL_TYPE, "d_model": 0}))
+    with pytest.raises(UserError, match=rf"^{path}: d_model must be a whole number >= 1, got 0$"):
+        IntentConfig.load(path)
+    with pytest.raises(UserError, match=r"^mlp_ratio must be a number above 0, got 1000"):   # not OverflowError
+        IntentConfig(mlp_ratio=10 ** 400)
+    assert IntentConfig(ray_samples=(0.0, 0.05)).ray_samples == (0.0, 0.05)   # the fingertip itself is a point

@@ -49,7 +49,11 @@ class IntentConfig:
         if self.backbone not in BACKBONES:
             raise UserError(f"backbone {self.backbone!r}: known backbones are {', '.join(BACKBONES)}")
         whole = lambda v: isinstance(v, int) and not isinstance(v, bool)   # noqa: E731
-        number = lambda v: isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)  # noqa: E731
+        def number(v) -> bool:
+            try:
+                return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+            except OverflowError:   # an int past a float's range
+                return False
         for name in ("d_model", "n_layers", "n_heads", "gesture_hidden", "max_keyframes", "max_targets", "max_answer"):
             v = getattr(self, name)
             if not whole(v) or v < (3 if name == "max_answer" else 1):
@@ -61,8 +65,8 @@ class IntentConfig:
                 and all(whole(c) and c >= 1 for c in self.cnn_channels)):
             raise UserError(f"cnn_channels must be a list of whole numbers >= 1 (one per CNN stage), "
                             f"got {self.cnn_channels!r}")
-        if not (isinstance(self.ray_samples, tuple) and all(number(r) and r > 0 for r in self.ray_samples)):
-            raise UserError(f"ray_samples must be a list of distances in metres above 0 (or [] for none), "
+        if not (isinstance(self.ray_samples, tuple) and all(number(r) and r >= 0 for r in self.ray_samples)):
+            raise UserError(f"ray_samples must be a list of distances in metres >= 0 (or [] for none), "
                             f"got {self.ray_samples!r}")
         for name, ok, what in (("mlp_ratio", lambda v: v > 0, "above 0"), ("dropout", lambda v: 0 <= v < 1, "in [0, 1)"),
                                ("depth_loss", lambda v: v >= 0, ">= 0")):
@@ -91,7 +95,10 @@ class IntentConfig:
             raise UserError(f"{where}: a {d.get('model_type') or 'unknown'!s} model, not a {MODEL_TYPE} checkpoint")
         names = {f.name for f in dataclasses.fields(cls)}
         kw = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items() if k in names}
-        return cls(**kw)
+        try:
+            return cls(**kw)
+        except UserError as e:
+            raise UserError(f"{where}: {e}") from None
 
     @classmethod
     def load(cls, path: str | Path) -> "IntentConfig":
