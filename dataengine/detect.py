@@ -94,11 +94,12 @@ class GroundingDino:
         self.where = show_path(path)
         self.box_threshold, self.text_threshold, self.nms_iou = box_threshold, text_threshold, nms_iou
         try:
-            model_type = json.loads((path / "config.json").read_text()).get("model_type")
+            model_type = json.loads((path / "config.json").read_text()).get("model_type", "")
         except (OSError, ValueError, AttributeError):
             model_type = None
         if model_type != "grounding-dino":
-            found = f"its config.json has model_type {model_type!r}" if model_type else "no readable config.json"
+            found = ("no readable config.json" if model_type is None else "its config.json names no model_type"
+                     if not model_type else f"its config.json has model_type {model_type!r}")
             raise UserError(f"{self.where}: not a GroundingDINO model folder ({found})")
         try:
             import torch

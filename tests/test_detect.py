@@ -384,6 +384,10 @@ def test_a_folder_that_is_not_a_groundingdino_model_is_one_line_for_the_whole_ru
     assert result.stderr.replace(str(tmp_path) + "/", "").strip() == (
         "error: bert: not a GroundingDINO model folder (its config.json has model_type 'bert')")
     assert not (scenes / ".detect").exists()
+    (weights / "config.json").write_text("{}")   # readable, but no model's: not "no readable config.json"
+    result = run_cli("detect", "--scenes", scenes, "--method", "gdino", "--weights", weights, "--quiet")
+    assert result.stderr.replace(str(tmp_path) + "/", "").strip() == (
+        "error: bert: not a GroundingDINO model folder (its config.json names no model_type)")
 
 
 def test_an_unwritable_detect_output_is_one_line_before_any_work(tmp_path):

@@ -192,6 +192,8 @@ def test_bad_input_gives_one_line_and_a_nonzero_exit(case, expect, data, tmp_pat
     elif case == "a shard, not a folder":
         args[args.index("--data") + 1] = str(shard)
     assert expect in one_error(CliRunner().invoke(cli.gestrain, args))
+    if case == "corrupt shard":   # the keyframe cache it was building is not left half-made
+        assert not list((d / ".cache").glob("*.partial")), list((d / ".cache").iterdir())
 
 
 @pytest.mark.parametrize("args,expect", [

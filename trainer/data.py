@@ -12,6 +12,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import shutil
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
@@ -125,6 +126,15 @@ def _build(root: Path, manifest: dict, folder: Path, input_size, workers: int, p
             for sh in manifest["shards"] for a in range(0, len(sh["samples"]), 64)]
     tmp = folder.with_name(folder.name + ".partial")
     tmp.mkdir(parents=True, exist_ok=True)
+    try:
+        _fill(tmp, jobs, input_size, workers, progress)
+    except BaseException:         # a damaged shard, Ctrl-C: no half-built cache is left behind
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    os.replace(tmp, folder)
+
+
+def _fill(tmp: Path, jobs: list, input_size, workers: int, progress: bool) -> None:
     records, frames = [], 0
     with progress_bar("samples", enabled=progress) as bar, open(tmp / "images.u8", "wb") as f, \
             open(tmp / "depth.f16", "wb") as fd:
@@ -139,7 +149,6 @@ def _build(root: Path, manifest: dict, folder: Path, input_size, workers: int, p
                 bar.advance(task, len(recs))
     (tmp / "records.json").write_text(json.dumps({"version": CACHE_VERSION, "input_size": list(input_size),
                                                   "frames": frames, "records": records}))
-    os.replace(tmp, folder)
 
 
 def answer_targets(record: dict) -> list[AnswerTarget]:
