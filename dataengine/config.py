@@ -124,6 +124,12 @@ class GenConfig:
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
 
+    @classmethod
+    def from_dict(cls, d: dict, where: str = "config") -> "GenConfig":
+        """The config a `to_dict` (a manifest's "config") holds: defaults for what it leaves out,
+        each value checked as a config file's is (not `validate`: its asset may be elsewhere)."""
+        return _merge(cls(), d, where)
+
     def hash(self) -> str:
         d = self.to_dict()
         # Settings added after datasets were made leave the hash as it was while at their default,

@@ -370,6 +370,7 @@ class _Run:
                 raise UserError(f"{self.out}: holds a dataset made with a different {what} "
                                 f"({m.get(key)} there, {self.identity[key]} now{changed}); use a new --out "
                                 "to start another")
+        m["config"] = self.cfg.to_dict()   # the same settings (the hash says so), each one spelt out
         before = m.get("scene_digests")   # written since 2026-12-17; older datasets resume as before
         if isinstance(before, dict):
             changed = sorted(k for k in before if before[k] != self.digests.get(k))

@@ -179,12 +179,29 @@ def check(path: str | Path, progress: bool = False) -> list[str]:
                 problems.append(f"{p}: the manifest's {split} split says {said}, its shards add up to {found}")
         if manifest.get("complete") is False:
             problems.append(f"{p}: incomplete: {INCOMPLETE}")
+        problems += _check_config(p, manifest)
         both = scenes_by_split.get("train", set()) & scenes_by_split.get("val", set())
         if both:
             problems.append(f"{p}: scenes in both train and val: {sorted(both)[:5]}")
     else:
         problems += _check_shard(p, None, {})
     return problems
+
+
+def _check_config(p: Path, manifest: dict) -> list[str]:
+    """The manifest's config must be settings and give the manifest's config hash (what a resumed
+    run compares): an edited one says what the dataset was made with untruly."""
+    if "config" not in manifest:
+        return [f"{p}: the manifest holds no config (the settings the dataset was made with)"]
+    from dataengine.config import GenConfig
+    try:
+        cfg = GenConfig.from_dict(manifest["config"])
+    except UserError as e:
+        return [f"{p / 'manifest.json'}: {e}"]
+    if cfg.hash() != manifest["config_hash"]:
+        return [f"{p / 'manifest.json'}: its config gives config hash {cfg.hash()}, not its {manifest['config_hash']} "
+                "(edited since the dataset was made?)"]
+    return []
 
 
 def _some(indices: set, k: int = 5) -> str:

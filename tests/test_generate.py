@@ -3,6 +3,7 @@ import hashlib
 import io
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -223,6 +224,23 @@ def test_rerun_continues_to_n_without_duplicates(scenes, tmp_path):
     assert len(indices) == len(set(indices)) == 8
     ds.close()
     assert check(out) == []
+
+
+def test_check_finds_an_edited_or_missing_config_in_the_manifest(dataset, tmp_path):
+    """jitter: "abc" in the manifest's config, or no config at all, passed --check."""
+    import shutil
+    out = tmp_path / "copy"
+    shutil.copytree(dataset[0], out)
+    path = out / "manifest.json"
+    m = json.loads(path.read_text())
+    for config, said in (({**m["config"], "target": {**m["config"]["target"], "jitter": "abc"}},
+                          r"manifest.json: config: target.jitter: expected a finite number, got .abc."),
+                         ({**m["config"], "target": {**m["config"]["target"], "jitter": 0.1}},
+                          r"manifest.json: its config gives config hash \w+, not its \w+ \(edited since"),
+                         (None, r"the manifest holds no config")):
+        path.write_text(json.dumps({**m, "config": config} if config else {k: v for k, v in m.items() if k != "config"}))
+        problems = check(out)
+        assert len(problems) == 1 and re.search(said, problems[0]), problems
 
 
 def test_the_api_takes_a_config_path_and_names_a_wrong_split(scenes, dataset, tmp_path):
