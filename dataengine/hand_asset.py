@@ -143,6 +143,8 @@ def _hand(path: Path, gltf: dict, buffers: list[bytes]) -> HandAsset:
         ibm = _accessor(gltf, buffers, skin["inverseBindMatrices"]).reshape(-1, 4, 4).transpose(0, 2, 1)
     else:  # glTF: absent means identity
         ibm = np.tile(np.eye(4), (len(names), 1, 1))
+    if not np.isfinite(ibm).all():
+        raise UserError(f"{path}: the skin's inverseBindMatrices hold values that are not numbers")
     bind = np.zeros((len(LM.WEBXR_JOINTS), 4, 4))
     for j, c in enumerate(column):
         if c >= 0:
@@ -161,6 +163,12 @@ def _hand(path: Path, gltf: dict, buffers: list[bytes]) -> HandAsset:
         pos = _accessor(gltf, buffers, attrs["POSITION"])
         idx = (_accessor(gltf, buffers, prim["indices"]).reshape(-1, 3).astype(np.int64) if "indices" in prim
                else np.arange(len(pos)).reshape(-1, 3))
+        if not np.isfinite(pos).all():
+            raise UserError(f"{path}: mesh {mesh_index} has {int((~np.isfinite(pos)).any(axis=1).sum())} vertex "
+                            "position(s) that are not numbers")
+        if idx.size and (idx.min() < 0 or idx.max() >= len(pos)):
+            raise UserError(f"{path}: mesh {mesh_index} has a triangle index {int(idx.max())} past its "
+                            f"{len(pos)} vertices")
         w = np.zeros((len(pos), len(LM.WEBXR_JOINTS)))
         for n in (0, 1):  # up to eight influences per vertex
             if f"JOINTS_{n}" in attrs:
@@ -182,6 +190,8 @@ def _hand(path: Path, gltf: dict, buffers: list[bytes]) -> HandAsset:
     mesh = trimesh.Trimesh(np.concatenate(vertices), np.concatenate(faces), process=False)
     world = _node_world(path, gltf)
     rest = np.array([world[skin["joints"][names.index(n)]] for n in LM.WEBXR_JOINTS])
+    if not np.isfinite(rest).all():
+        raise UserError(f"{path}: the joints' node transforms hold values that are not numbers")
     return HandAsset(path, mesh, (w / total).astype(np.float32), bind, rest)
 
 
@@ -219,6 +229,9 @@ def _node_world(path: Path, gltf: dict) -> np.ndarray:
     return world
 
 
+HAND_LENGTH = (0.10, 0.30)   # metres, wrist to middle fingertip (adults are about 17-21 cm)
+
+
 def _check_bones(path: Path, bind: np.ndarray) -> None:
     """Refuse a bind pose that is no hand: a bone of no length (all joints at one point when the
     inverse bind matrices are missing), or a phalanx off its parent's -Z, the WebXR bone direction,
@@ -243,6 +256,22 @@ def _check_bones(path: Path, bind: np.ndarray) -> None:
         if not along > np.cos(np.radians(45)):
             raise UserError(f"{path}: {J[j]} lies {np.degrees(np.arccos(np.clip(along, -1, 1))):.0f} degrees off "
                             f"{J[parent]}'s -Z (the WebXR bone direction): are joint names swapped?")
+    at = {n: bind[J.index(n), :3, 3] for n in J}
+    # A human hand: wrist to middle fingertip 10-30 cm (children to large adults); else the units
+    # or the armature's scale are off, and no gesture could be placed with it.
+    length = float(np.linalg.norm(at["middle-finger-tip"] - at["wrist"]))
+    if not HAND_LENGTH[0] <= length <= HAND_LENGTH[1]:
+        raise UserError(f"{path}: the hand is {100 * length:.3g} cm from wrist to middle fingertip, not a human "
+                        f"hand's {100 * HAND_LENGTH[0]:.0f}-{100 * HAND_LENGTH[1]:.0f} cm (units not metres, or an "
+                        "armature scale left unapplied?)")
+    # The knuckles lie in the order index, middle, ring, pinky away from the thumb: fingers whose
+    # names were swapped (whole chains, so every bone still points along its parent) do not.
+    fingers = ("index", "middle", "ring", "pinky")
+    away = [float(np.linalg.norm(at[f"{f}-finger-phalanx-proximal"] - at["thumb-phalanx-proximal"])) for f in fingers]
+    if not all(a < b for a, b in zip(away, away[1:])):
+        order = " ".join(f for _, f in sorted(zip(away, fingers)))
+        raise UserError(f"{path}: the knuckles lie in the order {order} away from the thumb, not index middle "
+                        "ring pinky: are the fingers' joint names swapped?")
 
 
 def describe(asset: HandAsset) -> str:

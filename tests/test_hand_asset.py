@@ -147,6 +147,72 @@ def test_a_skeleton_that_is_no_hand_is_one_line(tmp_path, edit, reason):
     assert result.exit_code == 2 and line.startswith(f"error: {path}: ") and reason in line, line
 
 
+def glb_with_data(tmp_path, accessor_of, edit, json_edit=None) -> str:
+    """A copy of the right hand with the float data of one accessor (`accessor_of(gltf)` gives
+    its index) changed in place by `edit(array)`, and optionally its JSON by `json_edit`."""
+    data = bytearray(shared_path("hands", "webxr_generic_hand", "right.glb").read_bytes())
+    (n,) = struct.unpack_from("<I", data, 12)
+    gltf = json.loads(data[20:20 + n])
+    acc = gltf["accessors"][accessor_of(gltf)]
+    view = gltf["bufferViews"][acc["bufferView"]]
+    width = {"SCALAR": 1, "VEC3": 3, "VEC4": 4, "MAT4": 16}[acc["type"]]
+    start = 20 + n + 8 + view.get("byteOffset", 0) + acc.get("byteOffset", 0)
+    values = np.frombuffer(bytes(data[start:start + 4 * width * acc["count"]]), "<f4").reshape(acc["count"], width).copy()
+    edit(values)
+    data[start:start + values.nbytes] = values.astype("<f4").tobytes()
+    if json_edit is not None:
+        json_edit(gltf)
+        text = json.dumps(gltf, separators=(",", ":")).encode()
+        assert len(text) <= n
+        data[20:20 + n] = text + b" " * (n - len(text))
+    path = tmp_path / "edited.glb"
+    path.write_bytes(bytes(data))
+    return str(path)
+
+
+def positions(gltf):
+    return gltf["meshes"][0]["primitives"][0]["attributes"]["POSITION"]
+
+
+def bind_matrices(gltf):
+    return gltf["skins"][0]["inverseBindMatrices"]
+
+
+def swap_fingers(a, b):
+    def edit(gltf):
+        for j in ("metacarpal", "phalanx-proximal", "phalanx-intermediate", "phalanx-distal", "tip"):
+            swap_names(f"{a}-finger-{j}", f"{b}-finger-{j}")(gltf)
+    return edit
+
+
+def fewer_vertices(gltf):
+    gltf["accessors"][positions(gltf)]["count"] -= 500
+
+
+def test_a_hand_generate_could_not_use_or_would_label_wrongly_is_one_line(tmp_path):
+    """Each passed `hand-asset` and then, in generate, raised a traceback (triangles past the
+    vertices, a NaN vertex), labelled the pinky as the index (whole fingers' names swapped: every
+    bone still points along its parent), or drew 500 poses and blamed the scenes (a 17 m hand)."""
+    def nan_vertex(v):
+        v[0, 0] = np.nan
+
+    def bigger(m):        # inverse bind translations x100: the bind pose 100 times the size
+        m[:, 12:15] *= 100
+    cases = [(lambda: glb_with_data(tmp_path, positions, nan_vertex),
+              "mesh 0 has 1 vertex position(s) that are not numbers"),
+             (lambda: glb_with_data(tmp_path, positions, lambda v: None, fewer_vertices), "has a triangle index"),
+             (lambda: glb_with(tmp_path, swap_fingers("index", "pinky")),
+              "the knuckles lie in the order pinky middle ring index away from the thumb, not index middle ring "
+              "pinky: are the fingers' joint names swapped?"),
+             (lambda: glb_with_data(tmp_path, bind_matrices, bigger),
+              "cm from wrist to middle fingertip, not a human hand's")]
+    for make, reason in cases:
+        path = make()
+        result = runner.invoke(gesdata, ["hand-asset", path])
+        line = one_error_line(result)
+        assert result.exit_code == 2 and line.startswith(f"error: {path}: ") and reason in line, line
+
+
 def test_bind_matrices_with_a_scale_are_said_to_be_so_not_swapped_joints():
     """An armature exported at scale 0.01 (FBX to glTF): its joint frames are no rotations, which
     the bone-direction check read as 'lies 89 degrees off: are joint names swapped?'."""
