@@ -281,6 +281,9 @@ def keypoints(
     from dataengine.keypoints import IMAGE_SUFFIXES, keypoints_from_path
     if out.is_dir():       # before MediaPipe spends its time on the video, not after
         raise UserError(f"{out}: is a folder; give a file name for the keypoints (.json)")
+    if out.suffix.lower() != ".json":   # never the video, an image or a frame of the folder read
+        raise UserError(f"{out}: give a file name ending in .json for the keypoints, not "
+                        f"{out.suffix or 'no extension'}")
     if out.parent.is_dir():
         writable_folder(out.parent, "cannot write the keypoints here")
     track = keypoints_from_path(source, static=static, fps=fps, zoom=not no_zoom, refine=refine, views=views)

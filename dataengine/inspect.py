@@ -10,7 +10,7 @@ import cv2
 import jsonschema
 import numpy as np
 
-from dataengine.errors import UserError
+from dataengine.errors import UserError, writable_folder
 from dataengine.geometry import angle_between, project
 from dataengine.shards import Dataset, Sample, ShardReader, label_schema, read_manifest, split_totals
 from schemas import landmarks as LM
@@ -333,6 +333,12 @@ def image_path(out: str | Path) -> Path:
         raise UserError(f"{out}: is a folder; give an image file name (.png)")
     if out.suffix.lower() not in IMAGE_SUFFIXES:
         raise UserError(f"{out}: give an image file name ending in .png (or .jpg), not {out.suffix or 'no extension'}")
+    folder = out.parent    # the nearest folder that exists must take a file (nothing is made yet)
+    while not folder.exists() and folder != folder.parent:
+        folder = folder.parent
+    if not folder.is_dir():
+        raise UserError(f"{out}: cannot write the picture there: {folder} is a file, not a folder")
+    writable_folder(folder, f"cannot write {out.name} here")
     return out
 
 

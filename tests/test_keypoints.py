@@ -459,3 +459,29 @@ def test_an_output_that_is_a_folder_is_refused_before_mediapipe_runs(tmp_path, m
     result = runner.invoke(gesdata, ["keypoints", str(tmp_path / "a.png"), "--out", str(tmp_path / "kp")])
     assert result.exit_code == 2 and not ran
     assert one_error_line(result) == f"error: {tmp_path / 'kp'}: is a folder; give a file name for the keypoints (.json)"
+
+
+def test_an_output_that_is_not_json_is_refused_so_the_source_is_never_overwritten(tmp_path, monkeypatch):
+    """--out equal to the video (or to a frame of the folder read) replaced it with the keypoints."""
+    import dataengine.keypoints as keypoints
+    ran = []
+    monkeypatch.setattr(keypoints, "keypoints_from_path", lambda *a, **k: ran.append(1))
+    image = tmp_path / "a.png"
+    cv2.imwrite(str(image), np.zeros((20, 20, 3), np.uint8))
+    before = image.read_bytes()
+    result = runner.invoke(gesdata, ["keypoints", str(image), "--out", str(image)])
+    assert result.exit_code == 2 and not ran and image.read_bytes() == before
+    assert one_error_line(result) == f"error: {image}: give a file name ending in .json for the keypoints, not .png"
+
+
+def test_a_sheet_that_cannot_be_written_is_refused_before_mediapipe_runs(tmp_path, monkeypatch):
+    """realism --sheet under a file, or in a folder it cannot write, failed after the whole pass."""
+    import dataengine.realism as realism
+    ran = []
+    monkeypatch.setattr(realism, "realism_score", lambda *a, **k: ran.append(1))
+    (tmp_path / "kp.json").write_text("{}")
+    sheet = tmp_path / "kp.json" / "deeper" / "worst.png"
+    result = runner.invoke(gesdata, ["realism", str(tmp_path), "--sheet", str(sheet)])
+    assert result.exit_code == 2 and not ran
+    assert one_error_line(result) == (f"error: {sheet}: cannot write the picture there: {tmp_path / 'kp.json'} is a "
+                                      "file, not a folder")
