@@ -468,13 +468,18 @@ def _video(path: Path) -> tuple[Iterator[np.ndarray | None], float, bool]:
                         k, lost = k + 1, lost + 1
                     yield f.to_ndarray(format="rgb24")
                     k += 1
-            while k < len(times):
+            # A file cut short lacks the last packets, which its container's index still counts
+            # (an mp4 written with the index first): those frames are lost too, not absent.
+            listed = max(len(times), stream.frames or 0)
+            while k < listed:
                 yield None
                 k, lost = k + 1, lost + 1
         if bad or lost:   # once, though `gesdata keyframes` reads a video twice (keypoints, image motion)
             from dataengine.scenes import warn_once
-            warn_once(f"{path}: {bad} damaged packet(s), {lost} frame(s) lost; those count as frames without "
-                      "a hand, in their place")
+            short = (f" (cut short? its container lists {listed} frames, {len(times)} are in the file)"
+                     if listed > len(times) else "")
+            warn_once(f"{path}: {bad} damaged packet(s), {lost} frame(s) lost{short}; those count as frames "
+                      "without a hand, in their place")
     return frames(), fps, True
 
 

@@ -372,6 +372,27 @@ def test_frames_lost_from_a_video_keep_the_later_frames_in_their_place(tmp_path,
     assert "5 frame(s) lost; those count as frames without a hand, in their place" in caplog.text
 
 
+def test_a_video_cut_short_keeps_its_listed_frames_and_says_it_was_cut(tmp_path, caplog):
+    """An mp4 with its index first, cut at half: its last 20 frames were dropped without a word
+    (a track of 20 frames, '0 frame(s) lost')."""
+    path = tmp_path / "cut.mp4"
+    with av.open(str(path), "w", options={"movflags": "faststart"}) as c:
+        s = c.add_stream("libx264", rate=30)
+        s.height, s.width, s.pix_fmt = 32, 32, "yuv420p"
+        s.codec_context.gop_size = 1
+        for k in range(40):
+            for pkt in s.encode(av.VideoFrame.from_ndarray(np.full((32, 32, 3), 5 * k, np.uint8), format="rgb24")):
+                c.mux(pkt)
+        for pkt in s.encode():
+            c.mux(pkt)
+    with av.open(str(path)) as c:     # cut right after frame 19's packet
+        end = max(p.pos + p.size for p in c.demux(c.streams.video[0]) if p.size and p.pts // 512 < 20)
+    path.write_bytes(path.read_bytes()[:end])
+    frames = list(read_frames(path)[0])
+    assert len(frames) == 40 and [k for k, f in enumerate(frames) if f is None] == list(range(20, 40))
+    assert "20 frame(s) lost (cut short? its container lists 40 frames, 20 are in the file)" in caplog.text
+
+
 def test_a_variable_rate_video_keeps_every_frame_and_no_gap(tmp_path, caplog):
     """Frames 1/30, 1/24 and 1/20 s apart (a phone in low light): as many frames as were written,
     none counted lost (placed at a guessed fixed rate, 150 frames read as 758, 608 of them None)."""
