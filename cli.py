@@ -336,6 +336,10 @@ def keyframes(
         return
     if source is None:
         raise UserError("give keypoints (.json) or a video to select keyframes from, or --eval DATASET")
+    only_eval = [flag for flag, given in (("--keypoints", keypoint_source != "gt"), ("--max-samples", max_samples))
+                 if given]
+    if only_eval:
+        raise UserError(f"{' and '.join(only_eval)} go with --eval DATASET; {source} is read as it is")
     from dataengine.keypoints import KeypointTrack, check_fps, keypoints_from_path, read_frames
     check_fps(fps)
     is_track = source.suffix.lower() == ".json"

@@ -105,6 +105,8 @@ class KeypointTrack:
             d = json.loads(path.read_text())
             if d.get("format") != FILE_FORMAT:
                 raise ValueError(f"format is {d.get('format')!r}, not {FILE_FORMAT!r}")
+            if d.get("version") != 1:   # what to_dict writes; another is a file this code cannot read
+                raise ValueError(f"version {d.get('version')!r}, not 1 (written by another gesdata?)")
             F = d["frames"]
             if not isinstance(F, int) or isinstance(F, bool) or F < 0:
                 raise ValueError(f"frames is {F!r}, not a count")
@@ -126,11 +128,12 @@ class KeypointTrack:
                 for key, out, shape in (("pixels", px, (LM.COUNT, 2)), ("rel_z", z, (LM.COUNT,))):
                     if d[key][k] is None:
                         continue
-                    row = np.asarray(d[key][k], np.float32)
+                    with np.errstate(over="ignore"):     # 1e300 becomes inf, refused below
+                        row = np.asarray(d[key][k], np.float32)
                     if row.shape != shape:
                         raise ValueError(f"frame {k}'s {key} has shape {list(row.shape)}, not {list(shape)} "
                                          f"({LM.COUNT} landmarks)")
-                    if key == "pixels" and d["detected"][k] and not np.isfinite(row).all():
+                    if key == "pixels" and d["detected"][k] and not np.isfinite(row).all():   # NaN, 1e300
                         raise ValueError(f"frame {k} is marked detected but its pixels are not all numbers")
                     out[k] = row
             return cls(px, z, np.array(d["detected"], bool), np.array(d["handedness"]),
@@ -420,8 +423,9 @@ def _images(files: list[Path]) -> Iterator[np.ndarray | None]:
     first = None
     for f in files:
         img = cv2.imread(str(f), cv2.IMREAD_COLOR)
-        if img is None:
-            log.warning(f"{f}: not a readable image; counted as a frame without a hand")
+        if img is None:   # once, though `gesdata keyframes` reads a folder twice (keypoints, image motion)
+            from dataengine.scenes import warn_once
+            warn_once(f"{f}: not a readable image; counted as a frame without a hand")
             yield None
             continue
         first = first or (f, img.shape)

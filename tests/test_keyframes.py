@@ -237,6 +237,15 @@ def test_keyframes_of_a_keypoints_file_and_a_hand_that_never_pauses(tmp_path):
                                       f"(no keyframe in {len(track)} frame(s))")
 
 
+def test_eval_flags_without_eval_are_refused_not_ignored(tmp_path):
+    track, _ = gesture_track(**THREE)
+    track.save(tmp_path / "kp.json")
+    result = runner.invoke(gesdata, ["keyframes", str(tmp_path / "kp.json"), "--keypoints", "mediapipe",
+                                     "--max-samples", "3"])
+    assert result.exit_code == 2 and one_error_line(result) == (
+        f"error: --keypoints and --max-samples go with --eval DATASET; {tmp_path / 'kp.json'} is read as it is")
+
+
 def test_a_keypoints_file_with_no_hand_says_so_not_that_the_hand_never_pauses(tmp_path):
     track, _ = gesture_track(**THREE)
     d = track.to_dict()
@@ -255,7 +264,9 @@ def test_a_keypoints_file_with_no_hand_says_so_not_that_the_hand_never_pauses(tm
     # one landmark was spread over all 21, a NaN read as a hand: another answer, exit 0
     (lambda d: d["pixels"].__setitem__(3, [[1, 2]]), "frame 3's pixels has shape [1, 2], not [21, 2] (21 landmarks)"),
     (lambda d: d["pixels"][3][0].__setitem__(0, float("nan")), "frame 3 is marked detected but its pixels are not all numbers"),
-    (lambda d: d.update(width=-1), "width is -1, not a size in pixels")])
+    (lambda d: d.update(width=-1), "width is -1, not a size in pixels"),
+    (lambda d: d.update(version=99), "version 99, not 1 (written by another gesdata?)"),
+    (lambda d: d["pixels"][3][0].__setitem__(0, 1e300), "frame 3 is marked detected but its pixels are not all numbers")])
 def test_a_keypoints_file_whose_detections_are_not_booleans_with_pixels_is_one_line(tmp_path, edit, reason):
     """"detected": ["no", ...] was read as a hand on every frame."""
     track, _ = gesture_track(**THREE)
