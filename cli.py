@@ -336,7 +336,7 @@ def keyframes(
         return
     if source is None:
         raise UserError("give keypoints (.json) or a video to select keyframes from, or --eval DATASET")
-    only_eval = [flag for flag, given in (("--keypoints", keypoint_source != "gt"), ("--max-samples", max_samples))
+    only_eval = [flag for flag, given in (("--keypoints", keypoint_source != "gt"), ("--max-samples", max_samples is not None))
                  if given]
     if only_eval:
         raise UserError(f"{' and '.join(only_eval)} go with --eval DATASET; {source} is read as it is")

@@ -473,8 +473,12 @@ def _video(path: Path) -> tuple[Iterator[np.ndarray | None], float, bool]:
                     yield f.to_ndarray(format="rgb24")
                     k += 1
             # A file cut short lacks the last packets, which its container's index still counts
-            # (an mp4 written with the index first): those frames are lost too, not absent.
-            listed = max(len(times), stream.frames or 0)
+            # (an mp4 written with the index first): those frames are lost too, not absent. Not
+            # past the stream's duration, which an edit list (a trim without re-encoding) shortens
+            # while the index keeps counting every sample.
+            listed = len(times)
+            if stream.frames and stream.duration and stream.time_base:
+                listed = max(listed, min(stream.frames, round(float(stream.duration * stream.time_base) * fps)))
             while k < listed:
                 yield None
                 k, lost = k + 1, lost + 1

@@ -393,6 +393,33 @@ def test_a_video_cut_short_keeps_its_listed_frames_and_says_it_was_cut(tmp_path,
     assert "20 frame(s) lost (cut short? its container lists 40 frames, 20 are in the file)" in caplog.text
 
 
+def test_a_video_trimmed_by_an_edit_list_is_not_taken_for_one_cut_short(tmp_path, caplog):
+    """A trim without re-encoding (an mp4 edit list: 1 s from 1 s of 2 s) plays 30 frames while
+    the index counts 60 samples: the container's count alone padded 30 frames that do not exist."""
+    import struct
+    path = tmp_path / "trimmed.mp4"
+    with av.open(str(path), "w") as c:
+        s = c.add_stream("libx264", rate=30)
+        s.height, s.width, s.pix_fmt = 64, 64, "yuv420p"
+        s.options = {"bf": "3", "g": "30"}     # B-frames: libx264's delay gives the file an edit list
+        for k in range(60):
+            for pkt in s.encode(av.VideoFrame.from_ndarray(np.full((64, 64, 3), 4 * k, np.uint8), format="rgb24")):
+                c.mux(pkt)
+        for pkt in s.encode():
+            c.mux(pkt)
+    data = bytearray(path.read_bytes())
+    assert len(list(read_frames(path)[0])) == 60 and "lost" not in caplog.text
+    at = data.index(b"elst") - 4       # its one entry: duration (movie time), start (media time)
+    (shift,) = struct.unpack_from(">i", data, at + 20)
+    with av.open(str(path)) as c:
+        media = c.streams.video[0].time_base.denominator
+    struct.pack_into(">Ii", data, at + 16, 1000, shift + media)   # 1 s (mvhd's 1/1000 s) from 1 s
+    path.write_bytes(bytes(data))
+    frames = list(read_frames(path)[0])
+    assert 29 <= len(frames) <= 31 and all(f is not None for f in frames), len(frames)
+    assert "lost" not in caplog.text
+
+
 def test_a_variable_rate_video_keeps_every_frame_and_no_gap(tmp_path, caplog):
     """Frames 1/30, 1/24 and 1/20 s apart (a phone in low light): as many frames as were written,
     none counted lost (placed at a guessed fixed rate, 150 frames read as 758, 608 of them None)."""
