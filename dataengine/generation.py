@@ -273,28 +273,11 @@ def _scene_digests(sources: list) -> dict:
         if isinstance(r, SimSceneRef):
             continue
         h = hashlib.sha256()
-        for path in (r.boxes, r.color, r.depth, r.extra.get("mask")):
-            if not path:
-                h.update(b"-")
-                continue
-            p = Path(path)
-            h.update(_canonical(p) if p == Path(r.boxes or "") else _sampled(p))
-            h.update(b"\0")
+        for path, read in ((r.boxes, _canonical), (r.color, _sampled), (r.depth, _sampled),
+                           (r.extra.get("mask"), _sampled)):
+            h.update(read(Path(path)) + b"\0" if path else b"-")
         digests[r.scene_id] = h.hexdigest()[:12]
     return digests
-
-
-def _asset_digest(cfg: GenConfig) -> str | None:
-    """The content of the --hand-asset glTF (its JSON and buffers, external .bin files too): the
-    config names it by path, and a file replaced under the same name would mix two hands."""
-    if cfg.hand.asset is None:
-        return None
-    from dataengine.hand_asset import _read_gltf
-    gltf, buffers = _read_gltf(Path(cfg.hand.asset))
-    h = hashlib.sha256(json.dumps(gltf, sort_keys=True).encode())
-    for b in buffers:
-        h.update(b"\0" + bytes(b))
-    return h.hexdigest()[:16]
 
 
 def _as_started(cfg: GenConfig, before) -> GenConfig:
@@ -338,7 +321,8 @@ class _Run:
         self.writers: dict[str, ShardWriter] = {}
         self.open_first: dict[str, int] = {}
         self.digests = _scene_digests(sources)
-        self.asset_digest = _asset_digest(cfg)
+        from dataengine.hand_asset import content_digest
+        self.asset_digest = None if cfg.hand.asset is None else content_digest(cfg.hand.asset)
         self.identity = {"config_hash": cfg.hash(), "seed": seed, "scenes_hash": _sources_hash(sources),
                          "cameras_hash": _cameras_hash(sources),
                          "scenes": str(scenes_arg) if scenes_arg is not None else "builtin:sim",

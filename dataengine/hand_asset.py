@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import base64
 import binascii
+import hashlib
 import json
 import struct
 from dataclasses import dataclass
@@ -64,6 +65,16 @@ def load_hand_asset(path: str | Path) -> HandAsset:
         return _hand(path, gltf, buffers)
     except (KeyError, IndexError, TypeError, ValueError, AttributeError) as e:
         raise UserError(f"{path}: cannot read this glTF ({e!r})") from None
+
+
+def content_digest(path: str | Path) -> str:
+    """A digest of what the file's hand is made of: its glTF JSON and every buffer, external
+    `.bin` files too (a config names an asset by path; another file copied over it is another hand)."""
+    gltf, buffers = _read_gltf(Path(path))
+    h = hashlib.sha256(json.dumps(gltf, sort_keys=True).encode())
+    for b in buffers:
+        h.update(b"\0" + bytes(b))
+    return h.hexdigest()[:16]
 
 
 def _read_gltf(path: Path) -> tuple[dict, list[bytes]]:

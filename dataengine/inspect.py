@@ -197,9 +197,9 @@ def _check_config(p: Path, manifest: dict) -> list[str]:
     try:
         cfg = GenConfig.from_dict(manifest["config"])
     except UserError as e:
-        return [f"{p / 'manifest.json'}: {e}"]
+        return [f"{p / S.MANIFEST}: {e}"]
     if cfg.hash() != manifest["config_hash"]:
-        return [f"{p / 'manifest.json'}: its config gives config hash {cfg.hash()}, not its {manifest['config_hash']} "
+        return [f"{p / S.MANIFEST}: its config gives config hash {cfg.hash()}, not its {manifest['config_hash']} "
                 "(edited since the dataset was made?)"]
     return []
 
