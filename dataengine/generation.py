@@ -312,8 +312,7 @@ def _changed_settings(before, now: dict, most: int = 4) -> str:
     return "; changed: " + ", ".join(keys[:most]) + (f" and {len(keys) - most} more" if len(keys) > most else "")
 
 
-SAMPLER_WHAT = ("sampler (how samples are drawn from their seeds; the hand and the jitter have random streams "
-                "of their own since sampler 2)")
+SAMPLER_WHAT = "sampler (how samples are drawn from their seeds and what the hand is like; see schemas/shard.py)"
 
 
 def _refusal(out: Path, what: str, values: str) -> str:

@@ -42,10 +42,17 @@ FINGER_YAW = {"index": 0.06, "middle": 0.0, "ring": -0.06, "pinky": -0.13}
 # 10.6 px, curled tips 10.9-11.9 -> 9.6-10.1 px. A shorter index tip (x0.9) measured no better
 # (+0.16 +- 0.11 px); a 25 mm thumb phalanx a little better (-0.25 +- 0.13 px) but shorter than
 # adult thumbs, so not taken. On fresh seeds 7 and 8 the change holds: 9.52 -> 8.95, 9.18 -> 8.70 px.
+# The proximal phalanges of the middle and ring fingers x0.9 (42.3 and 39.6 mm, were 47 and 44;
+# adults' bones average about 44.6 and 41.4 mm): fitted as fixed offsets in the palm frame,
+# MediaPipe put the curled middle finger's PIP 4.7 mm nearer the wrist and 7.7 mm nearer the back
+# of the hand than ours, about a phalanx 9 mm shorter (371 keyframes, seed 32, fit on seed 31).
+# Rendered again at x0.9, on 300 fresh samples of seed 33: median landmark error 8.51 -> 7.89 px,
+# paired by keyframe -0.28 +- 0.16 px, middle PIP 8.7 -> 6.7 px, ring PIP 7.8 -> 6.0 px,
+# detection 93.1 -> 93.9 %. x0.85 measured the same (7.79 px; -0.05 +- 0.24 px against x0.9).
 PHALANX_LEN = {
     "index": (0.043, 0.025, 0.022),
-    "middle": (0.047, 0.029, 0.01955),
-    "ring": (0.044, 0.028, 0.0187),
+    "middle": (0.0423, 0.029, 0.01955),
+    "ring": (0.0396, 0.028, 0.0187),
     "pinky": (0.035, 0.020, 0.017),
     "thumb": (0.040, 0.02805, 0.028),  # metacarpal, proximal, distal
 }

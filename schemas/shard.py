@@ -26,7 +26,8 @@ READABLE_VERSIONS = ("1", "2")
 # How the engine draws a sample from its seed (a manifest's "sampler"; 1 where it has none): a
 # dataset is resumed only by the sampler that began it, else one dataset would hold samples of
 # two. 2: the hand and the targets' jitter draw from random streams of their own (2026-12-18).
-SAMPLER = 2
+# 3: the middle and ring fingers' proximal phalanges are 10 % shorter (2026-12-18).
+SAMPLER = 3
 PROFILE = "gesvla"
 
 VIDEO = "/camera/video"
