@@ -508,16 +508,22 @@ def _video(path: Path) -> tuple[Iterator[np.ndarray | None], float, bool]:
             # past the stream's duration, which an edit list (a trim without re-encoding) shortens
             # while the index keeps counting every sample.
             dropped = max(len(times) - k, 0) if not timed else 0   # silently, in a file counted as it comes
-            listed = len(times)
+            listed, claim = len(times), ""
             if stream.frames and stream.duration and stream.time_base:
                 listed = max(listed, min(stream.frames, round(float(stream.duration * stream.time_base) * fps)))
+                claim = f"its container lists {listed} frames"
+            elif times and stream.time_base and (lasts := _tagged_duration(stream)) is not None:
+                # Matroska and WebM count no frames, but keep the track's length, which a cut file keeps too.
+                gap = lasts - (float((times[-1] - times[0]) * stream.time_base) + 1 / fps)
+                if gap > 1.5 / fps:
+                    listed = len(times) + round(gap * fps)
+                    claim = f"its container says the video lasts {lasts:.2f} s (about {listed} frames)"
             while k < listed:
                 yield None
                 k, lost = k + 1, lost + 1
         if bad or lost:   # once, though `gesdata keyframes` reads a video twice (keypoints, image motion)
             from dataengine.scenes import warn_once
-            short = (f" (cut short? its container lists {listed} frames, {len(times)} are in the file)"
-                     if listed > len(times) else "")
+            short = f" (cut short? {claim}, {len(times)} are in the file)" if listed > len(times) else ""
             order = ""
             if not timed and bad:
                 order = ("; the file keeps no display times (decode order), so frames near a damaged packet may sit "
@@ -528,6 +534,18 @@ def _video(path: Path) -> tuple[Iterator[np.ndarray | None], float, bool]:
             warn_once(f"{path}: {bad} damaged packet(s), {lost} frame(s) lost{short}; those count as frames "
                       f"without a hand, in their place{order}")
     return frames(), fps, True
+
+
+def _tagged_duration(stream) -> float | None:
+    """A track's length in seconds from its DURATION tag ("HH:MM:SS.nnnnnnnnn", as FFmpeg writes
+    Matroska and WebM), or None where it has none or it does not read as one."""
+    tag = stream.metadata.get("DURATION") or stream.metadata.get("duration")
+    try:
+        h, m, sec = str(tag).split(":")
+        lasts = int(h) * 3600 + int(m) * 60 + float(sec)
+    except ValueError:
+        return None
+    return lasts if np.isfinite(lasts) and lasts > 0 else None
 
 
 def keypoints_from_path(path: str | Path, static: bool | None = None, fps: float | None = None, **options

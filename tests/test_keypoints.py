@@ -372,12 +372,10 @@ def test_frames_lost_from_a_video_keep_the_later_frames_in_their_place(tmp_path,
     assert "5 frame(s) lost; those count as frames without a hand, in their place" in caplog.text
 
 
-def test_a_video_cut_short_keeps_its_listed_frames_and_says_it_was_cut(tmp_path, caplog):
-    """An mp4 with its index first, cut at half: its last 20 frames were dropped without a word
-    (a track of 20 frames, '0 frame(s) lost')."""
-    path = tmp_path / "cut.mp4"
-    with av.open(str(path), "w", options={"movflags": "faststart"}) as c:
-        s = c.add_stream("libx264", rate=30)
+def intra_video(path, codec: str, **open_options):
+    """40 frames of grey levels 5k at 30 fps, every one a keyframe, 32x32."""
+    with av.open(str(path), "w", **open_options) as c:
+        s = c.add_stream(codec, rate=30)
         s.height, s.width, s.pix_fmt = 32, 32, "yuv420p"
         s.codec_context.gop_size = 1
         for k in range(40):
@@ -385,12 +383,33 @@ def test_a_video_cut_short_keeps_its_listed_frames_and_says_it_was_cut(tmp_path,
                 c.mux(pkt)
         for pkt in s.encode():
             c.mux(pkt)
+    return path
+
+
+def test_a_video_cut_short_keeps_its_listed_frames_and_says_it_was_cut(tmp_path, caplog):
+    """An mp4 with its index first, cut at half: its last 20 frames were dropped without a word
+    (a track of 20 frames, '0 frame(s) lost')."""
+    path = intra_video(tmp_path / "cut.mp4", "libx264", options={"movflags": "faststart"})
     with av.open(str(path)) as c:     # cut right after frame 19's packet
         end = max(p.pos + p.size for p in c.demux(c.streams.video[0]) if p.size and p.pts // 512 < 20)
     path.write_bytes(path.read_bytes()[:end])
     frames = list(read_frames(path)[0])
     assert len(frames) == 40 and [k for k, f in enumerate(frames) if f is None] == list(range(20, 40))
     assert "20 frame(s) lost (cut short? its container lists 40 frames, 20 are in the file)" in caplog.text
+
+
+def test_a_matroska_video_cut_short_keeps_its_tagged_length_and_says_it_was_cut(tmp_path, caplog):
+    """Matroska and WebM count no frames, so a WebM cut at half read as 20 frames and no warning;
+    the track's DURATION tag, which the cut file keeps, says 40."""
+    path = intra_video(tmp_path / "cut.webm", "libvpx")
+    assert len(list(read_frames(path)[0])) == 40 and "lost" not in caplog.text
+    with av.open(str(path)) as c:     # cut where frame 20's packet starts (a block's header comes before it)
+        end = min(p.pos for p in c.demux(c.streams.video[0]) if p.size and p.pts * p.time_base >= 20 / 30)
+    path.write_bytes(path.read_bytes()[:end])
+    frames = list(read_frames(path)[0])
+    assert len(frames) == 40 and [k for k, f in enumerate(frames) if f is None] == list(range(20, 40))
+    assert ("20 frame(s) lost (cut short? its container says the video lasts 1.33 s (about 40 frames), 20 are in "
+            "the file)") in caplog.text
 
 
 def b_frame_mp4(path, frames=60):
