@@ -49,6 +49,9 @@ FINGER_YAW = {"index": 0.06, "middle": 0.0, "ring": -0.06, "pinky": -0.13}
 # Rendered again at x0.9, on 300 fresh samples of seed 33: median landmark error 8.51 -> 7.89 px,
 # paired by keyframe -0.28 +- 0.16 px, middle PIP 8.7 -> 6.7 px, ring PIP 7.8 -> 6.0 px,
 # detection 93.1 -> 93.9 %. x0.85 measured the same (7.79 px; -0.05 +- 0.24 px against x0.9).
+# Their middle phalanges x0.9 too (as adults' bones average, with the pinky's) measured -0.54 +-
+# 0.30 px on seed 32 but only -0.21 +- 0.17 and -0.09 +- 0.16 px on fresh seeds 33 and 34, with
+# detection 1.0 and 0.5 points lower: not taken.
 PHALANX_LEN = {
     "index": (0.043, 0.025, 0.022),
     "middle": (0.0423, 0.029, 0.01955),
