@@ -52,7 +52,7 @@ bench: install
 # The hand-realism and keyframe figures (README "Hand pose"), from scratch on built-in scenes:
 # MediaPipe on the keyframes of 200 held-out samples (refined, then not, then read from six views),
 # then keyframe selection on 100 videos with the exact landmarks, MediaPipe with the frames, and
-# MediaPipe alone. About 10-14 minutes on 2 cores (9 min 16 s to 13 min 56 s in three runs on 2026-12-17).
+# MediaPipe alone. About 9-14 minutes on 2 cores (9 min 12 s to 13 min 56 s in four runs on 2026-12-17 and 18).
 REALISM_DIR ?= realism-out
 realism: handpose
 	rm -rf $(REALISM_DIR)/keyframes $(REALISM_DIR)/videos && mkdir -p $(REALISM_DIR)
