@@ -513,11 +513,14 @@ def _video(path: Path) -> tuple[Iterator[np.ndarray | None], float, bool]:
                 listed = max(listed, min(stream.frames, round(float(stream.duration * stream.time_base) * fps)))
                 claim = f"its container lists {listed} frames"
             elif times and stream.time_base and (lasts := _tagged_duration(stream)) is not None:
-                # Matroska and WebM count no frames, but keep the track's length, which a cut file keeps too.
-                gap = lasts - (float((times[-1] - times[0]) * stream.time_base) + 1 / fps)
+                # Matroska and WebM count no frames, but keep the track's length, which a cut file keeps
+                # too. FFmpeg writes it as the time the track ends (a track from 0.5 s of 2.5 s: 2.5 s);
+                # taken as that or as a length, whichever leaves less missing.
+                ends = float(times[-1] * stream.time_base) + 1 / fps
+                gap = lasts - max(ends, ends - float(times[0] * stream.time_base))
                 if gap > 1.5 / fps:
                     listed = len(times) + round(gap * fps)
-                    claim = f"its container says the video lasts {lasts:.2f} s (about {listed} frames)"
+                    claim = f"its container says the video runs to {lasts:.2f} s (about {listed} frames)"
             while k < listed:
                 yield None
                 k, lost = k + 1, lost + 1

@@ -372,14 +372,16 @@ def test_frames_lost_from_a_video_keep_the_later_frames_in_their_place(tmp_path,
     assert "5 frame(s) lost; those count as frames without a hand, in their place" in caplog.text
 
 
-def intra_video(path, codec: str, **open_options):
-    """40 frames of grey levels 5k at 30 fps, every one a keyframe, 32x32."""
+def intra_video(path, codec: str, start: int = 0, **open_options):
+    """40 frames of grey levels 5k at 30 fps from frame time `start`, every one a keyframe, 32x32."""
     with av.open(str(path), "w", **open_options) as c:
         s = c.add_stream(codec, rate=30)
         s.height, s.width, s.pix_fmt = 32, 32, "yuv420p"
         s.codec_context.gop_size = 1
         for k in range(40):
-            for pkt in s.encode(av.VideoFrame.from_ndarray(np.full((32, 32, 3), 5 * k, np.uint8), format="rgb24")):
+            frame = av.VideoFrame.from_ndarray(np.full((32, 32, 3), 5 * k, np.uint8), format="rgb24")
+            frame.pts, frame.time_base = start + k, Fraction(1, 30)
+            for pkt in s.encode(frame):
                 c.mux(pkt)
         for pkt in s.encode():
             c.mux(pkt)
@@ -401,6 +403,9 @@ def test_a_video_cut_short_keeps_its_listed_frames_and_says_it_was_cut(tmp_path,
 def test_a_matroska_video_cut_short_keeps_its_tagged_length_and_says_it_was_cut(tmp_path, caplog):
     """Matroska and WebM count no frames, so a WebM cut at half read as 20 frames and no warning;
     the track's DURATION tag, which the cut file keeps, says 40."""
+    # FFmpeg tags the time the track ends: one that starts at 0.5 s is not taken for one cut short.
+    late = intra_video(tmp_path / "late.webm", "libvpx", start=15)
+    assert len(list(read_frames(late)[0])) == 40 and "lost" not in caplog.text
     path = intra_video(tmp_path / "cut.webm", "libvpx")
     assert len(list(read_frames(path)[0])) == 40 and "lost" not in caplog.text
     with av.open(str(path)) as c:     # cut where frame 20's packet starts (a block's header comes before it)
@@ -408,7 +413,7 @@ def test_a_matroska_video_cut_short_keeps_its_tagged_length_and_says_it_was_cut(
     path.write_bytes(path.read_bytes()[:end])
     frames = list(read_frames(path)[0])
     assert len(frames) == 40 and [k for k, f in enumerate(frames) if f is None] == list(range(20, 40))
-    assert ("20 frame(s) lost (cut short? its container says the video lasts 1.33 s (about 40 frames), 20 are in "
+    assert ("20 frame(s) lost (cut short? its container says the video runs to 1.33 s (about 40 frames), 20 are in "
             "the file)") in caplog.text
 
 
