@@ -20,7 +20,6 @@ from __future__ import annotations
 import bisect
 import collections
 import json
-import logging
 import re
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
@@ -32,8 +31,6 @@ import numpy as np
 
 from dataengine.errors import UserError, quiet_native_stderr
 from schemas import landmarks as LM
-
-log = logging.getLogger("gesdata")
 
 FILE_FORMAT = "gesvla-keypoints"   # what `gesdata keypoints` writes
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
@@ -382,7 +379,7 @@ def read_frames(path: str | Path, fps: float | None = None) -> tuple[Iterator[np
 
     Returns (frames, fps, is_video): a folder is a video's frames at `fps` (default 30); a single
     image is not a video (its `fps` only fills the field); a video has its own rate, whatever
-    `fps` says. A frame that does not decode is yielded as None, so the rest of the video still
+    `fps` says, but for a raw stream (an .h264 file, `RAW_STREAMS`), which has none. A frame that does not decode is yielded as None, so the rest of the video still
     counts; a file that cannot be opened at all is a `UserError`.
     """
     check_fps(fps)
@@ -398,9 +395,16 @@ def read_frames(path: str | Path, fps: float | None = None) -> tuple[Iterator[np
         if cv2.imread(str(path)) is None:
             raise UserError(f"{path}: not a readable image")
         return _images([path]), fps or 30.0, False
-    frames, rate, _ = _video(path)
-    if fps is not None and fps != rate:
-        log.warning(f"{path}: a video plays at its own rate, {rate:g} fps (--fps is for frame folders and images)")
+    from dataengine.scenes import warn_once   # once, though `gesdata keyframes` reads a video twice
+    frames, rate, raw = _video(path)
+    if raw and fps is None:
+        warn_once(f"{path}: a raw {raw} stream keeps no timestamps: read at {rate:g} fps, the rate its header gives "
+                  f"or FFmpeg's default; give --fps if it was filmed at another")
+    elif raw:
+        rate = fps
+    elif fps is not None and fps != rate:
+        warn_once(f"{path}: a video plays at its own rate, {rate:g} fps (--fps is for frame folders, images and "
+                  "raw streams)")
     return frames, rate, True
 
 
@@ -440,7 +444,13 @@ REORDER_WINDOW = 16   # decoded frames held to tell display times from decode-or
 DAMAGED = object()    # in place of the frame a damaged packet did not give
 
 
-def _video(path: Path) -> tuple[Iterator[np.ndarray | None], float, bool]:
+# FFmpeg's demuxers of bare elementary streams: no container, so no timestamps and a rate only
+# where the stream's header gives one.
+RAW_STREAMS = {"h264": "H.264", "hevc": "HEVC", "vvc": "H.266", "m4v": "MPEG-4", "mpegvideo": "MPEG video"}
+
+
+def _video(path: Path) -> tuple[Iterator[np.ndarray | None], float, str | None]:
+    """The frames of a video file, its rate, and the kind of raw stream it is (None for a container)."""
     import av
     try:
         container = av.open(str(path))
@@ -463,8 +473,8 @@ def _video(path: Path) -> tuple[Iterator[np.ndarray | None], float, bool]:
     # on the file's frames are counted as they come, a damaged packet's None where it failed.
 
     def frames():
-        bad, lost, k = 0, 0, 0
-        times: list[int] = []    # the packets' pts so far, sorted
+        bad, lost, k, untimed, ends = 0, 0, 0, 0, None
+        times: list[int] = []    # the packets' pts so far, sorted (untimed: those with data and no pts)
         held: collections.deque = collections.deque()   # decoded frames (DAMAGED: a packet that failed)
         timed, last = True, None  # timed: whether the decoded frames' pts are display times
 
@@ -488,13 +498,19 @@ def _video(path: Path) -> tuple[Iterator[np.ndarray | None], float, bool]:
                 # after them, never shown (a trim from mid-GOP read as 6 lost frames, then late).
                 if packet.pts is not None and not packet.is_discard:
                     bisect.insort(times, packet.pts)
+                    end = packet.pts + (packet.duration or 0)      # where the demuxer knows how long it shows
+                    ends = end if ends is None else max(ends, end)
+                elif packet.pts is None and packet.size:
+                    untimed += 1
                 try:
                     decoded = packet.decode()
                 except av.error.FFmpegError:
                     bad += 1
                     decoded = [DAMAGED]
                 for f in decoded:
-                    if f is not DAMAGED and f.pts is not None:
+                    if f is not DAMAGED and f.pts is None:    # a raw stream's: none to rank by
+                        timed = False
+                    elif f is not DAMAGED:
                         if last is not None and f.pts <= last:
                             timed = False
                         last = f.pts
@@ -507,48 +523,61 @@ def _video(path: Path) -> tuple[Iterator[np.ndarray | None], float, bool]:
             # (an mp4 written with the index first): those frames are lost too, not absent. Not
             # past the stream's duration, which an edit list (a trim without re-encoding) shortens
             # while the index keeps counting every sample.
-            dropped = max(len(times) - k, 0) if not timed else 0   # silently, in a file counted as it comes
-            listed, claim = len(times), ""
+            in_file = len(times) + untimed
+            dropped = max(in_file - k, 0) if not timed else 0   # silently, in a file counted as it comes
+            listed, claim = in_file, ""
             if stream.frames and stream.duration and stream.time_base:
                 listed = max(listed, min(stream.frames, round(float(stream.duration * stream.time_base) * fps)))
                 claim = f"its container lists {listed} frames"
-            elif times and stream.time_base and (lasts := _tagged_duration(stream)) is not None:
+            elif times and stream.time_base and (lasts := _matroska_end(container, stream)) is not None:
                 # Matroska and WebM count no frames, but keep the track's length, which a cut file keeps
                 # too. FFmpeg writes it as the time the track ends (a track from 0.5 s of 2.5 s: 2.5 s);
-                # taken as that or as a length, whichever leaves less missing.
-                ends = float(times[-1] * stream.time_base) + 1 / fps
-                gap = lasts - max(ends, ends - float(times[0] * stream.time_base))
-                if gap > 1.5 / fps:
-                    listed = len(times) + round(gap * fps)
+                # taken as that or as a length, whichever leaves less missing. The last packet shows
+                # for its own duration where the demuxer gives one, else a frame time (so a complete
+                # WebM whose last frame is held for 3 frame times or more still reads as cut short).
+                tb = float(stream.time_base)
+                last = max(ends * tb, times[-1] * tb + 1 / fps)
+                gap = lasts - max(last, last - times[0] * tb)
+                if 1.5 / fps < gap <= MAX_MISSING_S:   # more than a frame's rounding; not a tag past belief
+                    listed = in_file + round(gap * fps)
                     claim = f"its container says the video runs to {lasts:.2f} s (about {listed} frames)"
             while k < listed:
                 yield None
                 k, lost = k + 1, lost + 1
         if bad or lost:   # once, though `gesdata keyframes` reads a video twice (keypoints, image motion)
             from dataengine.scenes import warn_once
-            short = f" (cut short? {claim}, {len(times)} are in the file)" if listed > len(times) else ""
-            order = ""
+            short = f" (cut short? {claim}, {in_file} are in the file)" if listed > in_file else ""
+            notes = []
             if not timed and bad:
-                order = ("; the file keeps no display times (decode order), so frames near a damaged packet may sit "
-                         "a few frames off")
-                if dropped:
-                    order += (f", and the {dropped} frame(s) the decoder dropped without an error are padded at the "
-                              f"end: frames after the damage may sit up to {dropped} early")
+                notes.append("the file keeps no display times (decode order), so frames near a damaged packet may "
+                             "sit a few frames off")
+            if dropped:
+                notes.append(f"the {dropped} frame(s) the decoder dropped without an error are padded at the end: "
+                             f"frames after the damage may sit up to {dropped} early")
             warn_once(f"{path}: {bad} damaged packet(s), {lost} frame(s) lost{short}; those count as frames "
-                      f"without a hand, in their place{order}")
-    return frames(), fps, True
+                      f"without a hand, {'at the end' if dropped == lost else 'in their place'}"
+                      + "".join(f"; {n}" for n in notes))
+    return frames(), fps, RAW_STREAMS.get(container.format.name)
 
 
-def _tagged_duration(stream) -> float | None:
-    """A track's length in seconds from its DURATION tag ("HH:MM:SS.nnnnnnnnn", as FFmpeg writes
-    Matroska and WebM), or None where it has none or it does not read as one."""
-    tag = stream.metadata.get("DURATION") or stream.metadata.get("duration")
-    try:
-        h, m, sec = str(tag).split(":")
-        lasts = int(h) * 3600 + int(m) * 60 + float(sec)
-    except ValueError:
+MAX_MISSING_S = 3600.0   # a cut file missing more than an hour after its last packet is not believed
+_DURATION_TAG = re.compile(r"(\d+):([0-5]\d):([0-5]\d(?:\.\d+)?)")
+
+
+def _matroska_end(container, stream) -> float | None:
+    """When a Matroska or WebM track ends, in seconds, from its DURATION tag ("HH:MM:SS.nnnnnnnnn",
+    as FFmpeg and mkvmerge write it), or None: another container (a tag copied from a source file
+    says nothing of this one), no such tag, one that does not read as a time, or one past the
+    segment's own duration by more than a frame (a stale tag)."""
+    if "matroska" not in container.format.name:
         return None
-    return lasts if np.isfinite(lasts) and lasts > 0 else None
+    m = _DURATION_TAG.fullmatch(str(stream.metadata.get("DURATION", "")).strip())
+    if m is None:
+        return None
+    lasts = int(m[1]) * 3600 + int(m[2]) * 60 + float(m[3])
+    segment = ((container.start_time or 0) + (container.duration or 0)) / 1e6   # microseconds
+    frame = 1 / float(stream.average_rate or stream.guessed_rate or 30)
+    return lasts if 0 < lasts <= segment + frame else None
 
 
 def keypoints_from_path(path: str | Path, static: bool | None = None, fps: float | None = None, **options

@@ -372,10 +372,12 @@ def test_frames_lost_from_a_video_keep_the_later_frames_in_their_place(tmp_path,
     assert "5 frame(s) lost; those count as frames without a hand, in their place" in caplog.text
 
 
-def intra_video(path, codec: str, start: int = 0, **open_options):
-    """40 frames of grey levels 5k at 30 fps from frame time `start`, every one a keyframe, 32x32."""
+def intra_video(path, codec: str, start: int = 0, tags: dict | None = None, **open_options):
+    """40 frames of grey levels 5k at 30 fps from frame time `start`, every one a keyframe, 32x32,
+    the stream tagged with `tags`."""
     with av.open(str(path), "w", **open_options) as c:
         s = c.add_stream(codec, rate=30)
+        s.metadata.update(tags or {})
         s.height, s.width, s.pix_fmt = 32, 32, "yuv420p"
         s.codec_context.gop_size = 1
         for k in range(40):
@@ -403,9 +405,6 @@ def test_a_video_cut_short_keeps_its_listed_frames_and_says_it_was_cut(tmp_path,
 def test_a_matroska_video_cut_short_keeps_its_tagged_length_and_says_it_was_cut(tmp_path, caplog):
     """Matroska and WebM count no frames, so a WebM cut at half read as 20 frames and no warning;
     the track's DURATION tag, which the cut file keeps, says 40."""
-    # FFmpeg tags the time the track ends: one that starts at 0.5 s is not taken for one cut short.
-    late = intra_video(tmp_path / "late.webm", "libvpx", start=15)
-    assert len(list(read_frames(late)[0])) == 40 and "lost" not in caplog.text
     path = intra_video(tmp_path / "cut.webm", "libvpx")
     assert len(list(read_frames(path)[0])) == 40 and "lost" not in caplog.text
     with av.open(str(path)) as c:     # cut where frame 20's packet starts (a block's header comes before it)
@@ -415,6 +414,61 @@ def test_a_matroska_video_cut_short_keeps_its_tagged_length_and_says_it_was_cut(
     assert len(frames) == 40 and [k for k, f in enumerate(frames) if f is None] == list(range(20, 40))
     assert ("20 frame(s) lost (cut short? its container says the video runs to 1.33 s (about 40 frames), 20 are in "
             "the file)") in caplog.text
+
+
+def test_a_complete_matroska_video_is_not_taken_for_one_cut_short(tmp_path, caplog):
+    """FFmpeg tags the time a track ends, and the tag counts the last frame's own duration: a track
+    from 0.5 s, and one whose last frame shows for 1 s, each read 15 or 30 frames that do not exist."""
+    late = intra_video(tmp_path / "late.webm", "libvpx", start=15)
+    held = tmp_path / "held.mkv"
+    with av.open(str(intra_video(tmp_path / "src.mkv", "libx264"))) as src, av.open(str(held), "w") as out:
+        stream = out.add_stream_from_template(src.streams.video[0])
+        packets = [p for p in src.demux(src.streams.video[0]) if p.size]
+        packets[-1].duration = 1000         # ms: the Matroska time base
+        for p in packets:
+            p.stream = stream
+            out.mux(p)
+    for path in (late, held):
+        assert len(list(read_frames(path)[0])) == 40
+    assert "lost" not in caplog.text
+
+
+def test_a_duration_tag_outside_matroska_says_nothing_of_the_file(tmp_path, caplog):
+    """A stream tag copied from a longer source (NUT keeps any tag) padded a complete clip."""
+    path = intra_video(tmp_path / "clip.nut", "libx264", tags={"DURATION": "00:00:05.000000000"})
+    with av.open(str(path)) as c:
+        assert c.streams.video[0].metadata.get("DURATION") == "00:00:05.000000000"
+    assert len(list(read_frames(path)[0])) == 40 and "lost" not in caplog.text
+
+
+def damaged_raw_h264(path, frames=range(10, 15)):
+    """A raw H.264 stream of `intra_video` whose listed frames name a picture parameter set that is
+    not there, so each fails to decode (FFmpeg's parser still splits the stream into 40 packets)."""
+    intra_video(path, "libx264", format="h264")
+    data = bytearray(path.read_bytes())
+    with av.open(str(path)) as c:
+        starts = [p.pos for p in c.demux(c.streams.video[0]) if p.size]
+    for k in frames:
+        at = data.index(b"\x00\x00\x01\x65", starts[k]) + 4     # the IDR slice's header
+        data[at + 1] &= 0x7F    # the pps_id's first bit (ue(0) is "1"): a PPS id other than 0
+    path.write_bytes(bytes(data))
+    return path
+
+
+def test_a_raw_stream_keeps_damaged_frames_in_place_and_takes_fps(tmp_path, caplog):
+    """An .h264 file keeps no timestamps, so a frame that failed to decode was dropped and every
+    later frame slid early, and its rate was FFmpeg's default of 25 whatever --fps said."""
+    path = damaged_raw_h264(tmp_path / "v.h264")
+    frames, fps, is_video = read_frames(path, fps=30)
+    frames = list(frames)
+    assert (len(frames), fps, is_video) == (40, 30, True)
+    assert [k for k, f in enumerate(frames) if f is None] == list(range(10, 15))
+    levels = [float(f.mean()) for f in frames if f is not None]
+    assert np.allclose(levels, [5.0 * k for k in range(40) if not 10 <= k < 15], atol=3), levels
+    assert "5 damaged packet(s), 5 frame(s) lost; those count as frames without a hand, in their place" in caplog.text
+    assert "keeps no timestamps" not in caplog.text
+    assert read_frames(path)[1] == 25
+    assert "a raw H.264 stream keeps no timestamps: read at 25 fps" in caplog.text
 
 
 def b_frame_mp4(path, frames=60):
@@ -556,7 +610,7 @@ def test_a_variable_rate_video_keeps_every_frame_and_no_gap(tmp_path, caplog):
 def test_a_video_keeps_its_own_rate_whatever_fps_says(tmp_path, caplog):
     video = write_video(tmp_path / "v.mp4", [np.zeros((16, 16, 3), np.uint8)] * 3, fps=25)
     assert read_frames(video, fps=12)[1] == 25
-    assert "its own rate, 25 fps (--fps is for frame folders and images)" in caplog.text
+    assert "its own rate, 25 fps (--fps is for frame folders, images and raw streams)" in caplog.text
 
 
 def test_frames_of_different_sizes_are_refused_in_width_x_height():
