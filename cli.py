@@ -91,8 +91,8 @@ def _parse_intrinsics(text: str | None):
 _NO_ZOOM_HELP = "MediaPipe on the whole frame only, without looking closer at crops where it finds no hand."
 _REFINE_HELP = ("Look again at a crop of three hand sizes around each hand found and keep those landmarks "
                 "(a second MediaPipe pass per frame; sharper than the palm detector's box on the whole frame).")
-_FPS_HELP = ("Frame rate of a folder of frames or an image (default 30), or of a raw stream such as .h264, which "
-             "keeps no timestamps; a video in a container plays at its own rate.")
+_FPS_HELP = ("Frame rate of a folder of frames or an image (default 30), or of a raw stream such as .h264 or "
+             ".mjpeg, which keeps no timestamps; a video in a container plays at its own rate.")
 _VIEWS_HELP = ("1, or 6: read each hand found also mirrored, turned 12 degrees either way and both, and take "
                "each landmark's median (test-time augmentation: up to five more MediaPipe passes per frame).")
 

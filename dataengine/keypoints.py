@@ -379,8 +379,10 @@ def read_frames(path: str | Path, fps: float | None = None) -> tuple[Iterator[np
 
     Returns (frames, fps, is_video): a folder is a video's frames at `fps` (default 30); a single
     image is not a video (its `fps` only fills the field); a video has its own rate, whatever
-    `fps` says, but for a raw stream (an .h264 file, `RAW_STREAMS`), which has none. A frame that does not decode is yielded as None, so the rest of the video still
-    counts; a file that cannot be opened at all is a `UserError`.
+    `fps` says, but for a raw stream (an .h264 file), which keeps no timestamps: there `fps` wins,
+    then the rate its header gives, then FFmpeg's 25 with a warning. A frame that does not decode
+    is yielded as None, so the rest of the video still counts; a file that cannot be opened at all
+    is a `UserError`.
     """
     check_fps(fps)
     path = Path(path)
@@ -397,11 +399,12 @@ def read_frames(path: str | Path, fps: float | None = None) -> tuple[Iterator[np
         return _images([path]), fps or 30.0, False
     from dataengine.scenes import warn_once   # once, though `gesdata keyframes` reads a video twice
     frames, rate, raw = _video(path)
-    if raw and fps is None:
-        warn_once(f"{path}: a raw {raw} stream keeps no timestamps: read at {rate:g} fps, the rate its header gives "
-                  f"or FFmpeg's default; give --fps if it was filmed at another")
-    elif raw:
+    if raw is not None and fps is not None:   # an encoder writes a rate into its header even when not told one
         rate = fps
+    elif raw is not None and rate is None:
+        rate = FFMPEG_DEFAULT_FPS
+        warn_once(f"{path}: a raw {raw} stream keeps no timestamps and its header no frame rate: read at "
+                  f"{rate:g} fps, FFmpeg's default; give --fps if it was filmed at another")
     elif fps is not None and fps != rate:
         warn_once(f"{path}: a video plays at its own rate, {rate:g} fps (--fps is for frame folders, images and "
                   "raw streams)")
@@ -442,15 +445,13 @@ def _images(files: list[Path]) -> Iterator[np.ndarray | None]:
 
 REORDER_WINDOW = 16   # decoded frames held to tell display times from decode-order ones (H.264's DPB holds 16)
 DAMAGED = object()    # in place of the frame a damaged packet did not give
+AVFMT_NOTIMESTAMPS = 0x80   # FFmpeg's flag for the demuxers of bare streams (.h264, .hevc, .mjpeg, ...)
+FFMPEG_DEFAULT_FPS = 25.0   # what FFmpeg assumes for such a stream whose header gives no rate
 
 
-# FFmpeg's demuxers of bare elementary streams: no container, so no timestamps and a rate only
-# where the stream's header gives one.
-RAW_STREAMS = {"h264": "H.264", "hevc": "HEVC", "vvc": "H.266", "m4v": "MPEG-4", "mpegvideo": "MPEG video"}
-
-
-def _video(path: Path) -> tuple[Iterator[np.ndarray | None], float, str | None]:
-    """The frames of a video file, its rate, and the kind of raw stream it is (None for a container)."""
+def _video(path: Path) -> tuple[Iterator[np.ndarray | None], float | None, str | None]:
+    """The frames of a video file, its rate, and for a raw stream (no container, so no timestamps)
+    its codec's name (else None); a raw stream's rate is its header's, None where it gives none."""
     import av
     try:
         container = av.open(str(path))
@@ -461,7 +462,9 @@ def _video(path: Path) -> tuple[Iterator[np.ndarray | None], float, str | None]:
         container.close()
         raise UserError(f"{path}: has no video stream ({'only ' + has if has else 'no streams at all'})")
     stream = container.streams.video[0]
-    fps = float(stream.average_rate or stream.guessed_rate or 30)
+    raw = stream.codec_context.name.upper() if int(container.format.flags) & AVFMT_NOTIMESTAMPS else None
+    header = stream.codec_context.framerate
+    fps = float(stream.average_rate or stream.guessed_rate or 30) if raw is None else (float(header) if header else None)
     # Frame k is the k-th presentation time among the stream's packets: a damaged packet may raise,
     # or decode to nothing without a word (6 of 16 in a review helper's file), so counting decoded
     # frames slid every later one early; a packet keeps its timestamp whatever its data. Ranking
@@ -534,7 +537,7 @@ def _video(path: Path) -> tuple[Iterator[np.ndarray | None], float, str | None]:
                 # too. FFmpeg writes it as the time the track ends (a track from 0.5 s of 2.5 s: 2.5 s);
                 # taken as that or as a length, whichever leaves less missing. The last packet shows
                 # for its own duration where the demuxer gives one, else a frame time (so a complete
-                # WebM whose last frame is held for 3 frame times or more still reads as cut short).
+                # WebM whose last frame is held for more than 2.5 frame times still reads as cut short).
                 tb = float(stream.time_base)
                 last = max(ends * tb, times[-1] * tb + 1 / fps)
                 gap = lasts - max(last, last - times[0] * tb)
@@ -557,7 +560,7 @@ def _video(path: Path) -> tuple[Iterator[np.ndarray | None], float, str | None]:
             warn_once(f"{path}: {bad} damaged packet(s), {lost} frame(s) lost{short}; those count as frames "
                       f"without a hand, {'at the end' if dropped == lost else 'in their place'}"
                       + "".join(f"; {n}" for n in notes))
-    return frames(), fps, RAW_STREAMS.get(container.format.name)
+    return frames(), fps, raw
 
 
 MAX_MISSING_S = 3600.0   # a cut file missing more than an hour after its last packet is not believed

@@ -455,20 +455,36 @@ def damaged_raw_h264(path, frames=range(10, 15)):
     return path
 
 
-def test_a_raw_stream_keeps_damaged_frames_in_place_and_takes_fps(tmp_path, caplog):
+def test_a_raw_stream_keeps_damaged_frames_in_place(tmp_path, caplog):
     """An .h264 file keeps no timestamps, so a frame that failed to decode was dropped and every
-    later frame slid early, and its rate was FFmpeg's default of 25 whatever --fps said."""
+    later frame slid early."""
     path = damaged_raw_h264(tmp_path / "v.h264")
-    frames, fps, is_video = read_frames(path, fps=30)
+    frames, fps, is_video = read_frames(path)
     frames = list(frames)
-    assert (len(frames), fps, is_video) == (40, 30, True)
+    assert (len(frames), fps, is_video) == (40, 30, True)     # 30: the rate x264 put in its header
     assert [k for k, f in enumerate(frames) if f is None] == list(range(10, 15))
     levels = [float(f.mean()) for f in frames if f is not None]
     assert np.allclose(levels, [5.0 * k for k in range(40) if not 10 <= k < 15], atol=3), levels
     assert "5 damaged packet(s), 5 frame(s) lost; those count as frames without a hand, in their place" in caplog.text
     assert "keeps no timestamps" not in caplog.text
-    assert read_frames(path)[1] == 25
-    assert "a raw H.264 stream keeps no timestamps: read at 25 fps" in caplog.text
+
+
+def test_a_raw_stream_takes_fps_and_says_when_it_has_no_rate_at_all(tmp_path, caplog):
+    """A raw stream's rate was FFmpeg's default of 25 whatever --fps said; --fps wins over its
+    header (an encoder writes one even when not told a rate), and where there is neither (raw
+    MJPEG) the 25 is named as a guess."""
+    assert read_frames(intra_video(tmp_path / "v.h264", "libx264", format="h264"), fps=24)[1] == 24
+    path = tmp_path / "v.mjpeg"
+    with av.open(str(path), "w", format="mjpeg") as c:
+        s = c.add_stream("mjpeg", rate=30)
+        s.height, s.width, s.pix_fmt = 32, 32, "yuvj420p"
+        for k in range(5):
+            for pkt in s.encode(av.VideoFrame.from_ndarray(np.full((32, 32, 3), 40 * k, np.uint8), format="rgb24")):
+                c.mux(pkt)
+    assert read_frames(path, fps=12)[1] == 12 and "no frame rate" not in caplog.text
+    frames, fps, _ = read_frames(path)
+    assert len(list(frames)) == 5 and fps == 25
+    assert "a raw MJPEG stream keeps no timestamps and its header no frame rate: read at 25 fps" in caplog.text
 
 
 def b_frame_mp4(path, frames=60):
