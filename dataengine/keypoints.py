@@ -532,15 +532,15 @@ def _video(path: Path) -> tuple[Iterator[np.ndarray | None], float | None, str |
             if stream.frames and stream.duration and stream.time_base:
                 listed = max(listed, min(stream.frames, round(float(stream.duration * stream.time_base) * fps)))
                 claim = f"its container lists {listed} frames"
-            elif times and stream.time_base and (lasts := _matroska_end(container, stream)) is not None:
+            elif times and stream.time_base and (lasts := _matroska_end(container, stream, fps)) is not None:
                 # Matroska and WebM count no frames, but keep the track's length, which a cut file keeps
                 # too. FFmpeg writes it as the time the track ends (a track from 0.5 s of 2.5 s: 2.5 s);
                 # taken as that or as a length, whichever leaves less missing. The last packet shows
                 # for its own duration where the demuxer gives one, else a frame time (so a complete
                 # WebM whose last frame is held for more than 2.5 frame times still reads as cut short).
                 tb = float(stream.time_base)
-                last = max(ends * tb, times[-1] * tb + 1 / fps)
-                gap = lasts - max(last, last - times[0] * tb)
+                shown_to = max(ends * tb, times[-1] * tb + 1 / fps)
+                gap = lasts - max(shown_to, shown_to - times[0] * tb)
                 if 1.5 / fps < gap <= MAX_MISSING_S:   # more than a frame's rounding; not a tag past belief
                     listed = in_file + round(gap * fps)
                     claim = f"its container says the video runs to {lasts:.2f} s (about {listed} frames)"
@@ -558,7 +558,7 @@ def _video(path: Path) -> tuple[Iterator[np.ndarray | None], float | None, str |
                 notes.append(f"the {dropped} frame(s) the decoder dropped without an error are padded at the end: "
                              f"frames after the damage may sit up to {dropped} early")
             warn_once(f"{path}: {bad} damaged packet(s), {lost} frame(s) lost{short}; those count as frames "
-                      f"without a hand, {'at the end' if dropped == lost else 'in their place'}"
+                      f"without a hand, {'at the end' if 0 < dropped == lost else 'in their place'}"
                       + "".join(f"; {n}" for n in notes))
     return frames(), fps, raw
 
@@ -567,7 +567,7 @@ MAX_MISSING_S = 3600.0   # a cut file missing more than an hour after its last p
 _DURATION_TAG = re.compile(r"(\d+):([0-5]\d):([0-5]\d(?:\.\d+)?)")
 
 
-def _matroska_end(container, stream) -> float | None:
+def _matroska_end(container, stream, fps: float) -> float | None:
     """When a Matroska or WebM track ends, in seconds, from its DURATION tag ("HH:MM:SS.nnnnnnnnn",
     as FFmpeg and mkvmerge write it), or None: another container (a tag copied from a source file
     says nothing of this one), no such tag, one that does not read as a time, or one past the
@@ -579,8 +579,7 @@ def _matroska_end(container, stream) -> float | None:
         return None
     lasts = int(m[1]) * 3600 + int(m[2]) * 60 + float(m[3])
     segment = ((container.start_time or 0) + (container.duration or 0)) / 1e6   # microseconds
-    frame = 1 / float(stream.average_rate or stream.guessed_rate or 30)
-    return lasts if 0 < lasts <= segment + frame else None
+    return lasts if 0 < lasts <= segment + 1 / fps else None
 
 
 def keypoints_from_path(path: str | Path, static: bool | None = None, fps: float | None = None, **options
