@@ -30,6 +30,7 @@ import cv2
 import numpy as np
 
 from dataengine.errors import UserError, quiet_native_stderr
+from dataengine.scenes import warn_once
 from schemas import landmarks as LM
 
 FILE_FORMAT = "gesvla-keypoints"   # what `gesdata keypoints` writes
@@ -397,8 +398,7 @@ def read_frames(path: str | Path, fps: float | None = None) -> tuple[Iterator[np
         if cv2.imread(str(path)) is None:
             raise UserError(f"{path}: not a readable image")
         return _images([path]), fps or 30.0, False
-    from dataengine.scenes import warn_once   # once, though `gesdata keyframes` reads a video twice
-    frames, rate, raw = _video(path)
+    frames, rate, raw = _video(path)   # warnings once, though `gesdata keyframes` reads a video twice
     if raw is not None and fps is not None:   # an encoder writes a rate into its header even when not told one
         rate = fps
     elif raw is not None and rate is None:
@@ -432,7 +432,6 @@ def _images(files: list[Path]) -> Iterator[np.ndarray | None]:
     for f in files:
         img = cv2.imread(str(f), cv2.IMREAD_COLOR)
         if img is None:   # once, though `gesdata keyframes` reads a folder twice (keypoints, image motion)
-            from dataengine.scenes import warn_once
             warn_once(f"{f}: not a readable image; counted as a frame without a hand")
             yield None
             continue
@@ -462,9 +461,11 @@ def _video(path: Path) -> tuple[Iterator[np.ndarray | None], float | None, str |
         container.close()
         raise UserError(f"{path}: has no video stream ({'only ' + has if has else 'no streams at all'})")
     stream = container.streams.video[0]
-    raw = stream.codec_context.name.upper() if int(container.format.flags) & AVFMT_NOTIMESTAMPS else None
-    header = stream.codec_context.framerate
-    fps = float(stream.average_rate or stream.guessed_rate or 30) if raw is None else (float(header) if header else None)
+    if int(container.format.flags) & AVFMT_NOTIMESTAMPS:   # a raw stream: its header's rate, if it has one
+        raw, header = stream.codec_context.name.upper(), stream.codec_context.framerate
+        fps = float(header) if header else None
+    else:
+        raw, fps = None, float(stream.average_rate or stream.guessed_rate or 30)
     # Frame k is the k-th presentation time among the stream's packets: a damaged packet may raise,
     # or decode to nothing without a word (6 of 16 in a review helper's file), so counting decoded
     # frames slid every later one early; a packet keeps its timestamp whatever its data. Ranking
@@ -548,7 +549,6 @@ def _video(path: Path) -> tuple[Iterator[np.ndarray | None], float | None, str |
                 yield None
                 k, lost = k + 1, lost + 1
         if bad or lost:   # once, though `gesdata keyframes` reads a video twice (keypoints, image motion)
-            from dataengine.scenes import warn_once
             short = f" (cut short? {claim}, {in_file} are in the file)" if listed > in_file else ""
             notes = []
             if not timed and bad:
