@@ -18,7 +18,10 @@ import json
 import logging
 import multiprocessing as mp
 import os
+import pickle
 import re
+import shutil
+import tempfile
 import time
 from collections import deque
 from concurrent.futures import ProcessPoolExecutor
@@ -159,6 +162,7 @@ def scene_splits(sources: list, val_fraction: float, group: str | None = None) -
 
 _ENGINE = None
 _SOURCES: list = []
+_SPOOL = ""         # a pool worker's folder for the results it hands back (see `_work_spooled`)
 _SCENE: dict = {}   # the scene of the block in hand (blocks arrive scene by scene)
 
 
@@ -176,7 +180,9 @@ def _init_worker(cfg: GenConfig, sources: list) -> None:
     _ENGINE.forget_scenes()
 
 
-def _init_pool_worker(cfg: GenConfig, sources: list, started) -> None:
+def _init_pool_worker(cfg: GenConfig, sources: list, started, spool: str) -> None:
+    global _SPOOL
+    _SPOOL = spool
     ignore_interrupts()     # Ctrl-C is the parent's: it finishes the samples in hand and closes the shards
     from dataengine import scenes
     scenes.new_run(quiet=True)      # the parent has given each scene's warnings
@@ -210,6 +216,41 @@ def _work(job: tuple[int, list[int], int, list[str]]):
         except SampleFailure as e:
             out.append((i, e))
     return out
+
+
+def _work_spooled(job) -> str:
+    """`_work` in a pool worker, its results handed back as a file: the pool's pipe then carries
+    only the file's name. A worker killed while it wrote a result of megabytes into the pipe left
+    half a message there, and CPython's pool (3.11) waited on its other half for ever: the run hung
+    instead of ending (1 kill in 3 of a 20 MB result here; once in a CI run). A message this short
+    is written whole or not at all (a pipe writes up to PIPE_BUF bytes at once)."""
+    fd, path = tempfile.mkstemp(suffix=".pickle", dir=_SPOOL)
+    with os.fdopen(fd, "wb") as f:
+        pickle.dump(_work(job), f, protocol=pickle.HIGHEST_PROTOCOL)
+    return path
+
+
+def _unspool(path: str) -> list:
+    try:
+        with open(path, "rb") as f:
+            return pickle.load(f)
+    finally:
+        os.unlink(path)
+
+
+def _spool_folder() -> str:
+    """Where pool workers hand back results: memory-backed /dev/shm where there is one. Named by
+    the run's process id, so a run killed outright (its folder left behind) is cleared by the next."""
+    shm = Path("/dev/shm")
+    base = shm if shm.is_dir() and os.access(shm, os.W_OK) else Path(tempfile.gettempdir())
+    for old in base.glob("gesdata-spool-*"):
+        try:
+            os.kill(int(old.name.split("-")[2]), 0)
+        except ProcessLookupError:
+            shutil.rmtree(old, ignore_errors=True)
+        except (ValueError, IndexError, OSError):   # not ours, or another user's live run
+            pass
+    return tempfile.mkdtemp(prefix=f"gesdata-spool-{os.getpid()}-", dir=base)
 
 
 # --- the run -----------------------------------------------------------------------------------
@@ -617,12 +658,13 @@ def _generate(n, out, scenes, workers, seed, cfg, progress, intrinsics, depth_sc
     failed_in_a_row = 0
     t0 = time.perf_counter()
     bar = progress_bar("samples", progress)
-    pool = None
+    pool = spool = None
     if workers > 1:
         ctx = mp.get_context("spawn")
         started = ctx.Value("i", 0)     # workers whose engine is built
+        spool = _spool_folder()
         pool = ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_pool_worker,
-                                   initargs=(cfg, sources, started))
+                                   initargs=(cfg, sources, started, spool))
     else:
         _init_worker(cfg, sources)
     pending: deque = deque()      # (job or its future, how many new samples it can give)
@@ -640,7 +682,7 @@ def _generate(n, out, scenes, workers, seed, cfg, progress, intrinsics, depth_sc
                     job = next_job(min(need, -(-(n - written) // workers)))
                     new = sum(i not in run.done for i in job[1])
                     try:
-                        pending.append((pool.submit(_work, job) if pool else job, new))
+                        pending.append((pool.submit(_work_spooled, job) if pool else job, new))
                     except BrokenProcessPool:
                         broken = True
                     in_flight += new
@@ -649,7 +691,7 @@ def _generate(n, out, scenes, workers, seed, cfg, progress, intrinsics, depth_sc
                 head, new = pending.popleft()
                 in_flight -= new
                 try:
-                    results = head.result() if pool else _work(head)
+                    results = _unspool(head.result()) if pool else _work(head)
                 except BrokenProcessPool:   # a later submit would raise it too: stop here
                     broken = True
                     break
@@ -705,6 +747,7 @@ def _generate(n, out, scenes, workers, seed, cfg, progress, intrinsics, depth_sc
             for f, _ in pending:
                 f.cancel()
             pool.shutdown(wait=True, cancel_futures=True)
+            shutil.rmtree(spool, ignore_errors=True)   # results of jobs cancelled or never read
     if broken and started.value == 0:
         # Before any engine was built: most often a script that calls generate() at import time,
         # which each spawned worker runs again, or an engine that cannot start (its error is above).
