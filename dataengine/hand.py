@@ -368,6 +368,8 @@ class _AssetBuilder(_Builder):
 # primitives the skin is built from (and that bound the hand for region rendering) sit in 3 / 4;
 # group 5 is never drawn.
 HIDDEN_GROUP = 5
+# Geom types as plain ints: comparing an array with MuJoCo's enum objects costs 60 us a time.
+_CAPSULE, _CYLINDER = int(mujoco.mjtGeom.mjGEOM_CAPSULE), int(mujoco.mjtGeom.mjGEOM_CYLINDER)
 
 
 def surface_group(side: str) -> int:
@@ -702,7 +704,7 @@ class HandModel:
         g = g[m.geom_group[g] != HIDDEN_GROUP]
         size, kind = m.geom_size[g], m.geom_type[g]
         pos, axis = d.geom_xpos[g], d.geom_xmat[g].reshape(-1, 3, 3)[:, :, 2]
-        long = (kind == mujoco.mjtGeom.mjGEOM_CAPSULE) | (kind == mujoco.mjtGeom.mjGEOM_CYLINDER)
+        long = (kind == _CAPSULE) | (kind == _CYLINDER)
         half = np.where(long, size[:, 1], 0.0)[:, None]
         # The skin bulges a little past its primitives (smooth union, inflation).
         radius = np.where(long, size[:, 0], size.max(axis=1)) + (0.004 if self.surface == "skin" else 0.0)
