@@ -165,11 +165,17 @@ _SOURCES: list = []
 _SPOOL = ""         # a pool worker's folder for the results it hands back (see `_work_spooled`)
 _SCENE: dict = {}   # the scene of the block in hand (blocks arrive scene by scene)
 
+# Mesa's software rasteriser (llvmpipe) starts a thread per core in every process by default, and
+# with LP_NUM_THREADS=1 still hands each frame to one thread of its own and waits. With 0 it
+# rasterises in the calling thread: the same pixels, and a region render 15-20 % faster than with 1
+# in a process alone on 2 cores (less with two workers, where the other fills the wait). A GPU
+# driver ignores it.
+LLVMPIPE_THREADS = "0"
+
 
 def _init_worker(cfg: GenConfig, sources: list) -> None:
     global _ENGINE, _SOURCES
-    # Mesa's software rasteriser would start a thread per core in every worker process.
-    os.environ.setdefault("LP_NUM_THREADS", "1")
+    os.environ.setdefault("LP_NUM_THREADS", LLVMPIPE_THREADS)
     from dataengine.worker import Engine
     if _ENGINE is None or _ENGINE.cfg != cfg:
         if _ENGINE is not None:
