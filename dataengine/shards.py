@@ -21,7 +21,6 @@ from foxglove_schemas_protobuf.Color_pb2 import Color
 from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 from foxglove_schemas_protobuf.CompressedVideo_pb2 import CompressedVideo
 from foxglove_schemas_protobuf.ImageAnnotations_pb2 import ImageAnnotations
-from foxglove_schemas_protobuf.Point2_pb2 import Point2
 from foxglove_schemas_protobuf.PointsAnnotation_pb2 import PointsAnnotation
 from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
 from google.protobuf.message import DecodeError
@@ -174,16 +173,21 @@ def _annotations(t_ns: int, label: dict, px: np.ndarray, vis: np.ndarray) -> Ima
     pts.type = PointsAnnotation.LINE_LIST
     pts.thickness = 2
     pts.outline_color.CopyFrom(_color(0.2, 1.0, 0.4, 0.9))
+    # Repeated fields filled with add(...): a message built and then copied in by append costs
+    # twice as much, and these are a shard writer's main work (a message per stored frame).
+    xy = px.astype(np.float64).tolist()
+    add = pts.points.add
     for a, b in LM.EDGES:
-        pts.points.append(Point2(x=float(px[a, 0]), y=float(px[a, 1])))
-        pts.points.append(Point2(x=float(px[b, 0]), y=float(px[b, 1])))
+        add(x=xy[a][0], y=xy[a][1])
+        add(x=xy[b][0], y=xy[b][1])
     dots = ann.points.add()
     _stamp(dots, t_ns)
     dots.type = PointsAnnotation.POINTS
     dots.thickness = 5
+    add, colour = dots.points.add, dots.outline_colors.add
     for i in range(LM.COUNT):
-        dots.points.append(Point2(x=float(px[i, 0]), y=float(px[i, 1])))
-        dots.outline_colors.append(_color(1.0, 0.2, 0.2) if vis[i] else _color(0.5, 0.5, 0.5))
+        add(x=xy[i][0], y=xy[i][1])
+        colour(r=1.0, g=0.2, b=0.2, a=1.0) if vis[i] else colour(r=0.5, g=0.5, b=0.5, a=1.0)
     for t in label["targets"]:
         c = _TARGET_COLOURS[t["order"] % len(_TARGET_COLOURS)]
         circle = ann.circles.add()
@@ -199,7 +203,7 @@ def _annotations(t_ns: int, label: dict, px: np.ndarray, vis: np.ndarray) -> Ima
         box.outline_color.CopyFrom(_color(*c, 0.8))
         x0, y0, x1, y1 = t["box"]
         for x, y in ((x0, y0), (x1, y0), (x1, y1), (x0, y1)):
-            box.points.append(Point2(x=float(x), y=float(y)))
+            box.points.add(x=float(x), y=float(y))
         text = ann.texts.add()
         _stamp(text, t_ns)
         text.position.x, text.position.y = t["box"][0], t["box"][1] - 4
