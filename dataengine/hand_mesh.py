@@ -150,6 +150,10 @@ def _mesh_part(model, data, geoms, voxel, target_reduction):
     field = field.reshape(len(axes[0]), len(axes[1]), len(axes[2]))
     verts, faces, _, _ = marching_cubes(field, level=0.0, spacing=(voxel,) * 3)
     # Quadric decimation keeps the shape with a fifth of the triangles (render cost is per triangle).
+    # Tried and not taken (2026-12-18): the palm part (palm, wrist, forearm: 8,634 of a hand's
+    # 12,054 triangles) at 8 %. A bare region render about 15 % faster alone, and on 300 samples of
+    # seed 33 MediaPipe's median error moved 7.89 -> 7.86 px, but on `make realism`'s seed 6
+    # 7.87 -> 8.10 px (the same keyframes: 7.87 -> 8.07), past the 8 px goal.
     import fast_simplification
     verts, faces = fast_simplification.simplify(verts.astype(np.float32), faces.astype(np.int32), target_reduction)
     verts = verts.astype(np.float64) + lo
