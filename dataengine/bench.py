@@ -6,14 +6,17 @@
 Prints samples/s and rendered frames/s for two-target samples (grab_and_move) at 1280x720 on the
 built-in scenes, the engine's time per rendered frame against a bare hand-region render (one
 `mjr_render` + `mjr_readPixels` of the same mean region size) measured in the same process, disk
-size per sample, the projected time for 16,000 samples (the start-up plus the steady rate, found
-with a second, shorter run), and a worker's resident memory over a run of samples. These are
-figures, never assertions: the machines are shared and noisy.
+size per sample, the CPU time per sample of all processes (which moves less than the wall time
+when others share the machine), the projected time for 16,000 samples (the start-up plus the
+steady rate, found with a second, shorter run), and a worker's resident memory over a run of
+samples. These are figures, never assertions: the machines are shared and noisy.
 """
 from __future__ import annotations
 
 import argparse
 import json
+import os
+import resource
 import shutil
 import sys
 import time
@@ -79,12 +82,19 @@ def memory_run(samples: int, every: int) -> list[tuple[int, float]]:
     return trace
 
 
-def _timed_run(n: int, workers: int, out: Path, cfg) -> tuple[float, dict]:
+def _cpu_s() -> float:
+    """CPU seconds used so far by this process and its finished children (the pool's workers)."""
+    return sum(r.ru_utime + r.ru_stime for r in (resource.getrusage(resource.RUSAGE_SELF),
+                                                  resource.getrusage(resource.RUSAGE_CHILDREN)))
+
+
+def _timed_run(n: int, workers: int, out: Path, cfg) -> tuple[float, float, dict]:
+    """Wall seconds, CPU seconds (all processes, start-up included) and the report of one run."""
     from dataengine.generation import generate
     shutil.rmtree(out, ignore_errors=True)
-    t = time.perf_counter()
+    t, c = time.perf_counter(), _cpu_s()
     report = generate(n, out, workers=workers, seed=0, config=cfg, progress=sys.stderr.isatty())
-    return time.perf_counter() - t, report
+    return time.perf_counter() - t, _cpu_s() - c, report
 
 
 def throughput_figures(n: int, workers: int, out: Path) -> dict:
@@ -99,7 +109,7 @@ def throughput_figures(n: int, workers: int, out: Path) -> dict:
     cfg = load_config(None, tasks=("grab_and_move",))
     small = min(2 * workers * cfg.samples_per_scene_block, n // 2)
     wall_small = _timed_run(small, workers, out, cfg)[0] if small > 0 else None
-    wall, report = _timed_run(n, workers, out, cfg)
+    wall, cpu, report = _timed_run(n, workers, out, cfg)
     region = report["mean_region_pixels"]
     side = int(np.sqrt(region))
     bare = bare_region_render_ms(side, side)
@@ -107,6 +117,7 @@ def throughput_figures(n: int, workers: int, out: Path) -> dict:
     return {
         "samples": n, "workers": workers, "wall_s": round(wall, 1),
         "samples_per_s": round(n / wall, 2),
+        "cpu_ms_per_sample": round(cpu / n * 1000, 1),
         "rendered_frames_per_s": round(report["rendered_frames"] / wall, 1),
         "frames_per_sample": round(report["frames"] / n, 1),
         "rendered_frames_per_sample": round(report["rendered_frames"] / n, 1),
@@ -140,6 +151,9 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
 
     import dataengine  # noqa: F401  (EGL before mujoco)
+    from dataengine.generation import LLVMPIPE_THREADS
+    # The bare render runs as the workers' renders do (before this process makes a GL context).
+    os.environ.setdefault("LP_NUM_THREADS", LLVMPIPE_THREADS)
 
     figures = {}
     if args.n > 0:
@@ -159,7 +173,7 @@ def main(argv=None) -> int:
               f"in the engine: hand render {f['hand_render_ms_in_engine']:.1f} ms, H.264 encode "
               f"{f['h264_encode_ms_in_engine']:.1f} ms, the rest "
               f"{f['engine_ms_per_rendered_frame'] - f['hand_render_ms_in_engine'] - f['h264_encode_ms_in_engine']:.1f} ms); "
-              f"{f['mb_per_sample']} MB/sample; "
+              f"{f['mb_per_sample']} MB/sample; {f['cpu_ms_per_sample']:.0f} ms of CPU per sample, all processes; "
               + (f"steady {f['steady_samples_per_s']} samples/s after {f['startup_s']} s of start-up, so "
                  if f["steady_samples_per_s"] else "")
               + f"16,000 samples would take {f['projected_minutes_for_16000']} min")
