@@ -193,6 +193,18 @@ def test_shape_scale_scales_the_landmarks(rig):
         1.2 * np.linalg.norm(base[index[3]] - base[index[0]]), rel=1e-6)
 
 
+def test_a_depth_without_holes_is_its_own_occlusion_depth():
+    from dataengine.worker import occlusion_depth
+    depth = np.random.default_rng(1).uniform(0.3, 2.0, (90, 120)).astype(np.float64)
+    occ = occlusion_depth(depth)
+    assert occ.dtype == np.float32 and np.array_equal(occ, depth.astype(np.float32))
+    depth[40, 50] = 0                              # one hole: filled from around it, the rest kept
+    occ = occlusion_depth(depth)
+    assert np.float32(depth[25:56, 35:66].max()) >= occ[40, 50] > 0
+    kept = depth > 0
+    assert np.array_equal(occ[kept], depth[kept].astype(np.float32))
+
+
 def test_depth_holes_are_filled_for_the_depth_test_so_a_hidden_hand_stays_hidden():
     from dataengine.worker import occlusion_depth
     h, w = 120, 160
