@@ -167,9 +167,9 @@ _SCENE: dict = {}   # the scene of the block in hand (blocks arrive scene by sce
 
 # Mesa's software rasteriser (llvmpipe) starts a thread per core in every process by default, and
 # with LP_NUM_THREADS=1 still hands each frame to one thread of its own and waits. With 0 it
-# rasterises in the calling thread: the same pixels, and a region render 15-20 % faster than with 1
-# in a process alone on 2 cores (less with two workers, where the other fills the wait). A GPU
-# driver ignores it.
+# rasterises in the calling thread: the same pixels, and a region render about 15 % faster than
+# with 1 in a process alone on 2 cores (less with two workers, where the other fills the wait). A
+# GPU driver ignores it.
 LLVMPIPE_THREADS = "0"
 
 

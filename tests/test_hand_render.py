@@ -198,9 +198,10 @@ def test_a_depth_without_holes_is_its_own_occlusion_depth():
     depth = np.random.default_rng(1).uniform(0.3, 2.0, (90, 120)).astype(np.float64)
     occ = occlusion_depth(depth)
     assert occ.dtype == np.float32 and np.array_equal(occ, depth.astype(np.float32))
-    depth[40, 50] = 0                              # one hole: filled from around it, the rest kept
+    depth[40, 50] = 0                              # one hole: it takes the farthest depth around it
+    depth[40, 55] = 3.0
     occ = occlusion_depth(depth)
-    assert np.float32(depth[25:56, 35:66].max()) >= occ[40, 50] > 0
+    assert occ[40, 50] == np.float32(3.0)
     kept = depth > 0
     assert np.array_equal(occ[kept], depth[kept].astype(np.float32))
 
