@@ -187,7 +187,10 @@ def _annotations(t_ns: int, label: dict, px: np.ndarray, vis: np.ndarray) -> Ima
     add, colour = dots.points.add, dots.outline_colors.add
     for i in range(LM.COUNT):
         add(x=xy[i][0], y=xy[i][1])
-        colour(r=1.0, g=0.2, b=0.2, a=1.0) if vis[i] else colour(r=0.5, g=0.5, b=0.5, a=1.0)
+        if vis[i]:
+            colour(r=1.0, g=0.2, b=0.2, a=1.0)
+        else:
+            colour(r=0.5, g=0.5, b=0.5, a=1.0)
     for t in label["targets"]:
         c = _TARGET_COLOURS[t["order"] % len(_TARGET_COLOURS)]
         circle = ann.circles.add()
