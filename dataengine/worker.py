@@ -504,10 +504,11 @@ def occlusion_depth(depth: np.ndarray, size: int = HOLE_FILL_PX) -> np.ndarray:
     takes the farthest valid depth around it, so a hand behind a surface is hidden whole instead
     of showing through the surface's holes in speckles; a hole at an object's edge takes the far
     side's depth, so it still never cuts the hand; larger holes stay 0 (far)."""
-    if (depth > 0).all():   # no holes (the built-in scenes): the dilation would cost 27 ms a scene for nothing
+    valid = depth > 0
+    if valid.all():   # no holes (the built-in scenes): the dilation would cost 27 ms a scene for nothing
         return depth.astype(np.float32)
     around = cv2.dilate(depth, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (size, size)))
-    return np.where(depth > 0, depth, around).astype(np.float32)
+    return np.where(valid, depth, around).astype(np.float32)
 
 
 def _even_sized(scene: Scene) -> Scene:
