@@ -34,7 +34,7 @@ import numpy as np
 from dataengine.config import GenConfig
 from dataengine.errors import SceneError, UserError, writable_folder
 from dataengine.progress import GracefulInterrupt, ignore_interrupts, progress_bar
-from dataengine.shards import ShardReader, ShardWriter, read_manifest, split_totals
+from dataengine.shards import ShardReader, ShardWriter, crc_problem, read_manifest, split_totals
 from schemas import shard as S
 
 log = logging.getLogger("gesdata")
@@ -444,16 +444,23 @@ class _Run:
         kept = []
         for sh in m["shards"]:
             p = self.out / sh["file"]
-            ok = p.exists() and p.stat().st_size == sh["bytes"]
-            if ok:
+            why = None
+            if not p.is_file():
+                why = "missing"
+            elif p.stat().st_size != sh["bytes"]:
+                why = f"{p.stat().st_size} bytes, the manifest says {sh['bytes']}"
+            else:
                 try:
                     ShardReader(p).close()
-                except UserError:
-                    ok = False
-            if ok:
+                except UserError as e:
+                    why = str(e).removeprefix(f"{p}: ")
+            if why is None:
+                why = crc_problem(p)     # a changed byte that kept the size
+            if why is None:
                 kept.append(sh)
             else:
-                log.warning(f"shard {sh['file']} is missing or damaged; its {sh['count']} samples will be made again")
+                log.warning(f"shard {sh['file']} is missing or damaged ({why}); its {sh['count']} samples "
+                            "will be made again")
                 p.unlink(missing_ok=True)
                 m["resume_from"] = min(m["resume_from"], min(sh["samples"]))
         m["shards"] = kept

@@ -13,7 +13,7 @@ import numpy as np
 
 from dataengine.errors import UserError, writable_folder
 from dataengine.geometry import angle_between, project
-from dataengine.shards import Dataset, Sample, ShardReader, label_schema, read_manifest, split_totals
+from dataengine.shards import Dataset, Sample, ShardReader, crc_problem, label_schema, read_manifest, split_totals
 from schemas import landmarks as LM
 from schemas import shard as S
 from schemas.answer import parse_answer
@@ -215,7 +215,8 @@ def _check_shard(path: Path, entry: dict | None, scenes_by_split: dict) -> list[
         reader = ShardReader(path)
     except UserError as e:
         return [str(e)]
-    problems = []
+    why = crc_problem(path)
+    problems = [] if why is None else [f"{path}: {why}"]
     with reader:
         if entry is not None and sorted(reader.sample_indices) != sorted(entry["samples"]):
             held, listed = set(reader.sample_indices), set(entry["samples"])

@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import os
 import struct
+import zlib
 from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
@@ -230,7 +231,10 @@ class ShardWriter:
             self._f = open(self.partial, "wb")
         except OSError as e:
             raise UserError(f"{self.partial}: cannot write ({e.strerror})") from None
-        self._w = Writer(self._f, chunk_size=4 * 1024 * 1024, compression=CompressionType.ZSTD)
+        # With the data section's CRC in the DataEnd record (off by default in the MCAP writer):
+        # a resumed run checks it, and the footer's summary CRC, to find a changed byte.
+        self._w = Writer(self._f, chunk_size=4 * 1024 * 1024, compression=CompressionType.ZSTD,
+                         enable_data_crcs=True)
         self._w.start(profile=S.PROFILE, library="gesvla-dataengine")
         self.config_hash = config_hash
         self.clock = S.FIRST_SAMPLE_NS
@@ -329,6 +333,75 @@ class ShardWriter:
 
 # What reading a damaged shard raises, from the MCAP reader and the decoders under it.
 _DAMAGED = (McapError, ValueError, EOFError, OSError, struct.error, DecodeError, ZstdError)
+
+
+_MAGIC = b"\x89MCAP0\r\n"
+_FOOTER = struct.Struct("<BQQQI")    # opcode, record length, summary start, summary offset start, summary CRC
+_DATA_END = struct.Struct("<BQI")    # opcode, record length, data section CRC
+
+
+def crc_problem(path: str | Path) -> str | None:
+    """Why a shard's bytes are not those its writer wrote, from MCAP's own CRCs, or None.
+
+    Opening a shard reads only its summary, and a chunk's CRC is checked only when the chunk is
+    read, so a changed byte that keeps the file's size was found only by decoding every sample.
+    This reads the whole file once (CRC-32 at about 3 GB/s here) and checks the data section's
+    CRC (in the DataEnd record) and the summary's (in the footer). A CRC of 0 was not computed by
+    its writer and is not checked: shards of earlier gesdata versions have no data-section CRC.
+    """
+    path = Path(path)
+    try:
+        with open(path, "rb") as f:
+            return _crc_problem(f)
+    except OSError as e:
+        return f"cannot be read ({e.strerror or e})"
+
+
+def _crc_problem(f) -> str | None:
+    size = f.seek(0, os.SEEK_END)
+    if size < 2 * len(_MAGIC) + _DATA_END.size + _FOOTER.size:
+        return "too short for an MCAP file"
+    footer_at = size - _FOOTER.size - len(_MAGIC)
+    f.seek(footer_at)
+    tail = f.read(_FOOTER.size + len(_MAGIC))
+    if len(tail) < _FOOTER.size + len(_MAGIC):
+        return "changed size while being read"
+    op, length, summary_start, _, summary_crc = _FOOTER.unpack(tail[:_FOOTER.size])
+    if tail[_FOOTER.size:] != _MAGIC or op != 0x02 or length != _FOOTER.size - 9:
+        return "no MCAP footer at its end"
+    data_end_at = (summary_start or footer_at) - _DATA_END.size
+    if not len(_MAGIC) <= data_end_at <= footer_at - _DATA_END.size:
+        return f"its footer gives a summary start ({summary_start}) outside the file"
+    f.seek(data_end_at)
+    record = f.read(_DATA_END.size)
+    if len(record) < _DATA_END.size:
+        return "changed size while being read"
+    op, length, data_crc = _DATA_END.unpack(record)
+    if op != 0x0F or length != 4:
+        return "no DataEnd record where its footer says the data section ends"
+    f.seek(0)
+    data_ok = not data_crc or _crc(f, data_end_at) == data_crc
+    f.seek(data_end_at + _DATA_END.size)
+    summary_ok = not summary_crc or _crc(f, footer_at + _FOOTER.size - 4 - f.tell()) == summary_crc
+    if os.fstat(f.fileno()).st_size != size:
+        return "changed size while being read"
+    if not data_ok:
+        return "its data section's CRC does not match: bytes changed since it was written"
+    if not summary_ok:
+        return "its summary's CRC does not match: bytes changed since it was written"
+    return None
+
+
+def _crc(f, n: int, block: int = 8 << 20) -> int:
+    """CRC-32 of the next n bytes of a file."""
+    crc = 0
+    while n > 0:
+        data = f.read(min(block, n))
+        if not data:
+            break
+        crc = zlib.crc32(data, crc)
+        n -= len(data)
+    return crc
 
 
 def _why(e: Exception) -> str:

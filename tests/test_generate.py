@@ -530,6 +530,90 @@ def test_resume_after_a_killed_run_gives_the_clean_result(scenes, tmp_path):
     assert check(killed) == []
 
 
+def _flip(path: Path, at: int, n: int = 16) -> None:
+    """Change n bytes from `at` on, keeping the file's size."""
+    data = bytearray(path.read_bytes())
+    data[at:at + n] = bytes(b ^ 0x5A for b in data[at:at + n])
+    path.write_bytes(bytes(data))
+
+
+def _chunk_middle(path: Path) -> int:
+    from mcap.reader import make_reader
+    with open(path, "rb") as f:
+        chunk = make_reader(f).get_summary().chunk_indexes[0]
+    return chunk.chunk_start_offset + chunk.chunk_length // 2
+
+
+def test_resume_redoes_a_shard_whose_bytes_changed_and_size_did_not(scenes, dataset, tmp_path, caplog):
+    """Opening a shard reads only its summary, so a resumed run kept a shard with bytes changed
+    inside a chunk (same size) and the dataset failed `inspect --check` from then on."""
+    import shutil
+    out, _ = dataset
+    copy = tmp_path / "copy"
+    shutil.copytree(out, copy)
+    shard = sorted(copy.glob("train-*.mcap"))[0]
+    _flip(shard, _chunk_middle(shard))
+    assert check(copy)      # damaged, and check says so
+    with caplog.at_level("WARNING"):
+        report = generate(8, copy, scenes=scenes, workers=1, seed=3, config=small_config(), progress=False)
+    assert report["samples"] == 8
+    assert f"shard {shard.name} is missing or damaged (its data section's CRC does not match" in caplog.text, caplog.text
+    assert shard_digests(copy) == shard_digests(out)
+    assert check(copy) == []
+
+
+def test_crc_problem_finds_a_changed_byte_in_the_data_or_the_summary(dataset, tmp_path):
+    import shutil
+    import struct
+    from dataengine.shards import crc_problem
+    out, _ = dataset
+    shard = sorted(out.glob("*.mcap"))[0]
+    assert crc_problem(shard) is None
+
+    def damaged(name, at, n=1):
+        copy = tmp_path / name
+        shutil.copy(shard, copy)
+        _flip(copy, at, n)
+        return copy
+    assert "data section's CRC does not match" in crc_problem(damaged("data.mcap", _chunk_middle(shard)))
+    size = shard.stat().st_size
+    summary_start = struct.unpack("<Q", shard.read_bytes()[size - 8 - 20:size - 8 - 12])[0]
+    assert "summary's CRC does not match" in crc_problem(damaged("summary.mcap", (summary_start + size) // 2))
+    assert "outside the file" in crc_problem(damaged("footer.mcap", size - 8 - 20 + 7))
+    assert crc_problem(tmp_path / "absent.mcap").startswith("cannot be read")
+    # A writer that computed no data-section CRC (0 in DataEnd, as in shards written before)
+    # leaves nothing to compare the data with; the summary is still checked.
+    old = tmp_path / "old.mcap"
+    data = bytearray(shard.read_bytes())
+    assert data[summary_start - 13] == 0x0F       # the DataEnd record ends where the summary starts
+    data[summary_start - 4:summary_start] = bytes(4)
+    old.write_bytes(bytes(data))
+    _flip(old, _chunk_middle(old), n=1)
+    assert crc_problem(old) is None
+
+
+@pytest.mark.parametrize("cut_at_read", [1, 2, 3])
+def test_a_shard_that_shrinks_while_its_crcs_are_read_says_so(dataset, tmp_path, cut_at_read):
+    """Cut while its footer, its DataEnd record or its data is read: a reason, never a struct.error
+    (a traceback from resume or check), and not "bytes changed" for a file that changed size."""
+    import shutil
+    from dataengine.shards import _crc_problem
+    out, _ = dataset
+    copy = tmp_path / "shrinking.mcap"
+    shutil.copy(sorted(out.glob("*.mcap"))[0], copy)
+
+    class Shrinking(io.FileIO):
+        reads = 0
+
+        def read(self, n=-1):
+            self.reads += 1
+            if self.reads == cut_at_read:
+                os.truncate(self.name, 100)
+            return super().read(n)
+    with Shrinking(copy) as f:
+        assert _crc_problem(f) == "changed size while being read"
+
+
 def _samples_by_index(out: Path) -> dict:
     ds = Dataset(out)
     try:
@@ -731,7 +815,8 @@ def test_check_finds_a_truncated_shard(dataset, tmp_path):
 
 
 def test_check_finds_a_shard_corrupted_inside_a_chunk(dataset, tmp_path):
-    """Bytes changed inside a chunk (size and indexes intact) fail its CRC: the sample is named."""
+    """Bytes changed inside a chunk (size and indexes intact) fail the file's data-section CRC and
+    the chunk's: the samples are named."""
     from mcap.reader import make_reader
     out, _ = dataset
     shard = sorted(out.glob("*.mcap"))[0]
@@ -743,7 +828,8 @@ def test_check_finds_a_shard_corrupted_inside_a_chunk(dataset, tmp_path):
     broken = tmp_path / shard.name
     broken.write_bytes(bytes(data))
     problems = check(broken)
-    assert problems and all("cannot be read" in p and str(broken) in p for p in problems), problems
+    assert problems[0] == f"{broken}: its data section's CRC does not match: bytes changed since it was written"
+    assert problems[1:] and all("cannot be read" in p and str(broken) in p for p in problems[1:]), problems
 
 
 def _blockiness(img: np.ndarray) -> float:
