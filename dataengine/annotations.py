@@ -30,6 +30,7 @@ log = logging.getLogger("gesdata")
 
 INSTANCES_FILE = "instances.png"
 LABELS_FILE = "labels.json"
+MAX_SIDE = 1 << 15    # pixels: the longest image side a LabelMe file may state (past any camera)
 
 
 def load_annotated(ref: SceneRef, coco: "CocoIndex | None" = None) -> tuple[Scene, Path | None]:
@@ -41,7 +42,7 @@ def load_annotated(ref: SceneRef, coco: "CocoIndex | None" = None) -> tuple[Scen
     labelme = Path(ref.color).with_suffix(".json")
     instances = sidecar(ref, INSTANCES_FILE)
     if labelme.is_file():
-        found, source = read_labelme(labelme), labelme
+        found, source = read_labelme(labelme, (scene.height, scene.width)), labelme
     elif instances.is_file():
         labels = instances.parent / LABELS_FILE
         found, source = read_instance_mask(instances, labels if labels.is_file() else None), instances
@@ -69,20 +70,31 @@ def read_object_mask(path, min_area: float = 0.0005) -> list[Candidate]:
 # LabelMe
 
 
-def read_labelme(path) -> list[Candidate]:
+def read_labelme(path, image_size: tuple[int, int] | None = None) -> list[Candidate]:
     """A LabelMe file: polygons, rectangles and circles become candidates; shapes that share a
-    `group_id` and a label are one object (LabelMe's convention for an object drawn in parts)."""
+    `group_id` and a label are one object (LabelMe's convention for an object drawn in parts).
+    `image_size` (height, width) is the image's, which the file's imageHeight/imageWidth must be."""
     path = Path(path)
     doc = read_document(path)
     if not isinstance(doc, dict) or not isinstance(doc.get("shapes"), list):
         raise SceneError(f"{show_path(path)}: not a LabelMe file (no \"shapes\" list)")
     try:
         size = (int(doc["imageHeight"]), int(doc["imageWidth"]))
-    except (KeyError, TypeError, ValueError):
+    except (KeyError, TypeError, ValueError, OverflowError):
         raise SceneError(f"{show_path(path)}: LabelMe file without imageHeight/imageWidth") from None
+    if image_size is not None and size != tuple(image_size):
+        raise SceneError(f"{show_path(path)}: drawn on a {size[1]}x{size[0]} image (imageWidth, imageHeight), "
+                         f"but the image is {image_size[1]}x{image_size[0]}")
+    if not (0 < size[0] <= MAX_SIDE and 0 < size[1] <= MAX_SIDE):
+        raise SceneError(f"{show_path(path)}: imageWidth x imageHeight {size[1]}x{size[0]} is no image size")
     objects: dict[tuple, np.ndarray] = {}
     for i, shape in enumerate(doc["shapes"]):
         where = f"{show_path(path)}: shapes[{i}]"
+        if not isinstance(shape, dict):
+            raise SceneError(f"{where}: a shape is an object with label, points and shape_type")
+        group = shape.get("group_id")
+        if group is not None and (isinstance(group, bool) or not isinstance(group, (int, str))):
+            raise SceneError(f"{where}: group_id must be a whole number, a name or null, got {group!r}")
         kind = shape.get("shape_type") or "polygon"
         if kind not in ("polygon", "rectangle", "circle"):
             log.warning("%s: a %s is not an object outline; ignored", where, kind)
@@ -91,7 +103,10 @@ def read_labelme(path) -> list[Candidate]:
         if not isinstance(label, str) or not label.strip():
             raise SceneError(f"{where}: no label")
         pts = _points(shape.get("points"), where)
-        key = (label, shape["group_id"]) if shape.get("group_id") is not None else (label, "shape", i)
+        far = np.abs(pts - np.array(size[::-1]) / 2).max(axis=0) > np.array(size[::-1]) * 2
+        if far.any():
+            raise SceneError(f"{where}: points lie far outside the {size[1]}x{size[0]} image")
+        key = (label, group) if group is not None else (label, "shape", i)
         mask = objects.setdefault(key, np.zeros(size, np.uint8))
         if kind == "rectangle":
             (x0, y0), (x1, y1) = pts.min(0), pts.max(0)

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import yaml
 
+from dataengine import yamlfile
 from dataengine.errors import UserError
 
 TASKS = ("grab", "grab_and_move", "grab_sequence", "point")
@@ -230,13 +231,15 @@ def load_config(path: str | Path | None = None, **overrides) -> GenConfig:
     if path is not None:
         p = Path(path)
         try:
-            data = yaml.safe_load(p.read_text()) or {}
+            data = yamlfile.load(p.read_text()) or {}
         except OSError as e:
             raise UserError(f"{p}: cannot read config ({e.strerror})") from None
         except UnicodeDecodeError:
             raise UserError(f"{p}: not a text file (a config is YAML or JSON)") from None
         except yaml.YAMLError as e:
             raise UserError(f"{p}: not valid YAML ({str(e).splitlines()[0]})") from None
+        except RecursionError:
+            raise UserError(f"{p}: nested too deeply to be a config") from None
         cfg = _absolute_asset(_merge(cfg, data, str(p)), p.parent)   # beside the file, as written there
         try:
             validate(cfg)
@@ -304,6 +307,17 @@ def validate(cfg: GenConfig) -> None:
     _above(cfg, 0.0, "motion.approach_length", "motion.approach_speed", "motion.transfer_speed",
            "motion.duration_limits", "motion.pause", "motion.origin_distance", "hand.scale", "hand.finger_length",
            "hand.finger_width", "hand.palm_width")
+    _above(cfg, 0.0, "motion.origin_height")
+    # Bounds past any camera, person or hand: a value in the wrong unit (centimetres for metres)
+    # failed 500 sample indices later naming no setting, and fps 100000 or a 500-pixel camera
+    # blur ran for many minutes without a sample.
+    _at_most(cfg, 240, "motion.fps")
+    _at_most(cfg, 10.0, "render.camera_blur", "motion.approach_speed", "motion.transfer_speed",
+             "motion.duration_limits", "motion.pause")
+    _at_most(cfg, 3.0, "motion.tau", "motion.approach_length", "motion.origin_distance", "motion.origin_height",
+             "motion.lift_height", "motion.min_camera_distance", "hand.scale", "hand.finger_length",
+             "hand.finger_width", "hand.palm_width")
+    _at_most(cfg, 0.5, "motion.table_clearance")
     for key in ("hand.right_fraction", "hand.sleeve_probability"):
         if not 0 <= _get(cfg, key) <= 1:
             raise UserError(f"{key} must be in [0, 1], got {_get(cfg, key)}")
@@ -338,6 +352,13 @@ def _at_least(cfg: GenConfig, low, *keys: str) -> None:
         value = _get(cfg, key)
         if any(v < low for v in (value if isinstance(value, tuple) else (value,))):
             raise UserError(f"{key} must be at least {low}, got {value}")
+
+
+def _at_most(cfg: GenConfig, high, *keys: str) -> None:
+    for key in keys:
+        value = _get(cfg, key)
+        if any(not v <= high for v in (value if isinstance(value, tuple) else (value,))):
+            raise UserError(f"{key} must be at most {high}, got {value}")
 
 
 def _above(cfg: GenConfig, low, *keys: str) -> None:

@@ -31,6 +31,7 @@ import jsonschema
 import numpy as np
 import yaml
 
+from dataengine import yamlfile
 from dataengine.composite import jpeg_settings
 from dataengine.errors import SceneError, UserError, quiet_native_stderr
 from dataengine.geometry import backproject_depth, on_plane
@@ -281,6 +282,10 @@ class _Discovery:
         if self.depth_scale is not None:
             depth_scale = self.depth_scale
         boxes = _any_case(boxes)
+        if not boxes.is_file() and (boxes.exists() or boxes.is_symlink()):
+            self.warnings.append(f"{show_path(boxes)}: not a file (a folder, or a link to nothing), so its scene's "
+                                 f"candidates cannot be read; {show_path(color)} skipped")
+            return
         self.refs[scene_id] = SceneRef(
             scene_id=scene_id, layout=layout, color=str(color), depth=str(depth),
             intrinsics=dict(intrinsics),
@@ -346,7 +351,10 @@ def _read_camera_file(path: Path) -> tuple[dict, float | None, bool]:
         name = next((n for n in names if n in doc), None)
         if name is not None:
             intrinsics[key] = doc[name]
-    intrinsics = {k: (int(v) if k in ("width", "height") else float(v)) for k, v in intrinsics.items()}
+    try:
+        intrinsics = {k: (int(v) if k in ("width", "height") else float(v)) for k, v in intrinsics.items()}
+    except OverflowError:   # a 400-digit integer, which float() cannot hold
+        raise SceneError(f"{show_path(path)}: an intrinsic is too large to be a number of pixels") from None
     return intrinsics, doc.get("depth_scale"), doc.get("depth_metric", True)
 
 
@@ -404,6 +412,7 @@ def load_scene(ref: SceneRef) -> Scene:
     where = show_path(ref.intrinsics_file) if ref.intrinsics_file else "intrinsics argument"
     intrinsics = _make_intrinsics(ref.intrinsics, width, height, where)
     _check_principal_point(intrinsics, where)
+    _check_field_of_view(intrinsics, where)
     candidates = []
     if ref.boxes:
         candidates = fit_candidates(read_candidates(ref.boxes), width, height, Path(ref.boxes))
@@ -439,7 +448,7 @@ def _check_table_plane(meta: dict, depth: np.ndarray, K: Intrinsics, where: str)
         ok = False
     if ok:
         pts, _ = backproject_depth(depth, K, stride=max(1, min(depth.shape) // 120))
-        share = float(np.mean(on_plane(pts, n, d)))
+        share = float(np.mean(on_plane(pts, n, d))) if len(pts) else 0.0
         if share >= 0.1:
             return
         why = f"only {share:.0%} of the depth lies on it"
@@ -457,6 +466,9 @@ def _read_color(path: Path) -> np.ndarray:
     if img.ndim == 2 or img.shape[2] == 1:
         return cv2.cvtColor(img, cv2.COLOR_GRAY2RGB)
     return cv2.cvtColor(img, cv2.COLOR_BGRA2RGB if img.shape[2] == 4 else cv2.COLOR_BGR2RGB)
+
+
+MIN_VALID_DEPTH = 0.01   # of the pixels: with 5 valid pixels of 921,600 no gesture could be placed
 
 
 def read_depth(path: Path, depth_scale: float | None, metric: bool = True) -> tuple[np.ndarray, bool]:
@@ -498,6 +510,10 @@ def read_depth(path: Path, depth_scale: float | None, metric: bool = True) -> tu
     depth[~np.isfinite(depth) | (depth < 0)] = 0
     if not depth.any():
         raise SceneError(f"{show_path(path)}: depth has no valid pixel (all zero, negative or not finite)")
+    valid = int(np.count_nonzero(depth))
+    if valid < MIN_VALID_DEPTH * depth.size:
+        raise SceneError(f"{show_path(path)}: depth is valid on only {valid} of {depth.size} pixels "
+                         f"({valid / depth.size:.2%}); a table scene's depth covers most of its image")
     median = float(np.median(depth[depth > 0]))
     lo, hi = TABLE_DEPTH_RANGE
     if not lo <= median <= hi:
@@ -600,6 +616,21 @@ def _check_principal_point(K: Intrinsics, where: str) -> None:
                          f"{K.width}x{K.height} image (intrinsics of another resolution?)")
 
 
+FIELD_OF_VIEW_DEG = (1.0, 160.0)   # degrees across the image, either axis: wide of any pinhole RGB-D camera
+
+
+def _check_field_of_view(K: Intrinsics, where: str) -> None:
+    """Focal lengths in pixels that give a camera's field of view: one in metres or millimetres
+    (fx 0.00193, 1.93) made samples with no visible hand, and fx 1e-300 stopped the whole run."""
+    lo, hi = FIELD_OF_VIEW_DEG
+    for axis, f, size in (("x", K.fx, K.width), ("y", K.fy, K.height)):
+        fov = math.degrees(2 * math.atan(size / (2 * f)))
+        if not lo <= fov <= hi:
+            raise SceneError(f"{where}: f{axis} {f:g} gives a {fov:.3g} degree field of view across the "
+                             f"{K.width}x{K.height} image, outside {lo:g}-{hi:g} (focal lengths are in pixels; "
+                             "intrinsics of another resolution, or in mm?)")
+
+
 def _check_depth_scale(depth_scale, where: str) -> None:
     if isinstance(depth_scale, bool) or not isinstance(depth_scale, (int, float)) or not (
             math.isfinite(depth_scale) and depth_scale > 0):
@@ -611,6 +642,7 @@ def fit_candidates(candidates: list[Candidate], width: int, height: int, boxes: 
     """Clip boxes to the image; drop, with a warning, those with nothing left inside it."""
     kept = []
     for i, c in enumerate(candidates):
+        check_label(c.label, f"{show_path(boxes)}: candidate {i}")
         shown = "[" + ", ".join(f"{b:.12g}" for b in c.box) + "]"
         if c.box[2] < c.box[0] or c.box[3] < c.box[1]:
             warn_once(f"{show_path(boxes)}: candidate {i} ({c.label}) box {shown} has its far corner "
@@ -625,12 +657,24 @@ def fit_candidates(candidates: list[Candidate], width: int, height: int, boxes: 
         if c.mask is not None and c.mask.shape != (height, width):
             raise SceneError(f"{show_path(boxes)}: candidate {i} ({c.label}) mask is "
                              f"{c.mask.shape[1]}x{c.mask.shape[0]} but the image is {width}x{height}")
+        if c.mask is not None and not c.mask[int(box[1]):math.ceil(box[3]), int(box[0]):math.ceil(box[2])].any():
+            # A target is drawn on the object's mask inside its box: none could ever be.
+            warn_once(f"{show_path(boxes)}: candidate {i} ({c.label}) mask has no pixel inside its box "
+                      f"{shown}; dropped")
+            continue
         kept.append(dataclasses.replace(c, box=box))
     return kept
 
 
 # ----------------------------------------------------------------------------------------------
 # candidates files
+
+
+def check_label(label: str, where: str) -> None:
+    """A label goes into the answer text, whose clauses ';' separates: SceneError where it cannot."""
+    if ";" in label or not label.isprintable():
+        raise SceneError(f"{where} label {label!r} holds a ';' or a control character (';' separates the "
+                         "answer's clauses)")
 
 
 def read_candidates(path) -> list[Candidate]:
@@ -643,9 +687,7 @@ def read_candidates(path) -> list[Candidate]:
     for i, item in enumerate(items):
         if not all(math.isfinite(b) for b in item["box"]):
             raise SceneError(f"{show_path(path)}: candidate {i} box {item['box']} is not finite")
-        if ";" in item["label"] or not item["label"].isprintable():
-            raise SceneError(f"{show_path(path)}: candidate {i} label {item['label']!r} holds a ';' or a control "
-                             "character (';' separates the answer's clauses)")
+        check_label(item["label"], f"{show_path(path)}: candidate {i}")
         mask = None
         if "mask" in item:
             mask_path = path.parent / item["mask"]
@@ -751,7 +793,7 @@ def _json(doc) -> bytes:
 # files in general
 
 
-class _CalibrationLoader(yaml.SafeLoader):
+class _CalibrationLoader(yamlfile.SafeLoader):
     """PyYAML's safe loader, also reading OpenCV's `cv2.FileStorage` YAML: its matrices are tagged
     `!!opencv-matrix` (a mapping of rows, cols, dt, data, as ROS calibration files hold untagged)."""
 
@@ -781,6 +823,8 @@ def read_document(path: Path):
     except (json.JSONDecodeError, yaml.YAMLError) as e:
         problem = " ".join(str(e).split())
         raise SceneError(f"{show_path(path)}: not valid {'JSON' if is_json else 'YAML'}: {problem}") from None
+    except RecursionError:
+        raise SceneError(f"{show_path(path)}: nested too deeply to read") from None
 
 
 @lru_cache(maxsize=None)

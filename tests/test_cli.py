@@ -298,6 +298,14 @@ def test_bad_config_file_is_named(tmp_path):
     (b"shard: {split_group: '(unclosed'}\n", "shard.split_group is not a regular expression"),
     (b"render: {shadow: [5.0, 5.0]}\n", "render.shadow must be in [0, 1], got (5.0, 5.0)"),
     (b"render: {shutter: [0.5, 5.0]}\n", "render.shutter must be in [0, 1], got (0.5, 5.0)"),
+    # No upper bound: fps 100000 and a 500-pixel blur ran for minutes without a sample; the rest
+    # failed 500 sample indices later, naming the output folder and no setting.
+    (b"motion: {fps: 100000}\n", "motion.fps must be at most 240, got 100000"),
+    (b"render: {camera_blur: [500, 1000]}\n", "render.camera_blur must be at most 10.0"),
+    (b"motion: {origin_height: [-0.5, -0.3]}\n", "motion.origin_height must be above 0.0"),
+    (b"motion: {table_clearance: 100}\n", "motion.table_clearance must be at most 0.5, got 100"),
+    (b"hand: {scale: [50, 60]}\n", "hand.scale must be at most 3.0"),
+    (b"motion: " + b"[" * 3000 + b"]" * 3000 + b"\n", "nested too deeply to be a config"),   # RecursionError
 ])
 def test_each_bad_setting_in_a_config_file_is_one_line_naming_the_file(tmp_path, text, expected):
     cfg = tmp_path / "gen.yaml"
@@ -307,6 +315,16 @@ def test_each_bad_setting_in_a_config_file_is_one_line_naming_the_file(tmp_path,
     line = one_error_line(result)
     assert result.exit_code == 2 and line.startswith(f"error: {cfg}: ") and expected in line, line
     assert not out.exists()
+
+
+def test_numbers_in_exponent_form_are_numbers_in_a_config_file(tmp_path):
+    """PyYAML reads YAML 1.1, where 2e-1 is a string: jitter 2e-1 was refused as not a number."""
+    from dataengine.config import load_config
+    cfg = tmp_path / "gen.yaml"
+    cfg.write_text("target: {jitter: 2e-1}\nmotion: {roll_deg: [-1e1, 3E+1], fps: 30}\n")
+    loaded = load_config(cfg)
+    assert loaded.target.jitter == 0.2 and loaded.motion.roll_deg == (-10.0, 30.0) and loaded.motion.fps == 30
+    assert loaded.hash() == load_config(None, target={"jitter": 0.2}, motion={"roll_deg": (-10.0, 30.0)}).hash()
 
 
 @pytest.mark.parametrize("flags, named", [(["--intrinsics", "100,100,10,10"], "--intrinsics"),

@@ -198,6 +198,27 @@ def test_labelme_polygons_rectangles_circles_and_groups(tmp_path):
     assert found["mug"].box == (200, 20, 229, 41)                           # both parts, one object
 
 
+@pytest.mark.parametrize("shape, size, problem", [
+    ("rect", (180, 320), r"shapes\[0\]: a shape is an object"),     # raised AttributeError
+    ({"label": "cup", "points": [[1, 1], [5, 5]], "group_id": [1]}, (180, 320), "group_id must be a whole number"),
+    ({"label": "cup", "points": [[1, 1], [1e15, 1e15]], "shape_type": "rectangle"}, (180, 320),
+     "points lie far outside the 320x180 image"),                      # raised cv2.error
+    ({"label": "red;cup", "points": [[1, 1], [5, 5]], "shape_type": "rectangle"}, (180, 320), "holds a ';'"),
+    ({"label": "cup", "points": [[1, 1], [5, 5]], "shape_type": "rectangle"}, (90, 160),
+     "drawn on a 160x90 image .* but the image is 320x180"),           # silently left to the detector
+    ({"label": "cup", "points": [[1, 1], [5, 5]], "shape_type": "rectangle"}, (-5, -5), "drawn on a -5x-5 image"),
+])
+def test_a_malformed_labelme_file_is_one_error_naming_it(tmp_path, shape, size, problem):
+    write_scene(table_scene(320, 180, objects=[]), tmp_path / "s")
+    (tmp_path / "s" / "boxes.json").unlink()
+    (tmp_path / "s" / "color.json").write_text(json.dumps(labelme_doc([shape], size)))
+    (ref,), _ = discover(tmp_path / "s")
+    with pytest.raises(SceneError, match=problem) as e:
+        load_annotated(ref)
+    assert "s/color.json: " in str(e.value)
+    assert "\n" not in str(e.value)
+
+
 def test_instance_masks_with_a_labels_file(tmp_path):
     ids = np.zeros((60, 80), np.uint16)
     ids[5:15, 10:30] = 3

@@ -816,3 +816,77 @@ def test_osd_split_needs_intrinsics_argument():
         scene = load_scene(ref)
         assert scene.intrinsics == Intrinsics(525.0, 525.0, 319.5, 239.5, 640, 480)
         check_real(scene, (640, 480), holes=(0.2, 0.3))
+
+
+@pytest.mark.parametrize("fx, fov", [(0.00193, "180"), (0.5, "166"), (1e5, "0.00458")])   # on an 8x6 image
+def test_a_focal_length_that_gives_no_camera_s_field_of_view_is_refused(tmp_path, fx, fov):
+    """fx in metres or millimetres (on 1280x720) made samples with no visible hand (exit 0), and fx 1e-300 stopped
+    a whole run with an IndexError in the table fit."""
+    generic_scene(tmp_path / "a", intrinsics={**K, "fx": fx})
+    (ref,), _ = discover(tmp_path / "a")
+    with pytest.raises(SceneError, match=rf"intrinsics.json: fx {fx:g} gives a {fov} degree field of view across "
+                                         rf"the {W}x{H} image, outside 1-160 \(focal lengths are in pixels"):
+        load_scene(ref)
+
+
+def test_an_intrinsic_too_large_for_a_float_is_one_error(tmp_path):
+    generic_scene(tmp_path / "a", intrinsics=None)
+    (tmp_path / "a" / "intrinsics.json").write_text(json.dumps({**K, "fx": 10 ** 400}))
+    refs, warnings = discover(tmp_path / "a")
+    assert refs == [] and len(warnings) == 1 and "intrinsics.json: an intrinsic is too large" in warnings[0], warnings
+
+
+@pytest.mark.parametrize("make", ["folder", "dangling link"])
+def test_a_candidates_file_that_is_not_a_file_skips_its_scene(tmp_path, make):
+    """boxes.json as a folder or a link to nothing was taken as no annotation: the detector's
+    candidates replaced the user's without a word."""
+    generic_scene(tmp_path / "a")
+    boxes = tmp_path / "a" / "boxes.json"
+    if make == "folder":
+        boxes.mkdir()
+    else:
+        boxes.symlink_to(tmp_path / "missing.json")
+    refs, warnings = discover(tmp_path / "a")
+    assert refs == [] and len(warnings) == 1, (refs, warnings)
+    assert "boxes.json: not a file (a folder, or a link to nothing)" in warnings[0] and "skipped" in warnings[0]
+
+
+def test_an_intrinsics_file_nested_too_deeply_is_one_warning(tmp_path):
+    generic_scene(tmp_path / "a", intrinsics=None)
+    (tmp_path / "a" / "intrinsics.json").write_text("[" * 100_000 + "]" * 100_000)   # raised RecursionError
+    refs, warnings = discover(tmp_path / "a")
+    assert refs == [] and len(warnings) == 1 and "intrinsics.json: nested too deeply to read" in warnings[0], warnings
+
+
+def test_a_candidate_whose_mask_misses_its_box_is_dropped_with_a_warning(tmp_path, caplog):
+    """A target is drawn on the mask inside the box: an empty mask, or one beside its box, failed
+    500 sample indices later naming only the output folder."""
+    generic_scene(tmp_path)
+    beside = np.zeros((H, W), np.uint8)
+    beside[0:2, 6:8] = 255
+    inside = np.zeros((H, W), np.uint8)
+    inside[2:4, 1:3] = 255
+    for name, mask in (("empty", np.zeros((H, W), np.uint8)), ("beside", beside), ("inside", inside)):
+        write_image(tmp_path / "masks" / f"{name}.png", mask)
+    write_json(tmp_path / "boxes.json", [{"label": f"{name} cup", "box": [1, 1, 4, 5], "mask": f"masks/{name}.png"}
+                                         for name in ("empty", "beside", "inside")])
+    with caplog.at_level(logging.WARNING, logger="gesdata"):
+        scene = only_scene(tmp_path)
+    assert [c.label for c in scene.candidates] == ["inside cup"]
+    said = [r.getMessage() for r in caplog.records]
+    for i, name in enumerate(("empty", "beside")):
+        assert any(f"candidate {i} ({name} cup) mask has no pixel inside its box [1, 1, 4, 5]; dropped" in m
+                   for m in said), said
+
+
+def test_a_depth_valid_on_almost_no_pixel_is_refused(tmp_path):
+    """5 valid pixels of 921,600 passed the load and printed numpy warnings and "nan%" on the way
+    to failing every sample."""
+    depth = np.zeros((200, 300), np.uint16)
+    depth[100, 100:105] = 800
+    generic_scene(tmp_path, depth=depth, intrinsics={**K, "cx": 150, "cy": 100, "width": 300, "height": 200})
+    (tmp_path / "color.png").unlink()
+    write_image(tmp_path / "color.png", rgb_image(200, 300))
+    (ref,), _ = discover(tmp_path)
+    with pytest.raises(SceneError, match=r"depth.png: depth is valid on only 5 of 60000 pixels \(0.01%\); a table"):
+        load_scene(ref)

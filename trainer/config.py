@@ -93,8 +93,8 @@ def read_file(path: str | Path) -> dict:
         raise UserError(f"{path}: not a text file (a config is YAML or JSON)") from None
     try:
         if path.suffix in (".yaml", ".yml"):
-            import yaml
-            d = yaml.safe_load(text) or {}
+            from dataengine import yamlfile
+            d = yamlfile.load(text) or {}
         else:
             d = json.loads(text)
     except Exception as e:  # a parser error of any kind is the file's problem: its first line says where
