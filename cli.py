@@ -157,9 +157,9 @@ def generate(
                f"{report['seconds']:.0f} s ({report['samples_per_s']:.2f} samples/s, "
                f"{report['rendered_frames_per_s']:.0f} rendered frames/s)")
     if report["failures"]:
-        from dataengine.generation import top_reasons
+        from dataengine.generation import from_scenes, top_reasons
         typer.echo(f"{report['failures']} sample indices gave no sample and were skipped: "
-                   f"{top_reasons(report['failure_reasons'])}")
+                   f"{top_reasons(report['failure_reasons'])}{from_scenes(report)}")
     if report["keypoint_redraws"]:
         typer.echo(f"MediaPipe missed the hand on a keyframe {report['keypoint_redraws']} time(s); each time the "
                    "sample drew a new gesture with the same hand")

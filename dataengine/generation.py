@@ -722,12 +722,15 @@ def _generate(n, out, scenes, workers, seed, cfg, progress, intrinsics, depth_sc
                             failed.append(index)
                             run.manifest["failures"] += 1
                             reasons[res.kind] = reasons.get(res.kind, 0) + 1
+                            by_scene = run.manifest.setdefault("failure_scenes", {})
+                            sid = sources[int(perm[(index // B) % len(sources)])].scene_id
+                            by_scene[sid] = by_scene.get(sid, 0) + 1
                         log.debug(str(res))
                         failed_in_a_row += 1
                         if failed_in_a_row >= GIVE_UP_AFTER:
                             gave_up = (f"{out}: the last {failed_in_a_row} sample indices gave no sample "
-                                       f"({top_reasons(reasons)}); these scenes cannot host the gestures this "
-                                       "config asks for")
+                                       f"({top_reasons(reasons)}{from_scenes(run.manifest)}); these scenes "
+                                       "cannot host the gestures this config asks for")
                             break
                         continue
                     failed_in_a_row = 0
@@ -779,8 +782,18 @@ def _generate(n, out, scenes, workers, seed, cfg, progress, intrinsics, depth_sc
 
 
 def top_reasons(reasons: dict, k: int = 3) -> str:
-    """The k commonest reasons samples were skipped, with their counts."""
-    return ", ".join(f"{r} ({c})" for r, c in sorted(reasons.items(), key=lambda rc: -rc[1])[:k])
+    """The k commonest reasons samples were skipped (or scenes they came from), with their
+    counts, and how many others there were."""
+    top = sorted(reasons.items(), key=lambda rc: -rc[1])
+    more = f" and {len(top) - k} more" if len(top) > k else ""
+    return ", ".join(f"{r} ({c})" for r, c in top[:k]) + more
+
+
+def from_scenes(manifest: dict) -> str:
+    """"; from scene(s) a (12), b (3)": where the skipped samples came from ("" in manifests
+    written before 2026-12-18, which do not count it)."""
+    counts = manifest.get("failure_scenes")
+    return f"; from scene(s) {top_reasons(counts)}" if counts else ""
 
 
 def _report(run: _Run, made: int, elapsed: float, stats: dict, skipped_scenes: int = 0) -> dict:
@@ -792,6 +805,7 @@ def _report(run: _Run, made: int, elapsed: float, stats: dict, skipped_scenes: i
         "out": str(run.out), "samples": total, "made_now": made, "shards": len(m["shards"]),
         "splits": m["splits"], "bytes": size, "mb_per_sample": size / max(total, 1) / 1e6,
         "failures": m["failures"], "failure_reasons": m["failure_reasons"],
+        "failure_scenes": m.get("failure_scenes", {}),
         "seconds": elapsed, "samples_per_s": made / elapsed if elapsed else 0.0,
         "rendered_frames": rendered, "frames": stats.get("frames", 0),
         "rendered_frames_per_s": rendered / elapsed if elapsed else 0.0,

@@ -575,7 +575,7 @@ def manifest_problem(m) -> str | None:
             return f"{key} {m[key]!r} is not a whole number >= 0"
     if "failed_indices" in m and not (isinstance(m["failed_indices"], list) and all(map(_count, m["failed_indices"]))):
         return "failed_indices is not a list of whole numbers >= 0"
-    for key in ("config", "failure_reasons", "splits"):
+    for key in ("config", "failure_reasons", "failure_scenes", "splits"):
         if key in m and not isinstance(m[key], dict):
             return f"{key} is not an object"
     return None

@@ -473,9 +473,27 @@ def test_scenes_that_host_no_gesture_stop_the_run_with_the_reason(scenes, tmp_pa
     monkeypatch.setattr(generation, "GIVE_UP_AFTER", 6)
     monkeypatch.setattr(Engine, "_plan", lambda self, prep, points, rng: (None, "pose"))
     with pytest.raises(UserError, match=r"last 6 sample indices gave no sample \(no valid gesture \(targets or "
-                                        r"hand placement\) within the retries \(6\)\)"):
+                                        r"hand placement\) within the retries \(6\); from scene\(s\) "
+                                        r"rgbd\d*/scene\d \(2\), rgbd\d*/scene\d \(2\), rgbd\d*/scene\d \(2\)\)"):
         generate(4, tmp_path, scenes=scenes, workers=1, seed=3, config=small_config(), progress=False)
     assert not list(tmp_path.glob("*.mcap")), "no shard may be left that looks valid"
+
+
+def test_the_report_names_the_scene_whose_samples_were_skipped(scenes, tmp_path, monkeypatch):
+    """Among good scenes, one that cannot host a gesture: the summary said "17 sample indices
+    gave no sample" and named no scene."""
+    from dataengine.generation import from_scenes
+    from dataengine.worker import Engine
+    plan = Engine._plan
+    bad = sorted(p.name for p in scenes.iterdir())[1]
+    monkeypatch.setattr(Engine, "_plan", lambda self, prep, points, rng: (None, "pose")
+                        if prep.scene.scene_id.endswith("/" + bad) else plan(self, prep, points, rng))
+    report = generate(6, tmp_path, scenes=scenes, workers=1, seed=3, config=small_config(), progress=False)
+    assert report["samples"] == 6 and report["failures"] > 0
+    (sid, count), = report["failure_scenes"].items()
+    assert sid.endswith("/" + bad) and count == report["failures"]
+    assert from_scenes(report) == f"; from scene(s) {sid} ({count})"
+    assert json.loads((tmp_path / "manifest.json").read_text())["failure_scenes"] == {sid: count}
 
 
 def test_a_camera_that_always_sees_the_arm_end_says_so(scenes, tmp_path, monkeypatch):
