@@ -15,6 +15,7 @@ import os
 # OpenCV decodes EXR only when this is set before its first EXR read.
 os.environ.setdefault("OPENCV_IO_ENABLE_OPENEXR", "1")
 
+import contextlib
 import dataclasses
 import io
 import json
@@ -492,7 +493,8 @@ def read_depth(path: Path, depth_scale: float | None, metric: bool = True) -> tu
     if raw.ndim != 2:
         raise SceneError(f"{show_path(path)}: depth has shape {raw.shape}, expected one channel (H×W)")
     if raw.dtype.kind == "f":
-        depth = raw.astype(np.float32)
+        with np.errstate(over="ignore"):   # past float32's range: inf, then invalid (0) below
+            depth = raw.astype(np.float32)
         unit = "(float depth is metres)" if metric else "(float, in relative units)"
     elif raw.dtype.kind in "ui":
         if raw.dtype.itemsize == 1:
@@ -552,10 +554,14 @@ def _read_exr_depth(path: Path) -> np.ndarray:
     """
     import OpenEXR
     try:
-        with OpenEXR.File(str(path)) as f:
+        # For a damaged file the library writes its own lines, on fd 2 (EXR_ERR_BAD_CHUNK_LEADER
+        # ...) and through Python's sys.stdout (Warning: Exception raised reading pixel data),
+        # before it raises: the error below says it.
+        with quiet_native_stderr(), contextlib.redirect_stdout(io.StringIO()), OpenEXR.File(str(path)) as f:
             channels = {name: ch.pixels for name, ch in f.channels().items()}
     except Exception as e:  # the bindings raise plain RuntimeError/Exception for bad files
-        raise SceneError(f"{show_path(path)}: cannot read as OpenEXR ({str(e).splitlines()[0] if str(e) else type(e).__name__})") from None
+        why = str(e).splitlines()[0] if str(e) else type(e).__name__
+        raise SceneError(f"{show_path(path)}: cannot read as OpenEXR: damaged, cut short or not EXR ({why})") from None
     for name in ("Z", "Y", "R"):
         if name in channels:
             return channels[name]

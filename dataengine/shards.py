@@ -556,6 +556,8 @@ def manifest_problem(m) -> str | None:
     missing = [k for k in ("format", "version", "config_hash", "shards") if k not in m]
     if missing:
         return f"no {', '.join(missing)}"
+    if m["format"] != S.FORMAT:
+        return f"format {m['format']!r}, not {S.FORMAT!r}"
     if not isinstance(m["shards"], list) or not all(
             isinstance(sh, dict) and isinstance(sh.get("file"), str) and isinstance(sh.get("split"), str)
             and isinstance(sh.get("samples"), list) and isinstance(sh.get("count"), int)

@@ -444,8 +444,11 @@ def _manifest(file="train-00000.mcap", split="train", samples=(0,), **fields) ->
 
 
 @pytest.mark.parametrize("text, expected", [("[1, 2]", "a JSON list, not an object"), ("{}", "no format"),
-                                            ('{"format": "x", "version": 1, "config_hash": "a", "shards": [1]}',
-                                             "shard list"),
+                                            ('{"format": "gesvla-shard", "version": 1, "config_hash": "a", '
+                                             '"shards": [1]}', "shard list"),
+                                            # another tool's manifest passed inspect --check
+                                            (_manifest(format="other"), "format 'other', not 'gesvla-shard'"),
+                                            (_manifest(failure_scenes=[1]), "failure_scenes is not an object"),
                                             # hand-edited fields: a traceback from the run's generator, a
                                             # shard read from outside the folder, a newer format read as this
                                             (_manifest(resume_from=-5), "resume_from -5 is not a whole number >= 0"),

@@ -453,6 +453,24 @@ def test_corrupt_exr_is_a_scene_error_naming_the_file(tmp_path):
     assert names(e, "depth.exr")
 
 
+def test_a_cut_short_exr_is_one_error_and_no_lines_of_the_library_s_own(tmp_path, capfd):
+    """OpenEXR printed '(EXR_ERR_BAD_CHUNK_LEADER) ...' on stderr and 'Warning: Exception raised
+    reading pixel data' on stdout before the error, whose own words ('file has 0 parts') did not
+    say what was wrong."""
+    generic_scene(tmp_path, depth_name="depth.png")
+    (tmp_path / "depth.png").unlink()
+    depth = np.full((64, 64), 0.8, np.float32)
+    whole = write_exr(tmp_path / "whole.exr", {"Z": depth}, "ZIP", np.float32).read_bytes()
+    (tmp_path / "whole.exr").unlink()
+    (tmp_path / "depth.exr").write_bytes(whole[:len(whole) * 3 // 4])
+    (ref,), _ = discover(tmp_path)
+    capfd.readouterr()
+    with pytest.raises(SceneError, match="depth.exr: cannot read as OpenEXR: damaged, cut short or not EXR"):
+        load_scene(ref)
+    out, err = capfd.readouterr()
+    assert out == "" and err == "", (out, err)
+
+
 # ----------------------------------------------------------------------------------------------
 # intrinsics files
 
@@ -890,3 +908,15 @@ def test_a_depth_valid_on_almost_no_pixel_is_refused(tmp_path):
     (ref,), _ = discover(tmp_path)
     with pytest.raises(SceneError, match=r"depth.png: depth is valid on only 5 of 60000 pixels \(0.01%\); a table"):
         load_scene(ref)
+
+
+def test_a_float64_depth_past_float32_s_range_is_invalid_without_a_numpy_warning(tmp_path):
+    import warnings
+    depth = np.full((H, W), 0.8)
+    depth[:, :W // 2] = 1e300            # the half that float32 cannot hold
+    generic_scene(tmp_path, depth=depth, depth_name="depth.npy")
+    (ref,), _ = discover(tmp_path)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")   # "RuntimeWarning: overflow encountered in cast" was printed
+        scene = load_scene(ref)
+    assert (scene.depth[:, :W // 2] == 0).all() and (scene.depth[:, W // 2:] == np.float32(0.8)).all()
