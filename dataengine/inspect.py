@@ -167,6 +167,9 @@ def check(path: str | Path, progress: bool = False) -> list[str]:
             if not f.exists():
                 problems.append(f"{f}: listed in the manifest but missing")
                 continue
+            if not f.is_file():
+                problems.append(f"{f}: listed in the manifest as a shard, but not a file")
+                continue
             if f.stat().st_size != sh["bytes"]:
                 problems.append(f"{f}: {f.stat().st_size} bytes, manifest says {sh['bytes']} (truncated?)")
             problems += _check_shard(f, sh, scenes_by_split)

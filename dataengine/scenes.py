@@ -676,11 +676,19 @@ def fit_candidates(candidates: list[Candidate], width: int, height: int, boxes: 
 # candidates files
 
 
+MAX_LABEL = 200   # characters: a name for an object, which the instruction and answer text repeat
+
+
 def check_label(label: str, where: str) -> None:
     """A label goes into the answer text, whose clauses ';' separates: SceneError where it cannot."""
     if ";" in label or not label.isprintable():
         raise SceneError(f"{where} label {label!r} holds a ';' or a control character (';' separates the "
                          "answer's clauses)")
+    if not label.strip():
+        raise SceneError(f"{where} label {label!r} is blank")
+    if len(label) > MAX_LABEL:
+        raise SceneError(f"{where} label {label[:40]!r}... is {len(label)} characters long, more than "
+                         f"{MAX_LABEL} (a label names an object)")
 
 
 def read_candidates(path) -> list[Candidate]:
@@ -818,7 +826,7 @@ def _yaml_directive(text: str) -> str:
 def read_document(path: Path):
     """A JSON or YAML file (by extension) as Python data; SceneError naming the file otherwise."""
     try:
-        text = path.read_text(encoding="utf-8")
+        text = path.read_text(encoding="utf-8-sig")   # a byte-order mark, as Windows editors write, is no text
     except OSError as e:
         raise SceneError(f"{show_path(path)}: cannot read ({e.strerror})") from None
     except UnicodeDecodeError:

@@ -822,6 +822,20 @@ def test_check_finds_a_manifest_that_lists_a_sample_twice_or_miscounts(dataset, 
     assert any("the manifest's train split says {'samples': 99" in p for p in problems), problems
 
 
+def test_check_says_a_listed_shard_that_is_a_folder_is_not_a_file(dataset, tmp_path):
+    """It said '4096 bytes, manifest says 470929 (truncated?)'."""
+    import shutil
+    out, _ = dataset
+    copy = tmp_path / "copy"
+    shutil.copytree(out, copy)
+    shard = sorted(copy.glob("*.mcap"))[0]
+    shard.unlink()
+    shard.mkdir()
+    problems = check(copy)
+    assert f"{shard}: listed in the manifest as a shard, but not a file" in problems, problems
+    assert not any("truncated" in p for p in problems), problems
+
+
 def test_check_finds_a_truncated_shard(dataset, tmp_path):
     out, _ = dataset
     shard = sorted(out.glob("*.mcap"))[0]

@@ -920,3 +920,21 @@ def test_a_float64_depth_past_float32_s_range_is_invalid_without_a_numpy_warning
         warnings.simplefilter("error")   # "RuntimeWarning: overflow encountered in cast" was printed
         scene = load_scene(ref)
     assert (scene.depth[:, :W // 2] == 0).all() and (scene.depth[:, W // 2:] == np.float32(0.8)).all()
+
+
+@pytest.mark.parametrize("label, problem", [("   ", r"label '   ' is blank"),
+                                            ("cup " * 60, r"label 'cup cup .*\.\.\. is 240 characters long, more "
+                                                          r"than 200")])
+def test_a_blank_or_overlong_label_is_refused_naming_the_file(tmp_path, label, problem):
+    generic_scene(tmp_path)
+    write_json(tmp_path / "boxes.json", [{"label": label, "box": [1, 1, 4, 4]}])
+    (ref,), _ = discover(tmp_path)
+    with pytest.raises(SceneError, match=r"boxes.json: candidate 0 " + problem):
+        load_scene(ref)
+
+
+def test_an_intrinsics_file_with_a_byte_order_mark_is_read(tmp_path):
+    """Windows editors start UTF-8 files with a BOM, which json refused ("Unexpected UTF-8 BOM")."""
+    generic_scene(tmp_path, intrinsics=None)
+    (tmp_path / "intrinsics.json").write_bytes(b"\xef\xbb\xbf" + json.dumps(K).encode())
+    assert only_scene(tmp_path).intrinsics == EXPECTED_K
