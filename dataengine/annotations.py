@@ -22,8 +22,8 @@ import cv2
 import numpy as np
 
 from dataengine.errors import SceneError
-from dataengine.scenes import (SceneRef, fit_candidates, load_scene, read_document, read_image, show_path,
-                               sidecar, validate)
+from dataengine.scenes import (SceneRef, check_label, fit_candidates, load_scene, read_document, read_image,
+                               show_path, sidecar, validate)
 from schemas.scene import Candidate, Scene, default_role
 
 log = logging.getLogger("gesdata")
@@ -102,6 +102,7 @@ def read_labelme(path, image_size: tuple[int, int] | None = None) -> list[Candid
         label = shape.get("label")
         if not isinstance(label, str) or not label.strip():
             raise SceneError(f"{where}: no label")
+        check_label(label, where)
         pts = _points(shape.get("points"), where)
         far = np.abs(pts - np.array(size[::-1]) / 2).max(axis=0) > np.array(size[::-1]) * 2
         if far.any():
@@ -169,6 +170,7 @@ def read_labels(path) -> dict[int, tuple[str, str | None]]:
     out = {}
     for key, value in doc.items():
         label, role = (value, None) if isinstance(value, str) else (value["label"], value.get("role"))
+        check_label(label, f"{show_path(path)}: id {key}")
         out[int(key)] = (label, role)
     return out
 
@@ -228,6 +230,7 @@ class CocoIndex:
                 continue  # a crowd region is many objects, none of them a target
             where = f"{show_path(self.path)}: annotation {a.get('id', '?')}"
             label = self.categories[a["category_id"]]
+            check_label(label, f"{where} (category {a['category_id']})")
             mask = _coco_mask(a.get("segmentation"), size, where)
             if mask is not None:
                 cand = _from_mask(label, mask)

@@ -445,6 +445,9 @@ class _Run:
         for sh in m["shards"]:
             p = self.out / sh["file"]
             why = None
+            if p.exists() and not p.is_file():
+                raise UserError(f"{p}: listed in the manifest as a shard, but not a file; move it away and run "
+                                "the same command again (its samples will be made again)")
             if not p.is_file():
                 why = "missing"
             elif p.stat().st_size != sh["bytes"]:
@@ -790,10 +793,14 @@ def top_reasons(reasons: dict, k: int = 3) -> str:
 
 
 def from_scenes(manifest: dict) -> str:
-    """"; from scene(s) a (12), b (3)": where the skipped samples came from ("" in manifests
-    written before 2026-12-18, which do not count it)."""
+    """"; from scene(s) a (12), b (3)": where the skipped samples came from (a dataset begun
+    before 2026-12-18 did not count that, so its earlier failures are not among them)."""
     counts = manifest.get("failure_scenes")
-    return f"; from scene(s) {top_reasons(counts)}" if counts else ""
+    if not counts:
+        return ""
+    counted = sum(counts.values())
+    which = "" if counted == manifest.get("failures") else f" {counted} of them counted by scene,"
+    return f";{which} from scene(s) {top_reasons(counts)}"
 
 
 def _report(run: _Run, made: int, elapsed: float, stats: dict, skipped_scenes: int = 0) -> dict:

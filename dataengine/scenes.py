@@ -22,6 +22,7 @@ import json
 import logging
 import math
 import re
+import unicodedata
 from dataclasses import dataclass, field
 from functools import lru_cache
 from importlib import resources
@@ -679,10 +680,16 @@ def fit_candidates(candidates: list[Candidate], width: int, height: int, boxes: 
 MAX_LABEL = 200   # characters: a name for an object, which the instruction and answer text repeat
 
 
+# Unicode categories a label may not hold: control and format characters, line and paragraph
+# separators (a newline would split the answer text). Spaces of any kind (a non-breaking one, as
+# spreadsheets and web pages give) are text.
+_NON_PRINTING = ("Cc", "Cf", "Cs", "Co", "Cn", "Zl", "Zp")
+
+
 def check_label(label: str, where: str) -> None:
     """A label goes into the answer text, whose clauses ';' separates: SceneError where it cannot."""
-    if ";" in label or not label.isprintable():
-        raise SceneError(f"{where} label {label!r} holds a ';' or a control character (';' separates the "
+    if ";" in label or any(unicodedata.category(ch) in _NON_PRINTING for ch in label):
+        raise SceneError(f"{where} label {label!r} holds a ';' or a non-printing character (';' separates the "
                          "answer's clauses)")
     if not label.strip():
         raise SceneError(f"{where} label {label!r} is blank")

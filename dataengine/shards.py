@@ -345,9 +345,10 @@ def crc_problem(path: str | Path) -> str | None:
 
     Opening a shard reads only its summary, and a chunk's CRC is checked only when the chunk is
     read, so a changed byte that keeps the file's size was found only by decoding every sample.
-    This reads the whole file once (CRC-32 at about 3 GB/s here) and checks the data section's
-    CRC (in the DataEnd record) and the summary's (in the footer). A CRC of 0 was not computed by
-    its writer and is not checked: shards of earlier gesdata versions have no data-section CRC.
+    This reads the whole file once (about 1.5 GB/s here from the page cache) and checks the data
+    section's CRC (in the DataEnd record) and the summary's (in the footer). A CRC of 0 was not
+    computed by its writer and is not checked: shards of earlier gesdata versions have no
+    data-section CRC.
     """
     path = Path(path)
     try:

@@ -2,7 +2,8 @@
 
 PyYAML follows YAML 1.1, where a float needs a dot, so `jitter: 2e-1` and `[-1e9, 1e9]` read as
 strings and a setting written as a number was refused as "not a number". The float resolver
-below is YAML 1.2's (the dot optional), as in ruamel.yaml; everything else is PyYAML's.
+below is YAML 1.2's core schema's (the dot optional, `-.5` a number), added after PyYAML's own,
+so what PyYAML reads as an int or a float it still reads the same way.
 """
 from __future__ import annotations
 
@@ -17,9 +18,7 @@ class SafeLoader(yaml.SafeLoader):
 
 SafeLoader.add_implicit_resolver(
     "tag:yaml.org,2002:float",
-    re.compile(r"""^(?:[-+]?(?:[0-9][0-9_]*)\.[0-9_]*(?:[eE][-+]?[0-9]+)?
-                   |[-+]?(?:[0-9][0-9_]*)(?:[eE][-+]?[0-9]+)
-                   |\.[0-9_]+(?:[eE][-+]?[0-9]+)?
+    re.compile(r"""^(?:[-+]?(?:\.[0-9]+|[0-9]+(?:\.[0-9]*)?)(?:[eE][-+]?[0-9]+)?
                    |[-+]?\.(?:inf|Inf|INF)
                    |\.(?:nan|NaN|NAN))$""", re.X),
     list("-+0123456789."))

@@ -321,10 +321,12 @@ def test_numbers_in_exponent_form_are_numbers_in_a_config_file(tmp_path):
     """PyYAML reads YAML 1.1, where 2e-1 is a string: jitter 2e-1 was refused as not a number."""
     from dataengine.config import load_config
     cfg = tmp_path / "gen.yaml"
-    cfg.write_text("target: {jitter: 2e-1}\nmotion: {roll_deg: [-1e1, 3E+1], fps: 30}\n")
+    cfg.write_text("target: {jitter: 2e-1}\nmotion: {roll_deg: [-1e1, 3E+1], fps: 30, tau: [.05, +.2]}\n")
     loaded = load_config(cfg)
     assert loaded.target.jitter == 0.2 and loaded.motion.roll_deg == (-10.0, 30.0) and loaded.motion.fps == 30
-    assert loaded.hash() == load_config(None, target={"jitter": 0.2}, motion={"roll_deg": (-10.0, 30.0)}).hash()
+    assert loaded.motion.tau == (0.05, 0.2)
+    assert loaded.hash() == load_config(None, target={"jitter": 0.2},
+                                        motion={"roll_deg": (-10.0, 30.0), "tau": (0.05, 0.2)}).hash()
 
 
 @pytest.mark.parametrize("flags, named", [(["--intrinsics", "100,100,10,10"], "--intrinsics"),

@@ -203,7 +203,8 @@ def test_labelme_polygons_rectangles_circles_and_groups(tmp_path):
     ({"label": "cup", "points": [[1, 1], [5, 5]], "group_id": [1]}, (180, 320), "group_id must be a whole number"),
     ({"label": "cup", "points": [[1, 1], [1e15, 1e15]], "shape_type": "rectangle"}, (180, 320),
      "points lie far outside the 320x180 image"),                      # raised cv2.error
-    ({"label": "red;cup", "points": [[1, 1], [5, 5]], "shape_type": "rectangle"}, (180, 320), "holds a ';'"),
+    ({"label": "red;cup", "points": [[1, 1], [5, 5]], "shape_type": "rectangle"}, (180, 320),
+     r"shapes\[0\] label 'red;cup' holds a ';'"),
     ({"label": "cup", "points": [[1, 1], [5, 5]], "shape_type": "rectangle"}, (90, 160),
      "drawn on a 160x90 image .* but the image is 320x180"),           # silently left to the detector
     ({"label": "cup", "points": [[1, 1], [5, 5]], "shape_type": "rectangle"}, (-5, -5), "drawn on a -5x-5 image"),

@@ -494,6 +494,29 @@ def test_the_report_names_the_scene_whose_samples_were_skipped(scenes, tmp_path,
     assert sid.endswith("/" + bad) and count == report["failures"]
     assert from_scenes(report) == f"; from scene(s) {sid} ({count})"
     assert json.loads((tmp_path / "manifest.json").read_text())["failure_scenes"] == {sid: count}
+    # A dataset begun before scenes were counted: its earlier failures are not among them.
+    assert from_scenes({"failures": count + 4, "failure_scenes": {sid: count}}) == \
+        f"; {count} of them counted by scene, from scene(s) {sid} ({count})"
+
+
+def _with_a_folder_for_a_shard(out: Path, tmp_path: Path) -> tuple[Path, Path]:
+    """A copy of the dataset whose first listed shard is a folder: (the copy, that folder)."""
+    import shutil
+    copy = tmp_path / "copy"
+    shutil.copytree(out, copy)
+    shard = sorted(copy.glob("*.mcap"))[0]
+    shard.unlink()
+    shard.mkdir()
+    return copy, shard
+
+
+def test_a_resumed_run_whose_listed_shard_is_a_folder_says_so(dataset, scenes, tmp_path):
+    """It raised IsADirectoryError from unlink (review of this change)."""
+    from dataengine.errors import UserError
+    copy, shard = _with_a_folder_for_a_shard(dataset[0], tmp_path)
+    with pytest.raises(UserError, match=f"{shard}: listed in the manifest as a shard, but not a file; move it away"):
+        generate(8, copy, scenes=scenes, workers=1, seed=3, config=small_config(), progress=False)
+    assert shard.is_dir()
 
 
 def test_a_camera_that_always_sees_the_arm_end_says_so(scenes, tmp_path, monkeypatch):
@@ -824,13 +847,7 @@ def test_check_finds_a_manifest_that_lists_a_sample_twice_or_miscounts(dataset, 
 
 def test_check_says_a_listed_shard_that_is_a_folder_is_not_a_file(dataset, tmp_path):
     """It said '4096 bytes, manifest says 470929 (truncated?)'."""
-    import shutil
-    out, _ = dataset
-    copy = tmp_path / "copy"
-    shutil.copytree(out, copy)
-    shard = sorted(copy.glob("*.mcap"))[0]
-    shard.unlink()
-    shard.mkdir()
+    copy, shard = _with_a_folder_for_a_shard(dataset[0], tmp_path)
     problems = check(copy)
     assert f"{shard}: listed in the manifest as a shard, but not a file" in problems, problems
     assert not any("truncated" in p for p in problems), problems

@@ -373,7 +373,7 @@ def test_a_label_that_would_break_the_answer_text_is_one_line(tmp_path, label):
     generic_scene(tmp_path)
     write_json(tmp_path / "boxes.json", {"candidates": [{"label": label, "box": [0, 0, 4, 4]}]})
     (ref,), _ = discover(tmp_path)
-    with pytest.raises(SceneError, match="holds a ';' or a control character") as e:
+    with pytest.raises(SceneError, match="holds a ';' or a non-printing character") as e:
         load_scene(ref)
     assert names(e, "boxes.json")
 
@@ -938,3 +938,14 @@ def test_an_intrinsics_file_with_a_byte_order_mark_is_read(tmp_path):
     generic_scene(tmp_path, intrinsics=None)
     (tmp_path / "intrinsics.json").write_bytes(b"\xef\xbb\xbf" + json.dumps(K).encode())
     assert only_scene(tmp_path).intrinsics == EXPECTED_K
+
+
+def test_a_label_with_a_non_breaking_space_is_text_and_a_format_character_is_not(tmp_path):
+    """isprintable() refused U+00A0, as spreadsheets and web pages give it (review of 44d4401)."""
+    generic_scene(tmp_path)
+    write_json(tmp_path / "boxes.json", [{"label": "red\u00a0cup", "box": [1, 1, 4, 4]}])
+    assert [c.label for c in only_scene(tmp_path).candidates] == ["red\u00a0cup"]
+    write_json(tmp_path / "boxes.json", [{"label": "red\u200bcup", "box": [1, 1, 4, 4]}])   # zero-width space
+    (ref,), _ = discover(tmp_path)
+    with pytest.raises(SceneError, match="holds a ';' or a non-printing character"):
+        load_scene(ref)
