@@ -103,10 +103,7 @@ def read_labelme(path, image_size: tuple[int, int] | None = None) -> list[Candid
         if not isinstance(label, str) or not label.strip():
             raise SceneError(f"{where}: no label")
         check_label(label, where)
-        pts = _points(shape.get("points"), where)
-        far = np.abs(pts - np.array(size[::-1]) / 2).max(axis=0) > np.array(size[::-1]) * 2
-        if far.any():
-            raise SceneError(f"{where}: points lie far outside the {size[1]}x{size[0]} image")
+        pts = _points(shape.get("points"), where, size)
         key = (label, group) if group is not None else (label, "shape", i)
         mask = objects.setdefault(key, np.zeros(size, np.uint8))
         if kind == "rectangle":
@@ -120,13 +117,18 @@ def read_labelme(path, image_size: tuple[int, int] | None = None) -> list[Candid
     return [c for (label, *_), mask in objects.items() if (c := _from_mask(label, mask > 0)) is not None]
 
 
-def _points(points, where: str) -> np.ndarray:
+def _points(points, where: str, size: tuple[int, int]) -> np.ndarray:
+    """[x, y] pairs as (n, 2) float, at most 1.5 image sizes beyond the (height, width) image's
+    edge: OpenCV draws in int32, and a point at 3e9 wrapped and hung fillPoly."""
     try:
         pts = np.asarray(points, dtype=np.float64)
     except (TypeError, ValueError):
         pts = None
     if pts is None or pts.ndim != 2 or pts.shape[1] != 2 or len(pts) < 2 or not np.isfinite(pts).all():
         raise SceneError(f"{where}: points must be a list of at least two [x, y] pairs")
+    extent = np.array(size[::-1], np.float64)
+    if (np.abs(pts - extent / 2) > 2 * extent).any():
+        raise SceneError(f"{where}: points lie far outside the {size[1]}x{size[0]} image")
     return pts
 
 
@@ -197,21 +199,35 @@ class CocoIndex:
                              "categories lists)")
         try:
             self.categories = {int(c["id"]): str(c["name"]) for c in doc["categories"]}
-            self.images = {int(im["id"]): (Path(im["file_name"]).parts, (int(im["height"]), int(im["width"])))
-                           for im in doc["images"]}
         except (KeyError, TypeError, ValueError) as e:
-            raise SceneError(f"{where}: an image or category entry lacks {e} (images need id, file_name, "
-                             "width, height; categories id, name)") from None
+            lacks = f"lacks {e}" if isinstance(e, KeyError) else "is not {id, name}"
+            raise SceneError(f"{where}: a category entry {lacks} (categories need id, name)") from None
+        self.images: dict[int, tuple[tuple, tuple[int, int]]] = {}
+        for i, im in enumerate(doc["images"]):
+            try:
+                entry = (Path(im["file_name"]).parts, (int(im["height"]), int(im["width"])))
+                key = im["id"]
+            except (KeyError, TypeError, ValueError) as e:
+                lacks = f"lacks {e}" if isinstance(e, KeyError) else "is not {id, file_name, width, height}"
+                raise SceneError(f"{where}: images[{i}] {lacks} (images need id, file_name, width, height)") from None
+            if not _whole(key):
+                raise SceneError(f"{where}: images[{i}] has id {key!r}, not a whole number")
+            if key in self.images:
+                raise SceneError(f"{where}: images[{i}] has id {key}, which an image before it has too")
+            self.images[key] = entry
         self.annotations: dict[int, list[dict]] = {}
         for i, a in enumerate(doc["annotations"]):
             if not isinstance(a, dict) or not {"image_id", "category_id", "bbox"} <= a.keys():
                 raise SceneError(f"{where}: annotations[{i}] needs image_id, category_id and bbox")
-            if a["category_id"] not in self.categories:
-                raise SceneError(f"{where}: annotations[{i}] has category_id {a['category_id']}, which "
+            if not _whole(a["category_id"]) or a["category_id"] not in self.categories:
+                raise SceneError(f"{where}: annotations[{i}] has category_id {a['category_id']!r}, which "
                                  "no category names")
-            if a["image_id"] not in self.images:
-                raise SceneError(f"{where}: annotations[{i}] has image_id {a['image_id']}, which no "
+            if not _whole(a["image_id"]) or a["image_id"] not in self.images:
+                raise SceneError(f"{where}: annotations[{i}] has image_id {a['image_id']!r}, which no "
                                  "image has")
+            box = a["bbox"]
+            if not (isinstance(box, list) and len(box) == 4 and all(_number(b) for b in box)):
+                raise SceneError(f"{where}: annotations[{i}] has bbox {box!r}, not [x, y, width, height]")
             self.annotations.setdefault(a["image_id"], []).append(a)
 
     def candidates(self, ref: SceneRef) -> list[Candidate]:
@@ -235,27 +251,50 @@ class CocoIndex:
             if mask is not None:
                 cand = _from_mask(label, mask)
             else:
-                x, y, w, h = _points([a["bbox"][:2], a["bbox"][2:]], where).ravel()
+                x, y, w, h = (float(b) for b in a["bbox"])
                 cand = Candidate(label, (x, y, x + w, y + h), default_role(label)) if w > 0 and h > 0 else None
             if cand is not None:
                 out.append(cand)
+            else:
+                log.warning("%s: its %s is empty; dropped", where, "mask" if mask is not None else "bbox")
         return out
 
 
+def _whole(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v)
+
+
 def _coco_mask(segmentation, size: tuple[int, int], where: str) -> np.ndarray | None:
-    """A COCO segmentation (polygons, or run-length encoded) as a bool mask; None when absent."""
+    """A COCO segmentation (polygons, run-length encoded, or a list of either) as a bool mask;
+    None when absent."""
     if not segmentation:
         return None
+    parts = segmentation if isinstance(segmentation, list) else [segmentation]
+    mask = np.zeros(size, bool)
+    for part in parts:
+        if isinstance(part, dict):
+            mask |= _rle_mask(part, size, where)
+            continue
+        if not isinstance(part, list) or len(part) % 2:
+            raise SceneError(f"{where}: a segmentation polygon is a flat list [x1, y1, x2, y2, ...] of "
+                             f"x, y pairs, got {str(part)[:40]}")
+        poly = np.zeros(size, np.uint8)
+        pts = _points([part[k:k + 2] for k in range(0, len(part), 2)], where, size)
+        cv2.fillPoly(poly, [np.round(pts).astype(np.int32)], 1)
+        mask |= poly > 0
+    return mask
+
+
+def _rle_mask(rle: dict, size: tuple[int, int], where: str) -> np.ndarray:
     h, w = size
-    if isinstance(segmentation, list):
-        mask = np.zeros(size, np.uint8)
-        for poly in segmentation:
-            cv2.fillPoly(mask, [np.round(_points(np.reshape(poly, (-1, 2)), where)).astype(np.int32)], 1)
-        return mask > 0
-    counts = segmentation.get("counts") if isinstance(segmentation, dict) else None
+    counts = rle.get("counts")
     if isinstance(counts, str):
         counts = _rle_string(counts)
-    if not isinstance(counts, list) or sum(counts) != h * w:
+    if not (isinstance(counts, list) and all(_whole(c) and c >= 0 for c in counts) and sum(counts) == h * w):
         raise SceneError(f"{where}: segmentation is neither polygons nor an RLE of a {w}x{h} image")
     values = np.repeat(np.arange(len(counts)) % 2, counts).astype(bool)
     return values.reshape(w, h).T  # RLE runs go down the columns

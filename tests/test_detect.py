@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import logging
 from pathlib import Path
 
 import cv2
@@ -304,6 +305,55 @@ def test_coco_polygons_rle_and_boxes_are_matched_to_scenes_by_file_name(tmp_path
     assert np.array_equal(a.candidates[1].mask, disc)
     b, _ = load_annotated(refs["osd/b"], coco)
     assert [(c.label, c.box, c.mask) for c in b.candidates] == [("block", (5, 6, 12, 14), None)]
+
+
+def _one_coco_annotation(tmp_path, **fields) -> "CocoIndex":
+    """A COCO file of one 320x180 image and one annotation of category 1 with `fields`."""
+    doc = {"images": [{"id": 1, "file_name": "a/color.png", "width": 320, "height": 180}],
+           "categories": [{"id": 1, "name": "block"}],
+           "annotations": [{"id": 7, "image_id": 1, "category_id": 1, "bbox": [10, 10, 30, 20], **fields}]}
+    (tmp_path / "coco.json").write_text(json.dumps(doc))
+    return CocoIndex(tmp_path / "coco.json")
+
+
+@pytest.mark.parametrize("fields, problem", [
+    ({"bbox": None}, r"annotations\[0\] has bbox None, not \[x, y, width, height\]"),   # TypeError
+    ({"bbox": {"x": 1}}, r"annotations\[0\] has bbox \{'x': 1\}"),
+    ({"category_id": [1]}, r"annotations\[0\] has category_id \[1\], which no category names"),
+    ({"image_id": "1"}, r"annotations\[0\] has image_id '1', which no image has"),
+])
+def test_a_malformed_coco_annotation_is_one_error_when_the_file_is_read(tmp_path, fields, problem):
+    with pytest.raises(SceneError, match=problem):
+        _one_coco_annotation(tmp_path, **fields)
+
+
+@pytest.mark.parametrize("segmentation, problem", [
+    ([[0, 0, 3e9, 0, 3e9, 3e9]], "annotation 7: points lie far outside the 320x180 image"),   # hung fillPoly
+    ([[1, 2, 3, 4, 5]], r"annotation 7: a segmentation polygon is a flat list \[x1, y1"),     # ValueError
+    ({"size": [180, 320], "counts": [-5, 57605]}, "annotation 7: segmentation is neither polygons nor an RLE"),
+    ({"size": [180, 320], "counts": [28800.5, 28799.5]}, "annotation 7: segmentation is neither"),
+])
+def test_a_malformed_coco_segmentation_is_one_error_naming_the_annotation(tmp_path, segmentation, problem):
+    coco = _one_coco_annotation(tmp_path, segmentation=segmentation)
+    write_scene(table_scene(320, 180, objects=[]), tmp_path / "a")
+    (ref,), _ = discover(tmp_path / "a")
+    with pytest.raises(SceneError, match=problem):
+        coco.candidates(ref)
+
+
+def test_a_coco_segmentation_may_be_a_list_of_rles_and_an_empty_one_is_said(tmp_path, caplog):
+    top, bottom = np.zeros((180, 320), bool), np.zeros((180, 320), bool)
+    top[10:20, 10:40], bottom[30:50, 10:40] = True, True
+    write_scene(table_scene(320, 180, objects=[]), tmp_path / "a")
+    (ref,), _ = discover(tmp_path / "a")
+    coco = _one_coco_annotation(tmp_path, segmentation=[{"size": [180, 320], "counts": coco_rle(m)}
+                                                        for m in (top, bottom)])
+    (cand,) = coco.candidates(ref)
+    assert np.array_equal(cand.mask, top | bottom)
+    coco = _one_coco_annotation(tmp_path, bbox=[10, 10, 0, 5])
+    with caplog.at_level(logging.WARNING, logger="gesdata"):
+        assert coco.candidates(ref) == []
+    assert any("annotation 7: its bbox is empty; dropped" in r.getMessage() for r in caplog.records)
 
 
 def test_coco_compressed_rle_is_decoded():
