@@ -258,6 +258,9 @@ def detect(
     typer.echo(format_report(report))
     if not report.results:
         raise UserError(f"{scenes}: no scene gave candidates (see the warnings above)")
+    if evaluate and not report.totals.truth:   # it passed with "recall": null and no word
+        raise UserError(f"{scenes}: --eval found nothing to score against: no scene has annotations (boxes.json, "
+                        "LabelMe, instance masks, --annotations) or an object mask")
 
 
 # --- hand pose: keypoints, keyframes, realism, hand assets ------------------------------------
@@ -278,15 +281,14 @@ def keypoints(
     fps: Optional[float] = typer.Option(None, "--fps", help=_FPS_HELP),
 ):
     """Hand keypoints with MediaPipe (optional extra `handpose`): 21 landmarks per frame, handedness, score."""
-    from dataengine.errors import UserError, writable_folder
+    from dataengine.errors import UserError, writable_parent
     from dataengine.keypoints import IMAGE_SUFFIXES, keypoints_from_path
     if out.is_dir():       # before MediaPipe spends its time on the video, not after
         raise UserError(f"{out}: is a folder; give a file name for the keypoints (.json)")
     if out.suffix.lower() != ".json":   # never the video, an image or a frame of the folder read
         raise UserError(f"{out}: give a file name ending in .json for the keypoints, not "
                         f"{out.suffix or 'no extension'}")
-    if out.parent.is_dir():
-        writable_folder(out.parent, "cannot write the keypoints here")
+    writable_parent(out, "the keypoints")
     track = keypoints_from_path(source, static=static, fps=fps, zoom=not no_zoom, refine=refine, views=views)
     track.save(out)
     one_image = source.is_file() and source.suffix.lower() in IMAGE_SUFFIXES    # a rate means nothing there

@@ -28,6 +28,19 @@ def writable_folder(out: str | Path, what: str) -> Path:
     return out
 
 
+def writable_parent(out: str | Path, what: str) -> Path:
+    """`out` once the nearest of its folders that exists takes a file (nothing is made yet); else
+    one line, before any work is done: "OUT: cannot write WHAT there: F is a file, not a folder"."""
+    out = Path(out)
+    folder = out.parent
+    while not folder.exists() and folder != folder.parent:
+        folder = folder.parent
+    if not folder.is_dir():
+        raise UserError(f"{out}: cannot write {what} there: {folder} is a file, not a folder")
+    writable_folder(folder, f"cannot write {out.name} here")
+    return out
+
+
 @contextmanager
 def quiet_native_stderr():
     """Silence what native code writes to fd 2 while it runs, so a command prints its one line:

@@ -11,7 +11,7 @@ import cv2
 import jsonschema
 import numpy as np
 
-from dataengine.errors import UserError, writable_folder
+from dataengine.errors import UserError, writable_parent
 from dataengine.geometry import angle_between, project
 from dataengine.shards import Dataset, Sample, ShardReader, crc_problem, label_schema, read_manifest, split_totals
 from schemas import landmarks as LM
@@ -414,13 +414,7 @@ def image_path(out: str | Path) -> Path:
         raise UserError(f"{out}: is a folder; give an image file name (.png)")
     if out.suffix.lower() not in IMAGE_SUFFIXES:
         raise UserError(f"{out}: give an image file name ending in .png (or .jpg), not {out.suffix or 'no extension'}")
-    folder = out.parent    # the nearest folder that exists must take a file (nothing is made yet)
-    while not folder.exists() and folder != folder.parent:
-        folder = folder.parent
-    if not folder.is_dir():
-        raise UserError(f"{out}: cannot write the picture there: {folder} is a file, not a folder")
-    writable_folder(folder, f"cannot write {out.name} here")
-    return out
+    return writable_parent(out, "the picture")
 
 
 def check_sheet(out: str | Path, max_samples: int) -> None:
@@ -431,10 +425,13 @@ def check_sheet(out: str | Path, max_samples: int) -> None:
 
 
 def video_path(out: str | Path) -> Path:
+    """`out` if a video can be written there; else one clear error, before any work is done."""
     out = Path(out)
-    if out.is_dir() or out.suffix.lower() not in VIDEO_SUFFIXES:
+    if out.is_dir():
+        raise UserError(f"{out}: is a folder; give a video file name ({' or '.join(VIDEO_SUFFIXES)})")
+    if out.suffix.lower() not in VIDEO_SUFFIXES:
         raise UserError(f"{out}: give a video file name ending in {' or '.join(VIDEO_SUFFIXES)}")
-    return out
+    return writable_parent(out, "the video")
 
 
 def write_png(out: str | Path, rgb: np.ndarray) -> Path:

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import math
 import os
+import re
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
@@ -506,7 +507,12 @@ def export_scenes(n: int, out: str | Path, seed: int = 0, config: TabletopConfig
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise UserError(f"{out}: is a file, not a folder")
-    there = [p for p in (out / f"sim-{seed + j:05d}" for j in range(n)) if p.exists()]
+    # The folders there, read once: a test of each of n names took minutes before anything
+    # showed for a mistyped --n of 20 digits.
+    names = os.listdir(out) if out.is_dir() else []
+    there = sorted(out / name for name in names
+                   if (m := re.fullmatch(r"sim-(\d+)", name)) and seed <= int(m[1]) < seed + n
+                   and name == f"sim-{int(m[1]):05d}")
     if there and not overwrite:
         raise UserError(f"{there[0]}: already exists ({len(there)} of the {n} scene folders do); "
                         "pass --overwrite to replace them or choose another --out or --seed")

@@ -376,6 +376,13 @@ def test_scenes_keeps_scene_folders_that_are_already_there(tmp_path):
     assert boxes.read_text() == '{"edited": true}' and not (tmp_path / "sim-00001").exists()
     assert run("scenes", "--n", 1, "--out", tmp_path, "--quiet", "--overwrite").exit_code == 0
     assert "edited" not in boxes.read_text()
+    # A mistyped --n of 20 digits tested each of its names first: minutes with nothing shown.
+    (tmp_path / "sim-00007").mkdir()
+    (tmp_path / "sim-7").mkdir()                 # not a name scenes writes
+    result = run("scenes", "--n", 10 ** 20, "--seed", 5, "--out", tmp_path, "--quiet")
+    assert result.exit_code == 2 and one_error_line(result) == (
+        f"error: {tmp_path / 'sim-00007'}: already exists (1 of the {10 ** 20} scene folders do); pass "
+        "--overwrite to replace them or choose another --out or --seed")
 
 
 @pytest.mark.parametrize("command", ["generate", "scenes"])
@@ -425,7 +432,7 @@ def two_samples(tmp_path_factory):
     (["--video", "{tmp}/v.mp4", "--sample", "99"], "--sample 99 is not a sample position here (0..1)"),
     (["--video", "{tmp}/v.mp4", "--sample", "-1"], "--sample -1 is not a sample position here"),
     (["--video", "{tmp}/noext"], "give a video file name ending in .mp4"),
-    (["--video", "{tmp}"], "give a video file name ending in .mp4"),
+    (["--video", "{tmp}"], "is a folder; give a video file name (.mp4"),
     (["--sample", "1"], "--sample chooses the sample --video shows"),
     (["--sheet", "{tmp}/sheet.txt"], "give an image file name ending in .png"),
     (["--sheet", "{tmp}"], "is a folder"),
@@ -437,6 +444,18 @@ def test_inspect_outputs_with_bad_arguments_are_one_line(two_samples, tmp_path, 
     assert list(tmp_path.iterdir()) == []
     if "--sample" not in args:     # a bad output path is refused before the summary is printed
         assert result.stdout == ""
+
+
+def test_a_folder_named_like_a_video_or_keypoints_under_a_file_is_one_line_before_any_work(two_samples, tmp_path):
+    """--video into a folder called v.mp4 said 'give a video file name ending in .mp4', and
+    keypoints --out under a file said so only after 5 s of MediaPipe."""
+    (tmp_path / "v.mp4").mkdir()
+    (tmp_path / "afile").write_text("x")
+    result = run("inspect", two_samples, "--video", tmp_path / "v.mp4")
+    assert result.exit_code == 2 and one_error_line(result).startswith(f"error: {tmp_path / 'v.mp4'}: is a folder")
+    result = run("keypoints", tmp_path / "missing.mp4", "--out", tmp_path / "afile" / "k.json")
+    assert result.exit_code == 2 and one_error_line(result).endswith(
+        f"cannot write the keypoints there: {tmp_path / 'afile'} is a file, not a folder"), result.output
 
 
 def _manifest(file="train-00000.mcap", split="train", samples=(0,), **fields) -> str:
@@ -555,11 +574,13 @@ def test_a_manifest_that_lists_samples_its_shard_lacks_is_a_problem_not_a_traceb
 def test_a_video_that_cannot_be_written_is_one_line(two_samples, tmp_path):
     (tmp_path / "a_file").write_text("")
     places = [tmp_path / "a_file" / "v.mp4"]      # its folder is a file
-    if Path("/proc/self").exists():                # Linux: FFmpeg fails only when it opens the file
+    if Path("/proc/self").exists():                # Linux: a folder that exists and takes no file
         places.append(Path("/proc/v.mp4"))
     for out in places:
         result = run("inspect", two_samples, "--video", out)
-        assert result.exit_code == 2 and f"{out}: cannot write" in one_error_line(result)
+        line = one_error_line(result)                # refused before the video is made
+        assert result.exit_code == 2 and (f"{out}: cannot write the video there: {out.parent} is a file" in line
+                                          or f"{out.parent}: cannot write {out.name} here" in line), line
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a_file"]
 
 

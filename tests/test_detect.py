@@ -587,6 +587,16 @@ def test_eval_never_scores_the_detector_against_its_own_candidates(tmp_path):
     assert "recall 100.0% (1/1), precision not measured" in result.output, result.output
 
 
+def test_eval_with_nothing_to_score_against_fails_and_says_why(tmp_path):
+    """It exited 0 with no recall line, and eval.json held "recall": null."""
+    scene = table_scene(320, 180, scene_id="a")
+    write_scene(scene, tmp_path / "rgbd" / "a")
+    (tmp_path / "rgbd" / "a" / "boxes.json").unlink()
+    result = run_cli("detect", "--scenes", tmp_path / "rgbd", "--eval", "--quiet")
+    assert result.exit_code == 2, result.output
+    assert "--eval found nothing to score against: no scene has annotations" in result.stderr, result.stderr
+
+
 def test_eval_against_a_scene_mask_gives_recall_only():
     truth = [Candidate("masked object", (0, 0, 10, 10)), Candidate("masked object", (50, 50, 60, 60))]
     counts = evaluate([Candidate("x", (0, 0, 10, 11)), Candidate("y", (100, 0, 110, 10))], truth,
