@@ -651,6 +651,10 @@ def _generate(n, out, scenes, workers, seed, cfg, progress, intrinsics, depth_sc
     start = run.manifest["resume_from"]
     cursor = start            # the next sample index to hand out
 
+    def scene_pos(index: int) -> int:
+        """The source sample `index` is made from: block k of B samples is scene perm[k]."""
+        return int(perm[(index // B) % len(sources)])
+
     def next_job(size: int):
         """Up to `size` indices not yet on disk from the cursor on, inside one block (block k is
         scene perm[k]). A block is one job while more samples are needed than it holds; near the
@@ -665,7 +669,7 @@ def _generate(n, out, scenes, workers, seed, cfg, progress, intrinsics, depth_sc
                 if cursor not in run.done:
                     indices.append(cursor)
                 cursor += 1
-        pos = int(perm[block % len(sources)])
+        pos = scene_pos(indices[0])
         return pos, indices, seed, [splits[pos]] * len(indices)
 
     stats = {"frames": 0, "rendered_frames": 0, "time_hand_render": 0.0, "time_encode": 0.0, "time_total": 0.0,
@@ -726,7 +730,7 @@ def _generate(n, out, scenes, workers, seed, cfg, progress, intrinsics, depth_sc
                             run.manifest["failures"] += 1
                             reasons[res.kind] = reasons.get(res.kind, 0) + 1
                             by_scene = run.manifest.setdefault("failure_scenes", {})
-                            sid = sources[int(perm[(index // B) % len(sources)])].scene_id
+                            sid = sources[scene_pos(index)].scene_id
                             by_scene[sid] = by_scene.get(sid, 0) + 1
                         log.debug(str(res))
                         failed_in_a_row += 1

@@ -649,7 +649,6 @@ def fit_candidates(candidates: list[Candidate], width: int, height: int, boxes: 
     """Clip boxes to the image; drop, with a warning, those with nothing left inside it."""
     kept = []
     for i, c in enumerate(candidates):
-        check_label(c.label, f"{show_path(boxes)}: candidate {i}")
         shown = "[" + ", ".join(f"{b:.12g}" for b in c.box) + "]"
         if c.box[2] < c.box[0] or c.box[3] < c.box[1]:
             warn_once(f"{show_path(boxes)}: candidate {i} ({c.label}) box {shown} has its far corner "
