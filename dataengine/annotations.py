@@ -275,6 +275,7 @@ def _coco_mask(segmentation, size: tuple[int, int], where: str) -> np.ndarray | 
         return None
     parts = segmentation if isinstance(segmentation, list) else [segmentation]
     mask = np.zeros(size, bool)
+    polygons = np.zeros(size, np.uint8)     # every polygon drawn on one canvas
     for part in parts:
         if isinstance(part, dict):
             mask |= _rle_mask(part, size, where)
@@ -282,11 +283,9 @@ def _coco_mask(segmentation, size: tuple[int, int], where: str) -> np.ndarray | 
         if not isinstance(part, list) or len(part) % 2:
             raise SceneError(f"{where}: a segmentation polygon is a flat list [x1, y1, x2, y2, ...] of "
                              f"x, y pairs, got {str(part)[:40]}")
-        poly = np.zeros(size, np.uint8)
         pts = _points([part[k:k + 2] for k in range(0, len(part), 2)], where, size)
-        cv2.fillPoly(poly, [np.round(pts).astype(np.int32)], 1)
-        mask |= poly > 0
-    return mask
+        cv2.fillPoly(polygons, [np.round(pts).astype(np.int32)], 1)
+    return mask | (polygons > 0)
 
 
 def _rle_mask(rle: dict, size: tuple[int, int], where: str) -> np.ndarray:

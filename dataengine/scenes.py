@@ -511,9 +511,9 @@ def read_depth(path: Path, depth_scale: float | None, metric: bool = True) -> tu
     else:
         raise SceneError(f"{show_path(path)}: depth has unsupported type {raw.dtype}")
     depth[~np.isfinite(depth) | (depth < 0)] = 0
-    if not depth.any():
-        raise SceneError(f"{show_path(path)}: depth has no valid pixel (all zero, negative or not finite)")
     valid = int(np.count_nonzero(depth))
+    if not valid:
+        raise SceneError(f"{show_path(path)}: depth has no valid pixel (all zero, negative or not finite)")
     if valid < MIN_VALID_DEPTH * depth.size:
         raise SceneError(f"{show_path(path)}: depth is valid on only {valid} of {depth.size} pixels "
                          f"({valid / depth.size:.2%}); a table scene's depth covers most of its image")
