@@ -13,8 +13,6 @@ import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import yaml
-
 from dataengine import yamlfile
 from dataengine.errors import UserError
 
@@ -231,15 +229,13 @@ def load_config(path: str | Path | None = None, **overrides) -> GenConfig:
     if path is not None:
         p = Path(path)
         try:
-            data = yamlfile.load(p.read_text()) or {}
+            data = yamlfile.parse(p.read_text(encoding="utf-8-sig"), p.suffix) or {}
         except OSError as e:
             raise UserError(f"{p}: cannot read config ({e.strerror})") from None
         except UnicodeDecodeError:
             raise UserError(f"{p}: not a text file (a config is YAML or JSON)") from None
-        except yaml.YAMLError as e:
-            raise UserError(f"{p}: not valid YAML ({str(e).splitlines()[0]})") from None
-        except RecursionError:
-            raise UserError(f"{p}: nested too deeply to be a config") from None
+        except yamlfile.BadDocument as e:
+            raise UserError(f"{p}: {e}") from None
         cfg = _absolute_asset(_merge(cfg, data, str(p)), p.parent)   # beside the file, as written there
         try:
             validate(cfg)

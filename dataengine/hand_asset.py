@@ -63,8 +63,12 @@ def load_hand_asset(path: str | Path) -> HandAsset:
     gltf, buffers = _read_gltf(path)
     try:
         return _hand(path, gltf, buffers)
-    except (KeyError, IndexError, TypeError, ValueError, AttributeError) as e:
-        raise UserError(f"{path}: cannot read this glTF ({e!r})") from None
+    except KeyError as e:
+        raise UserError(f"{path}: cannot read this glTF (a required field {e} is missing)") from None
+    except IndexError:
+        raise UserError(f"{path}: cannot read this glTF (it refers to an item it does not have)") from None
+    except (TypeError, ValueError, AttributeError) as e:
+        raise UserError(f"{path}: cannot read this glTF ({e})") from None
 
 
 def content_digest(path: str | Path) -> str:
@@ -118,14 +122,27 @@ def _read_gltf(path: Path) -> tuple[dict, list[bytes]]:
     return gltf, buffers
 
 
+def _item(gltf: dict, kind: str, index) -> dict:
+    """gltf[kind][index], or ValueError saying which reference points at nothing."""
+    items = gltf.get(kind, [])
+    if isinstance(index, bool) or not isinstance(index, int) or not 0 <= index < len(items):
+        raise ValueError(f"{kind[:-1]} {index!r} does not exist (the file has {len(items)} {kind})")
+    if not isinstance(items[index], dict):
+        raise ValueError(f"{kind[:-1]} {index} is not an object")
+    return items[index]
+
+
 def _accessor(gltf: dict, buffers: list[bytes], index: int) -> np.ndarray:
     """One accessor as an (count, width) array (normalised integers scaled to [0, 1])."""
-    acc = gltf["accessors"][index]
+    acc = _item(gltf, "accessors", index)
     if "sparse" in acc or "bufferView" not in acc:
         raise ValueError(f"accessor {index} is sparse or has no buffer view, which this reader does not support")
     dtype = np.dtype(_COMPONENTS[acc["componentType"]])
     width, count = _WIDTH[acc["type"]], acc["count"]
-    view = gltf["bufferViews"][acc["bufferView"]]
+    view = _item(gltf, "bufferViews", acc["bufferView"])
+    if not isinstance(view.get("buffer"), int) or not 0 <= view["buffer"] < len(buffers):
+        raise ValueError(f"buffer view {acc['bufferView']} refers to buffer {view.get('buffer')!r}, "
+                         f"and the file has {len(buffers)}")
     buf = buffers[view["buffer"]]
     start = view.get("byteOffset", 0) + acc.get("byteOffset", 0)
     stride = view.get("byteStride", dtype.itemsize * width)
@@ -144,7 +161,7 @@ def _hand(path: Path, gltf: dict, buffers: list[bytes]) -> HandAsset:
     if not skins:
         raise UserError(f"{path}: no skin; a rigged hand has one whose joints are the 25 WebXR hand joints")
     skin = skins[0]
-    names = [gltf["nodes"][j].get("name", "") for j in skin["joints"]]
+    names = [_item(gltf, "nodes", j).get("name", "") for j in skin["joints"]]
     missing = [n for n in LM.WEBXR_JOINTS if n not in names]
     if missing:
         raise UserError(f"{path}: the skin lacks WebXR hand joint(s) {', '.join(missing)} "
@@ -165,7 +182,7 @@ def _hand(path: Path, gltf: dict, buffers: list[bytes]) -> HandAsset:
     if mesh_index is None:
         raise UserError(f"{path}: no mesh node uses the skin")
     vertices, faces, weights = [], [], []
-    for prim in gltf["meshes"][mesh_index]["primitives"]:
+    for prim in _item(gltf, "meshes", mesh_index)["primitives"]:
         if prim.get("mode", _TRIANGLES) != _TRIANGLES:
             continue
         attrs = prim["attributes"]

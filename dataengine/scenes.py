@@ -837,14 +837,10 @@ def read_document(path: Path):
         raise SceneError(f"{show_path(path)}: cannot read ({e.strerror})") from None
     except UnicodeDecodeError:
         raise SceneError(f"{show_path(path)}: not a text file (expected UTF-8 JSON or YAML)") from None
-    is_json = path.suffix.lower() == ".json"
     try:
-        return json.loads(text) if is_json else yaml.load(_yaml_directive(text), _CalibrationLoader)
-    except (json.JSONDecodeError, yaml.YAMLError) as e:
-        problem = " ".join(str(e).split())
-        raise SceneError(f"{show_path(path)}: not valid {'JSON' if is_json else 'YAML'}: {problem}") from None
-    except RecursionError:
-        raise SceneError(f"{show_path(path)}: nested too deeply to read") from None
+        return yamlfile.parse(_yaml_directive(text), path.suffix, _CalibrationLoader)
+    except yamlfile.BadDocument as e:
+        raise SceneError(f"{show_path(path)}: {e}") from None
 
 
 @lru_cache(maxsize=None)

@@ -305,7 +305,8 @@ def test_bad_config_file_is_named(tmp_path):
     (b"motion: {origin_height: [-0.5, -0.3]}\n", "motion.origin_height must be above 0.0"),
     (b"motion: {table_clearance: 100}\n", "motion.table_clearance must be at most 0.5, got 100"),
     (b"hand: {scale: [50, 60]}\n", "hand.scale must be at most 3.0"),
-    (b"motion: " + b"[" * 3000 + b"]" * 3000 + b"\n", "nested too deeply to be a config"),   # RecursionError
+    (b"motion: " + b"[" * 3000 + b"]" * 3000 + b"\n", "nested too deeply to read"),   # RecursionError
+    (b"motion: {fps: [30\n", "not valid YAML (expected ',' or ']', but got '<stream end>' at line 2, column 1)"),
 ])
 def test_each_bad_setting_in_a_config_file_is_one_line_naming_the_file(tmp_path, text, expected):
     cfg = tmp_path / "gen.yaml"
@@ -315,6 +316,19 @@ def test_each_bad_setting_in_a_config_file_is_one_line_naming_the_file(tmp_path,
     line = one_error_line(result)
     assert result.exit_code == 2 and line.startswith(f"error: {cfg}: ") and expected in line, line
     assert not out.exists()
+
+
+def test_a_json_config_that_does_not_parse_is_reported_as_json_with_where(tmp_path):
+    """The YAML parser reads JSON too, and a JSON file with a trailing comma was reported as "not
+    valid YAML (while parsing a flow mapping)", with no line."""
+    cfg = tmp_path / "gen.json"
+    cfg.write_text('{"motion": {"fps": 30,}}\n')
+    result = run("generate", "--n", 1, "--out", tmp_path / "out", "--config", cfg, "--workers", 1, "--quiet")
+    assert result.exit_code == 2 and one_error_line(result) == (
+        f"error: {cfg}: not valid JSON (Expecting property name enclosed in double quotes at line 1, column 23)")
+    cfg.write_text('{"motion": {"fps": 31}}\n')
+    from dataengine.config import load_config
+    assert load_config(cfg).motion.fps == 31
 
 
 def test_numbers_in_exponent_form_are_numbers_in_a_config_file(tmp_path):

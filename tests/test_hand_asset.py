@@ -147,6 +147,33 @@ def test_a_skeleton_that_is_no_hand_is_one_line(tmp_path, edit, reason):
     assert result.exit_code == 2 and line.startswith(f"error: {path}: ") and reason in line, line
 
 
+def set_path(*keys_and_value):
+    *keys, value = keys_and_value
+    def edit(gltf):
+        d = gltf
+        for k in keys[:-1]:
+            d = d[k(gltf) if callable(k) else k]
+        d[keys[-1]] = value
+    return edit
+
+
+@pytest.mark.parametrize("edit, reason", [
+    # Each was "cannot read this glTF (IndexError('list index out of range'))" or a bare KeyError.
+    (set_path("skins", 0, "inverseBindMatrices", 999), "accessor 999 does not exist (the file has "),
+    (set_path("meshes", 0, "primitives", 0, "attributes", "POSITION", -1), "accessor -1 does not exist"),
+    (set_path("accessors", lambda g: g["skins"][0]["inverseBindMatrices"], "bufferView", 99),
+     "bufferView 99 does not exist (the file has "),
+    (set_path("bufferViews", 0, "buffer", 3), "buffer view 0 refers to buffer 3, and the file has 1"),
+    (set_path("skins", 0, "joints", 0, 4000), "node 4000 does not exist"),
+    (set_path("accessors", 0, "count", "many"), "cannot read this glTF ("),
+    (lambda g: g["accessors"][0].pop("componentType"), "a required field 'componentType' is missing"),
+])
+def test_a_gltf_that_refers_to_what_it_lacks_says_what(tmp_path, edit, reason):
+    path = glb_with(tmp_path, edit)
+    line = one_error_line(runner.invoke(gesdata, ["hand-asset", path]))
+    assert line.startswith(f"error: {path}: ") and reason in line, line
+
+
 def glb_with_data(tmp_path, accessor_of, edit, json_edit=None) -> str:
     """A copy of the right hand with the float data of one accessor (`accessor_of(gltf)` gives
     its index) changed in place by `edit(array)`, and optionally its JSON by `json_edit`."""

@@ -8,7 +8,6 @@ Precedence: preset < config file < explicit overrides (CLI flags). Model setting
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import re
 from dataclasses import dataclass, field
@@ -91,15 +90,11 @@ def read_file(path: str | Path) -> dict:
         raise UserError(f"{path}: cannot read ({e.strerror})") from None
     except UnicodeDecodeError:
         raise UserError(f"{path}: not a text file (a config is YAML or JSON)") from None
+    from dataengine import yamlfile
     try:
-        if path.suffix in (".yaml", ".yml"):
-            from dataengine import yamlfile
-            d = yamlfile.load(text) or {}
-        else:
-            d = json.loads(text)
-    except Exception as e:  # a parser error of any kind is the file's problem: its first line says where
-        raise UserError(f"{path}: not valid {'YAML' if path.suffix in ('.yaml', '.yml') else 'JSON'} "
-                        f"({str(e).splitlines()[0] if str(e) else type(e).__name__})") from None
+        d = yamlfile.parse(text, ".json" if path.suffix not in (".yaml", ".yml") else ".yaml") or {}
+    except yamlfile.BadDocument as e:
+        raise UserError(f"{path}: {e}") from None
     if not isinstance(d, dict):
         raise UserError(f"{path}: expected a mapping of settings")
     return d
