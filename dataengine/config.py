@@ -13,7 +13,7 @@ import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from dataengine import yamlfile
+from dataengine import fileio, yamlfile
 from dataengine.errors import UserError
 
 TASKS = ("grab", "grab_and_move", "grab_sequence", "point")
@@ -229,7 +229,7 @@ def load_config(path: str | Path | None = None, **overrides) -> GenConfig:
     if path is not None:
         p = Path(path)
         try:
-            data = yamlfile.parse(p.read_text(encoding="utf-8-sig"), p.suffix) or {}
+            data = yamlfile.parse(fileio.read_text(p, "utf-8-sig"), p.suffix) or {}
         except OSError as e:
             raise UserError(f"{p}: cannot read config ({e.strerror})") from None
         except UnicodeDecodeError:

@@ -26,6 +26,7 @@ import numpy as np
 import trimesh
 import urllib.parse
 
+from dataengine import fileio
 from dataengine.errors import UserError
 from schemas import landmarks as LM
 
@@ -83,7 +84,7 @@ def content_digest(path: str | Path) -> str:
 
 def _read_gltf(path: Path) -> tuple[dict, list[bytes]]:
     try:
-        data = path.read_bytes()
+        data = fileio.read_bytes(path)
     except OSError as e:
         raise UserError(f"{path}: cannot read ({e.strerror})") from None
     try:
@@ -116,7 +117,7 @@ def _read_gltf(path: Path) -> tuple[dict, list[bytes]]:
                 raise UserError(f"{path}: buffer {i}'s data: URI is not base64 ({e})") from None
         else:
             try:   # a relative URI (RFC 3986): "my%20hand.bin" is the file "my hand.bin"
-                buffers.append((path.parent / urllib.parse.unquote(uri)).read_bytes())
+                buffers.append(fileio.read_bytes(path.parent / urllib.parse.unquote(uri)))
             except OSError as e:
                 raise UserError(f"{path}: buffer {i} ({uri}) cannot be read ({e.strerror})") from None
     return gltf, buffers

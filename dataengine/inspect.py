@@ -11,6 +11,7 @@ import cv2
 import jsonschema
 import numpy as np
 
+from dataengine import fileio
 from dataengine.errors import UserError, writable_parent
 from dataengine.geometry import angle_between, project
 from dataengine.shards import Dataset, Sample, ShardReader, crc_problem, label_schema, read_manifest, split_totals
@@ -437,12 +438,9 @@ def video_path(out: str | Path) -> Path:
 def write_png(out: str | Path, rgb: np.ndarray) -> Path:
     out = image_path(out)
     try:
-        out.parent.mkdir(parents=True, exist_ok=True)
-        ok = cv2.imwrite(str(out), rgb[:, :, ::-1])
-    except (OSError, cv2.error) as e:
-        raise UserError(f"{out}: cannot write ({e})") from None
-    if not ok:   # the suffix is checked: the folder is not writable (OpenCV does not say why)
-        raise UserError(f"{out}: cannot write the image (is its folder writable?)")
+        fileio.write_image(out, np.ascontiguousarray(rgb[:, :, ::-1]))
+    except OSError as e:   # a full disk says so (cv2.imwrite said nothing, and printed libpng's line)
+        raise UserError(f"{out}: cannot write ({e.strerror})") from None
     return out
 
 

@@ -29,6 +29,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from dataengine import fileio
 from dataengine.errors import UserError, quiet_native_stderr
 from dataengine.scenes import warn_once
 from schemas import landmarks as LM
@@ -90,9 +91,8 @@ class KeypointTrack:
 
     def save(self, path: str | Path) -> Path:
         path = Path(path)
-        try:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            path.write_text(json.dumps(self.to_dict(), separators=(",", ":")))
+        try:   # all or nothing: a full disk left half a file, and an earlier good one was lost
+            fileio.write_atomic(path, json.dumps(self.to_dict(), separators=(",", ":")).encode())
         except OSError as e:
             raise UserError(f"{path}: cannot write ({e.strerror})") from None
         return path
@@ -101,7 +101,7 @@ class KeypointTrack:
     def load(cls, path: str | Path) -> KeypointTrack:
         path = Path(path)
         try:
-            d = json.loads(path.read_text())
+            d = json.loads(fileio.read_text(path))
             if d.get("format") != FILE_FORMAT:
                 raise ValueError(f"format is {d.get('format')!r}, not {FILE_FORMAT!r}")
             if d.get("version") != 1:   # what to_dict writes; another is a file this code cannot read
@@ -116,8 +116,9 @@ class KeypointTrack:
                 raise ValueError("detected holds something other than true and false")
             if any(x and p is None for x, p in zip(d["detected"], d["pixels"])):
                 raise ValueError("a frame marked detected has no pixels")
-            if not MIN_FPS <= float(d["fps"]) <= MAX_FPS:
-                raise ValueError(f"fps {d['fps']} is not a frame rate from {MIN_FPS:g} to {MAX_FPS:g}")
+            fps = d["fps"]   # a number, as `frames` is a count: true had read as 1 fps, "30" as 30
+            if isinstance(fps, bool) or not isinstance(fps, (int, float)) or not MIN_FPS <= fps <= MAX_FPS:
+                raise ValueError(f"fps {fps!r} is not a frame rate from {MIN_FPS:g} to {MAX_FPS:g}")
             for key in ("width", "height"):
                 if not isinstance(d[key], int) or isinstance(d[key], bool) or d[key] < 1:
                     raise ValueError(f"{key} is {d[key]!r}, not a size in pixels")
@@ -140,6 +141,9 @@ class KeypointTrack:
                        d["method"], d.get("origin", str(path)))
         except OSError as e:
             raise UserError(f"{path}: cannot read ({e.strerror})") from None
+        except RecursionError:
+            raise UserError(f"{path}: not a keypoints file written by `gesdata keypoints` (nested too deeply "
+                            "to read)") from None
         except (ValueError, KeyError, TypeError, IndexError, AttributeError) as e:
             raise UserError(f"{path}: not a keypoints file written by `gesdata keypoints` ({e})") from None
 
@@ -201,15 +205,22 @@ _SWAP = {"Left": "right", "Right": "left"}
 _SAME = {"Left": "left", "Right": "right"}
 
 
+# Zoom tiles: none for a frame under MIN_TILE pixels on its short side (a hand in it is too small
+# for MediaPipe whatever the zoom), at most MAX_TILES (a 4000x2 frame took 2001 passes a frame).
+MIN_TILE, MAX_TILES = 64, 12
+
+
 def zoom_boxes(width: int, height: int, last: np.ndarray | None = None) -> list[tuple[int, int, int]]:
     """Square crops (x0, y0, side) to look closer at when the whole frame shows no hand: around
     where the hand was last seen (three hand sizes, at least 160 px), then tiles of the short
-    side across the frame (three for 16:9), overlapping."""
+    side across the frame (three for 16:9), overlapping; past 11:1, MAX_TILES with gaps between."""
     short = min(width, height)
     boxes = []
     if last is not None and np.isfinite(last).all():
         boxes.append(refine_box(width, height, last, centre=last.mean(axis=0)))
-    n = int(np.ceil(max(width, height) / short)) + 1 if width != height else 1
+    if short < MIN_TILE:
+        return boxes
+    n = min(int(np.ceil(max(width, height) / short)) + 1, MAX_TILES) if width != height else 1
     for t in np.linspace(0, max(width, height) - short, n).round().astype(int):
         boxes.append((int(t), 0, short) if width >= height else (0, int(t), short))
     return boxes
@@ -395,8 +406,12 @@ def read_frames(path: str | Path, fps: float | None = None) -> tuple[Iterator[np
             raise UserError(f"{path}: no images ({', '.join(IMAGE_SUFFIXES)}) in this folder")
         return _images(files), fps or 30.0, True
     if path.suffix.lower() in IMAGE_SUFFIXES:
-        if cv2.imread(str(path)) is None:
-            raise UserError(f"{path}: not a readable image")
+        try:
+            fileio.read_image(path)
+        except OSError as e:
+            raise UserError(f"{path}: cannot read ({e.strerror})") from None
+        except fileio.BadImage as e:
+            raise UserError(f"{path}: {e}") from None
         return _images([path]), fps or 30.0, False
     frames, rate, raw = _video(path)   # warnings once, though `gesdata keyframes` reads a video twice
     if raw is not None and fps is not None:   # an encoder writes a rate into its header even when not told one
@@ -408,6 +423,10 @@ def read_frames(path: str | Path, fps: float | None = None) -> tuple[Iterator[np
     elif fps is not None and fps != rate:
         warn_once(f"{path}: a video plays at its own rate, {rate:g} fps (--fps is for frame folders, images and "
                   "raw streams)")
+    if not MIN_FPS <= rate <= MAX_FPS:   # what --fps may be, and a keypoints file's fps
+        frames.close()
+        raise UserError(f"{path}: plays at {rate:g} fps; videos are read from {MIN_FPS:g} to {MAX_FPS:g} fps"
+                        + (" (give --fps for a raw stream)" if raw is not None else ""))
     return frames, rate, True
 
 
@@ -417,7 +436,7 @@ MIN_FPS, MAX_FPS = 1.0, 1000.0   # a pause is 0.2 s or more: below 1 fps there i
 def check_fps(fps: float | None) -> None:
     """A frame rate given for frames that carry none: None (the default) or a camera's rate."""
     if fps is not None and not MIN_FPS <= fps <= MAX_FPS:   # NaN and inf fail too
-        raise UserError(f"--fps must be a frame rate from {MIN_FPS:g} to {MAX_FPS:g}, got {fps:g}")
+        raise UserError(f"--fps must be a frame rate from {MIN_FPS:g} to {MAX_FPS:g}, got {fps:.12g}")
 
 
 def _name_order(path: Path) -> tuple:
@@ -430,9 +449,11 @@ def _name_order(path: Path) -> tuple:
 def _images(files: list[Path]) -> Iterator[np.ndarray | None]:
     first = None
     for f in files:
-        img = cv2.imread(str(f), cv2.IMREAD_COLOR)
-        if img is None:   # once, though `gesdata keyframes` reads a folder twice (keypoints, image motion)
-            warn_once(f"{f}: not a readable image; counted as a frame without a hand")
+        try:
+            img = fileio.read_image(f, cv2.IMREAD_COLOR)
+        except (OSError, fileio.BadImage) as e:   # once, though `gesdata keyframes` reads a folder twice
+            why = e.strerror if isinstance(e, OSError) else str(e)
+            warn_once(f"{f}: {why}; counted as a frame without a hand")
             yield None
             continue
         first = first or (f, img.shape)

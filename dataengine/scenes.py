@@ -33,7 +33,7 @@ import jsonschema
 import numpy as np
 import yaml
 
-from dataengine import yamlfile
+from dataengine import fileio, yamlfile
 from dataengine.composite import jpeg_settings
 from dataengine.errors import SceneError, UserError, quiet_native_stderr
 from dataengine.geometry import backproject_depth, on_plane
@@ -585,20 +585,11 @@ def _load_npy(path: Path) -> np.ndarray:
 def read_image(path: Path, flags: int) -> np.ndarray:
     """An image as OpenCV decodes it. Colour is not rotated by EXIF: depth never is, and they must align."""
     try:
-        data = path.read_bytes()
+        return fileio.read_image(path, flags)
     except OSError as e:
         raise SceneError(f"{show_path(path)}: cannot read ({e.strerror})") from None
-    img = None
-    if data:
-        try:
-            with quiet_native_stderr():   # libpng's own line for a cut-off file: the error below says it
-                img = cv2.imdecode(np.frombuffer(data, np.uint8), flags)
-        except cv2.error:
-            img = None
-    if img is None or img.size == 0:
-        raise SceneError(f"{show_path(path)}: not a readable image (empty, corrupt or an unsupported "
-                         "format)")
-    return img
+    except fileio.BadImage as e:
+        raise SceneError(f"{show_path(path)}: {e}") from None
 
 
 def _make_intrinsics(d: dict, width: int, height: int, where: str) -> Intrinsics:
@@ -743,11 +734,11 @@ def write_candidates(path, candidates: list[Candidate], source: str | None = Non
         item = c.to_dict()
         if c.mask is not None:
             item["mask"] = f"masks/{prefix}{i}.png"
-            _write_atomic(path.parent / item["mask"], _png(c.mask.astype(np.uint8) * 255))
+            fileio.write_atomic(path.parent / item["mask"], _png(c.mask.astype(np.uint8) * 255))
         items.append(item)
     doc = {"version": 1, **({"source": source} if source else {}), "candidates": items}
     validate(doc, "boxes_file", path)  # what we write, we can read back
-    _write_atomic(path, _json(doc))
+    fileio.write_atomic(path, _json(doc))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -763,35 +754,24 @@ def write_scene(scene: Scene, folder) -> Path:
     """
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    _write_atomic(folder / "color.png", _png(cv2.cvtColor(scene.rgb, cv2.COLOR_RGB2BGR)))
+    fileio.write_atomic(folder / "color.png", _png(cv2.cvtColor(scene.rgb, cv2.COLOR_RGB2BGR)))
     K = scene.intrinsics
     intrinsics = {"fx": K.fx, "fy": K.fy, "cx": K.cx, "cy": K.cy, "width": scene.width,
                   "height": scene.height, "depth_scale": MILLIMETRE}
     if scene.depth_metric:
         mm = np.clip(np.round(scene.depth / MILLIMETRE), 0, np.iinfo(np.uint16).max)
-        _write_atomic(folder / "depth.png", _png(mm.astype(np.uint16)))
+        fileio.write_atomic(folder / "depth.png", _png(mm.astype(np.uint16)))
         (folder / "depth.npy").unlink(missing_ok=True)
     else:
         buffer = io.BytesIO()
         np.save(buffer, scene.depth.astype(np.float32))
-        _write_atomic(folder / "depth.npy", buffer.getvalue())
+        fileio.write_atomic(folder / "depth.npy", buffer.getvalue())
         (folder / "depth.png").unlink(missing_ok=True)
         intrinsics["depth_metric"] = False
-    _write_atomic(folder / "intrinsics.json", _json(intrinsics))
+    fileio.write_atomic(folder / "intrinsics.json", _json(intrinsics))
     write_candidates(folder / BOXES_FILE, scene.candidates)
-    _write_atomic(folder / "meta.json", _json(scene.meta))
+    fileio.write_atomic(folder / "meta.json", _json(scene.meta))
     return folder
-
-
-def _write_atomic(path: Path, data: bytes) -> None:
-    """Write to a hidden temp name in the same folder, then rename: no reader sees half a file."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        tmp.write_bytes(data)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
 
 
 def _png(img: np.ndarray) -> bytes:
@@ -832,7 +812,7 @@ def _yaml_directive(text: str) -> str:
 def read_document(path: Path):
     """A JSON or YAML file (by extension) as Python data; SceneError naming the file otherwise."""
     try:
-        text = path.read_text(encoding="utf-8-sig")   # a byte-order mark, as Windows editors write, is no text
+        text = fileio.read_text(path, "utf-8-sig")   # a byte-order mark, as Windows editors write, is no text
     except OSError as e:
         raise SceneError(f"{show_path(path)}: cannot read ({e.strerror})") from None
     except UnicodeDecodeError:

@@ -143,12 +143,21 @@ def test_inspect_reads_a_folder_s_manifest_as_the_folder_and_says_its_frame_rate
     result = run("inspect", tmp_path / "out" / "manifest.json")
     assert result.exit_code == 0 and "per sample at 15 fps)" in result.output, result.output
     assert run("inspect", tmp_path / "out" / "manifest.json", "--check").exit_code == 0
-    import dataengine.inspect
-    monkeypatch.setattr(dataengine.inspect.cv2, "imwrite", lambda *a, **k: False)   # as into /proc
+    import errno
+    import os
+    import dataengine.fileio
     sheet = tmp_path / "sheet.png"
+    sheet.write_bytes(b"an earlier sheet")
+    real_replace = os.replace
+
+    def disk_full(src, dst):   # the temporary file is written; the disk fills before it is whole
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+    monkeypatch.setattr(dataengine.fileio.os, "replace", disk_full)
     result = run("inspect", tmp_path / "out", "--sheet", sheet)
-    assert result.exit_code == 2 and one_error_line(result) == \
-        f"error: {sheet}: cannot write the image (is its folder writable?)"
+    monkeypatch.setattr(dataengine.fileio.os, "replace", real_replace)
+    assert result.exit_code == 2 and one_error_line(result) == f"error: {sheet}: cannot write (No space left on device)"
+    assert sheet.read_bytes() == b"an earlier sheet" and sorted(p.name for p in tmp_path.iterdir()) == \
+        ["gen.yaml", "out", "rgbd", "sheet.png"]   # the earlier file kept, no temporary file left
 
 
 def test_a_scene_too_bare_for_the_tasks_says_what_it_lacks(tmp_path):

@@ -3,6 +3,9 @@
 Tests that run MediaPipe skip with the reason when it is not installed; the photos are the shared
 ones (skipped when absent). Bad input gives one line naming the file and a non-zero exit.
 """
+import json
+import os
+import re
 import sys
 from fractions import Fraction
 import time
@@ -336,11 +339,79 @@ def test_fps_sets_the_rate_of_a_frame_folder_and_is_refused_outside_a_camera_s_r
     cv2.imwrite(str(tmp_path / "a.png"), np.zeros((4, 6, 3), np.uint8))
     assert read_frames(tmp_path, fps=12.5)[1] == 12.5
     for args, fps in ((["keypoints", "--out", str(tmp_path / "kp.json")], "0"), (["keyframes"], "-2"),
-                      (["keyframes"], "inf"), (["keypoints", "--out", str(tmp_path / "kp.json")], "1e-300")):
+                      (["keyframes"], "inf"), (["keypoints", "--out", str(tmp_path / "kp.json")], "1e-300"),
+                      (["keyframes"], "1000.0001")):   # :g had said "got 1000"
         result = runner.invoke(gesdata, [*args, str(tmp_path), "--fps", fps])
         assert result.exit_code == 2 and one_error_line(result) == \
-            f"error: --fps must be a frame rate from 1 to 1000, got {float(fps):g}"
+            f"error: --fps must be a frame rate from 1 to 1000, got {float(fps):.12g}"
     assert not (tmp_path / "kp.json").exists()
+
+
+def test_a_video_is_refused_at_a_rate_a_keypoints_file_could_not_hold(tmp_path):
+    """A 0.5 fps video gave a keypoints file at 0.5 fps, which `keyframes` then refused as not
+    written by `gesdata keypoints`: a video's own rate is held to --fps's range."""
+    video = tmp_path / "slow.mp4"
+    with av.open(str(video), "w") as c:
+        s = c.add_stream("libx264", rate=Fraction(1, 2))
+        s.width = s.height = 16
+        s.pix_fmt = "yuv420p"
+        for p in [*s.encode(av.VideoFrame.from_ndarray(np.zeros((16, 16, 3), np.uint8), format="rgb24")), *s.encode()]:
+            c.mux(p)
+    result = runner.invoke(gesdata, ["keypoints", str(video), "--out", str(tmp_path / "kp.json")])
+    assert result.exit_code == 2 and one_error_line(result) == \
+        f"error: {video}: plays at 0.5 fps; videos are read from 1 to 1000 fps"
+    assert not (tmp_path / "kp.json").exists()
+
+
+def test_a_keypoints_file_s_fps_is_a_number(photos, tmp_path):
+    """"fps": true was read as 1 fps and "30" as 30."""
+    track = extract_keypoints([rgb(photos[0])], static=True, origin="one frame")
+    d = track.to_dict()
+    for bad in (True, "30", None):
+        (tmp_path / "kp.json").write_text(json.dumps({**d, "fps": bad}))
+        with pytest.raises(UserError, match=rf"kp.json: not a keypoints file .*\(fps {re.escape(repr(bad))} is not a "
+                                            r"frame rate from 1 to 1000\)$"):
+            KeypointTrack.load(tmp_path / "kp.json")
+
+
+def test_file_names_that_are_not_utf8_and_pipes_among_frames_are_read_safely(tmp_path):
+    """OpenCV's imread takes a C string: a name with a byte that is not UTF-8 crashed the process
+    (a segfault), and a FIFO named 2b.png blocked the read forever."""
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    for k in range(3):
+        cv2.imwrite(str(frames / f"{k}.png"), np.full((8, 8, 3), 40 * k, np.uint8))
+    odd = os.fsdecode(bytes(frames) + b"/1\xff.png")
+    os.rename(frames / "1.png", odd)
+    os.mkfifo(frames / "2b.png")
+    got = list(read_frames(frames)[0])
+    assert [None if f is None else int(f[0, 0, 0]) for f in got] == [0, 40, 80, None]   # 0, 1\xff, 2, 2b
+    assert read_frames(odd)[2] is False and int(next(read_frames(odd)[0])[0, 0, 0]) == 40
+    os.mkfifo(tmp_path / "kp.json")
+    with pytest.raises(UserError, match=r"kp.json: cannot read \(not a regular file \(a pipe, socket or device\)\)$"):
+        KeypointTrack.load(tmp_path / "kp.json")
+
+
+def test_a_header_past_opencv_s_pixel_limit_is_one_line(tmp_path):
+    """A PNG claiming 65535x65535 raised cv2.error (CV_IO_MAX_IMAGE_PIXELS) as a traceback."""
+    import struct
+    import zlib
+    ok, png = cv2.imencode(".png", np.zeros((8, 8, 3), np.uint8))
+    png = bytearray(png.tobytes())
+    png[16:24] = struct.pack(">II", 65535, 65535)
+    png[29:33] = struct.pack(">I", zlib.crc32(bytes(png[12:29])))
+    (tmp_path / "huge.png").write_bytes(bytes(png))
+    result = runner.invoke(gesdata, ["keypoints", str(tmp_path / "huge.png"), "--out", str(tmp_path / "kp.json")])
+    assert result.exit_code == 2 and one_error_line(result) == (
+        f"error: {tmp_path / 'huge.png'}: not a readable image (empty, corrupt, too large or an unsupported format)")
+
+
+def test_frames_too_thin_for_a_hand_get_no_zoom_tiles_and_wide_ones_a_bounded_number():
+    """A 4000x2 video made 2001 MediaPipe passes a frame (minutes for 30 frames)."""
+    assert zoom_boxes(4000, 2) == [] and zoom_boxes(2, 4000) == []
+    wide = zoom_boxes(8000, 100)
+    assert len(wide) == 12 and wide[0][0] == 0 and wide[-1][0] + 100 == 8000
+    assert len(zoom_boxes(1280, 720)) == 3
 
 
 def test_frames_lost_from_a_video_keep_the_later_frames_in_their_place(tmp_path, caplog):

@@ -13,6 +13,7 @@ import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from dataengine import fileio, yamlfile
 from dataengine.errors import UserError
 from trainer.intent.configuration_intent import IntentConfig
 from trainer.intent.processor_intent import Augment
@@ -85,12 +86,11 @@ def _tuples(d):
 def read_file(path: str | Path) -> dict:
     path = Path(path)
     try:
-        text = path.read_text()
+        text = fileio.read_text(path)
     except OSError as e:
         raise UserError(f"{path}: cannot read ({e.strerror})") from None
     except UnicodeDecodeError:
         raise UserError(f"{path}: not a text file (a config is YAML or JSON)") from None
-    from dataengine import yamlfile
     try:
         d = yamlfile.parse(text, ".json" if path.suffix not in (".yaml", ".yml") else ".yaml") or {}
     except yamlfile.BadDocument as e:

@@ -8,6 +8,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from dataengine import fileio
 from dataengine.errors import UserError
 from dataengine.inspect import write_png
 from dataengine.scenes import read_depth
@@ -67,12 +68,15 @@ def predict_frames(ckpt, frames: Path | None, gesture: Path | None, instruction:
         raise UserError(f"{frames}: no .png or .jpg keyframes")
     images = []
     for f in files:
-        im = cv2.imread(str(f), cv2.IMREAD_COLOR)
-        if im is None:
-            raise UserError(f"{f}: not a readable image")
+        try:
+            im = fileio.read_image(f, cv2.IMREAD_COLOR)
+        except OSError as e:
+            raise UserError(f"{f}: cannot read ({e.strerror})") from None
+        except fileio.BadImage as e:
+            raise UserError(f"{f}: {e}") from None
         images.append(im[:, :, ::-1])
     try:
-        h = np.asarray(json.loads(Path(gesture).read_text()), dtype=np.float32)
+        h = np.asarray(json.loads(fileio.read_text(gesture)), dtype=np.float32)
     except (OSError, ValueError) as e:
         raise UserError(f"{gesture}: not a JSON list of 12-vectors ({e})") from None
     if h.ndim != 2 or h.shape != (len(images), G.DIM):
