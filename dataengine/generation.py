@@ -454,7 +454,8 @@ class _Run:
                 why = f"{p.stat().st_size} bytes, the manifest says {sh['bytes']}"
             else:
                 try:
-                    ShardReader(p).close()
+                    with ShardReader(p) as r:   # another dataset's shard copied over one of ours
+                        why = shard_mismatch(r, sh, m["config_hash"])
                 except UserError as e:
                     why = str(e).removeprefix(f"{p}: ")
             if why is None:
@@ -578,6 +579,40 @@ def _only_run_in(out: Path):
         if os.listdir(out) == [LOCK]:     # a run refused before it wrote anything leaves nothing
             path.unlink(missing_ok=True)
         f.close()
+
+
+def shard_mismatch(reader: ShardReader, entry: dict, config_hash: str) -> str | None:
+    """How a shard differs from its manifest entry in what it was made with or holds, or None."""
+    if reader.config_hash != config_hash:
+        return f"made with config {reader.config_hash or '(none)'}, the dataset with {config_hash}"
+    if sorted(reader.sample_indices) != sorted(entry["samples"]):
+        held, listed = set(reader.sample_indices), set(entry["samples"])
+        return (f"holds samples the manifest does not list ({_some(held - listed)}) and lacks samples it lists "
+                f"({_some(listed - held)})")
+    return None
+
+
+def _some(indices: set, k: int = 5) -> str:
+    first = sorted(indices)[:k]
+    return "none" if not first else ", ".join(map(str, first)) + (", ..." if len(indices) > k else "")
+
+
+def running_writer(out: str | Path) -> str | None:
+    """Whether a `gesdata generate` is writing into `out` now (it holds OUT/.gesdata.lock): its
+    pid as text ("" when it wrote none yet), or None."""
+    try:
+        f = open(Path(out) / LOCK, "rb")
+    except OSError:
+        return None
+    with f:
+        try:
+            fcntl.flock(f, fcntl.LOCK_SH | fcntl.LOCK_NB)
+        except BlockingIOError:
+            return f.read(32).decode(errors="replace").strip()
+        except OSError:
+            return None
+        fcntl.flock(f, fcntl.LOCK_UN)
+        return None
 
 
 # This many sample indices failing in a row means the scenes cannot host what the config asks for:

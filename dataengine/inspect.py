@@ -8,13 +8,12 @@ from collections import Counter
 from pathlib import Path
 
 import cv2
-import jsonschema
 import numpy as np
 
 from dataengine import fileio
 from dataengine.errors import UserError, writable_parent
 from dataengine.geometry import angle_between, project
-from dataengine.shards import Dataset, Sample, ShardReader, crc_problem, label_schema, read_manifest, split_totals
+from dataengine.shards import Dataset, Sample, ShardReader, crc_problem, label_problem, read_manifest, split_totals
 from schemas import landmarks as LM
 from schemas import shard as S
 from schemas.answer import parse_answer
@@ -70,10 +69,9 @@ def check_sample(sample: Sample) -> list[str]:
     problems = []
     label = sample.label
     where = f"sample {label.get('sample_index')}"
-    try:
-        jsonschema.validate(label, label_schema())
-    except jsonschema.ValidationError as e:
-        return [f"{where}: label does not match the schema: {e.message} at {'/'.join(map(str, e.path))}"]
+    problem = label_problem(label)   # (a sample read back was checked as it was read)
+    if problem is not None:
+        return [f"{where}: {problem}"]
     K = Intrinsics.from_dict(label["intrinsics"])
     F = label["num_frames"]
     # Video: every stored frame decodes, at the image size, opening on a keyframe.
@@ -81,8 +79,9 @@ def check_sample(sample: Sample) -> list[str]:
     if sample.video or label["video_frames"]:
         try:
             frames = sample.frames()
-        except Exception as e:  # a decoder error of any kind means the stream is broken
-            return problems + [f"{where}: video does not decode ({e})"]
+        except Exception as e:   # a decoder error of any kind: said, and the rest is still checked
+            problems.append(f"{where}: video does not decode ({str(e).removeprefix(sample.where + ': ')})")
+    if frames is not None:
         if len(frames) != F or any(f.shape != (K.height, K.width, 3) for f in frames):
             problems.append(f"{where}: video gives {len(frames)} frames of {frames[0].shape if frames else None}, "
                             f"label says {F} of {K.height}x{K.width}")
@@ -104,7 +103,12 @@ def check_sample(sample: Sample) -> list[str]:
     if [k for k, _ in sample.keyframes] != label["keyframes"]:
         problems.append(f"{where}: keyframe images at {[k for k, _ in sample.keyframes]}, label says {label['keyframes']}")
     else:
-        for (k, _), img in zip(sample.keyframes, sample.keyframe_images()):
+        try:
+            images = sample.keyframe_images()
+        except UserError as e:
+            problems.append(f"{where}: {str(e).removeprefix(sample.where + ': ')}")
+            images = []
+        for (k, _), img in zip(sample.keyframes, images):
             if img.shape != (K.height, K.width, 3):
                 problems.append(f"{where}: keyframe image {k} is {img.shape}, image is {K.height}x{K.width}")
             elif frames is not None:
@@ -133,9 +137,12 @@ def check_sample(sample: Sample) -> list[str]:
         pu, pv = project(p, K)
         if abs(pu - u) > 0.05 or abs(pv - v) > 0.05:
             problems.append(f"{where}: target {t['order']} point does not project to its pixel")
-        z = depth[int(round(v)), int(round(u))]
+        iu, iv = int(round(u)), int(round(v))
+        z = depth[iv, iu] if 0 <= iv < depth.shape[0] and 0 <= iu < depth.shape[1] else 0.0
         if z > 0 and abs(z - p[2]) > max(0.02 * p[2], 0.005) and label["depth_metric"]:
             problems.append(f"{where}: target {t['order']} depth {p[2]:.3f} vs scene depth {z:.3f}")
+        if not 0 <= a < F:
+            continue   # (said above: a pause outside the frames)
         lm = sample.landmarks_cam[a].astype(np.float64)
         err = angle_between(lm[LM.INDEX_TIP] - lm[LM.INDEX_MCP], p - lm[LM.INDEX_MCP])
         if err > 0.5:
@@ -147,6 +154,16 @@ INCOMPLETE = ("the last `gesdata generate` into it stopped before its --n (the s
               "run the same command again to finish)")
 
 
+def incomplete(folder: str | Path) -> str:
+    """Why a dataset's manifest says it is not complete: a run writing it now, or one that stopped."""
+    from dataengine.generation import running_writer
+    pid = running_writer(folder)
+    if pid is None:
+        return INCOMPLETE
+    return (f"a `gesdata generate` is writing it now{f' (pid {pid})' if pid else ''}; the samples listed so far "
+            "are whole")
+
+
 def check(path: str | Path, progress: bool = False) -> list[str]:
     """All problems found in a dataset folder or shard; empty means it is sound."""
     p = dataset_path(path)
@@ -154,17 +171,12 @@ def check(path: str | Path, progress: bool = False) -> list[str]:
     if p.is_dir():
         manifest = read_manifest(p)
         scenes_by_split: dict[str, set] = {}
-        listed = set()
-        holder: dict[int, str] = {}     # sample index -> the shard that lists it
+        listed = set()    # (read_manifest refuses a shard or a sample listed twice)
         for sh in manifest["shards"]:
             f = p / sh["file"]
             listed.add(sh["file"])
             if sh["count"] != len(sh["samples"]):
                 problems.append(f"{f}: the manifest says {sh['count']} samples and lists {len(sh['samples'])}")
-            twice = sorted(i for i in sh["samples"] if i in holder)
-            if twice:
-                problems.append(f"{f}: lists sample(s) {_some(set(twice))} that {holder[twice[0]]} lists too")
-            holder.update((i, sh["file"]) for i in sh["samples"])
             if not f.exists():
                 problems.append(f"{f}: listed in the manifest but missing")
                 continue
@@ -173,7 +185,7 @@ def check(path: str | Path, progress: bool = False) -> list[str]:
                 continue
             if f.stat().st_size != sh["bytes"]:
                 problems.append(f"{f}: {f.stat().st_size} bytes, manifest says {sh['bytes']} (truncated?)")
-            problems += _check_shard(f, sh, scenes_by_split)
+            problems += _check_shard(f, sh, scenes_by_split, manifest["config_hash"])
         for f in sorted(p.glob("*.mcap*")):
             if f.name not in listed:
                 problems.append(f"{f}: not in the manifest (unfinished or stray shard)")
@@ -183,7 +195,7 @@ def check(path: str | Path, progress: bool = False) -> list[str]:
             if said != found:
                 problems.append(f"{p}: the manifest's {split} split says {said}, its shards add up to {found}")
         if manifest.get("complete") is False:
-            problems.append(f"{p}: incomplete: {INCOMPLETE}")
+            problems.append(f"{p}: incomplete: {incomplete(p)}")
         problems += _check_config(p, manifest)
         both = scenes_by_split.get("train", set()) & scenes_by_split.get("val", set())
         if both:
@@ -209,12 +221,9 @@ def _check_config(p: Path, manifest: dict) -> list[str]:
     return []
 
 
-def _some(indices: set, k: int = 5) -> str:
-    first = sorted(indices)[:k]
-    return "none" if not first else ", ".join(map(str, first)) + (", ..." if len(indices) > k else "")
-
-
-def _check_shard(path: Path, entry: dict | None, scenes_by_split: dict) -> list[str]:
+def _check_shard(path: Path, entry: dict | None, scenes_by_split: dict, config_hash: str | None = None
+                 ) -> list[str]:
+    from dataengine.generation import shard_mismatch
     try:
         reader = ShardReader(path)
     except UserError as e:
@@ -222,10 +231,8 @@ def _check_shard(path: Path, entry: dict | None, scenes_by_split: dict) -> list[
     why = crc_problem(path)
     problems = [] if why is None else [f"{path}: {why}"]
     with reader:
-        if entry is not None and sorted(reader.sample_indices) != sorted(entry["samples"]):
-            held, listed = set(reader.sample_indices), set(entry["samples"])
-            problems.append(f"{path}: holds samples the manifest does not list ({_some(held - listed)}) and lacks "
-                            f"samples it lists ({_some(listed - held)})")
+        if entry is not None and (why := shard_mismatch(reader, entry, config_hash)) is not None:
+            problems.append(f"{path}: {why}")
         for i in reader.sample_indices:
             try:
                 sample = reader.read_index(i)
@@ -233,6 +240,9 @@ def _check_shard(path: Path, entry: dict | None, scenes_by_split: dict) -> list[
                 problems.append(str(e))
                 continue
             problems += [f"{path.name}: {msg}" for msg in check_sample(sample)]
+            if sample.label["config_hash"] != reader.config_hash:
+                problems.append(f"{path.name}: sample {i} was made with config {sample.label['config_hash']}, "
+                                f"its shard with {reader.config_hash}")
             if entry is not None and sample.label["split"] != entry["split"]:
                 problems.append(f"{path.name}: sample {i} is {sample.label['split']} in a {entry['split']} shard")
             scenes_by_split.setdefault(sample.label["split"], set()).add(sample.label["scene_id"])
@@ -491,5 +501,5 @@ def format_summary(summary: dict) -> str:
     if summary.get("config_hash"):
         lines.append(f"  config hash: {summary['config_hash']}")
     if summary.get("complete") is False:
-        lines.append(f"  incomplete: {INCOMPLETE}")
+        lines.append(f"  incomplete: {incomplete(dataset_path(summary['path']))}")
     return "\n".join(lines)

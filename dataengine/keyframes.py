@@ -270,7 +270,7 @@ def evaluate_keyframes(path, keypoints: str = "gt", max_samples: int | None = No
                 video = s.frames()
                 t0 = time.perf_counter()
                 track = extract_keypoints(video, fps=s.label["fps"], zoom=zoom,
-                                          origin=f"sample {s.label['sample_index']}")
+                                          origin=s.where)
                 t_mp += time.perf_counter() - t0
                 frames += len(video)
             kf = select_keyframes(track, len(s.label["targets"]), cfg,

@@ -60,7 +60,7 @@ def realism_score(path: str | Path, max_samples: int | None = None, zoom: bool =
             kfs = [k for k, _ in s.keyframes]
             t0 = time.perf_counter()
             track = extract_keypoints(s.keyframe_images(), static=True, zoom=zoom, refine=refine, views=views,
-                                      origin=f"sample {s.label['sample_index']}")
+                                      origin=s.where)
             t_mp += time.perf_counter() - t0
             skin = s.label["hand"].get("appearance", {}).get("skin_rgb")
             for j, k in enumerate(kfs):

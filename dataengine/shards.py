@@ -31,6 +31,7 @@ from mcap.writer import CompressionType, Writer
 from mcap_protobuf.schema import build_file_descriptor_set
 from zstandard import ZstdError
 
+from dataengine import fileio
 from dataengine.errors import UserError
 from schemas import landmarks as LM
 from schemas import shard as S
@@ -57,6 +58,31 @@ LABEL_SCHEMA_AT = "schemas/sample_label.schema.json"
 @lru_cache(maxsize=1)
 def label_schema() -> dict:
     return json.loads((Path(S.__file__).parent / "sample_label.schema.json").read_text())
+
+
+@lru_cache(maxsize=1)
+def _label_validators():
+    """The label schema compiled by fastjsonschema (the check on every read: 0.06 ms against
+    jsonschema's 1.6), and jsonschema's validator, which words the message of a failed label."""
+    import fastjsonschema
+    import jsonschema
+    schema = label_schema()
+    return fastjsonschema.compile(schema), jsonschema.validators.validator_for(schema)(schema)
+
+
+def label_problem(label) -> str | None:
+    """Where a label breaks its schema ("label does not match the schema: 'fy' is a required
+    property at intrinsics"), or None."""
+    import fastjsonschema
+    fast, full = _label_validators()
+    try:
+        fast(label)
+        return None
+    except fastjsonschema.JsonSchemaException as e:
+        error = next(iter(full.iter_errors(label)), None)
+        if error is None:   # the two differ on what a label may be: the stricter one says why
+            return f"label does not match the schema: {e.message}"
+    return f"label does not match the schema: {error.message} at {'/'.join(map(str, error.path)) or 'its top'}"
 
 
 def foxglove_schema(schema: dict, full: str) -> dict:
@@ -106,6 +132,10 @@ class Sample:
     landmarks_cam: np.ndarray               # (F, 21, 3) float32
     visible: np.ndarray                     # (F, 21) bool
     stats: dict = field(default_factory=dict)
+    where: str = ""                         # "SHARD: sample I" for one read back, for error messages
+
+    def _named(self, problem: str) -> str:
+        return f"{self.where or 'sample ' + str(self.label.get('sample_index'))}: {problem}"
 
     @property
     def intrinsics(self) -> Intrinsics:
@@ -117,14 +147,19 @@ class Sample:
 
     def frames(self) -> list[np.ndarray]:
         """All `num_frames` RGB frames; a frame that was not stored repeats the previous one."""
+        import av
         from dataengine.video import decode_h264
         if not self.video:
-            raise UserError(f"sample {self.label.get('sample_index')} has no video (made with --no-video); "
-                            "use keyframe_images()")
-        decoded = decode_h264([p for _, p in self.video])
+            listed = len(self.label.get("video_frames") or [])
+            raise UserError(self._named(f"has no video messages, though its label lists {listed} video frames"
+                                        if listed else "has no video (made with --no-video); use keyframe_images()"))
+        try:
+            decoded = decode_h264([p for _, p in self.video])
+        except av.error.FFmpegError as e:
+            raise UserError(self._named(f"its video does not decode ({e})")) from None
         stored = [f for f, _ in self.video]
         if len(decoded) != len(stored):
-            raise ValueError(f"video decodes to {len(decoded)} frames, label lists {len(stored)}")
+            raise UserError(self._named(f"its video decodes to {len(decoded)} frames, and holds {len(stored)}"))
         out, j = [], -1
         for k in range(self.label["num_frames"]):
             while j + 1 < len(stored) and stored[j + 1] <= k:
@@ -135,9 +170,17 @@ class Sample:
     def keyframe_images(self, reduce: int = 1) -> list[np.ndarray]:
         """The RGB keyframes; `reduce` 2, 4 or 8 decodes them at that fraction of the size (JPEG's
         own DCT scaling: several times faster than decoding in full and resizing)."""
-        flag = {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4,
-                8: cv2.IMREAD_REDUCED_COLOR_8}[reduce]
-        return [cv2.imdecode(np.frombuffer(b, np.uint8), flag)[:, :, ::-1] for _, b in self.keyframes]
+        flags = {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4,
+                 8: cv2.IMREAD_REDUCED_COLOR_8}
+        if reduce not in flags:
+            raise ValueError(f"reduce must be 1, 2, 4 or 8, got {reduce!r}")
+        out = []
+        for k, b in self.keyframes:
+            try:
+                out.append(fileio.decode_image(b, flags[reduce])[:, :, ::-1])
+            except fileio.BadImage:
+                raise UserError(self._named(f"its keyframe image {k} is not a readable JPEG")) from None
+        return out
 
 
 # --- writing -----------------------------------------------------------------------------------
@@ -148,11 +191,14 @@ def _read_depth(schema: str, data: bytes) -> np.ndarray:
     if schema == "foxglove.RawImage":
         img = RawImage()
         img.ParseFromString(data)
+        if img.encoding != "16UC1" or img.step < 2 * img.width or len(img.data) != img.height * img.step:
+            raise ValueError(f"its depth image is {img.encoding or 'of no encoding'} {img.width}x{img.height} in "
+                             f"{len(img.data)} bytes of rows of {img.step}: not 16UC1 as the writer makes it")
         rows = np.frombuffer(img.data, np.uint8).reshape(img.height, img.step)
         return rows[:, :2 * img.width].view("<u2").astype(np.uint16)
     img = CompressedImage()
     img.ParseFromString(data)
-    return cv2.imdecode(np.frombuffer(img.data, np.uint8), cv2.IMREAD_UNCHANGED)
+    return fileio.decode_image(img.data, cv2.IMREAD_UNCHANGED)
 
 
 def _stamp(msg, t_ns: int):
@@ -352,7 +398,7 @@ def crc_problem(path: str | Path) -> str | None:
     """
     path = Path(path)
     try:
-        with open(path, "rb") as f:
+        with fileio.open_regular(path) as f:
             return _crc_problem(f)
     except OSError as e:
         return f"cannot be read ({e.strerror or e})"
@@ -415,9 +461,9 @@ class ShardReader:
     def __init__(self, path: str | Path):
         self.path = Path(path)
         try:
-            self._f = open(self.path, "rb")
-        except OSError as e:
-            raise UserError(f"{self.path}: cannot open ({e.strerror})") from None
+            self._f = fileio.open_regular(self.path)   # a FIFO blocked, /dev/zero read as an empty file
+        except (OSError, ValueError) as e:              # ValueError: a NUL in the name
+            raise UserError(f"{self.path}: cannot open ({getattr(e, 'strerror', None) or e})") from None
         try:
             # Chunk CRCs are checked as chunks are read (no measurable cost), so a shard corrupted
             # inside a chunk fails loudly instead of decoding to wrong bytes.
@@ -440,7 +486,14 @@ class ShardReader:
         self.config_hash = fmt.get("config_hash", "")
         self.version = fmt["version"]
         self.summary = summary
-        ranges = sorted((int(k), *map(int, v.split())) for k, v in meta[S.META_SAMPLES].items())
+        try:
+            ranges = sorted((int(k), *map(int, v.split())) for k, v in meta[S.META_SAMPLES].items())
+            if any(len(r) != 3 or r[0] < 0 or r[1] > r[2] for r in ranges):
+                raise ValueError
+        except ValueError:
+            self._f.close()
+            raise UserError(f"{self.path}: not a gesvla shard (its {S.META_SAMPLES} record does not map sample "
+                            "indices to 'start end' times)") from None
         self.sample_indices = [i for i, _, _ in ranges]
         self._ranges = {i: (a, b) for i, a, b in ranges}
 
@@ -474,27 +527,52 @@ class ShardReader:
         """The label of the sample with this global sample index, without decoding the rest."""
         start, end = self._range(sample_index)
         try:
-            for _, _, msg in self._r.iter_messages(topics=[S.LABEL], starting_at=start, ending_at=end):
-                return json.loads(msg.data)
+            labels = [msg.data for _, _, msg in self._r.iter_messages(topics=[S.LABEL], starting_at=start,
+                                                                        ending_at=end)]
         except _DAMAGED as e:
             raise UserError(f"{self.path}: sample {sample_index} cannot be read ({_why(e)})") from None
-        raise UserError(f"{self.path}: sample {sample_index} has no label message")
+        return self._label(sample_index, labels)
+
+    def _label(self, sample_index: int, messages: list[bytes]) -> dict:
+        """The one label of a sample's time range, valid and of that sample; else one UserError.
+        Every reader of a shard goes through here, so a label none of them can use (a missing
+        field, a string fps, another sample's label in the range) is one line naming the shard,
+        not a KeyError in whichever reader met it first."""
+        where = f"{self.path}: sample {sample_index}"
+        if not messages:
+            raise UserError(f"{where} has no label message")
+        if len(messages) > 1:
+            raise UserError(f"{where}: its time range holds {len(messages)} labels (overlapping samples)")
+        try:
+            label = json.loads(messages[0])
+        except (ValueError, RecursionError) as e:
+            raise UserError(f"{where} cannot be read (its label is not JSON: {_why(e)})") from None
+        problem = label_problem(label)
+        if problem is None and label["sample_index"] != sample_index:
+            problem = f"its label is sample {label['sample_index']}'s"
+        if problem is None and not label["start_ns"] <= label["end_ns"]:
+            problem = f"its label ends (end_ns {label['end_ns']}) before it starts ({label['start_ns']})"
+        if problem is not None:
+            raise UserError(f"{where}: {problem}")
+        return label
 
     def read_index(self, sample_index: int) -> Sample:
         """The sample with this global sample index."""
         start, end = self._range(sample_index)
-        label, depth, video, keyframes = None, None, [], []
+        labels, depth, video, keyframes = [], None, [], []
         lms: dict[int, dict] = {}
         try:
             for schema, channel, msg in self._r.iter_messages(starting_at=start, ending_at=end):
                 topic = channel.topic
                 if topic == S.LABEL:
-                    label = json.loads(msg.data)
+                    labels.append(msg.data)
                 elif topic == S.DEPTH:
                     depth = _read_depth(schema.name, msg.data)
                 elif topic in (S.VIDEO, S.KEYFRAMES, S.LANDMARKS):
                     if topic == S.LANDMARKS:
                         d = json.loads(msg.data)
+                        if not isinstance(d, dict) or not _count(d.get("frame")):
+                            raise ValueError("a landmarks message names no frame")
                         lms[d["frame"]] = d
                     elif topic == S.VIDEO:
                         v = CompressedVideo()
@@ -506,8 +584,10 @@ class ShardReader:
                         keyframes.append((msg.log_time, img.data))
         except _DAMAGED as e:
             raise UserError(f"{self.path}: sample {sample_index} cannot be read ({_why(e)})") from None
-        if label is None:
-            raise UserError(f"{self.path}: sample {sample_index} has no label message")
+        label = self._label(sample_index, labels)
+        where = f"{self.path}: sample {sample_index}"
+        if depth is None:
+            raise UserError(f"{where} has no depth message")
         fps, t0 = label["fps"], label["start_ns"]
         to_frame = lambda t: int(round((t - t0) * fps / 1e9))  # noqa: E731
         F = label["num_frames"]
@@ -517,10 +597,18 @@ class ShardReader:
         for k in range(F):
             d = lms.get(k)
             if d is None:
-                raise UserError(f"{self.path}: sample {sample_index} lacks landmarks for frame {k}")
-            px[k], cam[k], vis[k] = d["pixels"], d["points"], d["visible"]
+                raise UserError(f"{where} lacks landmarks for frame {k}")
+            try:   # exact shapes: one [u, v] had been spread over all 21 landmarks
+                rows = [np.asarray(d[key], dtype) for key, dtype in (("pixels", np.float32), ("points", np.float32),
+                                                                      ("visible", bool))]
+                if [r.shape for r in rows] != [(LM.COUNT, 2), (LM.COUNT, 3), (LM.COUNT,)]:
+                    raise ValueError
+            except (KeyError, TypeError, ValueError):
+                raise UserError(f"{where}: its landmarks of frame {k} are not {LM.COUNT} pixels, points and "
+                                "visible flags") from None
+            px[k], cam[k], vis[k] = rows
         return Sample(label, [(to_frame(t), b) for t, b in video], [(to_frame(t), b) for t, b in keyframes],
-                      depth, px, cam, vis)
+                      depth, px, cam, vis, where=where)
 
 
 def split_totals(shards: list[dict]) -> dict:
@@ -537,13 +625,19 @@ def split_totals(shards: list[dict]) -> dict:
 def read_manifest(root: str | Path) -> dict:
     if Path(root).is_file():
         raise UserError(f"{root}: a file, not a dataset folder (give the folder `gesdata generate` wrote)")
+    if Path(root).exists() and not Path(root).is_dir():
+        raise UserError(f"{root}: not a dataset folder or a shard (a pipe, socket or device)")
     path = Path(root) / S.MANIFEST
     try:
-        m = json.loads(path.read_text())
+        m = json.loads(fileio.read_text(path))   # not a FIFO (blocked) or /dev/zero (read until memory ran out)
     except FileNotFoundError:
         raise UserError(f"{path}: no manifest (not a dataset folder made by `gesdata generate`)") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+    except OSError as e:
+        raise UserError(f"{path}: unreadable manifest ({e.strerror or e})") from None
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
         raise UserError(f"{path}: unreadable manifest ({e})") from None
+    except RecursionError:
+        raise UserError(f"{path}: unreadable manifest (nested too deeply to read)") from None
     problem = manifest_problem(m)
     if problem:
         raise UserError(f"{path}: not a gesdata manifest ({problem})")
@@ -561,14 +655,24 @@ def manifest_problem(m) -> str | None:
         return f"format {m['format']!r}, not {S.FORMAT!r}"
     if not isinstance(m["shards"], list) or not all(
             isinstance(sh, dict) and isinstance(sh.get("file"), str) and isinstance(sh.get("split"), str)
-            and isinstance(sh.get("samples"), list) and isinstance(sh.get("count"), int)
-            and isinstance(sh.get("bytes"), int) for sh in m["shards"]):
+            and isinstance(sh.get("samples"), list) and _count(sh.get("count"))
+            and _count(sh.get("bytes")) for sh in m["shards"]):
         return "its shard list is not a list of {file, split, samples, count, bytes}"
+    files, held = set(), {}
     for sh in m["shards"]:
-        if Path(sh["file"]).name != sh["file"] or sh["file"] in ("", ".", ".."):
+        if Path(sh["file"]).name != sh["file"] or sh["file"] in ("", ".", "..") or "\0" in sh["file"]:
             return f"shard {sh['file']!r} is not a file name in the dataset folder"
         if sh["split"] not in ("train", "val") or not all(_count(i) for i in sh["samples"]):
             return f"shard {sh['file']}: its split must be train or val and its samples whole numbers >= 0"
+        # Listed twice, a shard or a sample is read twice: counted, scored and trained on twice.
+        if sh["file"] in files:
+            return f"shard {sh['file']} is listed twice"
+        files.add(sh["file"])
+        for i in sh["samples"]:
+            if i in held:
+                where = held[i] if held[i] == sh["file"] else f"{held[i]} and {sh['file']}"
+                return f"sample {i} is listed twice (in {where})"
+            held[i] = sh["file"]
     if not (_count(m["version"]) and 1 <= m["version"]):
         return f"version {m['version']!r} is no format version"
     if m["version"] > S.VERSION:
@@ -581,6 +685,10 @@ def manifest_problem(m) -> str | None:
     for key in ("config", "failure_reasons", "failure_scenes", "splits"):
         if key in m and not isinstance(m[key], dict):
             return f"{key} is not an object"
+    if "complete" in m and not isinstance(m["complete"], bool):
+        return f"complete {m['complete']!r} is not true or false"
+    if not isinstance(m["config_hash"], str):
+        return f"config_hash {m['config_hash']!r} is not text"
     return None
 
 
@@ -620,7 +728,7 @@ class Dataset:
     def _at(self, i: int) -> tuple[ShardReader, int]:
         """The open reader of the i-th sample's shard, and the sample's index."""
         if not -len(self) <= i < len(self):
-            raise IndexError(f"sample {i} out of range ({len(self)} samples)")
+            raise IndexError(f"{self.root}: sample {i} out of range ({len(self)} samples)")
         path, index = self._entries[i]
         if path not in self._readers:
             self._readers[path] = ShardReader(path)

@@ -15,6 +15,7 @@ import pytest
 
 import dataengine
 from dataengine.config import GenConfig, load_config
+from dataengine.errors import UserError
 from dataengine.generation import generate, split_of
 from dataengine.inspect import check
 from dataengine.scenes import write_scene
@@ -179,9 +180,10 @@ def test_read_by_index_matches_and_reads_only_its_chunks(dataset, monkeypatch):
             return k
 
     import dataengine.shards as shards_module
-    monkeypatch.setattr(shards_module, "open", lambda p, mode="rb": io.BufferedReader(Counting(p, "r")), raising=False)
+    monkeypatch.setattr(shards_module.fileio, "open_regular", lambda p: io.BufferedReader(Counting(p, "r")))
     reader = ShardReader(shard)
     summary_bytes = sum(read_bytes)
+    assert summary_bytes > 0   # the reader reads through the counting file
     again = reader.read(n - 1)
     sample_bytes = sum(read_bytes) - summary_bytes
     reader.close()
@@ -835,10 +837,16 @@ def test_check_finds_a_manifest_that_lists_a_sample_twice_or_miscounts(dataset, 
         sh = dict(m["shards"][0], file="train-00099.mcap")
         shutil.copy(copy / m["shards"][0]["file"], copy / sh["file"])
         m["shards"].append(sh)
-    problems = edited("twice", duplicate)
+    # Listed twice, a sample was also counted, scored and trained on twice: every reader refuses it.
     first = json.loads((out / "manifest.json").read_text())["shards"][0]
-    assert any(p.endswith(f"train-00099.mcap: lists sample(s) {', '.join(map(str, sorted(first['samples'])[:5]))} "
-                          f"that {first['file']} lists too") for p in problems), problems
+    with pytest.raises(UserError, match=rf"twice/manifest.json: not a gesdata manifest \(sample {min(first['samples'])} "
+                                        rf"is listed twice \(in {first['file']} and train-00099.mcap\)\)$"):
+        edited("twice", duplicate)
+
+    def shard_twice(copy, m):
+        m["shards"].append(dict(m["shards"][0]))
+    with pytest.raises(UserError, match=rf"not a gesdata manifest \(shard {first['file']} is listed twice\)$"):
+        edited("shard-twice", shard_twice)
     problems = edited("count", lambda copy, m: m["shards"][0].update(count=7))
     assert any(f"the manifest says 7 samples and lists {first['count']}" in p for p in problems), problems
     problems = edited("split", lambda copy, m: m["splits"]["train"].update(samples=99))
