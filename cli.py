@@ -324,6 +324,11 @@ def keyframes(
     KF.check_max_keyframes(max_keyframes)     # before MediaPipe spends its time on a video
     KF.check_keypoint_source(keypoint_source)  # used only with --eval, but a typo is a typo
     if evaluate is not None:
+        # --max and --fps have nothing to act on there (the targets and the labels' rates set them)
+        unused = [flag for flag, given in (("--max", max_keyframes is not None), ("--fps", fps is not None)) if given]
+        if unused:
+            raise UserError(f"{' and '.join(unused)} go with a keypoints file or a video; with --eval each sample's "
+                            "targets and frame rate are used")
         report = KF.evaluate_keyframes(evaluate, keypoint_source, max_samples, zoom=not no_zoom,
                                        image_motion=not no_image_motion)
         sm = report["summary"]
@@ -370,7 +375,7 @@ def realism(
     max_samples: Optional[int] = typer.Option(None, "--max-samples", help="Only the first N samples."),
     sheet: Optional[Path] = typer.Option(None, "--sheet", help="Write a contact sheet PNG of the worst keyframes "
                                          "(exact skeleton green, MediaPipe magenta)."),
-    worst: int = typer.Option(12, "--worst", help="How many keyframes the sheet shows."),
+    worst: Optional[int] = typer.Option(None, "--worst", help="How many keyframes the sheet shows (default 12)."),
     as_json: bool = typer.Option(False, "--json", help="Print the report as JSON (summary and every keyframe)."),
     no_zoom: bool = typer.Option(False, "--no-zoom", help=_NO_ZOOM_HELP),
     no_refine: bool = typer.Option(False, "--no-refine", help="Keep MediaPipe's first landmarks, without the "
@@ -379,6 +384,10 @@ def realism(
 ):
     """How real the rendered hand looks to MediaPipe: detection, landmark error, handedness."""
     from dataengine import realism as R
+    from dataengine.errors import UserError
+    if sheet is None and worst is not None:
+        raise UserError("--worst goes with --sheet (how many keyframes the sheet shows)")
+    worst = 12 if worst is None else worst
     if sheet is not None:
         R.check_sheet_args(sheet, worst)
     report = R.realism_score(path, max_samples, zoom=not no_zoom, refine=not no_refine, views=views)

@@ -185,7 +185,7 @@ def check(path: str | Path, progress: bool = False) -> list[str]:
                 continue
             if f.stat().st_size != sh["bytes"]:
                 problems.append(f"{f}: {f.stat().st_size} bytes, manifest says {sh['bytes']} (truncated?)")
-            problems += _check_shard(f, sh, scenes_by_split, manifest["config_hash"])
+            problems += _check_shard(f, sh, scenes_by_split, manifest)
         for f in sorted(p.glob("*.mcap*")):
             if f.name not in listed:
                 problems.append(f"{f}: not in the manifest (unfinished or stray shard)")
@@ -221,7 +221,7 @@ def _check_config(p: Path, manifest: dict) -> list[str]:
     return []
 
 
-def _check_shard(path: Path, entry: dict | None, scenes_by_split: dict, config_hash: str | None = None
+def _check_shard(path: Path, entry: dict | None, scenes_by_split: dict, manifest: dict | None = None
                  ) -> list[str]:
     from dataengine.generation import shard_mismatch
     try:
@@ -231,8 +231,10 @@ def _check_shard(path: Path, entry: dict | None, scenes_by_split: dict, config_h
     why = crc_problem(path)
     problems = [] if why is None else [f"{path}: {why}"]
     with reader:
-        if entry is not None and (why := shard_mismatch(reader, entry, config_hash)) is not None:
+        if entry is not None and (why := shard_mismatch(reader, entry, manifest["config_hash"])) is not None:
             problems.append(f"{path}: {why}")
+        if manifest is not None and str(reader.version) != str(manifest["version"]):
+            problems.append(f"{path}: a format v{reader.version} shard in a v{manifest['version']} dataset")
         for i in reader.sample_indices:
             try:
                 sample = reader.read_index(i)

@@ -267,6 +267,14 @@ def test_eval_flags_without_eval_are_refused_not_ignored(tmp_path):
         f"error: --keypoints and --max-samples go with --eval DATASET; {tmp_path / 'kp.json'} is read as it is")
 
 
+def test_flags_for_one_track_are_refused_with_eval_not_ignored(tmp_path):
+    """`--eval DATASET --fps 0` ran, the invalid --fps never looked at, and so did --max 3."""
+    result = runner.invoke(gesdata, ["keyframes", "--eval", str(tmp_path), "--fps", "0", "--max", "3"])
+    assert result.exit_code == 2 and one_error_line(result) == (
+        "error: --max and --fps go with a keypoints file or a video; with --eval each sample's targets and frame "
+        "rate are used")
+
+
 def test_a_keypoints_file_with_no_hand_says_so_not_that_the_hand_never_pauses(tmp_path):
     track, _ = gesture_track(**THREE)
     d = track.to_dict()

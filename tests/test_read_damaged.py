@@ -183,6 +183,13 @@ def edit_manifest(folder, change):
     (folder / S.MANIFEST).write_text(json.dumps(m))
 
 
+def test_check_finds_a_manifest_version_its_shards_do_not_have(made, tmp_path):
+    folder = copy_of(made, tmp_path, "version")
+    edit_manifest(folder, lambda m: m.update(version=1))
+    problems = check(folder)
+    assert problems and all(p.endswith(f"a format v{S.VERSION} shard in a v1 dataset") for p in problems), problems
+
+
 @pytest.mark.parametrize("change, problem", [
     (lambda m: m.update(complete="no"), "complete 'no' is not true or false"),
     (lambda m: m["shards"][0].update(count=True), "its shard list is not a list of"),

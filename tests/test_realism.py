@@ -172,6 +172,7 @@ def test_realism_command_scores_every_keyframe_and_draws_the_worst(small_dataset
     (["--sheet", "{tmp}/w.png", "--worst", "0"], "--worst must be at least 1"),
     (["--sheet", "{tmp}/w.txt"], "give an image file name ending in .png"),
     (["--views", "3"], "--views must be 1 or 6, got 3"),
+    (["--worst", "-1"], "--worst goes with --sheet"),    # had been accepted, doing nothing
 ])
 def test_realism_with_bad_arguments_is_one_line_before_any_work(small_dataset, tmp_path, args, expected):
     result = runner.invoke(gesdata, ["realism", str(small_dataset), *[a.format(tmp=tmp_path) for a in args]])
