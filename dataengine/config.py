@@ -229,7 +229,8 @@ def load_config(path: str | Path | None = None, **overrides) -> GenConfig:
     if path is not None:
         p = Path(path)
         try:
-            data = yamlfile.parse(fileio.read_text(p, "utf-8-sig"), p.suffix) or {}
+            data = yamlfile.read_file(p)
+            data = {} if data is None else data   # an empty file: the defaults
         except OSError as e:
             raise UserError(f"{p}: cannot read config ({e.strerror})") from None
         except UnicodeDecodeError:

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import os
 import sys
+import threading
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -41,19 +42,36 @@ def writable_parent(out: str | Path, what: str) -> Path:
     return out
 
 
+_QUIET = threading.RLock()
+_quiet_depth = 0
+
+
 @contextmanager
 def quiet_native_stderr():
     """Silence what native code writes to fd 2 while it runs, so a command prints its one line:
     MediaPipe's TFLite and absl notices on every graph start, libpng's own 'PNG input buffer is
     incomplete' before OpenCV returns nothing for a cut-off PNG. No environment variable turns
-    them off; what the error means is said by the caller."""
-    sys.stderr.flush()
-    saved = os.dup(2)
-    devnull = os.open(os.devnull, os.O_WRONLY)
-    try:
-        os.dup2(devnull, 2)
-        yield
-    finally:
-        os.dup2(saved, 2)
-        os.close(saved)
-        os.close(devnull)
+    them off; what the error means is said by the caller. fd 2 is the process's: one thread at a
+    time redirects it (two interleaved could leave it on /dev/null), and a nested use does not
+    redirect again."""
+    global _quiet_depth
+    with _QUIET:
+        if _quiet_depth:
+            _quiet_depth += 1
+            try:
+                yield
+            finally:
+                _quiet_depth -= 1
+            return
+        sys.stderr.flush()
+        saved = os.dup(2)
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        try:
+            os.dup2(devnull, 2)
+            _quiet_depth = 1
+            yield
+        finally:
+            _quiet_depth = 0
+            os.dup2(saved, 2)
+            os.close(saved)
+            os.close(devnull)

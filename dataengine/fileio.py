@@ -6,8 +6,9 @@
   Linux file name may hold any bytes) crashes the process (a segfault in OpenCV 5.1), a failed
   write says nothing of why, and libpng prints its own lines. Images go through bytes here, so
   Python opens the file and an OSError names the reason.
-- `write_atomic` writes beside the target and renames, so a full disk or a crash never leaves a
-  half-written file that looks valid, and an earlier good file stays until the new one is whole.
+- `write_atomic` writes beside the target and renames, so a full disk or a process that dies
+  never leaves a half-written file that looks valid, and an earlier good file stays until the
+  new one is whole.
 """
 from __future__ import annotations
 
@@ -27,7 +28,10 @@ def open_regular(path: str | Path) -> BinaryIO:
     """`open(path, "rb")` for a regular file; IsADirectoryError for a folder, OSError (EINVAL,
     "not a regular file ...") for a FIFO, socket or device."""
     # O_NONBLOCK: opening a FIFO with no writer blocks otherwise (it changes nothing for a file).
-    fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
+    except ValueError:   # a NUL byte in the name (from a file's own text: a URI, a mask name)
+        raise OSError(errno.EINVAL, "a NUL byte in the file name", str(path)) from None
     try:
         mode = os.fstat(fd).st_mode
         if stat.S_ISDIR(mode):
@@ -52,8 +56,12 @@ def read_text(path: str | Path, encoding: str = "utf-8") -> str:
 
 
 def write_atomic(path: str | Path, data: bytes) -> None:
-    """Write to a hidden temporary name in the same folder (made if need be), then rename."""
+    """Write to a hidden temporary name in the same folder (made if need be), then rename: a
+    process that dies or a disk that fills leaves the old file or none. (A link at `path` is
+    replaced by the file, not written through.)"""
     path = Path(path)
+    if "\0" in str(path):
+        raise OSError(errno.EINVAL, "a NUL byte in the file name", str(path))
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     try:

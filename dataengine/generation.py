@@ -558,7 +558,7 @@ def _only_run_in(out: Path):
     while True:
         f = open(path, "a+")
         try:
-            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            _lock_or_refuse(f)
         except BlockingIOError:
             f.seek(0)
             pid = f.read().strip()
@@ -597,11 +597,24 @@ def _some(indices: set, k: int = 5) -> str:
     return "none" if not first else ", ".join(map(str, first)) + (", ..." if len(indices) > k else "")
 
 
+def _lock_or_refuse(f) -> None:
+    """The run's exclusive lock on `f`, or BlockingIOError when another run holds it. Tried for a
+    moment: `running_writer` (inspect) holds a shared lock for microseconds to look."""
+    for _ in range(20):
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            return
+        except BlockingIOError:
+            time.sleep(0.01)
+    fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+
+
 def running_writer(out: str | Path) -> str | None:
     """Whether a `gesdata generate` is writing into `out` now (it holds OUT/.gesdata.lock): its
     pid as text ("" when it wrote none yet), or None."""
+    from dataengine import fileio
     try:
-        f = open(Path(out) / LOCK, "rb")
+        f = fileio.open_regular(Path(out) / LOCK)
     except OSError:
         return None
     with f:

@@ -126,6 +126,8 @@ def _read_gltf(path: Path) -> tuple[dict, list[bytes]]:
 def _item(gltf: dict, kind: str, index) -> dict:
     """gltf[kind][index], or ValueError saying which reference points at nothing."""
     items = gltf.get(kind, [])
+    if not isinstance(items, list):
+        raise ValueError(f"its {kind} is not a list")
     if isinstance(index, bool) or not isinstance(index, int) or not 0 <= index < len(items):
         raise ValueError(f"{kind[:-1]} {index!r} does not exist (the file has {len(items)} {kind})")
     if not isinstance(items[index], dict):
@@ -138,6 +140,9 @@ def _accessor(gltf: dict, buffers: list[bytes], index: int) -> np.ndarray:
     acc = _item(gltf, "accessors", index)
     if "sparse" in acc or "bufferView" not in acc:
         raise ValueError(f"accessor {index} is sparse or has no buffer view, which this reader does not support")
+    if acc.get("componentType") not in _COMPONENTS or acc.get("type") not in _WIDTH:
+        raise ValueError(f"accessor {index} holds {acc.get('type')!r} of componentType {acc.get('componentType')!r}, "
+                         f"which this reader does not read ({', '.join(_WIDTH)} of {', '.join(map(str, _COMPONENTS))})")
     dtype = np.dtype(_COMPONENTS[acc["componentType"]])
     width, count = _WIDTH[acc["type"]], acc["count"]
     view = _item(gltf, "bufferViews", acc["bufferView"])

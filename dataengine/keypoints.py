@@ -21,7 +21,7 @@ import bisect
 import collections
 import json
 import re
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
@@ -413,7 +413,7 @@ def read_frames(path: str | Path, fps: float | None = None) -> tuple[Iterator[np
         except fileio.BadImage as e:
             raise UserError(f"{path}: {e}") from None
         return _images([path]), fps or 30.0, False
-    frames, rate, raw = _video(path)   # warnings once, though `gesdata keyframes` reads a video twice
+    frames, rate, raw, close = _video(path)   # warnings once, though `gesdata keyframes` reads a video twice
     if raw is not None and fps is not None:   # an encoder writes a rate into its header even when not told one
         rate = fps
     elif raw is not None and rate is None:
@@ -424,7 +424,7 @@ def read_frames(path: str | Path, fps: float | None = None) -> tuple[Iterator[np
         warn_once(f"{path}: a video plays at its own rate, {rate:g} fps (--fps is for frame folders, images and "
                   "raw streams)")
     if not MIN_FPS <= rate <= MAX_FPS:   # what --fps may be, and a keypoints file's fps
-        frames.close()
+        close()   # the generator never ran, so its `with container` would not close the file
         raise UserError(f"{path}: plays at {rate:g} fps; videos are read from {MIN_FPS:g} to {MAX_FPS:g} fps"
                         + (" (give --fps for a raw stream)" if raw is not None else ""))
     return frames, rate, True
@@ -469,9 +469,10 @@ AVFMT_NOTIMESTAMPS = 0x80   # FFmpeg's flag for the demuxers of bare streams (.h
 FFMPEG_DEFAULT_FPS = 25.0   # what FFmpeg assumes for such a stream whose header gives no rate
 
 
-def _video(path: Path) -> tuple[Iterator[np.ndarray | None], float | None, str | None]:
-    """The frames of a video file, its rate, and for a raw stream (no container, so no timestamps)
-    its codec's name (else None); a raw stream's rate is its header's, None where it gives none."""
+def _video(path: Path) -> tuple[Iterator[np.ndarray | None], float | None, str | None, Callable[[], None]]:
+    """The frames of a video file, its rate, for a raw stream (no container, so no timestamps)
+    its codec's name (else None), and what closes the file when the frames are not read; a raw
+    stream's rate is its header's, None where it gives none."""
     import av
     try:
         container = av.open(str(path))
@@ -581,7 +582,7 @@ def _video(path: Path) -> tuple[Iterator[np.ndarray | None], float | None, str |
             warn_once(f"{path}: {bad} damaged packet(s), {lost} frame(s) lost{short}; those count as frames "
                       f"without a hand, {'at the end' if 0 < dropped == lost else 'in their place'}"
                       + "".join(f"; {n}" for n in notes))
-    return frames(), fps, raw
+    return frames(), fps, raw, container.close
 
 
 MAX_MISSING_S = 3600.0   # a cut file missing more than an hour after its last packet is not believed

@@ -802,23 +802,14 @@ _CalibrationLoader.add_constructor("tag:yaml.org,2002:opencv-matrix",
                                    lambda loader, node: loader.construct_mapping(node, deep=True))
 
 
-def _yaml_directive(text: str) -> str:
-    """OpenCV's FileStorage starts its files with `%YAML:1.0` (YAML spells it `%YAML 1.0`), then
-    `---` since 3.x, nothing in 2.x; PyYAML needs neither, so the directive line goes (and the
-    document keeps its line numbers for error messages, as a blank line)."""
-    return re.sub(r"\A%YAML[: ]\d+\.\d+[^\n]*", "", text)
-
-
 def read_document(path: Path):
     """A JSON or YAML file (by extension) as Python data; SceneError naming the file otherwise."""
     try:
-        text = fileio.read_text(path, "utf-8-sig")   # a byte-order mark, as Windows editors write, is no text
+        return yamlfile.read_file(path, _CalibrationLoader)
     except OSError as e:
         raise SceneError(f"{show_path(path)}: cannot read ({e.strerror})") from None
     except UnicodeDecodeError:
         raise SceneError(f"{show_path(path)}: not a text file (expected UTF-8 JSON or YAML)") from None
-    try:
-        return yamlfile.parse(_yaml_directive(text), path.suffix, _CalibrationLoader)
     except yamlfile.BadDocument as e:
         raise SceneError(f"{show_path(path)}: {e}") from None
 

@@ -451,6 +451,24 @@ def _crc(f, n: int, block: int = 8 << 20) -> int:
     return crc
 
 
+def _label_frames_problem(label: dict, sample_index: int) -> str | None:
+    """What the schema cannot say of a label a reader relies on: whose it is, that its frames
+    fill its time range (a num_frames of 10**12 was allocated), that its camera and targets are
+    numbers (JSON's NaN passes a schema's "number")."""
+    if label["sample_index"] != sample_index:
+        return f"its label is sample {label['sample_index']}'s"
+    span = label["end_ns"] - label["start_ns"]
+    if span < 0 or round(span * label["fps"] / 1e9) != label["num_frames"] - 1:
+        return (f"its label's {label['num_frames']} frames at {label['fps']} fps do not fill its time range "
+                f"({label['start_ns']} to {label['end_ns']} ns)")
+    K = label["intrinsics"]
+    numbers = [K[k] for k in ("fx", "fy", "cx", "cy")]
+    numbers += [x for t in label["targets"] for key in ("box", "pixel", "point") for x in t[key]]
+    if not np.isfinite(numbers).all():
+        return "its label's intrinsics or target boxes, pixels or points are not all finite numbers"
+    return None
+
+
 def _why(e: Exception) -> str:
     return str(e) or type(e).__name__     # some of them carry no message
 
@@ -547,11 +565,7 @@ class ShardReader:
             label = json.loads(messages[0])
         except (ValueError, RecursionError) as e:
             raise UserError(f"{where} cannot be read (its label is not JSON: {_why(e)})") from None
-        problem = label_problem(label)
-        if problem is None and label["sample_index"] != sample_index:
-            problem = f"its label is sample {label['sample_index']}'s"
-        if problem is None and not label["start_ns"] <= label["end_ns"]:
-            problem = f"its label ends (end_ns {label['end_ns']}) before it starts ({label['start_ns']})"
+        problem = label_problem(label) or _label_frames_problem(label, sample_index)
         if problem is not None:
             raise UserError(f"{where}: {problem}")
         return label

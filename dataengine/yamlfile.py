@@ -25,25 +25,48 @@ SafeLoader.add_implicit_resolver(
     list("-+0123456789."))
 
 
-def load(text: str):
-    """One YAML document as Python data (yaml.YAMLError, or RecursionError when nested deeper than
-    Python's stack, for a bad one)."""
-    return yaml.load(text, SafeLoader)
-
-
 class BadDocument(ValueError):
     """A settings file that does not parse; the message is one line that says what and where."""
 
 
 def parse(text: str, suffix: str, loader: type = SafeLoader):
     """A JSON (`suffix` .json) or YAML document as Python data, or BadDocument: "not valid JSON
-    (Expecting ',' delimiter at line 3, column 5)". The YAML parser reads JSON too, but its
-    messages speak of flow mappings and omit where the problem is."""
-    is_json = suffix.lower() == ".json"
+    (Expecting ',' delimiter at line 3, column 5)". A .json file that is not strict JSON but
+    reads as YAML (a trailing comma, a comment), as every config was read before, still reads;
+    when neither does, JSON's message says where, where YAML's spoke of flow mappings."""
+    if suffix.lower() == ".json":
+        try:
+            return json.loads(text)
+        except json.JSONDecodeError as e:
+            try:
+                return _yaml(text, loader)
+            except BadDocument:
+                raise BadDocument(f"not valid JSON ({e.msg} at line {e.lineno}, column {e.colno})") from None
+        except RecursionError:
+            raise BadDocument("nested too deeply to read") from None
+    return _yaml(text, loader)
+
+
+def read_file(path, loader: type = SafeLoader, suffix: str | None = None):
+    """A settings file's data (JSON or YAML by its suffix, or `suffix`; UTF-8, a byte-order mark
+    allowed); None for an empty YAML file. OSError or UnicodeDecodeError where it cannot be read
+    as text, BadDocument where it does not parse. Regular files only (`fileio.read_text`)."""
+    from pathlib import Path
+    from dataengine import fileio
+    path = Path(path)
+    return parse(fileio.read_text(path, "utf-8-sig"), path.suffix if suffix is None else suffix, loader)
+
+
+def _yaml_directive(text: str) -> str:
+    """OpenCV's FileStorage starts its files with `%YAML:1.0` (YAML spells it `%YAML 1.0`), then
+    `---` since 3.x, nothing in 2.x; PyYAML needs neither, so the directive line goes (and the
+    document keeps its line numbers for error messages, as a blank line)."""
+    return re.sub(r"\A%YAML[: ]\d+\.\d+[^\n]*", "", text)
+
+
+def _yaml(text: str, loader: type):
     try:
-        return json.loads(text) if is_json else yaml.load(text, loader)
-    except json.JSONDecodeError as e:
-        raise BadDocument(f"not valid JSON ({e.msg} at line {e.lineno}, column {e.colno})") from None
+        return yaml.load(_yaml_directive(text), loader)
     except yaml.MarkedYAMLError as e:
         mark = e.problem_mark or e.context_mark
         where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""

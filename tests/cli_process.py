@@ -2,6 +2,7 @@
 own stderr)."""
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import subprocess
@@ -76,3 +77,17 @@ def alive(pid: int) -> bool:
         return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
     except OSError:
         return False
+
+
+@contextlib.contextmanager
+def fails_if_it_blocks(seconds=20):
+    """A FIFO read that blocks fails the test instead of hanging the suite."""
+    def stop(*_):
+        raise TimeoutError(f"blocked for {seconds} s")
+    old = signal.signal(signal.SIGALRM, stop)
+    signal.alarm(seconds)
+    try:
+        yield
+    finally:
+        signal.alarm(0)
+        signal.signal(signal.SIGALRM, old)

@@ -328,16 +328,19 @@ def test_each_bad_setting_in_a_config_file_is_one_line_naming_the_file(tmp_path,
 
 
 def test_a_json_config_that_does_not_parse_is_reported_as_json_with_where(tmp_path):
-    """The YAML parser reads JSON too, and a JSON file with a trailing comma was reported as "not
-    valid YAML (while parsing a flow mapping)", with no line."""
+    """Every config was read with the YAML parser, and a JSON file cut short was reported as "not
+    valid YAML (while parsing a flow mapping)", with no line. What YAML reads of a .json file
+    (a trailing comma, a comment) it still reads."""
     cfg = tmp_path / "gen.json"
-    cfg.write_text('{"motion": {"fps": 30,}}\n')
+    cfg.write_text('{"motion": {"fps": 30,}\n')
     result = run("generate", "--n", 1, "--out", tmp_path / "out", "--config", cfg, "--workers", 1, "--quiet")
     assert result.exit_code == 2 and one_error_line(result) == (
         f"error: {cfg}: not valid JSON (Expecting property name enclosed in double quotes at line 1, column 23)")
-    cfg.write_text('{"motion": {"fps": 31}}\n')
     from dataengine.config import load_config
+    cfg.write_text('{"motion": {"fps": 31}}\n')
     assert load_config(cfg).motion.fps == 31
+    cfg.write_text('# made by hand\n{"motion": {"fps": 32,}}\n')
+    assert load_config(cfg).motion.fps == 32
 
 
 def test_numbers_in_exponent_form_are_numbers_in_a_config_file(tmp_path):

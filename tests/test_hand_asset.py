@@ -166,7 +166,10 @@ def set_path(*keys_and_value):
     (set_path("bufferViews", 0, "buffer", 3), "buffer view 0 refers to buffer 3, and the file has 1"),
     (set_path("skins", 0, "joints", 0, 4000), "node 4000 does not exist"),
     (set_path("accessors", 0, "count", "many"), "cannot read this glTF ("),
-    (lambda g: g["accessors"][0].pop("componentType"), "a required field 'componentType' is missing"),
+    (lambda g: g["accessors"][0].pop("count"), "a required field 'count' is missing"),
+    (set_path("accessors", lambda g: g["skins"][0]["inverseBindMatrices"], "type", "MAT3"),
+     "holds 'MAT3' of componentType 5126, which this reader does not read"),   # was "field 5126 is missing"
+    (set_path("nodes", {}), "its nodes is not a list"),
 ])
 def test_a_gltf_that_refers_to_what_it_lacks_says_what(tmp_path, edit, reason):
     path = glb_with(tmp_path, edit)

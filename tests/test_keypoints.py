@@ -22,6 +22,7 @@ from dataengine.errors import UserError
 from dataengine.keypoints import (EXTRA_VIEWS, KeypointTrack, extract_keypoints, keypoints_from_path, read_frames,
                                   read_view, refine_box, zoom_boxes)
 from schemas import landmarks as LM
+from cli_process import fails_if_it_blocks
 from shared_data import needs_mediapipe, shared_path
 from test_cli import one_error_line
 
@@ -361,12 +362,20 @@ def test_a_video_is_refused_at_a_rate_a_keypoints_file_could_not_hold(tmp_path):
     assert result.exit_code == 2 and one_error_line(result) == \
         f"error: {video}: plays at 0.5 fps; videos are read from 1 to 1000 fps"
     assert not (tmp_path / "kp.json").exists()
+    before = len(os.listdir("/proc/self/fd"))
+    for _ in range(5):   # the refused file is closed, not left to the garbage collector
+        with pytest.raises(UserError):
+            read_frames(video)
+    assert len(os.listdir("/proc/self/fd")) == before
 
 
-def test_a_keypoints_file_s_fps_is_a_number(photos, tmp_path):
+def test_a_keypoints_file_s_fps_is_a_number(tmp_path):
     """"fps": true was read as 1 fps and "30" as 30."""
-    track = extract_keypoints([rgb(photos[0])], static=True, origin="one frame")
+    track = KeypointTrack(np.zeros((2, LM.COUNT, 2), np.float32), np.zeros((2, LM.COUNT), np.float32),
+                          np.ones(2, bool), np.array(["right"] * 2), np.ones(2, np.float32), 64, 48, 30.0, "gt")
     d = track.to_dict()
+    (tmp_path / "kp.json").write_text(json.dumps(d))
+    assert KeypointTrack.load(tmp_path / "kp.json").fps == 30
     for bad in (True, "30", None):
         (tmp_path / "kp.json").write_text(json.dumps({**d, "fps": bad}))
         with pytest.raises(UserError, match=rf"kp.json: not a keypoints file .*\(fps {re.escape(repr(bad))} is not a "
@@ -384,11 +393,13 @@ def test_file_names_that_are_not_utf8_and_pipes_among_frames_are_read_safely(tmp
     odd = os.fsdecode(bytes(frames) + b"/1\xff.png")
     os.rename(frames / "1.png", odd)
     os.mkfifo(frames / "2b.png")
-    got = list(read_frames(frames)[0])
+    with fails_if_it_blocks():
+        got = list(read_frames(frames)[0])
     assert [None if f is None else int(f[0, 0, 0]) for f in got] == [0, 40, 80, None]   # 0, 1\xff, 2, 2b
     assert read_frames(odd)[2] is False and int(next(read_frames(odd)[0])[0, 0, 0]) == 40
     os.mkfifo(tmp_path / "kp.json")
-    with pytest.raises(UserError, match=r"kp.json: cannot read \(not a regular file \(a pipe, socket or device\)\)$"):
+    with fails_if_it_blocks(), pytest.raises(UserError, match=r"kp.json: cannot read \(not a regular file \(a pipe, "
+                                                             r"socket or device\)\)$"):
         KeypointTrack.load(tmp_path / "kp.json")
 
 

@@ -11,12 +11,12 @@ import json
 import os
 import shutil
 
-import cv2
 import numpy as np
 import pytest
 from typer.testing import CliRunner
 
 from cli import gesdata
+from cli_process import fails_if_it_blocks
 from dataengine.errors import UserError
 from dataengine.generation import LOCK, generate
 from dataengine.inspect import check, summarize
@@ -76,6 +76,9 @@ def inspect_line(*args):
     (lambda d: d["targets"][0].update(pixel=["a", "b"]), "'a' is not of type 'number' at targets/0/pixel/0"),
     (lambda d: d.update(num_frames=-3), "-3 is less than the minimum of 1 at num_frames"),
     (lambda d: d.update(sample_index=d["sample_index"] + 7), "its label is sample "),
+    (lambda d: d["intrinsics"].update(fx=float("nan")), "intrinsics or target boxes, pixels or points are not all "
+                                                        "finite numbers"),     # JSON's NaN is a schema "number"
+    (lambda d: d.update(num_frames=10 ** 12), "frames at 30 fps do not fill its time range"),   # a MemoryError
 ])
 def test_a_label_no_reader_could_use_is_one_line_from_every_reader(made, tmp_path, change, problem):
     shard = rewritten(made, tmp_path / "bad.mcap", label_edit(change))
@@ -205,6 +208,11 @@ def test_a_manifest_of_wrong_types_or_twice_listed_samples_is_refused(made, tmp_
 
 def test_a_manifest_or_shard_that_is_a_pipe_or_a_device_is_refused_not_read(made, tmp_path):
     """A FIFO blocked inspect forever; /dev/zero was read until memory ran out."""
+    with fails_if_it_blocks():
+        pipes_and_devices(made, tmp_path)
+
+
+def pipes_and_devices(made, tmp_path):
     folder = copy_of(made, tmp_path, "fifo")
     (folder / S.MANIFEST).unlink()
     os.mkfifo(folder / S.MANIFEST)

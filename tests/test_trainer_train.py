@@ -220,10 +220,12 @@ def test_bad_options_are_one_line_before_any_work(args, expect, data, tmp_path):
     assert not (tmp_path / "run").exists()
 
 
-@pytest.mark.parametrize("content,expect", [(b"\xff\xfe\x00", "not a text file"),
-                                            (b"steps: [1\nlr: 2\n", "not valid YAML")])
-def test_an_unreadable_config_file_is_one_line(content, expect, data, tmp_path):
-    f = tmp_path / "s1.yaml"
+@pytest.mark.parametrize("content,expect,name", [(b"\xff\xfe\x00", "not a text file", "s1.yaml"),
+                                                 (b"steps: [1\nlr: 2\n", "not valid YAML", "s1.yaml"),
+                                                 (b"[]", "expected a mapping of settings", "s1.json"),   # read as {}
+                                                 (b"0", "expected a mapping of settings", "s1.json")])
+def test_an_unreadable_config_file_is_one_line(content, expect, name, data, tmp_path):
+    f = tmp_path / name
     f.write_bytes(content)
     r = CliRunner().invoke(cli.gestrain, ["stage1", "--preset", "tiny", "--config", str(f), "--data", str(data),
                                           "--out", str(tmp_path / "run"), "--quiet"])

@@ -86,15 +86,14 @@ def _tuples(d):
 def read_file(path: str | Path) -> dict:
     path = Path(path)
     try:
-        text = fileio.read_text(path)
+        d = yamlfile.read_file(path, suffix=".yaml" if path.suffix in (".yaml", ".yml") else ".json")
     except OSError as e:
         raise UserError(f"{path}: cannot read ({e.strerror})") from None
     except UnicodeDecodeError:
         raise UserError(f"{path}: not a text file (a config is YAML or JSON)") from None
-    try:
-        d = yamlfile.parse(text, ".json" if path.suffix not in (".yaml", ".yml") else ".yaml") or {}
     except yamlfile.BadDocument as e:
         raise UserError(f"{path}: {e}") from None
+    d = {} if d is None else d    # an empty YAML file: no settings ([] or 0 are no settings either)
     if not isinstance(d, dict):
         raise UserError(f"{path}: expected a mapping of settings")
     return d
