@@ -14,6 +14,7 @@ import dataclasses
 import errno
 import fcntl
 import hashlib
+import itertools
 import json
 import logging
 import multiprocessing as mp
@@ -376,8 +377,10 @@ class _Run:
         self.writers: dict[str, ShardWriter] = {}
         self.open_first: dict[str, int] = {}
         self.digests = _scene_digests(sources)
-        from dataengine.hand_asset import content_digest
-        self.asset_digest = None if cfg.hand.asset is None else content_digest(cfg.hand.asset)
+        self.asset_digest = None
+        if cfg.hand.asset is not None:   # only then: trimesh's imports swallow a Ctrl-C (`except BaseException`)
+            from dataengine.hand_asset import content_digest
+            self.asset_digest = content_digest(cfg.hand.asset)
         self.identity = {"config_hash": cfg.hash(), "seed": seed, "scenes_hash": _sources_hash(sources),
                          "cameras_hash": _cameras_hash(sources),
                          "scenes": str(scenes_arg) if scenes_arg is not None else "builtin:sim",
@@ -385,6 +388,13 @@ class _Run:
         if self.manifest_path.exists():
             self.manifest = self._resume()
         else:
+            # A run writes its manifest before its first shard: shards without one are not a run
+            # to resume (its manifest was removed); they were overwritten and left as strays.
+            shards = sorted(p.name for p in out.glob("*.mcap")) + sorted(p.name for p in out.glob("*.mcap.partial"))
+            if shards:
+                raise UserError(f"{out}: holds {len(shards)} shard(s) ({', '.join(shards[:3])}"
+                                f"{', ...' if len(shards) > 3 else ''}) but no {S.MANIFEST}, so no dataset to "
+                                "resume; move them away (or put the manifest back), or use a new --out")
             self.manifest = {**self.identity, "config": cfg.to_dict(), "shards": [], "resume_from": 0,
                              "failures": 0, "failure_reasons": {}, "complete": False,
                              "splits": {}, "scene_ids": [r.scene_id for r in sources],
@@ -439,7 +449,8 @@ class _Run:
             p.unlink()
         for p in sorted(self.out.glob("*.mcap")):
             if p.name not in listed:
-                log.warning(f"removing shard {p.name}: not in the manifest (the run stopped while closing it)")
+                log.warning(f"removing shard {p.name}: not in the manifest (a run stopped while closing it, or "
+                            "the manifest was edited); its samples will be made again")
                 p.unlink()
         kept = []
         for sh in m["shards"]:
@@ -469,7 +480,24 @@ class _Run:
                 m["resume_from"] = min(m["resume_from"], min(sh["samples"]))
         m["shards"] = kept
         m["complete"] = False
+        # Resume at the first index neither on disk nor failed: the manifest's own resume_from is
+        # past samples a dropped or edited entry lost (they were never made again: a gap in the
+        # indices, filled from past the end).
+        done = {i for sh in kept for i in sh["samples"]}
+        failed = set(m.get("failed_indices", []))
+        first_missing = next(i for i in itertools.count() if i not in done and i not in failed)
+        m["resume_from"] = min(m["resume_from"], first_missing)
         return m
+
+    def holes(self) -> int:
+        """Indices below the last one on disk that are neither on disk nor failed: samples of a
+        shard found damaged (or dropped from the manifest) on resume, to make again whatever
+        --n asks (a run asked for fewer than were there said "nothing to do" and left the gap)."""
+        if not self.done:
+            return 0
+        failed = set(self.manifest.get("failed_indices", []))
+        return sum(1 for i in range(self.manifest["resume_from"], max(self.done))
+                   if i not in self.done and i not in failed)
 
     def shard_name(self, split: str) -> str:
         used = {sh["file"] for sh in self.manifest["shards"]}
@@ -684,6 +712,10 @@ def _generate(n, out, scenes, workers, seed, cfg, progress, intrinsics, depth_sc
     run = _Run(out, cfg, seed, sources, scenes, n)
     cfg = run.cfg    # as the dataset spells it, when resuming one (`_as_started`)
     written = len(run.done)
+    if written + (holes := run.holes()) > n:   # (below n, the run makes them again as it goes)
+        log.warning(f"{out}: holds {written} samples, more than the {n} asked for, but {holes} below its last "
+                    f"are missing: making them again, for {written + holes}")
+        n = written + holes
     if written < n and run.manifest.get("sampler", 1) != S.SAMPLER:    # a shard failed its index check
         raise UserError(_refusal(out, SAMPLER_WHAT, f"{run.manifest.get('sampler', 1)} there, {S.SAMPLER} now; "
                                                     f"{n - written} more samples would be drawn the new way"))

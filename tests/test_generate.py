@@ -605,6 +605,77 @@ def test_resume_redoes_a_shard_whose_bytes_changed_and_size_did_not(scenes, data
     assert check(copy) == []
 
 
+def samples_of(folder: Path) -> dict:
+    """Each sample's label (less where and when it sits in its shard) and video, by index."""
+    ds = Dataset(folder)
+    out = {}
+    for i in range(len(ds)):
+        s = ds[i]
+        label = {k: v for k, v in s.label.items() if k not in ("start_ns", "end_ns")}
+        out[s.label["sample_index"]] = (json.dumps(label, sort_keys=True), b"".join(p for _, p in s.video))
+    ds.close()
+    return out
+
+
+def test_a_damaged_shard_is_made_again_when_n_asks_for_fewer_than_are_there(scenes, dataset, tmp_path, caplog):
+    """The run warned that the shard's samples would be made again, then said "already holds 6
+    samples (asked for 4); nothing to do" and marked the dataset complete with their gap."""
+    import shutil
+    out, _ = dataset
+    copy = tmp_path / "copy"
+    shutil.copytree(out, copy)
+    shard = sorted(copy.glob("train-*.mcap"))[0]
+    _flip(shard, _chunk_middle(shard))
+    with caplog.at_level("WARNING"):
+        generate(4, copy, scenes=scenes, workers=1, seed=3, config=small_config(), progress=False)
+    assert "more than the 4 asked for, but" in caplog.text and "are missing: making them again, for 8" in caplog.text
+    assert check(copy) == [] and samples_of(copy) == samples_of(out)
+
+
+def test_samples_a_manifest_lost_the_entry_of_are_made_again_not_skipped(scenes, dataset, tmp_path):
+    """The manifest's resume_from was trusted: with a shard's entry gone (and the shard removed as
+    a stray) its indices were never made again, and as many past the end were made instead."""
+    import shutil
+    out, _ = dataset
+    copy = tmp_path / "copy"
+    shutil.copytree(out, copy)
+    m = json.loads((copy / "manifest.json").read_text())
+    first = min(m["shards"], key=lambda sh: min(sh["samples"]))
+    m["shards"].remove(first)
+    m["complete"] = False
+    (copy / "manifest.json").write_text(json.dumps(m))
+    generate(8, copy, scenes=scenes, workers=1, seed=3, config=small_config(), progress=False)
+    assert check(copy) == [] and samples_of(copy) == samples_of(out)
+
+
+def test_shards_without_a_manifest_are_refused_not_overwritten(scenes, dataset, tmp_path):
+    """With its manifest deleted, a dataset's folder was taken for an empty one: its first shard
+    was overwritten by another seed's samples and the others left as strays."""
+    import shutil
+    out, _ = dataset
+    copy = tmp_path / "copy"
+    shutil.copytree(out, copy)
+    (copy / "manifest.json").unlink()
+    before = shard_digests(copy)
+    with pytest.raises(UserError, match=rf"^{copy}: holds {len(before)} shard\(s\) \(.*\) but no manifest.json, so no "
+                                        r"dataset to resume; move them away \(or put the manifest back\), or use a new "
+                                        r"--out$"):
+        generate(2, copy, scenes=scenes, workers=1, seed=8, config=small_config(), progress=False)
+    assert shard_digests(copy) == before
+
+
+def test_a_run_without_a_hand_asset_does_not_import_trimesh():
+    """trimesh wraps its imports in `except BaseException`, which swallowed a Ctrl-C sent while
+    the run started: the run went on to the end and exited 0."""
+    code = ("import sys, tempfile, pathlib; from dataengine.config import load_config; "
+            "from dataengine.generation import _Run; "
+            "_Run(pathlib.Path(tempfile.mkdtemp()), load_config(None), 0, [], None, 1); "
+            "print('trimesh' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=Path(__file__).parents[1],
+                         env={**os.environ, "MUJOCO_GL": "egl"})
+    assert out.stdout.strip() == "False", out.stderr
+
+
 def test_crc_problem_finds_a_changed_byte_in_the_data_or_the_summary(dataset, tmp_path):
     import shutil
     import struct
