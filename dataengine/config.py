@@ -13,7 +13,7 @@ import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from dataengine import fileio, yamlfile
+from dataengine import yamlfile
 from dataengine.errors import UserError
 
 TASKS = ("grab", "grab_and_move", "grab_sequence", "point")

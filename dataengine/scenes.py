@@ -31,7 +31,6 @@ from pathlib import Path
 import cv2
 import jsonschema
 import numpy as np
-import yaml
 
 from dataengine import fileio, yamlfile
 from dataengine.composite import jpeg_settings

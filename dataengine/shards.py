@@ -480,8 +480,8 @@ class ShardReader:
         self.path = Path(path)
         try:
             self._f = fileio.open_regular(self.path)   # a FIFO blocked, /dev/zero read as an empty file
-        except (OSError, ValueError) as e:              # ValueError: a NUL in the name
-            raise UserError(f"{self.path}: cannot open ({getattr(e, 'strerror', None) or e})") from None
+        except OSError as e:
+            raise UserError(f"{self.path}: cannot open ({e.strerror or e})") from None
         try:
             # Chunk CRCs are checked as chunks are read (no measurable cost), so a shard corrupted
             # inside a chunk fails loudly instead of decoding to wrong bytes.
