@@ -6,6 +6,22 @@ one line on stderr and exit code 2; the work itself lives in dataengine/, sim/ a
 from __future__ import annotations
 
 import os
+import signal
+import sys
+
+
+def _interrupted_while_starting(signum, frame):
+    """Ctrl-C while this module imports (half a second: typer, rich, numpy) printed Python's
+    KeyboardInterrupt traceback; once the commands are defined, `_user_errors` and the runs' own
+    handling take over."""
+    os.write(2, b"error: interrupted\n")   # at once: sys.stderr may not be flushed on this way out
+    raise SystemExit(130)
+
+
+# Only where Ctrl-C has its default meaning: a process started with it ignored keeps it ignored.
+_STARTING = signal.getsignal(signal.SIGINT) is signal.default_int_handler
+if _STARTING:
+    signal.signal(signal.SIGINT, _interrupted_while_starting)
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
@@ -13,7 +29,6 @@ os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
 import functools
 import json
 import logging
-import sys
 from pathlib import Path
 from typing import List, Optional
 
@@ -62,6 +77,7 @@ def _user_errors(fn):
     """Report UserError as one line and exit 2; everything else is a bug and keeps its traceback."""
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
+        _started()
         from dataengine.errors import UserError
         _setup_logging()
         try:
@@ -584,14 +600,30 @@ def _refuse_empty_arguments(argv: list[str]) -> None:
         raise SystemExit(2)
 
 
-def gesdata_main() -> None:
+def _started() -> None:
+    """Ctrl-C raises KeyboardInterrupt again (for a command's own handling, or an importer's)."""
+    if _STARTING and signal.getsignal(signal.SIGINT) is _interrupted_while_starting:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+
+
+_started()   # imported as a module (tests, scripts): Ctrl-C is theirs
+
+
+def _run(app) -> None:
+    """The console scripts: the quiet exit on Ctrl-C lasts while typer builds the commands and
+    parses the arguments (a tenth of a second more), until `_user_errors` takes over."""
     _refuse_empty_arguments(sys.argv[1:])
-    gesdata()
+    if _STARTING:
+        signal.signal(signal.SIGINT, _interrupted_while_starting)
+    app()
+
+
+def gesdata_main() -> None:
+    _run(gesdata)
 
 
 def gestrain_main() -> None:
-    _refuse_empty_arguments(sys.argv[1:])
-    gestrain()
+    _run(gestrain)
 
 
 if __name__ == "__main__":

@@ -667,3 +667,28 @@ def test_a_full_disk_outside_the_shards_is_one_line(tmp_path, monkeypatch):
     result = run(*generate_args(tmp_path / "rgbd", tmp_path / "out"))
     line = one_error_line(result)
     assert result.exit_code == 2 and "cannot write (No space left on device: " in line and "good.boxes.json" in line
+
+
+def test_ctrl_c_while_the_cli_starts_is_one_line_not_a_traceback():
+    """Ctrl-C in the half second the CLI module imports (typer, rich, numpy) printed Python's
+    KeyboardInterrupt traceback. Here SIGINT arrives as `cli` imports typer."""
+    import signal
+    import subprocess
+    import sys
+    root = Path(__file__).resolve().parents[1]
+    code = ("import builtins, os, signal\n"
+            "real = builtins.__import__\n"
+            "def hook(name, *a, **k):\n"
+            "    if name == 'typer':\n"
+            "        os.kill(os.getpid(), signal.SIGINT)\n"
+            "    return real(name, *a, **k)\n"
+            "builtins.__import__ = hook\n"
+            "import cli\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=root)
+    assert out.returncode == 130 and out.stderr == "error: interrupted\n", out.stderr
+    # Once imported, Ctrl-C means what it did; a process started with it ignored keeps it ignored.
+    check = "import signal, cli; print(signal.getsignal(signal.SIGINT) is {})"
+    for start, expect in (("signal.default_int_handler", "signal.default_int_handler"), ("signal.SIG_IGN", "signal.SIG_IGN")):
+        code = f"import signal; signal.signal(signal.SIGINT, {start})\n" + check.format(expect)
+        out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=root)
+        assert out.stdout.strip() == "True", (start, out.stdout, out.stderr)
