@@ -35,7 +35,7 @@ import numpy as np
 from dataengine.config import GenConfig
 from dataengine.errors import SceneError, UserError, writable_folder
 from dataengine.progress import GracefulInterrupt, ignore_interrupts, progress_bar
-from dataengine.shards import ShardReader, ShardWriter, crc_problem, read_manifest, split_totals
+from dataengine.shards import ShardReader, ShardWriter, crc_problem, read_manifest, shard_mismatch, split_totals
 from schemas import shard as S
 
 log = logging.getLogger("gesdata")
@@ -368,6 +368,12 @@ def _refusal(out: Path, what: str, values: str) -> str:
     return f"{out}: holds a dataset made with a different {what} ({values}); use a new --out to start another"
 
 
+def _unmade(manifest: dict, done: set, start: int = 0):
+    """The sample indices from `start` on that are neither on disk (`done`) nor failed."""
+    failed = set(manifest.get("failed_indices", []))
+    return (i for i in itertools.count(start) if i not in done and i not in failed)
+
+
 class _Run:
     """Bookkeeping of one output folder: manifest, open shards, resume state."""
 
@@ -483,9 +489,7 @@ class _Run:
         # Resume at the first index neither on disk nor failed: the manifest's own resume_from is
         # past samples a dropped or edited entry lost (they were never made again: a gap in the
         # indices, filled from past the end).
-        done = {i for sh in kept for i in sh["samples"]}
-        failed = set(m.get("failed_indices", []))
-        first_missing = next(i for i in itertools.count() if i not in done and i not in failed)
+        first_missing = next(_unmade(m, {i for sh in kept for i in sh["samples"]}))
         m["resume_from"] = min(m["resume_from"], first_missing)
         return m
 
@@ -495,9 +499,9 @@ class _Run:
         --n asks (a run asked for fewer than were there said "nothing to do" and left the gap)."""
         if not self.done:
             return 0
-        failed = set(self.manifest.get("failed_indices", []))
-        return sum(1 for i in range(self.manifest["resume_from"], max(self.done))
-                   if i not in self.done and i not in failed)
+        last = max(self.done)
+        return sum(1 for _ in itertools.takewhile(lambda i: i < last,
+                                                  _unmade(self.manifest, self.done, self.manifest["resume_from"])))
 
     def shard_name(self, split: str) -> str:
         used = {sh["file"] for sh in self.manifest["shards"]}
@@ -607,22 +611,6 @@ def _only_run_in(out: Path):
         if os.listdir(out) == [LOCK]:     # a run refused before it wrote anything leaves nothing
             path.unlink(missing_ok=True)
         f.close()
-
-
-def shard_mismatch(reader: ShardReader, entry: dict, config_hash: str) -> str | None:
-    """How a shard differs from its manifest entry in what it was made with or holds, or None."""
-    if reader.config_hash != config_hash:
-        return f"made with config {reader.config_hash or '(none)'}, the dataset with {config_hash}"
-    if sorted(reader.sample_indices) != sorted(entry["samples"]):
-        held, listed = set(reader.sample_indices), set(entry["samples"])
-        return (f"holds samples the manifest does not list ({_some(held - listed)}) and lacks samples it lists "
-                f"({_some(listed - held)})")
-    return None
-
-
-def _some(indices: set, k: int = 5) -> str:
-    first = sorted(indices)[:k]
-    return "none" if not first else ", ".join(map(str, first)) + (", ..." if len(indices) > k else "")
 
 
 def _lock_or_refuse(f) -> None:

@@ -13,7 +13,8 @@ import numpy as np
 from dataengine import fileio
 from dataengine.errors import UserError, writable_parent
 from dataengine.geometry import angle_between, project
-from dataengine.shards import Dataset, Sample, ShardReader, crc_problem, label_problem, read_manifest, split_totals
+from dataengine.shards import (Dataset, Sample, ShardReader, crc_problem, label_problem, read_manifest,
+                               shard_mismatch, split_totals)
 from schemas import landmarks as LM
 from schemas import shard as S
 from schemas.answer import parse_answer
@@ -223,7 +224,6 @@ def _check_config(p: Path, manifest: dict) -> list[str]:
 
 def _check_shard(path: Path, entry: dict | None, scenes_by_split: dict, manifest: dict | None = None
                  ) -> list[str]:
-    from dataengine.generation import shard_mismatch
     try:
         reader = ShardReader(path)
     except UserError as e:

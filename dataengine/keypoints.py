@@ -406,13 +406,13 @@ def read_frames(path: str | Path, fps: float | None = None) -> tuple[Iterator[np
             raise UserError(f"{path}: no images ({', '.join(IMAGE_SUFFIXES)}) in this folder")
         return _images(files), fps or 30.0, True
     if path.suffix.lower() in IMAGE_SUFFIXES:
-        try:
-            fileio.read_image(path)
+        try:   # decoded once, here (it was decoded to check it, then again to be read)
+            img = fileio.read_image(path, cv2.IMREAD_COLOR)
         except OSError as e:
             raise UserError(f"{path}: cannot read ({e.strerror})") from None
         except fileio.BadImage as e:
             raise UserError(f"{path}: {e}") from None
-        return _images([path]), fps or 30.0, False
+        return iter([img[:, :, ::-1]]), fps or 30.0, False
     frames, rate, raw, close = _video(path)   # warnings once, though `gesdata keyframes` reads a video twice
     if raw is not None and fps is not None:   # an encoder writes a rate into its header even when not told one
         rate = fps

@@ -733,7 +733,7 @@ def write_candidates(path, candidates: list[Candidate], source: str | None = Non
         item = c.to_dict()
         if c.mask is not None:
             item["mask"] = f"masks/{prefix}{i}.png"
-            fileio.write_atomic(path.parent / item["mask"], _png(c.mask.astype(np.uint8) * 255))
+            fileio.write_image(path.parent / item["mask"], c.mask.astype(np.uint8) * 255)
         items.append(item)
     doc = {"version": 1, **({"source": source} if source else {}), "candidates": items}
     validate(doc, "boxes_file", path)  # what we write, we can read back
@@ -753,13 +753,13 @@ def write_scene(scene: Scene, folder) -> Path:
     """
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    fileio.write_atomic(folder / "color.png", _png(cv2.cvtColor(scene.rgb, cv2.COLOR_RGB2BGR)))
+    fileio.write_image(folder / "color.png", cv2.cvtColor(scene.rgb, cv2.COLOR_RGB2BGR))
     K = scene.intrinsics
     intrinsics = {"fx": K.fx, "fy": K.fy, "cx": K.cx, "cy": K.cy, "width": scene.width,
                   "height": scene.height, "depth_scale": MILLIMETRE}
     if scene.depth_metric:
         mm = np.clip(np.round(scene.depth / MILLIMETRE), 0, np.iinfo(np.uint16).max)
-        fileio.write_atomic(folder / "depth.png", _png(mm.astype(np.uint16)))
+        fileio.write_image(folder / "depth.png", mm.astype(np.uint16))
         (folder / "depth.npy").unlink(missing_ok=True)
     else:
         buffer = io.BytesIO()
@@ -771,13 +771,6 @@ def write_scene(scene: Scene, folder) -> Path:
     write_candidates(folder / BOXES_FILE, scene.candidates)
     fileio.write_atomic(folder / "meta.json", _json(scene.meta))
     return folder
-
-
-def _png(img: np.ndarray) -> bytes:
-    ok, buffer = cv2.imencode(".png", img)
-    if not ok:
-        raise ValueError(f"OpenCV cannot encode a {img.dtype} {img.shape} array as PNG")
-    return buffer.tobytes()
 
 
 def _json(doc) -> bytes:

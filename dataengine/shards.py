@@ -706,6 +706,22 @@ def manifest_problem(m) -> str | None:
     return None
 
 
+def shard_mismatch(reader: ShardReader, entry: dict, config_hash: str) -> str | None:
+    """How a shard differs from its manifest entry in what it was made with or holds, or None."""
+    if reader.config_hash != config_hash:
+        return f"made with config {reader.config_hash or '(none)'}, the dataset with {config_hash}"
+    if sorted(reader.sample_indices) != sorted(entry["samples"]):
+        held, listed = set(reader.sample_indices), set(entry["samples"])
+        return (f"holds samples the manifest does not list ({_some(held - listed)}) and lacks samples it lists "
+                f"({_some(listed - held)})")
+    return None
+
+
+def _some(indices: set, k: int = 5) -> str:
+    first = sorted(indices)[:k]
+    return "none" if not first else ", ".join(map(str, first)) + (", ..." if len(indices) > k else "")
+
+
 def _count(v) -> bool:
     return isinstance(v, int) and not isinstance(v, bool) and v >= 0
 
