@@ -121,7 +121,8 @@ def check_sample(sample: Sample) -> list[str]:
     finite = np.isfinite(uv).all(axis=-1)
     if np.any(np.abs(uv[finite] - sample.landmarks_px[finite]) > 0.05):
         problems.append(f"{where}: landmark pixels do not match their 3D points")
-    # Targets: pixel in the box, 3D point on the pixel's ray at the scene depth, index ray through it.
+    # Targets (the reader has checked each pixel is in its box): the 3D point on the pixel's ray at
+    # the scene depth, the index ray through it.
     try:
         answer = parse_answer(label["answer"])
     except ValueError as e:
@@ -131,9 +132,6 @@ def check_sample(sample: Sample) -> list[str]:
         problems.append(f"{where}: answer names {len(answer)} targets, label has {len(label['targets'])}")
     for t, (a, _) in zip(label["targets"], pauses):
         u, v = t["pixel"]
-        x0, y0, x1, y1 = t["box"]
-        if not (x0 - 0.5 <= u <= x1 + 0.5 and y0 - 0.5 <= v <= y1 + 0.5):
-            problems.append(f"{where}: target {t['order']} pixel {t['pixel']} outside its box {t['box']}")
         p = np.asarray(t["point"])
         pu, pv = project(p, K)
         if abs(pu - u) > 0.05 or abs(pv - v) > 0.05:

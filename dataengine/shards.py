@@ -213,6 +213,11 @@ def _color(r, g, b, a=1.0) -> Color:
 _TARGET_COLOURS = [(1.0, 0.85, 0.1), (0.1, 0.9, 1.0), (1.0, 0.3, 0.9), (0.4, 1.0, 0.3)]
 
 
+# Foxglove's annotation coordinates start at the top-left corner of the top-left pixel; a label's
+# pixels are OpenCV's, which start at that pixel's centre. Boxes already run along pixel edges.
+FOXGLOVE_PIXEL = 0.5
+
+
 def _annotations(t_ns: int, label: dict, px: np.ndarray, vis: np.ndarray) -> ImageAnnotations:
     ann = ImageAnnotations()
     pts = ann.points.add()
@@ -222,7 +227,7 @@ def _annotations(t_ns: int, label: dict, px: np.ndarray, vis: np.ndarray) -> Ima
     pts.outline_color.CopyFrom(_color(0.2, 1.0, 0.4, 0.9))
     # Repeated fields filled with add(...): a message built and then copied in by append costs
     # twice as much, and these are a shard writer's main work (a message per stored frame).
-    xy = px.astype(np.float64).tolist()
+    xy = (px.astype(np.float64) + FOXGLOVE_PIXEL).tolist()
     add = pts.points.add
     for a, b in LM.EDGES:
         add(x=xy[a][0], y=xy[a][1])
@@ -242,7 +247,7 @@ def _annotations(t_ns: int, label: dict, px: np.ndarray, vis: np.ndarray) -> Ima
         c = _TARGET_COLOURS[t["order"] % len(_TARGET_COLOURS)]
         circle = ann.circles.add()
         _stamp(circle, t_ns)
-        circle.position.x, circle.position.y = t["pixel"]
+        circle.position.x, circle.position.y = (c + FOXGLOVE_PIXEL for c in t["pixel"])
         circle.diameter = 18
         circle.thickness = 3
         circle.outline_color.CopyFrom(_color(*c))
@@ -454,7 +459,8 @@ def _crc(f, n: int, block: int = 8 << 20) -> int:
 def _label_frames_problem(label: dict, sample_index: int) -> str | None:
     """What the schema cannot say of a label a reader relies on: whose it is, that its frames
     fill its time range (a num_frames of 10**12 was allocated), that its camera and targets are
-    numbers (JSON's NaN passes a schema's "number")."""
+    numbers (JSON's NaN passes a schema's "number"), and that each target's box is in the image,
+    its pixel in its box and its point in front of the camera (a pixel of 1e9 had been trained on)."""
     if label["sample_index"] != sample_index:
         return f"its label is sample {label['sample_index']}'s"
     span = label["end_ns"] - label["start_ns"]
@@ -466,7 +472,21 @@ def _label_frames_problem(label: dict, sample_index: int) -> str | None:
     numbers += [x for t in label["targets"] for key in ("box", "pixel", "point") for x in t[key]]
     if not np.isfinite(numbers).all():
         return "its label's intrinsics or target boxes, pixels or points are not all finite numbers"
+    W, H = K["width"], K["height"]
+    for t in label["targets"]:
+        (x0, y0, x1, y1), (u, v), z = t["box"], t["pixel"], t["point"][2]
+        # Half a pixel of slack, for the rounding of what the label stores (as `inspect --check`).
+        if not (-0.5 <= x0 <= x1 <= W + 0.5 and -0.5 <= y0 <= y1 <= H + 0.5):
+            return f"its label's target {t['order']} has a box {_numbers(t['box'])} that is not inside the {W}x{H} image"
+        if not (x0 - 0.5 <= u <= x1 + 0.5 and y0 - 0.5 <= v <= y1 + 0.5):   # a jittered box centre
+            return f"its label's target {t['order']} has a pixel {_numbers(t['pixel'])} outside its box"
+        if z <= 0:
+            return f"its label's target {t['order']} has a point {_numbers(t['point'])} that is not in front of the camera"
     return None
+
+
+def _numbers(xs) -> str:
+    return "[" + ", ".join(f"{x:.6g}" for x in xs) + "]"
 
 
 def _why(e: Exception) -> str:

@@ -46,10 +46,14 @@ class Target:
 
 
 def jittered_pixel(box, jitter: float, rng: np.random.Generator) -> tuple[tuple[float, float], tuple[float, float]]:
-    """Box centre plus a uniform offset within ±jitter × box size; returns (pixel, fractions)."""
+    """Box centre plus a uniform offset within ±jitter × box size; returns (pixel, fractions).
+
+    A box runs along pixel edges (one round pixel (u, v) alone is [u, v, u+1, v+1]) and a pixel is
+    OpenCV's (the top-left pixel's centre is (0, 0)): the centre of [x0, x1] is pixel (x0+x1)/2 - 0.5."""
     x0, y0, x1, y1 = box
     fu, fv = rng.uniform(-jitter, jitter, size=2) if jitter > 0 else (0.0, 0.0)
-    return ((x0 + x1) / 2 + fu * (x1 - x0), (y0 + y1) / 2 + fv * (y1 - y0)), (float(fu), float(fv))
+    return (((x0 + x1 - 1) / 2 + fu * (x1 - x0), (y0 + y1 - 1) / 2 + fv * (y1 - y0)),
+            (float(fu), float(fv)))
 
 
 def ground_target(scene: Scene, cand: Candidate, rng: np.random.Generator, cfg, index: int | None = None,
@@ -109,7 +113,7 @@ def table_spot(scene: Scene, table: np.ndarray, up: np.ndarray, rng: np.random.G
     e1 /= np.linalg.norm(e1)
     e2 = np.cross(up, e1)
     corners = np.array([p + a * e1 + b * e2 for a in (-size / 2, size / 2) for b in (-size / 2, size / 2)])
-    uv = project(corners, scene.intrinsics)
+    uv = project(corners, scene.intrinsics) + 0.5     # OpenCV pixels to pixel edges, as boxes are
     box = (max(0.0, uv[:, 0].min()), max(0.0, uv[:, 1].min()), min(W, uv[:, 0].max()), min(H, uv[:, 1].max()))
     mask = np.zeros((H, W), bool)
     mask[int(box[1]):int(np.ceil(box[3])), int(box[0]):int(np.ceil(box[2]))] = True

@@ -284,6 +284,35 @@ def test_annotations_go_with_every_stored_picture_keyframes_too(dataset, scenes,
         assert by[S.KEYFRAMES] and by[S.ANNOTATIONS] == by.get(S.VIDEO, set()) | by[S.KEYFRAMES], shard
 
 
+def test_annotations_sit_on_the_pixels_as_foxglove_counts_them(dataset):
+    """Foxglove's annotation coordinates start at the top-left pixel's corner, a label's (OpenCV)
+    at its centre: every landmark dot and target circle was drawn half a pixel up and left."""
+    from foxglove_schemas_protobuf.ImageAnnotations_pb2 import ImageAnnotations
+    from foxglove_schemas_protobuf.PointsAnnotation_pb2 import PointsAnnotation
+    from mcap.reader import make_reader
+    from schemas import shard as S
+
+    out, _ = dataset
+    shard = sorted(out.glob("*.mcap"))[0]
+    landmarks, annotations, labels = {}, {}, []
+    with open(shard, "rb") as f:
+        for _, channel, m in make_reader(f).iter_messages(topics=[S.LANDMARKS, S.ANNOTATIONS, S.LABEL]):
+            if channel.topic == S.LANDMARKS:
+                landmarks[m.log_time] = np.array(json.loads(m.data)["pixels"])
+            elif channel.topic == S.ANNOTATIONS:
+                annotations[m.log_time] = ImageAnnotations.FromString(m.data)
+            else:
+                labels.append(json.loads(m.data))
+    assert annotations
+    for t, ann in annotations.items():
+        label = [lb for lb in labels if lb["start_ns"] <= t <= lb["end_ns"]][0]
+        dots = [p for p in ann.points if p.type == PointsAnnotation.POINTS][0]
+        xy = np.array([(p.x, p.y) for p in dots.points])
+        np.testing.assert_allclose(xy, landmarks[t] + 0.5, atol=0.006)   # the landmarks message rounds to 0.01
+        circles = np.array([(c.position.x, c.position.y) for c in ann.circles])
+        np.testing.assert_allclose(circles, np.array([tg["pixel"] for tg in label["targets"]]) + 0.5, atol=1e-9)
+
+
 def test_the_depth_is_a_16uc1_raw_image_foxglove_can_colour_and_v1_png_depth_still_reads(dataset, tmp_path):
     """A 16-bit PNG CompressedImage is decoded by the browser to 8 bits in Foxglove (millimetres
     came out near black); a RawImage 16UC1 gets its depth colour maps. Shards of format v1 read on."""
@@ -1207,6 +1236,7 @@ def test_the_ablations_change_only_what_they_switch_off():
     for label in exact.values():
         for t in label["targets"]:
             x0, y0, x1, y1 = t["box"]
-            assert t["jitter"] == [0.0, 0.0] and np.allclose(t["pixel"], [(x0 + x1) / 2, (y0 + y1) / 2], atol=0.01)
+            centre = [(x0 + x1 - 1) / 2, (y0 + y1 - 1) / 2]   # a box's edges, OpenCV's pixel centres
+            assert t["jitter"] == [0.0, 0.0] and np.allclose(t["pixel"], centre, atol=0.01)
     assert len({json.dumps(t["hand"], sort_keys=True) for t in fixed.values()}) == 1
     assert any(t["jitter"] != [0.0, 0.0] for label in base.values() for t in label["targets"])

@@ -38,7 +38,8 @@ def test_jitter_stays_within_its_fraction_of_the_box(jitter):
     rng = np.random.default_rng(1)
     box = (100.0, 200.0, 180.0, 240.0)
     pts = np.array([jittered_pixel(box, jitter, rng)[0] for _ in range(2000)])
-    cx, cy, w, h = 140.0, 220.0, 80.0, 40.0
+    # Pixels 100..179 by 200..239: centred on pixel (139.5, 219.5) in OpenCV's (u, v).
+    cx, cy, w, h = 139.5, 219.5, 80.0, 40.0
     assert np.all(np.abs(pts[:, 0] - cx) <= jitter * w + 1e-9)
     assert np.all(np.abs(pts[:, 1] - cy) <= jitter * h + 1e-9)
     if jitter > 0:  # and it fills the range (uniform), not just the centre

@@ -79,6 +79,9 @@ def inspect_line(*args):
     (lambda d: d["intrinsics"].update(fx=float("nan")), "intrinsics or target boxes, pixels or points are not all "
                                                         "finite numbers"),     # JSON's NaN is a schema "number"
     (lambda d: d.update(num_frames=10 ** 12), "frames at 30 fps do not fill its time range"),   # a MemoryError
+    (lambda d: d["targets"][0].update(pixel=[1e9, 10.0]), "has a pixel [1e+09, 10] outside its box"),  # trained on
+    (lambda d: d["targets"][0].update(box=[-40.0, 0.0, 20.0, 30.0]), "is not inside the 480x270 image"),
+    (lambda d: d["targets"][0]["point"].__setitem__(2, -0.5), "that is not in front of the camera"),
 ])
 def test_a_label_no_reader_could_use_is_one_line_from_every_reader(made, tmp_path, change, problem):
     shard = rewritten(made, tmp_path / "bad.mcap", label_edit(change))
