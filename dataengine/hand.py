@@ -740,6 +740,12 @@ class HandModel:
         self.set_root(np.eye(3), np.zeros(3))
         return self.arm_end()
 
+    def body_points_local(self) -> np.ndarray:
+        """The landmarks (joint centres, inside the skin) and `forearm_points` in the hand's root
+        frame for the current joints: where the hand and arm are, rigid through a gesture."""
+        self.set_root(np.eye(3), np.zeros(3))
+        return np.vstack([self.landmarks(), self.forearm_points()])
+
     def point(self, pose: HandPose, target: np.ndarray, direction: np.ndarray, distance: float,
               roll: float, up: np.ndarray) -> None:
         """Pose the hand so its index ray passes through `target`, the tip `distance` short of it."""

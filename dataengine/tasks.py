@@ -26,11 +26,12 @@ PHRASINGS = {
         "Grab this and put it over there.",
         "Could you move this to there?",
     ),
+    # {objects}: a deictic word per object pointed at, as many as there are (see `phrase`).
     "grab_sequence": (
         "Pick up these in order and put them there.",
-        "Take this, then this, and put them there.",
+        "Take {objects}, and put them there.",
         "Grab these one by one and place them over there.",
-        "First this, then that, all onto there.",
+        "First {objects}, all onto there.",
         "Move these there, in this order.",
     ),
     "point": (
@@ -44,10 +45,17 @@ PHRASINGS = {
 PHRASINGS_MANY = {
     "point": (
         "Look at these.",
-        "Look at this, and this.",
+        "Look at {targets}.",
         "What are these?",
         "Check these out, in order.",
     ),
+}
+# The words a phrasing lists, one per target in pointing order (taken in turn), between them a
+# separator and before the last another: "this, then this" had read as two objects of three.
+LISTINGS = {
+    "Take {objects}, and put them there.": (("this",), ", then ", ", then "),
+    "First {objects}, all onto there.": (("this", "that"), ", then ", ", then "),
+    "Look at {targets}.": (("this",), ", ", ", and "),
 }
 
 # The answer verb for a target of each role in each task.
@@ -73,4 +81,11 @@ def task_roles(task: str, rng: np.random.Generator, sequence_objects=(2, 3), poi
 
 def phrase(task: str, n_targets: int, rng: np.random.Generator) -> str:
     options = PHRASINGS_MANY[task] if n_targets > 1 and task in PHRASINGS_MANY else PHRASINGS[task]
-    return options[int(rng.integers(len(options)))]
+    text = options[int(rng.integers(len(options)))]
+    if text not in LISTINGS:
+        return text
+    words, sep, last = LISTINGS[text]
+    n = n_targets - 1 if task == "grab_sequence" else n_targets   # its last target is the place
+    said = [words[i % len(words)] for i in range(n)]
+    listed = sep.join(said[:-1]) + last + said[-1] if n > 1 else said[0]
+    return text.format(objects=listed, targets=listed)

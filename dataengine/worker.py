@@ -56,6 +56,7 @@ class PreparedScene:
     bgr: np.ndarray           # the image in OpenCV's channel order (keyframe JPEGs)
     occlusion: np.ndarray     # H×W float32: the depth the hand is tested against (`occlusion_depth`)
     jpeg: JpegSettings | None  # the scene image's own JPEG compression, if it is a JPEG
+    solid: np.ndarray         # H×W float32: how deep the scene is solid behind its surface (`solid_depth`)
 
 
 def sample_seed(dataset_seed: int, index: int) -> int:
@@ -111,7 +112,8 @@ class Engine:
         prep = PreparedScene(scene, up, d, depth_units(scene.depth), float(scene.rgb.mean() / 255.0),
                              scene_noise_sigma(scene.rgb), on_table, cv2.cvtColor(scene.rgb, cv2.COLOR_RGB2BGR),
                              occlusion_depth(scene.depth),
-                             JpegSettings(**scene.meta["jpeg"]) if "jpeg" in scene.meta else None)
+                             JpegSettings(**scene.meta["jpeg"]) if "jpeg" in scene.meta else None,
+                             solid_depth(scene))
         self._scenes[key] = prep
         while len(self._scenes) > self._cache_size:
             self._scenes.popitem(last=False)
@@ -323,6 +325,10 @@ class Engine:
         end = np.einsum("nij,kj->nki", R, self.hand.arm_end_local()) + t[:, None]
         if self._arm_end_in_view(prep, end.reshape(-1, 3)):
             return None, "arm end"
+        # Nor may the hand or arm go into an object, in any frame (the pauses hold a moving frame's pose).
+        body = np.einsum("nij,kj->nki", R, self.hand.body_points_local()) + t[:, None]
+        if self._inside_scene(prep, body.reshape(-1, 3)):
+            return None, "in an object"
         return plan, "ok"
 
     def _pose_ok(self, prep: PreparedScene, tip, direction, roll) -> bool:
@@ -366,6 +372,20 @@ class Engine:
         end = self.hand.arm_end() if end is None else end
         inside, hidden = _in_view_and_hidden(prep, end, project(end, prep.scene.intrinsics), 0.03)
         return bool(np.any(inside & ~hidden))
+
+    def _inside_scene(self, prep: PreparedScene, points: np.ndarray) -> bool:
+        """Whether any of these points (camera frame) is inside the scene: behind the surface the
+        camera sees at its pixel by more than the occlusion margin and less than the scene is solid
+        there (`PreparedScene.solid`). Behind that depth a point is hidden by a surface, not in it.
+        A fingertip 11 mm into a cup that stood on the pointing ray had passed every other check."""
+        K = prep.scene.intrinsics
+        uv = project(points, K)
+        inside, _ = _in_view_and_hidden(prep, points, uv, 0.0)
+        iu = np.round(uv[inside, 0]).astype(int)
+        iv = np.round(uv[inside, 1]).astype(int)
+        z = prep.occlusion[iv, iu]
+        behind = points[inside, 2] - z
+        return bool(np.any((z > 0) & (behind > self.cfg.render.occlusion_margin) & (behind < prep.solid[iv, iu])))
 
     def _landmarks_visible(self, prep: PreparedScene, lm: np.ndarray, uv: np.ndarray) -> np.ndarray:
         inside, hidden = _in_view_and_hidden(prep, lm, uv, self.cfg.render.occlusion_margin + 0.01)
@@ -509,6 +529,32 @@ def occlusion_depth(depth: np.ndarray, size: int = HOLE_FILL_PX) -> np.ndarray:
         return depth.astype(np.float32)
     around = cv2.dilate(depth, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (size, size)))
     return np.where(valid, depth, around).astype(np.float32)
+
+
+# How deep a surface that is no candidate object is taken to be solid (metres): a point up to this
+# far behind it is in it (a wall, a shelf, an unlabelled object), farther is behind it.
+SOLID_DEPTH = 0.03
+
+
+def solid_depth(scene: Scene) -> np.ndarray:
+    """Per pixel, how far behind the surface the camera sees the scene is solid: a candidate
+    object as deep as it is wide (its box's shorter side at its median depth; the greatest where
+    objects overlap), anything else SOLID_DEPTH. Depth alone cannot say more: a point behind an
+    object by more than its size is behind it, where a hand may be and is hidden."""
+    solid = np.full(scene.depth.shape, SOLID_DEPTH, np.float32)
+    K = scene.intrinsics
+    for c in scene.candidates:
+        x0, y0, x1, y1 = c.box
+        win = (slice(int(y0), int(np.ceil(y1))), slice(int(x0), int(np.ceil(x1))))
+        depth = scene.depth[win]
+        on = depth > 0
+        if c.mask is not None:
+            on &= c.mask[win]
+        if not on.any():
+            continue
+        size = np.float32(min((x1 - x0) / K.fx, (y1 - y0) / K.fy) * float(np.median(depth[on])))
+        solid[win][on] = np.maximum(solid[win][on], size)
+    return solid
 
 
 def _even_sized(scene: Scene) -> Scene:

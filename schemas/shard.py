@@ -27,7 +27,9 @@ READABLE_VERSIONS = ("1", "2")
 # dataset is resumed only by the sampler that began it, else one dataset would hold samples of
 # two. 2: the hand and the targets' jitter draw from random streams of their own (2026-12-18).
 # 3: the middle and ring fingers' proximal phalanges are 10 % shorter (2026-12-18).
-SAMPLER = 3
+# 4: a target is jittered about its box's pixel centre, half a pixel up and left of where it was,
+# and no gesture takes the hand or arm into a scene object (2026-12-18).
+SAMPLER = 4
 PROFILE = "gesvla"
 
 VIDEO = "/camera/video"

@@ -416,12 +416,12 @@ def test_a_dataset_begun_by_another_sampler_is_not_resumed(scenes, dataset, tmp_
     out = tmp_path / "old"
     shutil.copytree(dataset[0], out)
     m = json.loads((out / S.MANIFEST).read_text())
-    assert m["sampler"] == S.SAMPLER == 3
+    assert m["sampler"] == S.SAMPLER == 4
     del m["sampler"]                                  # as the manifests of sampler 1 are
     (out / S.MANIFEST).write_text(json.dumps(m))
     before = shard_digests(out)
     with pytest.raises(UserError, match=r"different sampler \(how samples are drawn from their seeds.*\(1 there, "
-                                        r"3 now\); use a new --out"):
+                                        r"4 now\); use a new --out"):
         generate(12, out, scenes=scenes, workers=1, seed=3, config=small_config(), progress=False)
     assert shard_digests(out) == before
     # Asked for no more than it holds, it is read and left as it is (a `make demo` folder of before).
@@ -548,6 +548,48 @@ def test_a_resumed_run_whose_listed_shard_is_a_folder_says_so(dataset, scenes, t
     with pytest.raises(UserError, match=f"{shard}: listed in the manifest as a shard, but not a file; move it away"):
         generate(8, copy, scenes=scenes, workers=1, seed=3, config=small_config(), progress=False)
     assert shard.is_dir()
+
+
+def _depth_in_sim_object(obj: dict, points: np.ndarray) -> np.ndarray:
+    """How far (metres) each world point is inside a built-in scene's object, from its true shape
+    (a block, or a cup's or plate's closed frustum, rim up); negative outside."""
+    w, x, y, z = obj["pose"]["quat"]
+    R = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                  [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                  [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+    local = (points - np.array(obj["pose"]["pos"])) @ R
+    size = obj["size"]
+    if obj["kind"] == "block":
+        return np.min(np.array([size["x"], size["y"], size["z"]]) / 2 - np.abs(local), axis=1)
+    h, rim, base = size["height"], size["radius"], size["base_radius"]
+    radius = base + (rim - base) * np.clip((local[:, 2] + h / 2) / h, 0, 1)
+    return np.minimum(h / 2 - np.abs(local[:, 2]), radius - np.hypot(local[:, 0], local[:, 1]))
+
+
+def test_no_gesture_takes_the_hand_into_an_object():
+    """Samples of dataset seed 3 on built-in scenes whose hands went into an object before the
+    engine checked for it (a joint 8.8 to 19.4 mm inside a cup or block, by the objects' true
+    shapes in the scene's metadata): each is now drawn with its hand outside every object."""
+    from dataengine.generation import SimSceneRef, load_source
+    from dataengine.worker import Engine, SampleFailure, sample_seed
+    engine = Engine(load_config(None, render={"video": False}))
+    made = 0
+    try:
+        for j, indices in ((1, (22,)), (6, (22,)), (8, (8, 10, 25))):
+            scene = load_source(SimSceneRef(j))
+            R, t = np.array(scene.meta["camera_pose"]["rotation"]), np.array(scene.meta["camera_pose"]["position"])
+            for i in indices:
+                try:
+                    s = engine.make_sample(scene, i, sample_seed(3, i))
+                except SampleFailure:
+                    continue
+                made += 1
+                world = s.landmarks_cam.astype(np.float64).reshape(-1, 3) @ R.T + t
+                deepest = max(float(_depth_in_sim_object(o, world).max()) for o in scene.meta["objects"])
+                assert deepest <= 0, (j, i, deepest)
+    finally:
+        engine.close()
+    assert made >= 4
 
 
 def test_a_camera_that_always_sees_the_arm_end_says_so(scenes, tmp_path, monkeypatch):

@@ -260,6 +260,35 @@ def test_a_pose_whose_forearm_runs_behind_a_wall_is_refused(engine):
     assert not engine._arm_through_scene(scene_at(K, 0.0))  # no depth: nothing to run through
 
 
+def test_a_point_in_an_object_is_refused_and_one_behind_it_is_not(engine):
+    """A gesture took a fingertip 11 mm into a cup that stood on the pointing ray (an audit
+    against the objects' true shapes). A point is in the scene from the occlusion margin behind
+    the surface the camera sees to as deep as the scene is solid there: an object as deep as it
+    is wide, anything else SOLID_DEPTH. Farther back it is behind the surface, hidden, allowed."""
+    from dataengine.geometry import backproject
+    from dataengine.worker import SOLID_DEPTH
+    from synthetic import table_scene
+    prep = engine.prepare(table_scene(480, 270))
+    k = prep.scene.intrinsics
+    margin = engine.cfg.render.occlusion_margin
+
+    def inside(u, v, behind):
+        z = float(prep.occlusion[v, u])
+        return engine._inside_scene(prep, backproject(u, v, z + behind, k)[None])
+
+    x0, y0, x1, y1 = prep.scene.candidates[0].box          # a block 33 x 27 px, about 6.5 cm
+    u, v = (x0 + x1) // 2, (y0 + y1) // 2
+    solid = float(prep.solid[v, u])
+    assert solid == pytest.approx(min((x1 - x0) / k.fx, (y1 - y0) / k.fy) * prep.occlusion[v, u], rel=0.02)
+    assert 0.05 < solid < 0.08
+    assert not inside(u, v, -0.01) and not inside(u, v, margin / 2)    # in front of it; touching it
+    assert inside(u, v, 0.02) and inside(u, v, solid - 0.005)
+    assert not inside(u, v, solid + 0.005)                               # behind it
+    u, v = 20, 250                                                       # the table, no candidate
+    assert prep.solid[v, u] == np.float32(SOLID_DEPTH)
+    assert inside(u, v, 0.02) and not inside(u, v, SOLID_DEPTH + 0.005)
+
+
 @pytest.mark.parametrize("sleeve", [None, (0.2, 0.3, 0.5)])
 def test_the_arm_ends_where_the_forearm_or_its_sleeve_stops(sleeve):
     from dataengine.hand import FOREARM_LEN
