@@ -165,6 +165,7 @@ _ENGINE = None
 _SOURCES: list = []
 _SPOOL = ""         # a pool worker's folder for the results it hands back (see `_work_spooled`)
 _SCENE: dict = {}   # the scene of the block in hand (blocks arrive scene by scene)
+_STOPPING = None    # set (.value 1) when the run stops on Ctrl-C or SIGTERM: a block in hand ends early
 
 # Mesa's software rasteriser (llvmpipe) starts a thread per core in every process by default, and
 # with LP_NUM_THREADS=1 still hands each frame to one thread of its own and waits. With 0 it
@@ -187,10 +188,11 @@ def _init_worker(cfg: GenConfig, sources: list) -> None:
     _ENGINE.forget_scenes()
 
 
-def _init_pool_worker(cfg: GenConfig, sources: list, started, spool: str) -> None:
-    global _SPOOL
-    _SPOOL = spool
-    ignore_interrupts()     # Ctrl-C is the parent's: it finishes the samples in hand and closes the shards
+def _init_pool_worker(cfg: GenConfig, sources: list, started, spool: str, stopping) -> None:
+    global _SPOOL, _STOPPING
+    _SPOOL, _STOPPING = spool, stopping
+    # Ctrl-C, and a SIGTERM sent to the whole group, are the parent's: it closes the shards.
+    ignore_interrupts(stopping=stopping)
     from dataengine import scenes
     scenes.new_run(quiet=True)      # the parent has given each scene's warnings
     _init_worker(cfg, sources)
@@ -218,6 +220,8 @@ def _work(job: tuple[int, list[int], int, list[str]]):
         return [(i, SampleFailure(f"scene {ref.scene_id} could not be loaded: {e}")) for i in indices]
     from dataengine.worker import sample_seed
     for i, split in zip(indices, splits):
+        if _STOPPING is not None and _STOPPING.value:   # the parent keeps no sample after a stop
+            break
         try:
             out.append((i, _ENGINE.make_sample(scene, i, sample_seed(seed, i), split)))
         except SampleFailure as e:
@@ -747,20 +751,23 @@ def _generate(n, out, scenes, workers, seed, cfg, progress, intrinsics, depth_sc
     t0 = time.perf_counter()
     bar = progress_bar("samples", progress)
     pool = spool = None
+    global _STOPPING
     if workers > 1:
         ctx = mp.get_context("spawn")
         started = ctx.Value("i", 0)     # workers whose engine is built
+        stopping = ctx.Value("b", 0)
         spool = _spool_folder()
         pool = ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_pool_worker,
-                                   initargs=(cfg, sources, started, spool))
+                                   initargs=(cfg, sources, started, spool, stopping))
     else:
+        stopping = _STOPPING = mp.Value("b", 0, lock=False)
         _init_worker(cfg, sources)
     pending: deque = deque()      # (job or its future, how many new samples it can give)
     in_flight = 0                 # new samples the pending jobs can give, all told
     next_index = start
     gave_up = None
     broken = False        # a worker died (killed, out of memory): the samples written are whole
-    interrupt = GracefulInterrupt("closing the shards", "stop at once and drop the open ones")
+    interrupt = GracefulInterrupt("closing the shards", "stop at once and drop the open ones", shared=stopping)
     try:
         with bar, interrupt:
             # The first samples come with the first whole scene block, after the workers start.

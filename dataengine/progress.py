@@ -6,6 +6,7 @@ import logging
 import os
 import signal
 import threading
+import time
 from datetime import timedelta
 
 from rich.progress import (BarColumn, MofNCompleteColumn, Progress, ProgressColumn, TaskProgressColumn,
@@ -63,9 +64,12 @@ class GracefulInterrupt:
 
     SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
-    def __init__(self, doing: str, at_once: str = "stop at once"):
+    def __init__(self, doing: str, at_once: str = "stop at once", shared=None):
+        """`shared`: a multiprocessing value set to 1 when a stop is asked, for workers that
+        `ignore_interrupts(stopping=shared)`."""
         self.doing, self.at_once = doing, at_once
         self.asked = False
+        self.shared = shared
         self._old: dict = {}
 
     def __enter__(self):
@@ -77,6 +81,8 @@ class GracefulInterrupt:
         if self.asked:
             raise KeyboardInterrupt
         self.asked = True
+        if self.shared is not None:
+            self.shared.value = 1
         if signum == signal.SIGINT:
             what, again = "interrupted", "Ctrl-C again"
         else:
@@ -92,13 +98,23 @@ class GracefulInterrupt:
 PR_SET_PDEATHSIG = 1   # linux/prctl.h
 
 
-def ignore_interrupts(*_) -> None:
+# How long a worker's SIGTERM waits to learn whether its parent stops on the same signal (seconds).
+STOP_WAIT_S = 0.5
+
+
+def ignore_interrupts(*_, stopping=None) -> None:
     """For worker processes: Ctrl-C in a terminal reaches the whole process group; the parent acts,
-    and the workers finish the job in hand for it. SIGTERM keeps its default: a pool ends its other
-    workers with it when one dies. On Linux a worker is also killed when its parent ends, however it
-    ends (kill -9, the OOM killer): it would otherwise run on as an orphan, holding its memory
-    (about 550 MB for a generate worker)."""
+    and the workers finish the job in hand for it. SIGTERM keeps its default (a pool ends its other
+    workers with it when one dies), except with `stopping`, the shared value the parent's
+    GracefulInterrupt sets: `timeout` and batch schedulers send SIGTERM to the whole group too, and
+    a worker that died of it broke the parent's stop (a trainer's data workers: a traceback and no
+    checkpoint). Such a SIGTERM, which comes as the parent stops, is ignored like Ctrl-C; one that
+    comes alone still ends the worker, STOP_WAIT_S later. On Linux a worker is also killed when its
+    parent ends, however it ends (kill -9, the OOM killer): it would otherwise run on as an orphan,
+    holding its memory (about 550 MB for a generate worker)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    if stopping is not None:
+        signal.signal(signal.SIGTERM, lambda signum, frame: _term_unless_stopping(stopping))
     import multiprocessing
     parent = multiprocessing.parent_process()
     try:
@@ -109,3 +125,13 @@ def ignore_interrupts(*_) -> None:
         return
     if parent is not None and os.getppid() != parent.pid:   # the parent ended before the request took hold
         os._exit(1)
+
+
+def _term_unless_stopping(stopping) -> None:
+    deadline = time.monotonic() + STOP_WAIT_S
+    while not stopping.value:     # the parent's handler may run a moment after this one
+        if time.monotonic() > deadline:
+            signal.signal(signal.SIGTERM, signal.SIG_DFL)
+            os.kill(os.getpid(), signal.SIGTERM)
+            return
+        time.sleep(0.01)

@@ -28,10 +28,13 @@ def run_cli(app: str, args: list, timeout: float = 300) -> subprocess.CompletedP
 
 
 def interrupt_cli(app: str, args: list, ready, timeout: float = 180, sig=signal.SIGINT,
-                  seen: list | None = None) -> tuple[int, str]:
+                  seen: list | None = None, group: bool = False) -> tuple[int, str]:
     """Start `app args`, wait until `ready()` is true, send one `sig`; its exit code and stderr.
-    `seen` gets the pids of its pool workers (`pool_workers`) at that moment."""
-    proc = subprocess.Popen(_command(app, args), stderr=subprocess.PIPE, text=True, env=_env())
+    `seen` gets the pids of its pool workers (`pool_workers`) at that moment. With `group`, the
+    app runs in a process group of its own and `sig` goes to all of it, as `timeout`, a batch
+    scheduler or a terminal's Ctrl-C sends it."""
+    proc = subprocess.Popen(_command(app, args), stderr=subprocess.PIPE, text=True, env=_env(),
+                            start_new_session=group)
     try:
         deadline = time.time() + timeout
         while time.time() < deadline and proc.poll() is None and not ready():
@@ -39,7 +42,10 @@ def interrupt_cli(app: str, args: list, ready, timeout: float = 180, sig=signal.
         assert proc.poll() is None, f"{app} ended before it could be interrupted"
         if seen is not None:
             seen += pool_workers(children(proc.pid))
-        proc.send_signal(sig)
+        if group:
+            os.killpg(proc.pid, sig)
+        else:
+            proc.send_signal(sig)
         _, err = proc.communicate(timeout=timeout)
     finally:
         proc.kill()

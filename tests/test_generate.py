@@ -839,10 +839,12 @@ def test_ctrl_c_closes_the_shards_and_says_how_many_samples_are_kept(scenes, tmp
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="worker lifetimes are checked through /proc")
-@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGKILL])
-def test_a_stopped_or_killed_run_leaves_no_worker_running(scenes, tmp_path, sig):
+@pytest.mark.parametrize("sig, group", [(signal.SIGTERM, False), (signal.SIGTERM, True), (signal.SIGKILL, False)])
+def test_a_stopped_or_killed_run_leaves_no_worker_running(scenes, tmp_path, sig, group):
     """SIGTERM (kill, timeout, a scheduler) closes the shards as Ctrl-C does; after SIGKILL (or the
-    OOM killer) the workers die with the parent. Both were left running as orphans (~550 MB each)."""
+    OOM killer) the workers die with the parent. Both were left running as orphans (~550 MB each).
+    A SIGTERM to the whole group, as `timeout` and schedulers send it, killed the workers too, and
+    the run said a worker had died, "killed, or out of memory?" (a README walkthrough)."""
     from cli_process import alive
     cfg = tmp_path / "gen.yaml"
     cfg.write_text("samples_per_scene_block: 2\nshard: {val_fraction: 0.34}\nrender: {video: false}\n")
@@ -850,10 +852,11 @@ def test_a_stopped_or_killed_run_leaves_no_worker_running(scenes, tmp_path, sig)
     workers: list[int] = []
     code, err = interrupt_cli("gesdata", ["generate", "--n", 32, "--out", out, "--scenes", scenes, "--seed", 5,
                                           "--workers", 2, "--config", cfg, "--quiet"],
-                              ready=lambda: list(out.glob("*.partial")), sig=sig, seen=workers)
+                              ready=lambda: list(out.glob("*.partial")), sig=sig, seen=workers, group=group)
     assert len(workers) == 2, workers
     if sig == signal.SIGTERM:
         assert code == 2 and "stopped by SIGTERM: closing the shards" in err and "interrupted; " in err, err
+        assert "a worker process died" not in err and "Traceback" not in err, err
         assert not list(out.glob("*.partial"))
     else:
         assert code == -signal.SIGKILL

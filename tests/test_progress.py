@@ -30,3 +30,37 @@ def test_the_rate_stays_put_once_the_work_is_done():
     bar.update(task, completed=10)
     now[0] = 40.0
     assert str(RateColumn("samples").render(bar.tasks[0])) == "1.00 samples/s"
+
+
+def _worker(stopping, ready):
+    import time
+    from dataengine.progress import ignore_interrupts
+    ignore_interrupts(stopping=stopping)
+    ready.set()
+    time.sleep(30)
+
+
+def test_a_worker_outlives_a_sigterm_its_parent_stops_on_and_not_one_alone():
+    """`timeout` and batch schedulers send SIGTERM to the whole process group: a worker that died
+    of it broke its parent's stop (a trainer saved no checkpoint; generate blamed the OOM killer).
+    A SIGTERM that comes as the parent stops (the shared flag set) is ignored; one that comes alone
+    (the pool ending its workers after one died) still ends the worker."""
+    import multiprocessing as mp
+    import os
+    import signal
+    from dataengine.progress import STOP_WAIT_S
+    ctx = mp.get_context("spawn")
+    for stopping_value, survives in ((1, True), (0, False)):
+        stopping, ready = ctx.Value("b", stopping_value), ctx.Event()
+        p = ctx.Process(target=_worker, args=(stopping, ready), daemon=True)
+        p.start()
+        try:
+            assert ready.wait(60)
+            os.kill(p.pid, signal.SIGTERM)
+            p.join(STOP_WAIT_S + 2.0)
+            assert p.is_alive() == survives, stopping_value
+            if not survives:
+                assert p.exitcode == -signal.SIGTERM
+        finally:
+            p.kill()
+            p.join()

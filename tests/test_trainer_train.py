@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import shutil
+import signal
 
 import cv2
 import numpy as np
@@ -366,12 +367,17 @@ def test_a_depth_input_model_reads_the_depth_and_refuses_frames_without_it(data,
     assert r.exit_code != 0 and "small.npy" in r.output and "Traceback" not in r.output
 
 
-def test_ctrl_c_saves_a_checkpoint_that_resume_continues(data, tmp_path):
+@pytest.mark.parametrize("sig, group", [(signal.SIGINT, False), (signal.SIGTERM, True)])
+def test_ctrl_c_saves_a_checkpoint_that_resume_continues(data, tmp_path, sig, group):
+    """And so does a SIGTERM to the whole process group, as `timeout` and batch schedulers send it:
+    it killed the data loader's worker, and the update raised "DataLoader worker (pid ...) is
+    killed by signal: Terminated" with no checkpoint saved (a README walkthrough)."""
     from cli_process import interrupt_cli
     run, log = tmp_path / "run", tmp_path / "run" / "log.jsonl"
     code, err = interrupt_cli("gestrain", ["stage1", "--preset", "tiny", "--data", data, "--out", run, "--steps", 100000,
                                            "--save-every", 100000, "--workers", 1, "--quiet"],
-                              ready=lambda: log.exists() and len(log.read_text().splitlines()) >= 3)
+                              ready=lambda: log.exists() and len(log.read_text().splitlines()) >= 3,
+                              sig=sig, group=group)
     assert code == 2 and "Traceback" not in err, err
     step = int(err.split("interrupted at step ")[1].split(" ")[0])
     assert step >= 3 and "--resume` continues" in err

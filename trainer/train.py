@@ -199,9 +199,11 @@ def resume(out: str | Path, steps: int | None = None, max_minutes: float | None 
                 progress=progress)
 
 
-def _worker_init(_) -> None:
+def _worker_init(_, stopping=None) -> None:
     torch.set_num_threads(1)   # workers share the cores with the update
-    ignore_interrupts()        # Ctrl-C is the training process's: it saves, then stops
+    # Ctrl-C, and a SIGTERM sent to the whole group (`timeout`, a scheduler), are the training
+    # process's: it saves, then stops. A loader worker killed by it had raised in the update instead.
+    ignore_interrupts(stopping=stopping)
 
 
 def _run(cfg: TrainConfig, resume: bool, progress: bool) -> dict:
@@ -299,7 +301,9 @@ def _run(cfg: TrainConfig, resume: bool, progress: bool) -> dict:
     done = False
     # Alone, a first Ctrl-C ends the run after this step with a checkpoint, as --max-minutes does
     # (under torchrun the launcher owns the signals).
-    interrupt = GracefulInterrupt("saving a checkpoint after this step", "stop at once without saving")
+    stopping = torch.multiprocessing.Value("b", 0)
+    interrupt = GracefulInterrupt("saving a checkpoint after this step", "stop at once without saving",
+                                  shared=stopping)
     try:
         with progress_bar("steps", enabled=progress and main) as bar, (interrupt if world == 1 else nullcontext()):
             task = bar.add_task("stage 1", total=cfg.steps, completed=step, resumed_from=step)
@@ -313,7 +317,7 @@ def _run(cfg: TrainConfig, resume: bool, progress: bool) -> dict:
                 # shift the dropout masks of a resumed run.
                 loader = torch.utils.data.DataLoader(train_set, batch_sampler=epoch_batches[position:],
                                                      num_workers=cfg.workers, collate_fn=collate_fn,
-                                                     worker_init_fn=_worker_init,
+                                                     worker_init_fn=partial(_worker_init, stopping=stopping),
                                                      generator=torch.Generator().manual_seed(cfg.seed + epoch))
                 t_data = time.time()
                 for batch in loader:
