@@ -846,6 +846,10 @@ def _generate(n, out, scenes, workers, seed, cfg, progress, intrinsics, depth_sc
                 f.cancel()
             pool.shutdown(wait=True, cancel_futures=True)
             shutil.rmtree(spool, ignore_errors=True)   # results of jobs cancelled or never read
+    if broken and interrupt.asked:
+        # The signal reached the workers too: in their first second, before they could take it as
+        # the parent's (a SIGTERM to the whole group), or a second one.
+        raise UserError(run.stopped())
     if broken and started.value == 0:
         # Before any engine was built: most often a script that calls generate() at import time,
         # which each spawned worker runs again, or an engine that cannot start (its error is above).

@@ -99,12 +99,14 @@ PR_SET_PDEATHSIG = 1   # linux/prctl.h
 
 
 # How long a worker's SIGTERM waits to learn whether its parent stops on the same signal (seconds).
-STOP_WAIT_S = 0.5
+# The parent's handler runs between its bytecodes: after a C call in hand (a backward pass, a
+# CUDA sync) that may take seconds.
+STOP_WAIT_S = 5.0
 
 
 def ignore_interrupts(*_, stopping=None) -> None:
     """For worker processes: Ctrl-C in a terminal reaches the whole process group; the parent acts,
-    and the workers finish the job in hand for it. SIGTERM keeps its default (a pool ends its other
+    and ends the workers when they have left the job in hand. SIGTERM keeps its default (a pool ends its other
     workers with it when one dies), except with `stopping`, the shared value the parent's
     GracefulInterrupt sets: `timeout` and batch schedulers send SIGTERM to the whole group too, and
     a worker that died of it broke the parent's stop (a trainer's data workers: a traceback and no

@@ -475,10 +475,14 @@ def _label_frames_problem(label: dict, sample_index: int) -> str | None:
     W, H = K["width"], K["height"]
     for t in label["targets"]:
         (x0, y0, x1, y1), (u, v), z = t["box"], t["pixel"], t["point"][2]
-        # Half a pixel of slack, for the rounding of what the label stores (as `inspect --check`).
-        if not (-0.5 <= x0 <= x1 <= W + 0.5 and -0.5 <= y0 <= y1 <= H + 0.5):
+        # A box runs along pixel edges and a pixel (OpenCV's) is in it when the box covers part of
+        # it: x0 - 1 < u < x1. A little slack for the rounding of what the label stores, and a pixel
+        # past the far edges for an odd-sized scene's last column or row (dropped for H.264; its
+        # boxes were not cut with it before sampler 4).
+        e = 0.01
+        if not (-e <= x0 <= x1 <= W + 1 + e and -e <= y0 <= y1 <= H + 1 + e):
             return f"its label's target {t['order']} has a box {_numbers(t['box'])} that is not inside the {W}x{H} image"
-        if not (x0 - 0.5 <= u <= x1 + 0.5 and y0 - 0.5 <= v <= y1 + 0.5):   # a jittered box centre
+        if not (x0 - 1 - e <= u <= x1 + e and y0 - 1 - e <= v <= y1 + e):
             return f"its label's target {t['order']} has a pixel {_numbers(t['pixel'])} outside its box"
         if z <= 0:
             return f"its label's target {t['order']} has a point {_numbers(t['point'])} that is not in front of the camera"

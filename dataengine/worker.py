@@ -57,6 +57,7 @@ class PreparedScene:
     occlusion: np.ndarray     # H×W float32: the depth the hand is tested against (`occlusion_depth`)
     jpeg: JpegSettings | None  # the scene image's own JPEG compression, if it is a JPEG
     solid: np.ndarray         # H×W float32: how deep the scene is solid behind its surface (`solid_depth`)
+    far_around: np.ndarray    # H×W float32: the farthest surface within ENCLOSED_M around (`far_around`)
 
 
 def sample_seed(dataset_seed: int, index: int) -> int:
@@ -113,7 +114,8 @@ class Engine:
                              scene_noise_sigma(scene.rgb), on_table, cv2.cvtColor(scene.rgb, cv2.COLOR_RGB2BGR),
                              occlusion_depth(scene.depth),
                              JpegSettings(**scene.meta["jpeg"]) if "jpeg" in scene.meta else None,
-                             solid_depth(scene))
+                             solid_depth(scene), None)
+        prep.far_around = far_around(prep.occlusion, scene.intrinsics)
         self._scenes[key] = prep
         while len(self._scenes) > self._cache_size:
             self._scenes.popitem(last=False)
@@ -188,7 +190,7 @@ class Engine:
         side, shape, appearance, pose = hand
         # The sample's own candidate list: a table spot made for it must not leak into the cache.
         scene = dataclasses.replace(prep.scene, candidates=list(prep.scene.candidates))
-        failures = {"targets": 0, "placement": 0, "arm end": 0}
+        failures = {"targets": 0, "placement": 0, "arm end": 0, "in an object": 0}
         for _ in range(cfg.motion.retries):   # new targets and gestures for the same task
             try:
                 targets = select_targets(scene, task, rng, cfg.target, spot=(
@@ -203,6 +205,7 @@ class Engine:
                 break
             failures["placement"] += 1
             failures["arm end"] += why == "arm end"
+            failures["in an object"] += why == "in an object"
         else:
             kind = "no valid gesture (targets or hand placement) within the retries"
             # Of the placements refused in a sample that succeeds, the arm's end is a quarter on the
@@ -210,9 +213,13 @@ class Engine:
             if failures["arm end"] >= max(3, failures["placement"] / 2):
                 kind = ("no valid gesture within the retries, most refused because the drawn arm's end (at "
                         "the elbow) would be in view (a camera that sees much more than the table shows it)")
+            elif failures["in an object"] >= max(3, failures["placement"] / 2):
+                kind = ("no valid gesture within the retries, most refused because the hand would go into an "
+                        "object (a cluttered scene, or objects in the way of the pointing)")
             raise SampleFailure(f"scene {scene.scene_id}: no valid gesture after {cfg.motion.retries} tries "
                                 f"({failures['targets']} target, {failures['placement']} placement failures, "
-                                f"{failures['arm end']} of them with the arm's end in view)", kind=kind)
+                                f"{failures['arm end']} of them with the arm's end in view, "
+                                f"{failures['in an object']} with the hand in an object)", kind=kind)
 
         instruction = phrase(task, len(targets), rng)
         self._set_lighting(prep, rng, targets[0].pixel)
@@ -298,8 +305,9 @@ class Engine:
 
     def _plan(self, prep: PreparedScene, points: np.ndarray, rng: np.random.Generator
               ) -> tuple[GesturePlan | None, str]:
-        """A gesture whose pause poses are physically plausible and in view and whose arm never
-        ends in the picture, or None, with why: "ok", "pose" or "arm end"."""
+        """A gesture whose pause poses are physically plausible and in view, whose arm never ends
+        in the picture and whose hand never goes into an object, or None, with why: "ok", "pose",
+        "arm end" or "in an object"."""
         cfg = self.cfg.motion
         up = prep.up
         # Axes in the table plane: toward the image's right, and toward the camera.
@@ -376,16 +384,19 @@ class Engine:
     def _inside_scene(self, prep: PreparedScene, points: np.ndarray) -> bool:
         """Whether any of these points (camera frame) is inside the scene: behind the surface the
         camera sees at its pixel by more than the occlusion margin and less than the scene is solid
-        there (`PreparedScene.solid`). Behind that depth a point is hidden by a surface, not in it.
+        there (`PreparedScene.solid`), and behind every surface within ENCLOSED_M around that pixel
+        too. Farther back a point is hidden by a surface, not in it; and one with a farther surface
+        beside it is just past an object's outline, where depth cannot tell behind from inside.
         A fingertip 11 mm into a cup that stood on the pointing ray had passed every other check."""
         K = prep.scene.intrinsics
         uv = project(points, K)
         inside, _ = _in_view_and_hidden(prep, points, uv, 0.0)
         iu = np.round(uv[inside, 0]).astype(int)
         iv = np.round(uv[inside, 1]).astype(int)
-        z = prep.occlusion[iv, iu]
-        behind = points[inside, 2] - z
-        return bool(np.any((z > 0) & (behind > self.cfg.render.occlusion_margin) & (behind < prep.solid[iv, iu])))
+        z, pz = prep.occlusion[iv, iu], points[inside, 2]
+        behind, margin = pz - z, self.cfg.render.occlusion_margin
+        enclosed = prep.far_around[iv, iu] < pz - margin
+        return bool(np.any((z > 0) & (behind > margin) & (behind < prep.solid[iv, iu]) & enclosed))
 
     def _landmarks_visible(self, prep: PreparedScene, lm: np.ndarray, uv: np.ndarray) -> np.ndarray:
         inside, hidden = _in_view_and_hidden(prep, lm, uv, self.cfg.render.occlusion_margin + 0.01)
@@ -532,14 +543,29 @@ def occlusion_depth(depth: np.ndarray, size: int = HOLE_FILL_PX) -> np.ndarray:
 
 
 # How deep a surface that is no candidate object is taken to be solid (metres): a point up to this
-# far behind it is in it (a wall, a shelf, an unlabelled object), farther is behind it.
+# far behind it is in it (a wall, a shelf, an unlabelled object), farther is behind it. A candidate
+# is as deep as it is wide, up to OBJECT_SOLID_MAX (a detector's boxes run to 15 cm and more).
 SOLID_DEPTH = 0.03
+OBJECT_SOLID_MAX = 0.04
+# A point is enclosed by the scene when every surface this far around it (metres, at the scene's
+# median depth) is in front of it.
+ENCLOSED_M = 0.01
+
+
+def far_around(occlusion: np.ndarray, K: Intrinsics) -> np.ndarray:
+    """Per pixel, the farthest scene depth within ENCLOSED_M around it (no depth counts as far)."""
+    valid = occlusion > 0
+    if not valid.any():
+        return np.full(occlusion.shape, np.inf, np.float32)
+    r = max(1, int(round(K.fx * ENCLOSED_M / float(np.median(occlusion[valid])))))
+    far = np.where(valid, occlusion, np.float32(np.inf)).astype(np.float32)
+    return cv2.dilate(far, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1)))
 
 
 def solid_depth(scene: Scene) -> np.ndarray:
     """Per pixel, how far behind the surface the camera sees the scene is solid: a candidate
-    object as deep as it is wide (its box's shorter side at its median depth; the greatest where
-    objects overlap), anything else SOLID_DEPTH. Depth alone cannot say more: a point behind an
+    object as deep as it is wide (its box's shorter side at its median depth, up to
+    OBJECT_SOLID_MAX; the greatest where objects overlap), anything else SOLID_DEPTH. Depth alone cannot say more: a point behind an
     object by more than its size is behind it, where a hand may be and is hidden."""
     solid = np.full(scene.depth.shape, SOLID_DEPTH, np.float32)
     K = scene.intrinsics
@@ -552,7 +578,7 @@ def solid_depth(scene: Scene) -> np.ndarray:
             on &= c.mask[win]
         if not on.any():
             continue
-        size = np.float32(min((x1 - x0) / K.fx, (y1 - y0) / K.fy) * float(np.median(depth[on])))
+        size = np.float32(min(min((x1 - x0) / K.fx, (y1 - y0) / K.fy) * float(np.median(depth[on])), OBJECT_SOLID_MAX))
         solid[win][on] = np.maximum(solid[win][on], size)
     return solid
 
@@ -564,10 +590,14 @@ def _even_sized(scene: Scene) -> Scene:
     if (h, w) == (H, W):
         return scene
     K = scene.intrinsics
+    candidates = []
+    for c in scene.candidates:   # boxes clipped with the image (a box to x1 = 481 of 481 had stayed)
+        x0, y0, x1, y1 = c.box
+        box = (min(x0, w), min(y0, h), min(x1, w), min(y1, h))
+        if box[2] > box[0] and box[3] > box[1]:
+            candidates.append(dataclasses.replace(c, box=box, mask=None if c.mask is None else c.mask[:h, :w]))
     return dataclasses.replace(scene, rgb=scene.rgb[:h, :w], depth=scene.depth[:h, :w],
-                               intrinsics=Intrinsics(K.fx, K.fy, K.cx, K.cy, w, h),
-                               candidates=[dataclasses.replace(c, mask=None if c.mask is None else c.mask[:h, :w])
-                                           for c in scene.candidates])
+                               intrinsics=Intrinsics(K.fx, K.fy, K.cx, K.cy, w, h), candidates=candidates)
 
 
 def _even_region(win: tuple[slice, slice], width: int, height: int) -> Region:

@@ -566,6 +566,21 @@ def _depth_in_sim_object(obj: dict, points: np.ndarray) -> np.ndarray:
     return np.minimum(h / 2 - np.abs(local[:, 2]), radius - np.hypot(local[:, 0], local[:, 1]))
 
 
+def test_an_odd_sized_scene_s_boxes_are_cut_with_its_last_column():
+    """H.264 drops an odd last column and row; a box to x1 = 481 of 481 stayed in labels that said
+    the image was 480 wide, which the reader then refused (a review of the reader's box check)."""
+    from dataengine.worker import _even_sized
+    from schemas.scene import Candidate
+    scene = table_scene(481, 271)
+    scene.candidates.append(Candidate("red block", (442.0, 146.0, 481.0, 178.0), OBJECT, 1.0, None))
+    scene.candidates.append(Candidate("blue block", (480.0, 10.0, 481.0, 20.0), OBJECT, 1.0, None))  # the last column alone
+    even = _even_sized(scene)
+    assert (even.intrinsics.width, even.intrinsics.height) == (480, 270)
+    assert [c.box for c in even.candidates[-1:]] == [(442.0, 146.0, 480.0, 178.0)]
+    assert len(even.candidates) == len(scene.candidates) - 1
+    assert all(c.box[2] <= 480 and c.box[3] <= 270 for c in even.candidates)
+
+
 def test_no_gesture_takes_the_hand_into_an_object():
     """Samples of dataset seed 3 on built-in scenes whose hands went into an object before the
     engine checked for it (a joint 8.8 to 19.4 mm inside a cup or block, by the objects' true

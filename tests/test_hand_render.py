@@ -266,7 +266,7 @@ def test_a_point_in_an_object_is_refused_and_one_behind_it_is_not(engine):
     the surface the camera sees to as deep as the scene is solid there: an object as deep as it
     is wide, anything else SOLID_DEPTH. Farther back it is behind the surface, hidden, allowed."""
     from dataengine.geometry import backproject
-    from dataengine.worker import SOLID_DEPTH
+    from dataengine.worker import OBJECT_SOLID_MAX, SOLID_DEPTH
     from synthetic import table_scene
     prep = engine.prepare(table_scene(480, 270))
     k = prep.scene.intrinsics
@@ -276,14 +276,17 @@ def test_a_point_in_an_object_is_refused_and_one_behind_it_is_not(engine):
         z = float(prep.occlusion[v, u])
         return engine._inside_scene(prep, backproject(u, v, z + behind, k)[None])
 
-    x0, y0, x1, y1 = prep.scene.candidates[0].box          # a block 33 x 27 px, about 6.5 cm
+    x0, y0, x1, y1 = prep.scene.candidates[0].box          # a block 33 x 27 px, about 6.5 cm: 4 cm deep
     u, v = (x0 + x1) // 2, (y0 + y1) // 2
     solid = float(prep.solid[v, u])
-    assert solid == pytest.approx(min((x1 - x0) / k.fx, (y1 - y0) / k.fy) * prep.occlusion[v, u], rel=0.02)
-    assert 0.05 < solid < 0.08
+    assert min((x1 - x0) / k.fx, (y1 - y0) / k.fy) * prep.occlusion[v, u] > OBJECT_SOLID_MAX
+    assert solid == pytest.approx(OBJECT_SOLID_MAX)
     assert not inside(u, v, -0.01) and not inside(u, v, margin / 2)    # in front of it; touching it
     assert inside(u, v, 0.02) and inside(u, v, solid - 0.005)
     assert not inside(u, v, solid + 0.005)                               # behind it
+    # On the block's outline the table beside it is farther: a point there may be just behind the
+    # block, which depth cannot tell from inside it, so it is let be.
+    assert not inside(x0, v, 0.02) and inside(x0 + 6, v, 0.02)
     u, v = 20, 250                                                       # the table, no candidate
     assert prep.solid[v, u] == np.float32(SOLID_DEPTH)
     assert inside(u, v, 0.02) and not inside(u, v, SOLID_DEPTH + 0.005)

@@ -95,6 +95,19 @@ def test_a_label_no_reader_could_use_is_one_line_from_every_reader(made, tmp_pat
     assert len(problems) == 1 and problem in problems[0], problems
 
 
+def test_a_pixel_the_box_covers_in_part_reads(made, tmp_path):
+    """Boxes run along pixel edges, pixels are OpenCV's: a box [479.7, .., 480, ..] covers part of
+    pixel 479, where the engine puts its target (clipped to the image). The reader refused it."""
+    def edge(d):
+        t = d["targets"][0]
+        W = d["intrinsics"]["width"]
+        t["box"] = [W - 0.3, t["box"][1], W, t["box"][3]]
+        t["pixel"] = [W - 1, t["pixel"][1]]
+    shard = rewritten(made, tmp_path / "edge.mcap", label_edit(edge))
+    label = Dataset(shard).label(0)
+    assert label["targets"][0]["pixel"][0] == label["intrinsics"]["width"] - 1
+
+
 def test_a_keyframe_that_is_no_jpeg_is_named_and_the_rest_is_still_checked(made, tmp_path):
     """cv2.imdecode gave None: 'NoneType' object is not subscriptable, in --check, --sheet,
     realism and the trainer's cache."""
