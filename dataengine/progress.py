@@ -106,14 +106,14 @@ STOP_WAIT_S = 5.0
 
 def ignore_interrupts(*_, stopping=None) -> None:
     """For worker processes: Ctrl-C in a terminal reaches the whole process group; the parent acts,
-    and ends the workers when they have left the job in hand. SIGTERM keeps its default (a pool ends its other
-    workers with it when one dies), except with `stopping`, the shared value the parent's
-    GracefulInterrupt sets: `timeout` and batch schedulers send SIGTERM to the whole group too, and
-    a worker that died of it broke the parent's stop (a trainer's data workers: a traceback and no
-    checkpoint). Such a SIGTERM, which comes as the parent stops, is ignored like Ctrl-C; one that
-    comes alone still ends the worker, STOP_WAIT_S later. On Linux a worker is also killed when its
-    parent ends, however it ends (kill -9, the OOM killer): it would otherwise run on as an orphan,
-    holding its memory (about 550 MB for a generate worker)."""
+    and ends the workers when they have left the job in hand. SIGTERM keeps its default (a pool
+    ends its other workers with it when one dies), except with `stopping`, the shared value the
+    parent's GracefulInterrupt sets: `timeout` and batch schedulers send SIGTERM to the whole
+    group too, and a worker that died of it broke the parent's stop (a trainer's data workers: a
+    traceback and no checkpoint). Such a SIGTERM, which comes as the parent stops, is ignored like
+    Ctrl-C; one that comes alone still ends the worker, STOP_WAIT_S later. On Linux a worker is
+    also killed when its parent ends, however it ends (kill -9, the OOM killer): it would otherwise
+    run on as an orphan, holding its memory (about 550 MB for a generate worker)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     if stopping is not None:
         signal.signal(signal.SIGTERM, lambda signum, frame: _term_unless_stopping(stopping))

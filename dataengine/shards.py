@@ -481,11 +481,13 @@ def _label_frames_problem(label: dict, sample_index: int) -> str | None:
         # boxes were not cut with it before sampler 4).
         e = 0.01
         if not (-e <= x0 <= x1 <= W + 1 + e and -e <= y0 <= y1 <= H + 1 + e):
-            return f"its label's target {t['order']} has a box {_numbers(t['box'])} that is not inside the {W}x{H} image"
+            return (f"its label's target {t['order']} has a box {_numbers(t['box'])} that is not inside the "
+                    f"{W}x{H} image")
         if not (x0 - 1 - e <= u <= x1 + e and y0 - 1 - e <= v <= y1 + e):
             return f"its label's target {t['order']} has a pixel {_numbers(t['pixel'])} outside its box"
         if z <= 0:
-            return f"its label's target {t['order']} has a point {_numbers(t['point'])} that is not in front of the camera"
+            return (f"its label's target {t['order']} has a point {_numbers(t['point'])} that is not in front "
+                    "of the camera")
     return None
 
 

@@ -110,12 +110,11 @@ class Engine:
         pts, vu = backproject_depth(scene.depth, scene.intrinsics)
         on_table = np.zeros(scene.depth.shape, bool)
         on_table[vu[:, 0], vu[:, 1]] = on_plane(pts, up, d)
+        occlusion = occlusion_depth(scene.depth)
         prep = PreparedScene(scene, up, d, depth_units(scene.depth), float(scene.rgb.mean() / 255.0),
                              scene_noise_sigma(scene.rgb), on_table, cv2.cvtColor(scene.rgb, cv2.COLOR_RGB2BGR),
-                             occlusion_depth(scene.depth),
-                             JpegSettings(**scene.meta["jpeg"]) if "jpeg" in scene.meta else None,
-                             solid_depth(scene), None)
-        prep.far_around = far_around(prep.occlusion, scene.intrinsics)
+                             occlusion, JpegSettings(**scene.meta["jpeg"]) if "jpeg" in scene.meta else None,
+                             solid_depth(scene), far_around(occlusion, scene.intrinsics))
         self._scenes[key] = prep
         while len(self._scenes) > self._cache_size:
             self._scenes.popitem(last=False)
@@ -565,8 +564,9 @@ def far_around(occlusion: np.ndarray, K: Intrinsics) -> np.ndarray:
 def solid_depth(scene: Scene) -> np.ndarray:
     """Per pixel, how far behind the surface the camera sees the scene is solid: a candidate
     object as deep as it is wide (its box's shorter side at its median depth, up to
-    OBJECT_SOLID_MAX; the greatest where objects overlap), anything else SOLID_DEPTH. Depth alone cannot say more: a point behind an
-    object by more than its size is behind it, where a hand may be and is hidden."""
+    OBJECT_SOLID_MAX; the greatest where objects overlap), anything else SOLID_DEPTH. Depth alone
+    cannot say more: a point behind an object by more than its size is behind it, where a hand may
+    be and is hidden."""
     solid = np.full(scene.depth.shape, SOLID_DEPTH, np.float32)
     K = scene.intrinsics
     for c in scene.candidates:
