@@ -698,6 +698,7 @@ def generate(n: int, out: str | Path, scenes: str | Path | None = None, workers:
 
 
 def _generate(n, out, scenes, workers, seed, cfg, progress, intrinsics, depth_scale, detect) -> dict:
+    global _STOPPING    # in-process (workers=1), `_work` reads the stop from here
     sources, skipped_scenes = _scene_sources(scenes, cfg, intrinsics, depth_scale, True, detect=detect,
                                              detected=out / DETECTED)
     splits = scene_splits(sources, cfg.shard.val_fraction, cfg.shard.split_group)
@@ -751,7 +752,6 @@ def _generate(n, out, scenes, workers, seed, cfg, progress, intrinsics, depth_sc
     t0 = time.perf_counter()
     bar = progress_bar("samples", progress)
     pool = spool = None
-    global _STOPPING
     if workers > 1:
         ctx = mp.get_context("spawn")
         started = ctx.Value("i", 0)     # workers whose engine is built

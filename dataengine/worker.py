@@ -387,11 +387,8 @@ class Engine:
         too. Farther back a point is hidden by a surface, not in it; and one with a farther surface
         beside it is just past an object's outline, where depth cannot tell behind from inside.
         A fingertip 11 mm into a cup that stood on the pointing ray had passed every other check."""
-        K = prep.scene.intrinsics
-        uv = project(points, K)
-        inside, _ = _in_view_and_hidden(prep, points, uv, 0.0)
-        iu = np.round(uv[inside, 0]).astype(int)
-        iv = np.round(uv[inside, 1]).astype(int)
+        inside, iv, iu = _pixels(prep, project(points, prep.scene.intrinsics))
+        iv, iu = iv[inside], iu[inside]
         z, pz = prep.occlusion[iv, iu], points[inside, 2]
         behind, margin = pz - z, self.cfg.render.occlusion_margin
         enclosed = prep.far_around[iv, iu] < pz - margin
@@ -515,14 +512,21 @@ def _in_view_and_hidden(prep: PreparedScene, points: np.ndarray, uv: np.ndarray,
                         ) -> tuple[np.ndarray, np.ndarray]:
     """Per camera-frame point with pixel uv: whether the pixel is in the image, and whether a scene
     surface lies more than `margin` metres in front of the point there."""
+    inside, iv, iu = _pixels(prep, uv)
+    z = prep.occlusion[iv, iu]
+    return inside, inside & (z > 0) & (z < points[:, 2] - margin)
+
+
+def _pixels(prep: PreparedScene, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Whether each pixel position is in the image, and its nearest pixel's row and column
+    (clipped into the image, so they index a scene array even where it is not)."""
     K = prep.scene.intrinsics
     finite = np.all(np.isfinite(uv), axis=1)
     uv = np.where(finite[:, None], uv, -1.0)
     inside = finite & (uv[:, 0] >= 0) & (uv[:, 0] <= K.width - 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= K.height - 1)
     iu = np.clip(np.round(uv[:, 0]).astype(int), 0, K.width - 1)
     iv = np.clip(np.round(uv[:, 1]).astype(int), 0, K.height - 1)
-    z = prep.occlusion[iv, iu]
-    return inside, inside & (z > 0) & (z < points[:, 2] - margin)
+    return inside, iv, iu
 
 
 # Holes in a sensor's depth up to about this wide (pixels) are filled for the depth test.
