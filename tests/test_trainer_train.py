@@ -386,6 +386,30 @@ def test_ctrl_c_saves_a_checkpoint_that_resume_continues(data, tmp_path, sig, gr
     assert T.resume(run, steps=step + 2, progress=False)["steps"] == step + 2
 
 
+@pytest.mark.parametrize("at, kept", [("forward", "no checkpoint was saved"),
+                                       ("save", r"checkpoint \S+/checkpoints/000004 \(step 4\) is kept; `gestrain stage1 --out")])
+def test_a_second_ctrl_c_says_which_checkpoint_is_kept(at, kept, data, tmp_path, monkeypatch):
+    """A second Ctrl-C stops at once (KeyboardInterrupt where the run is): it said only
+    "interrupted", though the checkpoint the first one asked for may just have been saved."""
+    calls = {"n": 0}
+
+    def interrupt_on(n, real):
+        def wrapped(*args, **kwargs):
+            calls["n"] += 1
+            if calls["n"] == n:
+                raise KeyboardInterrupt
+            return real(*args, **kwargs)
+        return wrapped
+
+    if at == "forward":      # in the first step
+        monkeypatch.setattr(IntentModel, "forward", interrupt_on(1, IntentModel.forward))
+    else:                    # just after the second checkpoint (step 4) is written
+        monkeypatch.setattr(T, "_write_loss_png", interrupt_on(2, T._write_loss_png))
+    step = 0 if at == "forward" else 4
+    with pytest.raises(UserError, match=rf"stopped at once at step {step} of 10: {kept}"):
+        T.train(tiny(data, tmp_path / "run", steps=10, save_every=2), progress=False)
+
+
 def test_a_checkpoint_config_with_a_bad_shape_names_the_file(tmp_path):
     """eval-intent or predict on a damaged config.json said only "d_model must be ..."."""
     from trainer.intent.configuration_intent import MODEL_TYPE, IntentConfig

@@ -379,6 +379,14 @@ def _run(cfg: TrainConfig, resume: bool, progress: bool) -> dict:
                     t_data = time.time()
                 else:
                     epoch, position = epoch + 1, 0
+    except KeyboardInterrupt:
+        # A second Ctrl-C (or signal) stops at once: say which checkpoint a resume starts from,
+        # which may be the one the first asked for, saved just before.
+        last = out / "checkpoints" / "last"
+        kept = (f"checkpoint {last.resolve()} (step {int(last.resolve().name)}) is kept; "
+                f"`gestrain stage1 --out {out} --resume` continues from it" if last.exists()
+                else "no checkpoint was saved")
+        raise UserError(f"stopped at once at step {step} of {cfg.steps}: {kept}") from None
     finally:
         if logf:
             logf.close()
