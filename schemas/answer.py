@@ -55,8 +55,11 @@ def assign(point: tuple[float, float], boxes: np.ndarray, roles: list[str] | Non
     Only candidates of the role the clause's verb names take part (pick: objects, place: places,
     point: all): a cup standing on a plate has a smaller box inside the plate's, and "place" at
     a pixel of the plate must still name the plate.
+
+    Boxes run along pixel edges (x1, y1 exclusive) and a point is in OpenCV's pixel coordinates
+    (a pixel's centre is a whole number), so a box covers x0 - 0.5 <= u <= x1 - 0.5.
     """
-    b = np.asarray(boxes, dtype=np.float64)
+    b = np.asarray(boxes, dtype=np.float64).reshape(-1, 4) - 0.5
     role = VERB_ROLE.get(verb)
     eligible = np.ones(len(b), bool)
     if roles is not None and role is not None and role in roles:

@@ -29,7 +29,9 @@ READABLE_VERSIONS = ("1", "2")
 # 3: the middle and ring fingers' proximal phalanges are 10 % shorter (2026-12-18).
 # 4: a target is jittered about its box's pixel centre, half a pixel up and left of where it was,
 # and no gesture takes the hand or arm into a scene object (2026-12-18).
-SAMPLER = 4
+# 5: a pixel within half a pixel of a box's edge is in the box as the box covers it (pixel edges),
+# for the check that a target's pixel names its own candidate (2026-12-18).
+SAMPLER = 5
 PROFILE = "gesvla"
 
 VIDEO = "/camera/video"

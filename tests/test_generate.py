@@ -416,12 +416,12 @@ def test_a_dataset_begun_by_another_sampler_is_not_resumed(scenes, dataset, tmp_
     out = tmp_path / "old"
     shutil.copytree(dataset[0], out)
     m = json.loads((out / S.MANIFEST).read_text())
-    assert m["sampler"] == S.SAMPLER == 4
+    assert m["sampler"] == S.SAMPLER
     del m["sampler"]                                  # as the manifests of sampler 1 are
     (out / S.MANIFEST).write_text(json.dumps(m))
     before = shard_digests(out)
     with pytest.raises(UserError, match=r"different sampler \(how samples are drawn from their seeds.*\(1 there, "
-                                        r"4 now\); use a new --out"):
+                                        rf"{S.SAMPLER} now\); use a new --out"):
         generate(12, out, scenes=scenes, workers=1, seed=3, config=small_config(), progress=False)
     assert shard_digests(out) == before
     # Asked for no more than it holds, it is read and left as it is (a `make demo` folder of before).

@@ -101,8 +101,9 @@ def test_a_target_pixel_names_its_own_candidate_under_the_evaluation_rule():
     rng = np.random.default_rng(0)
     cfg = TargetConfig()
 
-    def in_cup(p):
-        return cup.box[0] <= p[0] <= cup.box[2] and cup.box[1] <= p[1] <= cup.box[3]
+    def in_cup(p):   # boxes run along pixel edges: pixel u is in [x0, x1) when x0 - 0.5 <= u <= x1 - 0.5
+        x0, y0, x1, y1 = np.asarray(cup.box, float) - 0.5
+        return x0 <= p[0] <= x1 and y0 <= p[1] <= y1
     pointed = [ground_target(scene, plate, rng, cfg, 0, "point")[0] for _ in range(300)]
     placed = [ground_target(scene, plate, rng, cfg, 0, "place")[0] for _ in range(300)]
     assert not any(in_cup(p) for p in pointed)

@@ -236,6 +236,10 @@ def test_a_point_names_the_smallest_box_of_the_verbs_role_or_the_nearest():
     assert assign((50, 50), boxes, roles, "place") == 0        # a place clause names the plate under the cup
     assert assign((10, 10), boxes, roles, "pick") == 1         # no object box contains it: nearest object
     assert assign((160, 5), boxes) == 2
+    # Boxes run along pixel edges: [40, 60) covers pixels 40..59, so u from 39.5 to 59.5.
+    assert assign((59.4, 50), boxes) == 1 and assign((59.6, 50), boxes) == 0
+    assert assign((39.6, 50), boxes) == 1 and assign((39.4, 50), boxes) == 0
+    assert assign((50, 59.4), boxes) == 1 and assign((50, 59.6), boxes) == 0
     assert score([1, 0], [1, 0]) == (True, 1.0)
     assert score([1, 2], [1, 0]) == (False, 0.5)
     assert score([1, 0, 2], [1, 0]) == (False, 1.0)            # an extra target makes the sample wrong
