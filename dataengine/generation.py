@@ -98,6 +98,12 @@ def _scene_sources(scenes, cfg: GenConfig, intrinsics, depth_scale, validate: bo
         if validate:
             try:
                 scene, source = load_annotated(ref)
+                if not scene.candidates and ref.boxes:
+                    # The scene's own candidates file left nothing (all its boxes dropped, each
+                    # with its warning, or none listed): the detector's guesses took its place
+                    # without a word.
+                    raise SceneError(f"{show_path(ref.boxes)}: no usable candidate in it (none listed, or each dropped "
+                                     "for the reason above); fix it, or remove it for --detect auto to find some")
                 if not scene.candidates and detect == "auto":
                     scene.candidates = tabletop(scene)
             except SceneError as e:

@@ -78,9 +78,12 @@ CAMERA_MATRIX_KEYS = ("K", "k", "camera_matrix")
 MILLIMETRE = 0.001  # depth_scale of integer depth that states none
 # Where a tabletop camera's depth lies: the median of a scene's valid depth, metres (the shared
 # captures lie at 0.3-1.1 m, the built-in scenes at 0.6-0.9 m). Outside it the unit is wrong
-# (millimetres read as metres, a depth_scale off by a power of ten) and no hand could reach the
-# table: metric depth there is refused, relative depth is scaled to RELATIVE_DEPTH_MEDIAN.
-TABLE_DEPTH_RANGE = (0.1, 10.0)
+# (millimetres read as metres, a depth_scale off by a power of ten, a RealSense D405's 0.1 mm or
+# L515's 0.25 mm units read as millimetres: 7.6 and 3.0 m for a table 0.76 m away), and a hand
+# within reach of the table would be a few dozen pixels: metric depth there is refused, relative
+# depth is scaled to RELATIVE_DEPTH_MEDIAN. (Up to 10 m, a D405's depth read as millimetres made
+# samples with a hand a few pixels big, which `inspect --check` passed.)
+TABLE_DEPTH_RANGE = (0.1, 3.0)
 RELATIVE_DEPTH_MEDIAN = 0.8
 BOXES_FILE = "boxes.json"
 
@@ -147,6 +150,7 @@ class _Discovery:
         self.warnings: list[str] = []
         self._nearest: dict[Path, Path | None] = {}
         self._cameras: dict[Path, tuple[dict, float | None, bool] | SceneError] = {}
+        self._lonely: dict[Path, str] = {}   # colour / depth folders that paired with none
 
     def walk(self) -> None:
         # Linked folders are entered (a set assembled from links was skipped without a word), each
@@ -178,14 +182,18 @@ class _Discovery:
             # as this folder's), though the walk does not enter it.
             paired = self._split(folder, visible)
             dirs[:] = [d for d in kept if d not in paired]
+        self._warn_lonely()
 
     def _single_view(self, folder: Path, files: list[str], layout: str,
                      color_stems: tuple[str, ...], depth_stems: tuple[str, ...]) -> list[str]:
         """generic / episode: the folder is one scene. Returns the files it did not take."""
         colors = [f for f in files if _stem(f).lower() in color_stems and _ext(f) in COLOR_EXTS]
         depths = [f for f in files if _stem(f).lower() in depth_stems and _ext(f) in DEPTH_EXTS]
+        # color.tif, depth.jpg: named as a side but of a format not read for it
+        unread = [f for f in files if (_stem(f).lower() in color_stems and _ext(f) not in COLOR_EXTS)
+                  or (_stem(f).lower() in depth_stems and _ext(f) not in DEPTH_EXTS)]
         if colors or depths:
-            if self._one_each(folder, colors, depths):
+            if self._one_each(folder, colors, depths, unread):
                 extra = {"meta": str(folder / "meta.json")} if (folder / "meta.json").is_file() else {}
                 self._add(layout, self._scene_id(folder), folder / colors[0], folder / depths[0],
                           _sidecar(folder, "", BOXES_FILE), extra)
@@ -214,7 +222,8 @@ class _Discovery:
 
         Folders pair like file names (image_color with image_depth); failing that, the one colour
         folder left pairs with the one depth folder left (image_color with disparity). Returns
-        the folders it paired, which the walk then leaves out.
+        the folders it paired, which the walk then leaves out; those left are noted, and warned
+        about at the end of the walk when no scene came from them.
         """
         kinds = {d: _name_kind(d) for d in dirs}
         colors = [d for d in dirs if kinds[d] and kinds[d][0] == "color"]
@@ -228,6 +237,10 @@ class _Discovery:
         left_depths = [d for d in depths if d not in {p[1] for p in pairs}]
         if len(left_colors) == 1 and len(left_depths) == 1:
             pairs.append((left_colors[0], left_depths[0]))
+        paired = {name for pair in pairs for name in pair}
+        for d in colors + depths:
+            if d not in paired:
+                self._lonely[folder / d] = kinds[d][0]
         for c, d in pairs:
             color_dir, depth_dir = folder / c, folder / d
             color_files = _by_stem(color_dir, COLOR_EXTS)
@@ -239,16 +252,34 @@ class _Discovery:
                     # The colour file's path, not the stem alone: pairs side by side share stems.
                     self._add("split", self._scene_id(color_dir, stem), folder / color_names[0],
                               folder / depth_names[0], _sidecar(color_dir, stem, BOXES_FILE), {})
-        return {name for pair in pairs for name in pair}
+        return paired
 
-    def _one_each(self, folder: Path, colors: list[str], depths: list[str]) -> bool:
-        """True for exactly one colour and one depth file; otherwise warns why the scene is skipped."""
+    def _warn_lonely(self) -> None:
+        """A colour (or depth) folder that paired with no folder beside it and held no scene of
+        its own: its files were passed over without a word."""
+        for folder, kind in self._lonely.items():
+            if any(Path(r.color).is_relative_to(folder) for r in self.refs.values()):
+                continue
+            if any(show_path(folder) in w for w in self.warnings):
+                continue
+            this, other = ("colour", "depth") if kind == "color" else ("depth", "colour")
+            self.warnings.append(f"{show_path(folder)}: a {this} folder with no {other} folder beside it "
+                                 "to pair with (split layout: e.g. rgb/ beside depth/); skipped")
+
+    def _one_each(self, folder: Path, colors: list[str], depths: list[str], unread: list[str] = ()) -> bool:
+        """True for exactly one colour and one depth file; otherwise warns why the scene is skipped
+        (naming `unread`, files named as the missing side in a format not read for it)."""
         if len(colors) == 1 and len(depths) == 1:
             return True
+        def besides(side: str, exts: tuple[str, ...]) -> str:
+            return (f" ({', '.join(unread)}: not a {side} format read here, which are {', '.join(exts)})"
+                    if unread else "")
         if not depths:
-            self.warnings.append(f"{show_path(folder / colors[0])}: no depth file to pair with; skipped")
+            self.warnings.append(f"{show_path(folder / colors[0])}: no depth file to pair with"
+                                 f"{besides('depth', DEPTH_EXTS)}; skipped")
         elif not colors:
-            self.warnings.append(f"{show_path(folder / depths[0])}: no colour file to pair with; skipped")
+            self.warnings.append(f"{show_path(folder / depths[0])}: no colour file to pair with"
+                                 f"{besides('colour', COLOR_EXTS)}; skipped")
         else:
             self.warnings.append(f"{show_path(folder)}: several files for one scene "
                                  f"({', '.join(colors + depths)}); keep one of each; skipped")
@@ -346,8 +377,14 @@ def _read_camera_file(path: Path) -> tuple[dict, float | None, bool]:
     intrinsics = {}
     matrix = next((doc[k] for k in CAMERA_MATRIX_KEYS if k in doc), None)
     if matrix is not None:
-        m = np.asarray(matrix["data"] if isinstance(matrix, dict) else matrix, float).reshape(3, 3)
+        try:
+            m = np.asarray(matrix["data"] if isinstance(matrix, dict) else matrix, float).reshape(3, 3)
+        except OverflowError:
+            raise SceneError(f"{show_path(path)}: an intrinsic is too large to be a number of pixels") from None
+        _check_camera_matrix(m, path)
         intrinsics = {"fx": m[0, 0], "fy": m[1, 1], "cx": m[0, 2], "cy": m[1, 2]}
+        if m[0, 1] != 0:
+            intrinsics["skew"] = m[0, 1]
     for key, names in INTRINSICS_ALIASES.items():
         name = next((n for n in names if n in doc), None)
         if name is not None:
@@ -357,6 +394,36 @@ def _read_camera_file(path: Path) -> tuple[dict, float | None, bool]:
     except OverflowError:   # a 400-digit integer, which float() cannot hold
         raise SceneError(f"{show_path(path)}: an intrinsic is too large to be a number of pixels") from None
     return intrinsics, doc.get("depth_scale"), doc.get("depth_metric", True)
+
+
+def _check_camera_matrix(m: np.ndarray, path: Path) -> None:
+    """A pinhole camera matrix [[fx, s, cx], [0, fy, cy], [0, 0, 1]]. MATLAB's IntrinsicMatrix is
+    its transpose, which read row by row gave cx = cy = 0 and every 3D point 20-40 cm off."""
+    if not np.isfinite(m).all():
+        return   # the focal lengths' own check names the value
+    shown = "[" + ", ".join("[" + ", ".join(f"{x:g}" for x in row) + "]" for row in m) + "]"
+    if m[2, 0] == 0 and m[2, 1] == 0 and m[2, 2] == 1 and m[1, 0] == 0:
+        return
+    if m[0, 2] == 0 and m[1, 2] == 0 and m[2, 2] == 1 and m[0, 1] == 0:
+        hint = ("it is transposed (as MATLAB's IntrinsicMatrix is): the principal point belongs in the "
+                "last column, [[fx, 0, cx], [0, fy, cy], [0, 0, 1]]")
+    else:
+        hint = "a pinhole camera matrix is [[fx, s, cx], [0, fy, cy], [0, 0, 1]]"
+    raise SceneError(f"{show_path(path)}: camera matrix {shown} is not a pinhole camera's: {hint}")
+
+
+# A camera matrix's skew moves a pixel by s (v - cy) / fy, which the pinhole model here leaves out;
+# up to this many pixels anywhere in the image it is ignored.
+MAX_IGNORED_SKEW_PX = 0.5
+
+
+def _check_skew(d: dict, K: Intrinsics, where: str) -> None:
+    s = float(d.get("skew", 0.0))
+    worst = abs(s) * max(K.cy, K.height - 1 - K.cy) / K.fy
+    if worst > MAX_IGNORED_SKEW_PX:
+        raise SceneError(f"{where}: the camera matrix has skew {s:g}, which moves pixels by up to "
+                         f"{worst:.2g} px; only cameras with no skew are supported (under "
+                         f"{MAX_IGNORED_SKEW_PX:g} px is ignored)")
 
 
 def _name_kind(stem: str) -> tuple[str, str, str] | None:
@@ -370,6 +437,9 @@ def _name_kind(stem: str) -> tuple[str, str, str] | None:
     hits = [(i, kind) for i in range(0, len(parts), 2)
             for kind, tokens in (("color", COLOR_TOKENS), ("depth", DEPTH_TOKENS))
             if parts[i].lower() in tokens]
+    # "X_to_Y" is X registered to Y: realsense-ros's aligned_depth_to_color is a depth folder.
+    if len(hits) == 2 and hits[0][1] != hits[1][1] and "to" in (p.lower() for p in parts[hits[0][0] + 1:hits[1][0]]):
+        hits = hits[:1]
     if len(hits) != 1:
         return None
     i, kind = hits[0]
@@ -414,6 +484,7 @@ def load_scene(ref: SceneRef) -> Scene:
     intrinsics = _make_intrinsics(ref.intrinsics, width, height, where)
     _check_principal_point(intrinsics, where)
     _check_field_of_view(intrinsics, where)
+    _check_skew(ref.intrinsics, intrinsics, where)
     candidates = []
     if ref.boxes:
         candidates = fit_candidates(read_candidates(ref.boxes), width, height, Path(ref.boxes))
@@ -445,12 +516,14 @@ def _check_table_plane(meta: dict, depth: np.ndarray, K: Intrinsics, where: str)
         n = np.asarray(plane["normal"], dtype=float)
         d = float(plane["offset"])
         ok = n.shape == (3,) and np.isfinite(n).all() and math.isfinite(d) and abs(np.linalg.norm(n) - 1) < 1e-3
-    except (TypeError, KeyError, ValueError):
+    except (TypeError, KeyError, ValueError, OverflowError):
         ok = False
     if ok:
         pts, _ = backproject_depth(depth, K, stride=max(1, min(depth.shape) // 120))
         share = float(np.mean(on_plane(pts, n, d))) if len(pts) else 0.0
         if share >= 0.1:
+            if d < 0:   # the same plane, its normal away from the camera: the engine's "up" is toward it
+                meta["table_plane"] = {**plane, "normal": (-n).tolist(), "offset": -d}
             return
         why = f"only {share:.0%} of the depth lies on it"
     else:
@@ -536,19 +609,25 @@ def _unit_hint(median: float, is_float: bool, depth_scale: float | None) -> str:
     """What a wrong unit's message suggests: the power of ten (1e-3..1e3) that puts the median
     nearest RELATIVE_DEPTH_MEDIAN inside TABLE_DEPTH_RANGE, as the depth_scale (or unit) to give."""
     lo, hi = TABLE_DEPTH_RANGE
-    fits = [10.0 ** p for p in range(-3, 4) if p and lo <= median * 10.0 ** p <= hi]
+    # Integer depth also in a quarter of the unit: RealSense L515's 0.25 mm read as millimetres.
+    factors = [10.0 ** p for p in range(-3, 4) if p] + ([] if is_float else [0.25])
+    fits = sorted((f for f in factors if lo <= median * f <= hi),
+                  key=lambda f: abs(np.log(median * f / RELATIVE_DEPTH_MEDIAN)))
     if not fits:
         return ""
-    f = min(fits, key=lambda f: abs(np.log(median * f / RELATIVE_DEPTH_MEDIAN)))
+    f = fits[0]
     at = f"{median * f:.2g} m"
     if is_float:
         names = {1e-3: "millimetres", 1e-2: "centimetres"}
         return f" (in {names[f]}? saved as metres it would be {at})" if f in names else f" (x{f:g} would be {at})"
-    return f" (depth_scale {(depth_scale or MILLIMETRE) * f:g} would put it at {at})"
+    scale = depth_scale or MILLIMETRE
+    more = "".join(f"; {scale * g:.3g} at {median * g:.2g} m" for g in fits[1:2])
+    return f" (depth_scale {scale * f:.3g} would put it at {at}{more})"
 
 
 def _read_exr_depth(path: Path) -> np.ndarray:
-    """Z (or Y) of an OpenEXR file, else R, else its first channel, via the OpenEXR library.
+    """Z of an OpenEXR file, else the one channel of a layered file's depth layer (its Z, or a
+    layer or channel named depth), else Y, else R, else its first channel, via the OpenEXR library.
 
     OpenCV's pip wheels ship without an EXR codec, so the Academy's own bindings read it.
     """
@@ -562,7 +641,20 @@ def _read_exr_depth(path: Path) -> np.ndarray:
     except Exception as e:  # the bindings raise plain RuntimeError/Exception for bad files
         why = str(e).splitlines()[0] if str(e) else type(e).__name__
         raise SceneError(f"{show_path(path)}: cannot read as OpenEXR: damaged, cut short or not EXR ({why})") from None
-    for name in ("Z", "Y", "R"):
+    if "Z" in channels:
+        return channels["Z"]
+    # Layered files (Blender's ViewLayer.Combined.RGBA beside ViewLayer.Depth.Z): the depth
+    # layer's channel; the first by name was the colour layer's, read as metres.
+    deep = [n for n in channels if n.rsplit(".", 1)[-1] == "Z" or "depth" in n.lower()]
+    if len(deep) == 1:
+        pixels = channels[deep[0]]
+        return pixels[..., 0] if pixels.ndim == 3 else pixels
+    layered = any("." in n for n in channels)
+    if len(deep) > 1 or layered:
+        which = "several" if deep else "no"
+        raise SceneError(f"{show_path(path)}: {which} depth channels among the EXR's layers "
+                         f"({', '.join(sorted(channels))}); expected one Z channel or one layer named depth")
+    for name in ("Y", "R"):
         if name in channels:
             return channels[name]
     if "RGB" in channels or "RGBA" in channels:  # the bindings group R, G, B into one channel
@@ -695,8 +787,16 @@ def read_candidates(path) -> list[Candidate]:
     items = doc if isinstance(doc, list) else doc["candidates"]
     candidates = []
     for i, item in enumerate(items):
-        if not all(math.isfinite(b) for b in item["box"]):
+        try:
+            finite = all(math.isfinite(b) for b in item["box"])
+        except OverflowError:   # a 400-digit integer, which float() cannot hold
+            finite = False
+        if not finite:
             raise SceneError(f"{show_path(path)}: candidate {i} box {item['box']} is not finite")
+        # The schema's range does not refuse NaN (json reads and writes it), which every sample's
+        # label then carried as a bare NaN, not JSON.
+        if "score" in item and not math.isfinite(item["score"]):
+            raise SceneError(f"{show_path(path)}: candidate {i} score {item['score']} is not a number in [0, 1]")
         check_label(item["label"], f"{show_path(path)}: candidate {i}")
         mask = None
         if "mask" in item:

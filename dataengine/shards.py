@@ -322,7 +322,9 @@ class ShardWriter:
         end = frame_ns(label["num_frames"] - 1)
         label["start_ns"], label["end_ns"] = start, end
         K = Intrinsics.from_dict(label["intrinsics"])
-        self._add(S.LABEL, start, json.dumps(label, separators=(",", ":")).encode())
+        # Strict JSON (a NaN would be a bare token that Foxglove's and most parsers refuse): a
+        # value that is not a number is a bug upstream, and raises here rather than be written.
+        self._add(S.LABEL, start, json.dumps(label, separators=(",", ":"), allow_nan=False).encode())
         cal = CameraCalibration(frame_id=S.FRAME_ID, width=K.width, height=K.height, distortion_model="plumb_bob",
                                 D=[0.0] * 5, K=K.K.reshape(-1).tolist(), R=np.eye(3).reshape(-1).tolist(),
                                 P=np.hstack([K.K, np.zeros((3, 1))]).reshape(-1).tolist())

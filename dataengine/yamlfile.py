@@ -65,8 +65,11 @@ def _yaml_directive(text: str) -> str:
 
 
 def _yaml(text: str, loader: type):
+    """One YAML document. Empty ones around it are let be: `rostopic echo` (and `ros2 topic echo`)
+    end a message with `---`, so a CameraInfo saved from them was refused as "not valid YAML (but
+    found another document)"."""
     try:
-        return yaml.load(_yaml_directive(text), loader)
+        docs = [d for d in yaml.load_all(_yaml_directive(text), loader) if d is not None]
     except yaml.MarkedYAMLError as e:
         mark = e.problem_mark or e.context_mark
         where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
@@ -75,3 +78,6 @@ def _yaml(text: str, loader: type):
         raise BadDocument(f"not valid YAML ({' '.join(str(e).split()) or type(e).__name__})") from None
     except RecursionError:
         raise BadDocument("nested too deeply to read") from None
+    if len(docs) > 1:
+        raise BadDocument(f"holds {len(docs)} YAML documents (separated by `---`); keep one")
+    return docs[0] if docs else None

@@ -86,6 +86,9 @@ def _only_bad_scene(tmp_path, spoil, *extra) -> tuple:
      "color.png: cannot read", ()),
     ("no objects, detection off", lambda f: (f / "boxes.json").unlink(), "no candidate objects",
      ("--detect", "off")),
+    # The user's own candidates file left none: the tabletop detector's guesses replaced it silently.
+    ("no box of boxes.json left", lambda f: (f / "boxes.json").write_text("[]"),
+     "boxes.json: no usable candidate in it", ()),
     ("a flat table, nothing on it", lambda f: ((f / "boxes.json").unlink(), cv2.imwrite(
         str(f / "depth.png"), (table_scene(320, 180, objects=[]).depth * 1000).astype(np.uint16))),
      "nothing stands above the table plane", ()),

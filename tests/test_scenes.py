@@ -9,6 +9,7 @@ import json
 import os
 import logging
 import pickle
+import re
 from pathlib import Path
 
 import cv2
@@ -223,6 +224,29 @@ def test_split_folders_pair_by_token_position_when_several(tmp_path):
     assert [Path(r.depth).parent.name for r in refs] == ["depth_left", "depth_right"]
 
 
+def test_a_realsense_aligned_depth_folder_pairs_and_a_lone_colour_folder_is_warned_about(tmp_path):
+    """realsense-ros's color/ + aligned_depth_to_color/: the depth folder's name has both tokens, so
+    neither paired, and beside other scenes the capture was passed over without a word."""
+    write_image(tmp_path / "cap" / "color" / "000001.png", rgb_image())
+    write_image(tmp_path / "cap" / "aligned_depth_to_color" / "000001.png", depth_mm())
+    write_image(tmp_path / "lone" / "rgb" / "000001.png", rgb_image())
+    refs, warnings = discover(tmp_path, intrinsics=K)
+    assert [(r.scene_id.split("/", 1)[1], Path(r.depth).parent.name) for r in refs] == [
+        ("cap/color/000001", "aligned_depth_to_color")]
+    (line,) = warnings
+    assert line.endswith("lone/rgb: a colour folder with no depth folder beside it to pair with (split "
+                         "layout: e.g. rgb/ beside depth/); skipped"), line
+
+
+def test_a_side_in_a_format_not_read_for_it_is_named(tmp_path):
+    """color.tif beside depth.png said only "no colour file to pair with"."""
+    generic_scene(tmp_path)
+    (tmp_path / "color.png").rename(tmp_path / "color.tif")
+    refs, (line,) = discover(tmp_path)
+    assert not refs and line.endswith("depth.png: no colour file to pair with (color.tif: not a colour format "
+                                      "read here, which are .png, .jpg, .jpeg); skipped"), line
+
+
 def test_unpaired_files_are_warned_about_and_skipped(tmp_path):
     write_json(tmp_path / "intrinsics.json", K)
     write_image(tmp_path / "a-color.png", rgb_image())
@@ -329,12 +353,16 @@ def test_depth_scale_from_the_file_and_the_argument(tmp_path):
     (np.full((H, W), 78.0, np.float32), "depth.npy", None, "(in centimetres? saved as metres it would be 0.78 m)"),
     (depth_mm(), "depth.png", 0.0001, "(depth_scale 0.001 would put it at 0.8 m)"),
     (depth_mm(), "depth.png", 1.0, "(depth_scale 0.001 would put it at 0.8 m)"),
+    # RealSense units saved as 16-bit PNG with no depth_scale, read as millimetres: D405's 0.1 mm
+    # gave a median of 8 m and samples with a hand a few pixels big; L515's 0.25 mm gives 3.2 m.
+    (depth_mm() * 10, "depth.png", None, "(depth_scale 0.0001 would put it at 0.8 m; 0.00025 at 2 m)"),
+    (depth_mm() * 4, "depth.png", None, "(depth_scale 0.00025 would put it at 0.8 m; 0.0001 at 0.32 m)"),
 ])
 def test_metric_depth_no_camera_over_a_table_could_see_names_the_unit_it_likely_is(tmp_path, depth, name, scale, hint):
     generic_scene(tmp_path, depth=depth, depth_name=name,
                   intrinsics=K if scale is None else {**K, "depth_scale": scale})
     (ref,), _ = discover(tmp_path)
-    with pytest.raises(SceneError, match="a tabletop camera is 0.1-10 m from the table") as e:
+    with pytest.raises(SceneError, match="a tabletop camera is 0.1-3 m from the table") as e:
         load_scene(ref)
     assert names(e, name) and str(e.value).endswith(hint), e.value
 
@@ -390,7 +418,15 @@ def test_a_table_plane_that_does_not_fit_the_depth_is_dropped_with_a_warning(tmp
     assert "table_plane" not in loaded.meta
     assert any(r.getMessage().startswith(str(Path("s") / "meta.json") + ": table_plane ignored (only 0% of")
                for r in caplog.records), caplog.text
-    for bad in ({"normal": [0, 0, 2], "offset": 0.5}, {"normal": [0, 1], "offset": 0.5}, {"offset": 0.5}, [1, 2]):
+    # The same plane with its normal away from the camera (another convention) is turned toward it:
+    # as written, every sample of the scene failed ("cannot host the gestures").
+    plane = scene.meta["table_plane"]
+    write_json(tmp_path / "s" / "meta.json", {"table_plane": {"normal": [-x for x in plane["normal"]],
+                                                              "offset": -plane["offset"]}})
+    turned = only_scene(tmp_path).meta["table_plane"]
+    assert np.allclose(turned["normal"], plane["normal"]) and turned["offset"] == pytest.approx(plane["offset"])
+    for bad in ({"normal": [0, 0, 2], "offset": 0.5}, {"normal": [0, 1], "offset": 0.5}, {"offset": 0.5}, [1, 2],
+                {"normal": [0, 0, 1], "offset": 10 ** 400}):
         caplog.clear()
         new_run()
         write_json(tmp_path / "s" / "meta.json", {"table_plane": bad})
@@ -443,6 +479,23 @@ def test_exr_depth_is_red_or_first_channel_in_metres(tmp_path, compression, dtyp
     assert np.array_equal(scene.depth, expected)
 
 
+def test_a_layered_exr_gives_its_depth_layer_not_its_colour(tmp_path):
+    """Blender writes ViewLayer.Combined.{R,G,B,A} beside ViewLayer.Depth.Z: the first channel by
+    name was the colour layer's red, read as metres."""
+    depth = np.linspace(0.5, 0.9, H * W).reshape(H, W)
+    colour = np.full((H, W), 0.45)
+    generic_scene(tmp_path, intrinsics=K)
+    (tmp_path / "depth.png").unlink()
+    layers = {f"ViewLayer.Combined.{c}": colour for c in "RGBA"}
+    write_exr(tmp_path / "depth.exr", {**layers, "ViewLayer.Depth.Z": depth}, "ZIP", np.float32)
+    assert np.allclose(only_scene(tmp_path).depth, depth.astype(np.float32))
+    write_exr(tmp_path / "depth.exr", layers, "ZIP", np.float32)     # no depth layer: refused, not guessed
+    (ref,), _ = discover(tmp_path)
+    with pytest.raises(SceneError, match=r"no depth channels among the EXR's layers \(ViewLayer.Combined") as e:
+        load_scene(ref)
+    assert names(e, "depth.exr")
+
+
 def test_corrupt_exr_is_a_scene_error_naming_the_file(tmp_path):
     generic_scene(tmp_path, depth_name="depth.png")
     (tmp_path / "depth.png").unlink()
@@ -488,6 +541,12 @@ def test_a_cut_short_exr_is_one_error_and_no_lines_of_the_library_s_own(tmp_path
     ("intrinsics.json", json.dumps({"K": [100, 0, 3.5, 0, 101, 2.5, 0, 0, 1]})),
     ("intrinsics.yaml", "image_width: 8\nimage_height: 6\ncamera_matrix:\n  rows: 3\n  cols: 3\n"
                         "  data: [100, 0, 3.5, 0, 101, 2.5, 0, 0, 1]\n"),
+    # a CameraInfo as `rostopic echo -n 1` prints it, ending with the message separator (refused)
+    ("camera_intrinsics.yaml", "header:\n  seq: 1\n  frame_id: camera\nheight: 6\nwidth: 8\n"
+                               "distortion_model: plumb_bob\nD: [0.0, 0.0, 0.0, 0.0, 0.0]\n"
+                               "K: [100.0, 0.0, 3.5, 0.0, 101.0, 2.5, 0.0, 0.0, 1.0]\n---\n"),
+    # a skew under half a pixel anywhere in the image is let be
+    ("intrinsics.json", json.dumps({"K": [[100, 0.02, 3.5], [0, 101, 2.5], [0, 0, 1]]})),
     # OpenCV 3's cv2.FileStorage: its own directive spelling and a tagged matrix
     ("intrinsics.yml", "%YAML:1.0\n---\nimage_width: 8\nimage_height: 6\ncamera_matrix: !!opencv-matrix\n"
                        "   rows: 3\n   cols: 3\n   dt: d\n   data: [ 100., 0., 3.5, 0., 101., 2.5, 0., 0., 1. ]\n"),
@@ -499,6 +558,26 @@ def test_intrinsics_dialects_give_the_same_camera(tmp_path, name, text):
     generic_scene(tmp_path, intrinsics=None)
     (tmp_path / name).write_text(text)
     assert only_scene(tmp_path).intrinsics == EXPECTED_K
+
+
+@pytest.mark.parametrize("matrix, expect", [
+    # MATLAB's IntrinsicMatrix is K transposed: read row by row it gave cx = cy = 0, every 3D point
+    # 20-40 cm off, and shards that `inspect --check` passed.
+    ([[100, 0, 0], [0, 101, 0], [3.5, 2.5, 1]], r"is not a pinhole camera's: it is transposed \(as MATLAB"),
+    ([[100, 0, 3.5], [0, 101, 2.5], [0, 0, 2]], r"is not a pinhole camera's: a pinhole camera matrix is"),
+    ([[100, 50, 3.5], [0, 101, 2.5], [0, 0, 1]], r"skew 50, which moves pixels by up to 1.2 px"),
+])
+def test_a_camera_matrix_that_is_not_a_pinhole_camera_s_is_refused(tmp_path, matrix, expect):
+    generic_scene(tmp_path, intrinsics=None)
+    write_json(tmp_path / "intrinsics.json", {"K": matrix})
+    refs, warnings = discover(tmp_path)
+    if refs:     # the skew is known only once the image's size is
+        with pytest.raises(SceneError, match=expect) as e:
+            load_scene(refs[0])
+        assert names(e, "intrinsics.json")
+    else:
+        (line,) = warnings
+        assert line.startswith("intrinsics.json: camera matrix ") and re.search(expect, line), line
 
 
 def test_a_calibration_written_by_opencv_file_storage_is_read(tmp_path):
@@ -602,6 +681,21 @@ def test_boxes_file_failing_the_schema_names_file_and_json_path(tmp_path, doc, w
     with pytest.raises(SceneError) as e:
         read_candidates(path)
     assert str(e.value).startswith(f"boxes.json: {where}: ")
+
+
+@pytest.mark.parametrize("item, expect", [
+    # json writes and reads NaN, the schema's range lets it by, and every label then held a bare
+    # NaN, which is not JSON (Foxglove's parser refuses it), in shards that `inspect --check` passed
+    ({"label": "cup", "box": [0, 0, 4, 4], "score": float("nan")}, r"candidate 0 score nan is not a number in \[0, 1\]"),
+    # a number too large for a float stopped the whole run with a traceback
+    ({"label": "cup", "box": [10 ** 400, 0, 4, 4]}, "candidate 0 box .* is not finite"),
+])
+def test_a_candidate_number_that_is_not_one_names_the_file(tmp_path, item, expect):
+    path = tmp_path / "boxes.json"
+    path.write_text(json.dumps([item]))
+    with pytest.raises(SceneError, match=expect) as e:
+        read_candidates(path)
+    assert names(e, "boxes.json")
 
 
 def test_schema_roles_are_the_scene_roles():
