@@ -58,11 +58,17 @@ class PreparedScene:
     jpeg: JpegSettings | None  # the scene image's own JPEG compression, if it is a JPEG
     solid: np.ndarray         # H×W float32: how deep the scene is solid behind its surface (`solid_depth`)
     far_around: np.ndarray    # H×W float32: the farthest surface within ENCLOSED_M around (`far_around`)
+    grey: bool = False        # a greyscale image (every pixel R = G = B): the hand is composited in grey too
 
 
 def sample_seed(dataset_seed: int, index: int) -> int:
     """A sample's own seed: independent streams per index (NumPy SeedSequence spawning)."""
     return int(np.random.SeedSequence([dataset_seed, index]).generate_state(1, np.uint32)[0])
+
+
+def is_grey(rgb: np.ndarray) -> bool:
+    """Whether an RGB image is greyscale: R = G = B at every pixel (a grey PNG or JPEG, expanded)."""
+    return bool(np.array_equal(rgb[..., 0], rgb[..., 1]) and np.array_equal(rgb[..., 1], rgb[..., 2]))
 
 
 def depth_units(depth: np.ndarray) -> np.ndarray:
@@ -114,7 +120,7 @@ class Engine:
         prep = PreparedScene(scene, up, d, depth_units(scene.depth), float(scene.rgb.mean() / 255.0),
                              scene_noise_sigma(scene.rgb), on_table, cv2.cvtColor(scene.rgb, cv2.COLOR_RGB2BGR),
                              occlusion, JpegSettings(**scene.meta["jpeg"]) if "jpeg" in scene.meta else None,
-                             solid_depth(scene), far_around(occlusion, scene.intrinsics))
+                             solid_depth(scene), far_around(occlusion, scene.intrinsics), is_grey(scene.rgb))
         self._scenes[key] = prep
         while len(self._scenes) > self._cache_size:
             self._scenes.popitem(last=False)
@@ -481,6 +487,9 @@ class Engine:
                         inner[:], _ = composite(inner, *hand)
                     if look.jpeg is not None:
                         window = match_compression(window, bg[ys, xs], look.jpeg)
+                    if prep.grey:   # not a skin-toned hand (nor colour noise) on a greyscale picture;
+                        # after the JPEG's blocks, whose luma is coded apart from its chroma
+                        window = cv2.cvtColor(cv2.cvtColor(window, cv2.COLOR_RGB2GRAY), cv2.COLOR_GRAY2RGB)
                     if with_video:
                         frame.paste(window_region.x0, window_region.y0, window)
                     last_window = (window_region, window)

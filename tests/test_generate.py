@@ -1096,6 +1096,32 @@ def test_the_hand_in_a_jpeg_scene_is_compressed_as_the_scene_was(scenes, tmp_pat
     assert matched > 1.3 * clean and abs(matched - camera) < 0.15 * camera, (matched, clean, camera)
 
 
+def test_the_hand_on_a_greyscale_scene_is_grey(scenes, tmp_path):
+    """A grey image got a skin-toned hand (and colour noise): a cue no real picture has."""
+    import shutil
+
+    import cv2
+    from dataengine.generation import load_source
+    from dataengine.scenes import discover
+    from dataengine.worker import Engine, sample_seed
+    folder = tmp_path / "grey" / "s0"
+    shutil.copytree(scenes / "scene0", folder)
+    cv2.imwrite(str(folder / "color.png"), cv2.imread(str(folder / "color.png"), cv2.IMREAD_GRAYSCALE))
+    refs, _ = discover(folder.parent)
+    engine = Engine(load_config(None))
+    try:
+        sample = engine.make_sample(load_source(refs[0]), 0, sample_seed(0, 0))
+    finally:
+        engine.close()
+    from dataengine.video import decode_h264
+    frames = decode_h264([p for _, p in sample.video])
+    moving = [frames[k] for k in range(len(frames)) if k == 0 or not np.array_equal(frames[k], frames[k - 1])]
+    assert len(moving) > 5
+    for img in moving + sample.keyframe_images():
+        spread = img.astype(int).max(axis=2) - img.astype(int).min(axis=2)
+        assert spread.max() <= 3, spread.max()    # grey, but for the codecs' chroma rounding
+
+
 def test_builtin_sim_scenes_generate(tmp_path):
     report = generate(2, tmp_path / "sim", workers=1, seed=0, config=load_config(None, sim_scenes=2), progress=False)
     assert report["samples"] == 2
