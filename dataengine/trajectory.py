@@ -88,7 +88,11 @@ class GesturePlan:
 
 
 def _frames(duration: float, fps: int, limits: tuple[float, float]) -> int:
-    return max(2, int(round(np.clip(duration, *limits) * fps)))
+    """Whole frames nearest duration * fps (a pause's frames, a movement's frame intervals) that
+    keep it within the limits: 0.35 s at 30 fps is 11 frames, not round(10.5) = 10 (0.333 s)."""
+    lo = int(np.ceil(limits[0] * fps - 1e-9))
+    hi = max(lo, int(np.floor(limits[1] * fps + 1e-9)))
+    return max(2, min(max(int(round(duration * fps)), lo), hi))
 
 
 def plan_gesture(targets: np.ndarray, origin: np.ndarray, n_up: np.ndarray, rng: np.random.Generator,
@@ -121,7 +125,9 @@ def plan_gesture(targets: np.ndarray, origin: np.ndarray, n_up: np.ndarray, rng:
 
     speed = rng.uniform(*cfg.approach_speed)
     n = _frames(length / speed, cfg.fps, cfg.duration_limits)
-    for p in approach_trajectory(targets[0], dirs[0], taus[0], length, n):
+    # n intervals, so n + 1 frames: the first shows the hand where it starts (it was n frames,
+    # so an approach drawn to last 0.35 s lasted 0.30).
+    for p in approach_trajectory(targets[0], dirs[0], taus[0], length, n + 1):
         tips.append(p)
         ds.append(dirs[0])
         rs.append(rolls[0])

@@ -53,7 +53,7 @@ def test_plan_pauses_at_each_target_with_the_ray_through_it():
     assert len(plan.pauses) == 3
     for (a, b), target, tau in zip(plan.pauses, targets, plan.taus):
         lo, hi = cfg.pause
-        assert round(lo * cfg.fps) <= b - a <= round(hi * cfg.fps)
+        assert lo * cfg.fps <= b - a <= hi * cfg.fps
         assert np.all(plan.tips[a:b] == plan.tips[a]) and not plan.moving[a + 1:b].any()
         to_target = target - plan.tips[a]
         assert np.linalg.norm(to_target) == pytest.approx(tau)
@@ -63,6 +63,20 @@ def test_plan_pauses_at_each_target_with_the_ray_through_it():
         assert np.allclose(plan.directions[a], sight)
     assert plan.pauses[0][0] > 0 and plan.moving[1:plan.pauses[0][0]].all()
     assert plan.keyframes == [(a + b - 1) // 2 for a, b in plan.pauses]
+
+
+def test_movements_and_pauses_last_within_their_limits_in_whole_frames():
+    """round(0.35 s x 30) = 10 frames, 0.333 s, and an approach of n frames lasted n - 1 intervals:
+    movements drawn at the 0.35 s limit lasted 0.30 s."""
+    cfg = MotionConfig(approach_speed=(9.0, 9.9), transfer_speed=(9.0, 9.9), pause=(0.35, 0.36))
+    targets = np.array([[0.0, 0.1, 0.8], [0.05, 0.1, 0.8]])
+    for seed in range(20):
+        plan = plan_gesture(targets, np.array([0.1, -0.4, 0.5]), np.array([0.0, -1.0, 0.0]),
+                            np.random.default_rng(seed), cfg)
+        (a0, b0), (a1, b1) = plan.pauses
+        lo = cfg.duration_limits[0] * cfg.fps
+        assert a0 >= lo and a1 - (b0 - 1) >= lo            # frame intervals of the approach, the transfer
+        assert b0 - a0 >= 0.35 * cfg.fps and b1 - a1 >= 0.35 * cfg.fps
 
 
 def test_no_lift_makes_a_straight_transfer():
