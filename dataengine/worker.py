@@ -66,6 +66,12 @@ def sample_seed(dataset_seed: int, index: int) -> int:
     return int(np.random.SeedSequence([dataset_seed, index]).generate_state(1, np.uint32)[0])
 
 
+# The drawn arm's end (about the elbow) lies at least this far in front of the person's eye, along
+# the sight line (m), and the person steps back, at most ELBOW_PUSHES times, until it does.
+ELBOW_AHEAD = 0.10
+ELBOW_PUSHES = 3
+
+
 def is_grey(rgb: np.ndarray) -> bool:
     """Whether an RGB image is greyscale: R = G = B at every pixel (a grey PNG or JPEG, expanded)."""
     return bool(np.array_equal(rgb[..., 0], rgb[..., 1]) and np.array_equal(rgb[..., 1], rgb[..., 2]))
@@ -327,15 +333,36 @@ class Engine:
         phi = np.radians(rng.uniform(lo, hi))
         side = np.cos(phi) * right + np.sin(phi) * toward_cam
         origin = first + side * rng.uniform(*cfg.origin_distance) + up * rng.uniform(*cfg.origin_height)
-        plan = plan_gesture(points, origin, up, rng, cfg)
+        # The person stands back far enough that the drawn arm's end (about the elbow) is in front
+        # of their eye in every frame: the origin was placed from the first target alone, and a
+        # hand pointing at a nearer target was drawn with its elbow at or behind the eye (the
+        # wrist as close as 4 cm to it; under the 0.30 m forearm in 150 of 464 keyframes). The
+        # same draws are planned again from an origin moved back.
+        draws = rng.bit_generator.state
+        arm_end = self.hand.arm_end_local()
+        for push in range(ELBOW_PUSHES + 1):
+            plan = plan_gesture(points, origin, up, rng, cfg)
+            # The arm's end is rigid in the hand's frame for the whole gesture, so all moving
+            # frames are placed at once.
+            moving = np.flatnonzero(plan.moving)
+            R, t = self.hand.root_poses(plan.tips[moving], plan.directions[moving], plan.rolls[moving], up)
+            end = np.einsum("nij,kj->nki", R, arm_end) + t[:, None]
+            ahead = np.einsum("nj,nj->n", end[:, 0] - origin, plan.directions[moving])
+            short = ELBOW_AHEAD - float(ahead.min())
+            if short <= 0:
+                break
+            if push == ELBOW_PUSHES:
+                return None, "pose"
+            # Back along the sight line of the frame that falls short: that frame's pose stays
+            # as it was (the same ray, the tip as far from the target), its elbow `short` farther
+            # ahead. (Back along the floor instead turned the rays flatter, and the arm's end came
+            # into the picture: 12 of 42 indices failed on the test scenes, against 1.)
+            origin = origin - plan.directions[moving][int(np.argmin(ahead))] * (short + 0.005)
+            rng.bit_generator.state = draws
         for a, _ in plan.pauses:
             if not self._pose_ok(prep, plan.tips[a], plan.directions[a], plan.rolls[a]):
                 return None, "pose"
-        # The model's arm ends at about the elbow: in no frame may its end be seen. The end is
-        # rigid in the hand's frame for the whole gesture, so all moving frames are checked at once.
-        moving = np.flatnonzero(plan.moving)
-        R, t = self.hand.root_poses(plan.tips[moving], plan.directions[moving], plan.rolls[moving], up)
-        end = np.einsum("nij,kj->nki", R, self.hand.arm_end_local()) + t[:, None]
+        # The model's arm ends at about the elbow: in no frame may its end be seen.
         if self._arm_end_in_view(prep, end.reshape(-1, 3)):
             return None, "arm end"
         # Nor may the hand or arm go into an object, in any frame (the pauses hold a moving frame's pose).

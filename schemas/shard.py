@@ -31,8 +31,8 @@ READABLE_VERSIONS = ("1", "2")
 # and no gesture takes the hand or arm into a scene object (2026-12-18).
 # 5: a pixel within half a pixel of a box's edge is in the box as the box covers it (pixel edges),
 # for the check that a target's pixel names its own candidate; an approach lasts the frame
-# intervals drawn for it (it was one frame short), and no movement or pause is rounded below its
-# lower limit (2026-12-18).
+# intervals drawn for it (it was one frame short), no movement or pause is rounded below its
+# lower limit, and the person stands back until the drawn elbow is in front of the eye (2026-12-18).
 SAMPLER = 5
 PROFILE = "gesvla"
 

@@ -584,7 +584,8 @@ def test_an_odd_sized_scene_s_boxes_are_cut_with_its_last_column():
 def test_no_gesture_takes_the_hand_into_an_object():
     """Samples of dataset seed 3 on built-in scenes whose hands went into an object before the
     engine checked for it (a joint 8.8 to 19.4 mm inside a cup or block, by the objects' true
-    shapes in the scene's metadata): each is now drawn with its hand outside every object."""
+    shapes in the scene's metadata): each is now drawn with its hand outside every object, but for
+    the 5 mm margin within which depth alone cannot tell behind from inside (README)."""
     from dataengine.generation import SimSceneRef, load_source
     from dataengine.worker import Engine, SampleFailure, sample_seed
     engine = Engine(load_config(None, render={"video": False}))
@@ -601,10 +602,35 @@ def test_no_gesture_takes_the_hand_into_an_object():
                 made += 1
                 world = s.landmarks_cam.astype(np.float64).reshape(-1, 3) @ R.T + t
                 deepest = max(float(_depth_in_sim_object(o, world).max()) for o in scene.meta["objects"])
-                assert deepest <= 0, (j, i, deepest)
+                assert deepest <= engine.cfg.render.occlusion_margin, (j, i, deepest)
     finally:
         engine.close()
     assert made >= 4
+
+
+def test_the_person_stands_back_far_enough_that_the_elbow_is_before_the_eye():
+    """The person was placed from the first target alone: pointing at a nearer one, the wrist came
+    as close as 4 cm to the eye (the pointing rays' origin), with the 30 cm forearm drawn behind
+    it, in 29 % of keyframes on built-in scenes. The drawn arm's end now lies ELBOW_AHEAD in front
+    of the eye along the sight line, so the wrist is a forearm and more from it."""
+    from dataengine.generation import SimSceneRef, load_source
+    from dataengine.hand import FOREARM_LEN
+    from dataengine.worker import Engine, SampleFailure, sample_seed
+    engine = Engine(load_config(None, render={"video": False}, tasks=("grab_and_move", "grab_sequence")))
+    reach = []
+    try:
+        for j in range(4):
+            scene = load_source(SimSceneRef(j))
+            for i in range(5):
+                try:
+                    s = engine.make_sample(scene, i, sample_seed(1, 10 * j + i))
+                except SampleFailure:
+                    continue
+                origin = np.array(s.label["pointing"]["origin"])
+                reach += [float(np.linalg.norm(s.landmarks_cam[k, 0] - origin)) for k in range(len(s.landmarks_cam))]
+    finally:
+        engine.close()
+    assert len(reach) > 500 and min(reach) > FOREARM_LEN, min(reach)
 
 
 def test_a_camera_that_always_sees_the_arm_end_says_so(scenes, tmp_path, monkeypatch):
