@@ -47,6 +47,24 @@ def _flags_take_no_value():
 
 _flags_take_no_value()
 
+
+def _usage_errors_in_one_line():
+    """A mistyped option (`--n 1e3`, a missing `--n`, an unknown flag) is one line, as every other
+    mistake is, not typer's usage line, hint and a boxed panel of five or six lines."""
+    import typer.rich_utils
+
+    def one_line(e) -> None:
+        if type(e).__name__ == "NoArgsIsHelpError":   # typer prints the help itself
+            return
+        ctx = getattr(e, "ctx", None)
+        hint = f" (see `{ctx.command_path} --help`)" if ctx is not None else ""
+        typer.echo(f"error: {' '.join(e.format_message().split())}{hint}", err=True)
+
+    typer.rich_utils.rich_format_error = one_line
+
+
+_usage_errors_in_one_line()
+
 gesdata = typer.Typer(
     help="Gesture data engine: RGB-D table scenes -> pointing-gesture videos in MCAP shards.\n\n"
          "Typical use: `gesdata generate --n 16000 --out ./data` (built-in MuJoCo scenes) or "
@@ -73,6 +91,22 @@ def _setup_logging(verbose: bool = False) -> None:
     root.propagate = False
 
 
+# The MUJOCO_GL values MuJoCo's Python bindings accept (mujoco/rendering/classic/gl_context.py):
+# any other raises at `import mujoco`, which printed a traceback from wherever that came first.
+_GL_BACKENDS = {"Linux": ("glx", "egl", "osmesa"), "Windows": ("wgl",), "Darwin": ("cgl",)}
+
+
+def _gl_backend_problem() -> str | None:
+    import platform
+    value = os.environ.get("MUJOCO_GL", "").lower().strip()
+    valid = ("disable", "disabled", "off", "false", "0", "enable", "enabled", "on", "true", "1", "glfw", "") \
+        + _GL_BACKENDS.get(platform.system(), ())
+    if value not in valid:
+        return (f"MUJOCO_GL={os.environ['MUJOCO_GL']!r} is not a MuJoCo rendering backend; use egl (offscreen, "
+                "no display needed), osmesa or glfw")
+    return None
+
+
 def _user_errors(fn):
     """Report UserError as one line and exit 2; everything else is a bug and keeps its traceback."""
     @functools.wraps(fn)
@@ -80,6 +114,9 @@ def _user_errors(fn):
         _started()
         from dataengine.errors import UserError
         _setup_logging()
+        if (problem := _gl_backend_problem()) is not None:
+            typer.echo(f"error: {problem}", err=True)
+            raise typer.Exit(2)
         try:
             return fn(*args, **kwargs)
         except UserError as e:
@@ -128,9 +165,10 @@ def generate(
                                               "(repeatable): grab, grab_and_move, grab_sequence, point."),
     config: Optional[Path] = typer.Option(None, "--config", help="YAML/JSON file overriding generation settings "
                                           "(see dataengine/config.py for every setting)."),
-    intrinsics: Optional[str] = typer.Option(None, "--intrinsics", help="fx,fy,cx,cy for scenes that ship none."),
+    intrinsics: Optional[str] = typer.Option(None, "--intrinsics", help="fx,fy,cx,cy (pixels) of the camera of every scene, in place of its intrinsics file, if any."),
     depth_scale: Optional[float] = typer.Option(None, "--depth-scale", help="Metres per depth unit for integer "
-                                                "depth (default 0.001 for 16-bit; 8-bit depth needs one)."),
+                                                "depth, in place of the intrinsics files' depth_scale (default 0.001 "
+                                                "for 16-bit; 8-bit depth needs one)."),
     sim_scenes: Optional[int] = typer.Option(None, "--sim-scenes", help="How many built-in scenes to use "
                                              "(default 300)."),
     detect: str = typer.Option("auto", "--detect", metavar="auto|off", help="auto: scenes without annotations "
@@ -217,12 +255,13 @@ def inspect(
             raise typer.Exit(1)
     summary = I.summarize(path)
     typer.echo(json.dumps(summary, indent=1) if as_json else I.format_summary(summary))
+    # With --json, stdout is the JSON alone (these lines after it made it unparseable).
     if sheet is not None:
-        typer.echo(f"contact sheet: {I.contact_sheet(path, sheet, max_samples=max_samples)}")
+        typer.echo(f"contact sheet: {I.contact_sheet(path, sheet, max_samples=max_samples)}", err=as_json)
     if video is not None:
-        typer.echo(f"video of sample {sample}: {I.write_video(path, video, sample)}")
+        typer.echo(f"video of sample {sample}: {I.write_video(path, video, sample)}", err=as_json)
     if check:
-        typer.echo(f"check passed: {summary['samples']} samples decoded and consistent")
+        typer.echo(f"check passed: {summary['samples']} samples decoded and consistent", err=as_json)
 
 
 @gesdata.command()
@@ -258,7 +297,7 @@ def detect(
     evaluate: bool = typer.Option(False, "--eval", help="Score the detector against the scenes' annotations "
                                   "or masks (recall, precision at IoU >= 0.5); writes no candidates."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace a scene's existing candidates file."),
-    intrinsics: Optional[str] = typer.Option(None, "--intrinsics", help="fx,fy,cx,cy for scenes that ship none."),
+    intrinsics: Optional[str] = typer.Option(None, "--intrinsics", help="fx,fy,cx,cy (pixels) of the camera of every scene, in place of its intrinsics file, if any."),
     depth_scale: Optional[float] = typer.Option(None, "--depth-scale", help="Metres per depth unit for "
                                                 "integer depth."),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),

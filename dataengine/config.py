@@ -243,6 +243,9 @@ def load_config(path: str | Path | None = None, **overrides) -> GenConfig:
         except UserError as e:
             raise UserError(f"{p}: {e}") from None
     cfg = _absolute_asset(_merge(cfg, {k: v for k, v in overrides.items() if v is not None}, "options"), Path.cwd())
+    # A task named twice (--tasks point --tasks point) is the task once: it gave another config
+    # hash, so a resume with --tasks point was refused.
+    cfg = dataclasses.replace(cfg, tasks=tuple(dict.fromkeys(cfg.tasks)))
     validate(cfg)
     return cfg
 
@@ -315,6 +318,12 @@ def validate(cfg: GenConfig) -> None:
              "motion.lift_height", "motion.min_camera_distance", "hand.scale", "hand.finger_length",
              "hand.finger_width", "hand.palm_width")
     _at_most(cfg, 0.5, "motion.table_clearance")
+    # Draws a sample may take: with no bound, motion.retries 1e9 and a hand that fits nowhere ran
+    # one sample for as long as it was let (a Ctrl-C waits for the sample in hand).
+    _at_most(cfg, 1000, "motion.retries", "target.depth_retries", "keypoint_attempts")
+    _above(cfg, 0.0, "motion.min_camera_distance")
+    _at_most(cfg, 0.1, "render.occlusion_margin")       # metres: a hand 10 cm behind a surface is behind it
+    _at_most(cfg, 50, "target.depth_window")            # pixels: a 101x101 median is no pixel's depth
     for key in ("hand.right_fraction", "hand.sleeve_probability"):
         if not 0 <= _get(cfg, key) <= 1:
             raise UserError(f"{key} must be in [0, 1], got {_get(cfg, key)}")

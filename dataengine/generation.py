@@ -105,7 +105,10 @@ def _scene_sources(scenes, cfg: GenConfig, intrinsics, depth_scale, validate: bo
                     raise SceneError(f"{show_path(ref.boxes)}: no usable candidate in it (none listed, or each dropped "
                                      "for the reason above); fix it, or remove it for --detect auto to find some")
                 if not scene.candidates and detect == "auto":
-                    scene.candidates = tabletop(scene)
+                    # A detected box a few pixels thin is a strip of table or of another object's
+                    # edge (an audit found 21 of 80 osd and uoc_demo samples pointing at one).
+                    scene.candidates = [c for c in tabletop(scene)
+                                        if min(c.box[2] - c.box[0], c.box[3] - c.box[1]) >= MIN_DETECTED_PX]
             except SceneError as e:
                 problems.append(f"skipping scene {ref.scene_id}: {e}")
                 continue
@@ -459,16 +462,17 @@ class _Run:
                             f"{self.cfg.hand.asset}: its file changed since; use a new --out for the hand as it "
                             "is now (or put the old file back)")
         m["hand_asset_digest"] = self.asset_digest
+        # What to repair is found first and done only once nothing refuses the run: a dataset of
+        # another sampler with a damaged shard lost that shard, then was refused, and its
+        # manifest still listed the shard, so every later inspect failed to open it.
         listed = {sh["file"] for sh in m["shards"]}
-        for p in sorted(self.out.glob("*.mcap.partial")):
-            log.warning(f"removing unfinished shard {p.name} (its samples will be made again)")
-            p.unlink()
-        for p in sorted(self.out.glob("*.mcap")):
-            if p.name not in listed:
-                log.warning(f"removing shard {p.name}: not in the manifest (a run stopped while closing it, or "
-                            "the manifest was edited); its samples will be made again")
-                p.unlink()
-        kept = []
+        strays = [(p, f"removing unfinished shard {p.name} (its samples will be made again)")
+                  for p in sorted(self.out.glob("*.mcap.partial")) if _SHARD_NAME.fullmatch(p.name[:-len(".partial")])]
+        # Only names this engine gives its shards: any other .mcap (a user's recording) is not ours.
+        strays += [(p, f"removing shard {p.name}: not in the manifest (a run stopped while closing it, or the "
+                       "manifest was edited); its samples will be made again")
+                   for p in sorted(self.out.glob("*.mcap")) if p.name not in listed and _SHARD_NAME.fullmatch(p.name)]
+        kept, damaged = [], []
         for sh in m["shards"]:
             p = self.out / sh["file"]
             why = None
@@ -490,10 +494,20 @@ class _Run:
             if why is None:
                 kept.append(sh)
             else:
-                log.warning(f"shard {sh['file']} is missing or damaged ({why}); its {sh['count']} samples "
-                            "will be made again")
-                p.unlink(missing_ok=True)
-                m["resume_from"] = min(m["resume_from"], min(sh["samples"]))
+                damaged.append((sh, why))
+        if damaged and m.get("sampler", 1) != S.SAMPLER:
+            sh, why = damaged[0]
+            raise UserError(_refusal(self.out, SAMPLER_WHAT, f"{m.get('sampler', 1)} there, {S.SAMPLER} now; shard "
+                                     f"{sh['file']} is missing or damaged ({why}), and its samples would be "
+                                     "drawn the new way"))
+        for p, line in strays:
+            log.warning(line)
+            p.unlink()
+        for sh, why in damaged:
+            log.warning(f"shard {sh['file']} is missing or damaged ({why}); its {sh['count']} samples "
+                        "will be made again")
+            (self.out / sh["file"]).unlink(missing_ok=True)
+            m["resume_from"] = min(m["resume_from"], min(sh["samples"]))
         m["shards"] = kept
         m["complete"] = False
         # Resume at the first index neither on disk nor failed: the manifest's own resume_from is
@@ -677,6 +691,11 @@ def generate(n: int, out: str | Path, scenes: str | Path | None = None, workers:
     workers = workers or os.cpu_count() or 1
     if workers < 1:
         raise UserError(f"--workers must be at least 1 (or 0 for one per CPU core), got {workers}")
+    if workers > MAX_WORKERS:   # 2**70 overflowed in the pool; each worker holds about 550 MB
+        raise UserError(f"--workers must be at most {MAX_WORKERS}, got {workers}")
+    if workers > (os.cpu_count() or 1):
+        log.warning(f"--workers {workers} on {os.cpu_count()} CPU cores: more workers than cores only share them "
+                    "(each holds about 550 MB)")
     if scenes is None and (intrinsics is not None or depth_scale is not None):
         flags = " and ".join(f for f, v in (("--intrinsics", intrinsics), ("--depth-scale", depth_scale)) if v is not None)
         raise UserError(f"{flags} describe the camera of --scenes folders; the built-in scenes have their own "
@@ -703,15 +722,26 @@ def generate(n: int, out: str | Path, scenes: str | Path | None = None, workers:
             out.rmdir()
 
 
+MAX_WORKERS = 512
+# Pixels: the shorter side a detected candidate's box needs to be pointed at in generation.
+MIN_DETECTED_PX = 10
+
+# The names `_Run.shard_name` gives shards (`.partial` while written): the only .mcap files a
+# resumed run removes from its folder.
+_SHARD_NAME = re.compile(r"(?:train|val)-\d{5}\.mcap")
+
+
 def _generate(n, out, scenes, workers, seed, cfg, progress, intrinsics, depth_scale, detect) -> dict:
     global _STOPPING    # in-process (workers=1), `_work` reads the stop from here
+    from dataengine.render import gl_context
+    gl_context().free()   # a backend that cannot render is one line, before anything is written
     sources, skipped_scenes = _scene_sources(scenes, cfg, intrinsics, depth_scale, True, detect=detect,
                                              detected=out / DETECTED)
     splits = scene_splits(sources, cfg.shard.val_fraction, cfg.shard.split_group)
     run = _Run(out, cfg, seed, sources, scenes, n)
     cfg = run.cfg    # as the dataset spells it, when resuming one (`_as_started`)
     written = len(run.done)
-    if written + (holes := run.holes()) > n:   # (below n, the run makes them again as it goes)
+    if (holes := run.holes()) and written + holes > n:   # (below n, the run makes them again as it goes)
         log.warning(f"{out}: holds {written} samples, more than the {n} asked for, but {holes} below its last "
                     f"are missing: making them again, for {written + holes}")
         n = written + holes

@@ -4,6 +4,7 @@ from __future__ import annotations
 import contextlib
 import functools
 import json
+import os
 from collections import Counter
 from pathlib import Path
 
@@ -469,9 +470,13 @@ def write_video(path: str | Path, out: str | Path, index: int = 0, overlay: bool
         raise UserError(f"{path}: sample {index} has no video (the dataset was made with --no-video); "
                         "--sheet draws its keyframes")
     frames = s.frames()
+    # Written under a hidden name and renamed when whole: a Ctrl-C left a playable video of the
+    # first 32 of 120 frames at `out`, a SIGTERM one of 48 bytes. (FFmpeg picks the container by
+    # the name's extension, so the temporary name keeps it.)
+    part = out.with_name(f".{out.stem}.{os.getpid()}.partial{out.suffix}")
     try:   # FFmpeg opens the file at the first packet: any write error can come until the end
         out.parent.mkdir(parents=True, exist_ok=True)
-        with av.open(str(out), "w") as container:
+        with av.open(str(part), "w") as container:
             stream = container.add_stream("libx264", rate=s.label["fps"])
             stream.width, stream.height = frames[0].shape[1], frames[0].shape[0]
             stream.pix_fmt = "yuv420p"
@@ -484,10 +489,12 @@ def write_video(path: str | Path, out: str | Path, index: int = 0, overlay: bool
                     container.mux(packet)
             for packet in stream.encode():
                 container.mux(packet)
+        os.replace(part, out)
     except (OSError, ValueError, av.error.FFmpegError) as e:
-        with contextlib.suppress(OSError):   # never leave a cut-off video behind (there may be none)
-            out.unlink()
         raise UserError(f"{out}: cannot write ({e})") from None
+    finally:
+        with contextlib.suppress(OSError):   # never leave a cut-off video behind (there may be none)
+            part.unlink()
     return out
 
 

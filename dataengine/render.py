@@ -7,6 +7,10 @@ one `mjr_render` + `mjr_readPixels` into an offscreen buffer of the region's siz
 """
 from __future__ import annotations
 
+import gc
+import os
+import sys
+import warnings
 from dataclasses import dataclass
 
 import mujoco
@@ -85,6 +89,36 @@ def hand_region(centres: np.ndarray, radii: np.ndarray, K: Intrinsics, margin: i
     return r if r.w >= align and r.h >= align else None
 
 
+def gl_context(width: int = 1, height: int = 1):
+    """A current offscreen OpenGL context of MuJoCo's backend (MUJOCO_GL), or UserError in one line:
+    osmesa without its library, glfw without a display or an unknown value gave a traceback of
+    40-68 lines, after the run had written its manifest."""
+    from dataengine.errors import UserError
+    backend = os.environ.get("MUJOCO_GL", "")
+    try:
+        with warnings.catch_warnings():   # glfw with no display warns four lines, then fails below
+            warnings.simplefilter("ignore")
+            gl = mujoco.GLContext(width, height)
+            gl.make_current()
+            # glfw with no display makes a "context" that fails only here, at MuJoCo's first GL call
+            mujoco.MjrContext(mujoco.MjModel.from_xml_string("<mujoco/>"), mujoco.mjtFontScale.mjFONTSCALE_50).free()
+    except Exception as e:   # RuntimeError, PyOpenGL's NullFunctionError, mujoco.FatalError, ...
+        why = " ".join(str(e).split()) or type(e).__name__
+        # The half-made context's __del__ fails too ("Exception ignored in ... GLContext.__del__"):
+        # let it go now, quietly, with the frames that hold it.
+        hook, sys.unraisablehook = sys.unraisablehook, lambda _: None
+        try:
+            e.__traceback__ = None
+            del e
+            gc.collect()
+        finally:
+            sys.unraisablehook = hook
+        raise UserError(f"cannot make an offscreen OpenGL context with MUJOCO_GL={backend!r} ({why[:200]}); "
+                        "MUJOCO_GL=egl renders without a display (Debian/Ubuntu: apt-get install libegl1 "
+                        "libgl1-mesa-dri)") from None
+    return gl
+
+
 class RegionRenderer:
     """Renders one camera of a MuJoCo model into arbitrary windows of a virtual image.
 
@@ -95,8 +129,7 @@ class RegionRenderer:
     def __init__(self, model: mujoco.MjModel, camera: int = 0, max_geom: int = 400):
         self.model = model
         self.camera = camera
-        self._gl = mujoco.GLContext(_BUFFER_STEP, _BUFFER_STEP)
-        self._gl.make_current()
+        self._gl = gl_context(_BUFFER_STEP, _BUFFER_STEP)
         model.vis.global_.offwidth = _BUFFER_STEP
         model.vis.global_.offheight = _BUFFER_STEP
         self._ctx = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_50)

@@ -3,7 +3,9 @@
 PyYAML follows YAML 1.1, where a float needs a dot, so `jitter: 2e-1` and `[-1e9, 1e9]` read as
 strings and a setting written as a number was refused as "not a number". The float resolver
 below is YAML 1.2's core schema's (the dot optional, `-.5` a number), added after PyYAML's own,
-so what PyYAML reads as an int or a float it still reads the same way.
+so what PyYAML reads as a float it still reads the same way; integers are YAML 1.2's too (`010` is
+ten, not YAML 1.1's octal eight; `0o10` is eight). A key given twice in one mapping (or JSON
+object) is an error: the last one silently won, a whole section with it.
 """
 from __future__ import annotations
 
@@ -14,7 +16,39 @@ import yaml
 
 
 class SafeLoader(yaml.SafeLoader):
-    pass
+    def construct_mapping(self, node, deep=False):
+        """A mapping in which a key appears once: the last of two silently won, and with it a
+        whole section (`render:` twice kept only the second's settings)."""
+        if isinstance(node, yaml.MappingNode):
+            self.flatten_mapping(node)
+            seen = set()
+            for key_node, _ in node.value:
+                key = self.construct_object(key_node, deep=True)
+                if isinstance(key, (str, int, float, bool)) and key in seen:
+                    raise yaml.constructor.ConstructorError(None, None, f"the key {key!r} appears twice",
+                                                            key_node.start_mark)
+                seen.add(key)
+        return super().construct_mapping(node, deep)
+
+    def construct_yaml_int(self, node):
+        """YAML 1.2's integers: 010 is ten (YAML 1.1, PyYAML's, read it as octal 8), 0o10 is eight.
+        A number of more than Python's 4,300 digits is an error naming where it is."""
+        text = self.construct_scalar(node).replace("_", "")
+        body = text.lstrip("+-")
+        try:
+            if body.startswith("0o"):
+                value = int(body[2:], 8)
+            elif re.fullmatch(r"0[0-9]+", body):
+                value = int(body, 10)
+            else:
+                return super().construct_yaml_int(node)
+        except ValueError as e:
+            raise yaml.constructor.ConstructorError(None, None, str(e), node.start_mark) from None
+        return -value if text.startswith("-") else value
+
+
+SafeLoader.add_constructor("tag:yaml.org,2002:int", SafeLoader.construct_yaml_int)
+SafeLoader.add_implicit_resolver("tag:yaml.org,2002:int", re.compile(r"^[-+]?0o[0-7]+$"), list("-+0"))
 
 
 SafeLoader.add_implicit_resolver(
@@ -36,7 +70,9 @@ def parse(text: str, suffix: str, loader: type = SafeLoader):
     when neither does, JSON's message says where, where YAML's spoke of flow mappings."""
     if suffix.lower() == ".json":
         try:
-            return json.loads(text)
+            return json.loads(text, object_pairs_hook=_once_each)
+        except BadDocument:
+            raise
         except json.JSONDecodeError as e:
             try:
                 return _yaml(text, loader)
@@ -44,7 +80,17 @@ def parse(text: str, suffix: str, loader: type = SafeLoader):
                 raise BadDocument(f"not valid JSON ({e.msg} at line {e.lineno}, column {e.colno})") from None
         except RecursionError:
             raise BadDocument("nested too deeply to read") from None
+        except ValueError as e:   # an integer of more than 4,300 digits
+            raise BadDocument(f"not valid JSON ({e})") from None
     return _yaml(text, loader)
+
+
+def _once_each(pairs: list) -> dict:
+    keys = [k for k, _ in pairs]
+    for k in keys:
+        if keys.count(k) > 1:
+            raise BadDocument(f"not valid JSON (the key {k!r} appears twice in one object)")
+    return dict(pairs)
 
 
 def read_file(path, loader: type = SafeLoader, suffix: str | None = None):

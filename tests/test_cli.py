@@ -319,6 +319,15 @@ def test_bad_config_file_is_named(tmp_path):
     (b"hand: {scale: [50, 60]}\n", "hand.scale must be at most 3.0"),
     (b"motion: " + b"[" * 3000 + b"]" * 3000 + b"\n", "nested too deeply to read"),   # RecursionError
     (b"motion: {fps: [30\n", "not valid YAML (expected ',' or ']', but got '<stream end>' at line 2, column 1)"),
+    # From an audit: each was taken without a word, or gave a traceback.
+    (b"render: {qp: 20}\nmotion: {fps: 30}\nrender: {preset: fast}\n",
+     "not valid YAML (the key 'render' appears twice at line 3, column 1)"),    # the first render: was dropped
+    (b"motion: {retries: 1" + b"0" * 5000 + b"}\n", "Exceeds the limit (4300 digits)"),   # ValueError traceback
+    (b"motion: {retries: 1000000000}\n", "motion.retries must be at most 1000"),   # ran one sample for ever
+    (b"motion: {min_camera_distance: 0}\n", "motion.min_camera_distance must be above 0.0"),
+    (b"render: {occlusion_margin: 100}\n", "render.occlusion_margin must be at most 0.1"),
+    (b"target: {depth_window: 100000}\n", "target.depth_window must be at most 50"),
+    (b"a: 1\n---\nb: 2\n", "holds 2 YAML documents (separated by `---`); keep one"),
 ])
 def test_each_bad_setting_in_a_config_file_is_one_line_naming_the_file(tmp_path, text, expected):
     cfg = tmp_path / "gen.yaml"
@@ -356,6 +365,9 @@ def test_numbers_in_exponent_form_are_numbers_in_a_config_file(tmp_path):
     assert loaded.motion.tau == (0.05, 0.2)
     assert loaded.hash() == load_config(None, target={"jitter": 0.2},
                                         motion={"roll_deg": (-10.0, 30.0), "tau": (0.05, 0.2)}).hash()
+    # and YAML 1.2's integers: 010 was read as octal 8
+    cfg.write_text("render: {qp: 010}\nmotion: {fps: 0o36}\n")
+    assert load_config(cfg).render.qp == 10 and load_config(cfg).motion.fps == 30
 
 
 @pytest.mark.parametrize("flags, named", [(["--intrinsics", "100,100,10,10"], "--intrinsics"),
@@ -611,6 +623,65 @@ def test_a_video_that_cannot_be_written_is_one_line(two_samples, tmp_path):
         assert result.exit_code == 2 and (f"{out}: cannot write the video there: {out.parent} is a file" in line
                                           or f"{out.parent}: cannot write {out.name} here" in line), line
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a_file"]
+
+
+@pytest.mark.parametrize("backend, expect", [
+    ("bogus", "MUJOCO_GL='bogus' is not a MuJoCo rendering backend"),
+    # glfw with no display: a "context" that MuJoCo's first GL call refuses
+    ("glfw", "cannot make an offscreen OpenGL context with MUJOCO_GL='glfw'"),
+])
+def test_a_rendering_backend_that_cannot_render_is_one_line_before_anything_is_written(tmp_path, backend, expect):
+    """They gave a traceback of 40-68 lines (from `import mujoco`, or a worker's initializer), after
+    the run had written a manifest and lock: a folder that inspect called an unfinished dataset."""
+    import subprocess
+    from cli_process import _command, _env
+    env = {k: v for k, v in _env().items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
+    env.update(MUJOCO_GL=backend, PYOPENGL_PLATFORM="")
+    r = subprocess.run(_command("gesdata", ["generate", "--n", 1, "--out", tmp_path / "out", "--workers", 2,
+                                            "--quiet"]), capture_output=True, text=True, timeout=300, env=env)
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == 2 and len(lines) == 1 and expect in lines[0], r.stderr
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("args, expect", [
+    (["generate", "--n", "1e3"], "error: Invalid value for '--n': Input should be a valid integer"),
+    (["generate", "--out", "x"], "error: Missing option '--n'."),
+    (["generate", "--n", "2", "--bogus"], "error: No such option: --bogus"),
+])
+def test_a_mistyped_command_line_is_one_line(args, expect):
+    """typer printed a usage line, a hint and a boxed panel: five or six lines for one mistake."""
+    from cli_process import run_cli
+    r = run_cli("gesdata", args)
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and r.stderr.startswith(expect), r.stderr
+    assert "(see `gesdata generate --help`)" in r.stderr
+
+
+def test_inspect_json_is_json_alone_on_stdout(two_samples, tmp_path):
+    """The check's and the sheet's lines followed the JSON on stdout."""
+    result = run("inspect", two_samples, "--json", "--check", "--sheet", tmp_path / "s.png")
+    assert result.exit_code == 0 and json.loads(result.stdout)["samples"] == 2
+    assert "check passed" in result.stderr and "contact sheet" in result.stderr
+
+
+def test_a_video_stopped_halfway_leaves_nothing_at_its_path(two_samples, tmp_path, monkeypatch):
+    """A Ctrl-C while `inspect --video` wrote left a playable video of its first frames (32 of 120)."""
+    import dataengine.inspect as I
+    real, calls = I.draw_overlay, []
+
+    def stopped(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 5:
+            raise KeyboardInterrupt
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(I, "draw_overlay", stopped)
+    with pytest.raises(KeyboardInterrupt):
+        I.write_video(two_samples, tmp_path / "v.mp4")
+    assert list(tmp_path.iterdir()) == []
+    monkeypatch.setattr(I, "draw_overlay", real)
+    assert I.write_video(two_samples, tmp_path / "v.mp4") == tmp_path / "v.mp4"
+    assert [p.name for p in tmp_path.iterdir()] == ["v.mp4"]
 
 
 def test_a_full_disk_stops_generate_with_one_line_and_keeps_the_closed_shards(tmp_path, monkeypatch):

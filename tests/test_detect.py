@@ -635,6 +635,23 @@ def test_generate_detects_candidates_for_scenes_without_annotations(tmp_path):
     assert not (scenes / "a" / "boxes.json").exists()            # the user's folder is left as it was
 
 
+def test_generate_leaves_out_detected_boxes_too_thin_to_point_at(tmp_path, monkeypatch):
+    """Strips of table at a far edge and of other objects' edges, 5-8 px thin, were targets in 21
+    of 80 osd and uoc_demo samples (a "white plate" 28x5 px at 1.9 m, every place of its scene)."""
+    import dataengine.tabletop_detector as T
+    real = T.tabletop
+
+    def with_a_sliver(scene, *args, **kwargs):
+        return real(scene, *args, **kwargs) + [Candidate("white plate", (20.0, 5.0, 60.0, 12.0), role=PLACE)]
+
+    monkeypatch.setattr(T, "tabletop", with_a_sliver)
+    scenes = unannotated(tmp_path / "rgbd", "a")
+    sources = scene_sources(scenes, GenConfig(), detect="auto", detected=tmp_path / "detected")
+    kept = read_candidates(sources[0].boxes)
+    assert kept and all(min(c.box[2] - c.box[0], c.box[3] - c.box[1]) >= 10 for c in kept)
+    assert len(kept) == len(real(load_scene(discover(scenes)[0][0])))
+
+
 def test_generate_with_detection_off_skips_scenes_without_annotations(tmp_path):
     scenes = unannotated(tmp_path / "rgbd", "a")
     write_scene(table_scene(320, 180, scene_id="b"), scenes / "b")

@@ -407,6 +407,18 @@ def test_rerun_with_other_settings_is_refused(scenes, dataset):
         generate(8, out, scenes=scenes, workers=1, seed=3, config=other, progress=False)
 
 
+def test_a_resumed_run_removes_only_its_own_stray_shards(scenes, dataset, tmp_path):
+    """Any .mcap in --out that the manifest did not list was removed, a user's own recording too."""
+    import shutil
+    out = tmp_path / "d"
+    shutil.copytree(dataset[0], out)
+    (out / "my-recording.mcap").write_bytes(b"not ours")
+    (out / "train-00042.mcap").write_bytes(b"a shard a stopped run did not list")
+    generate(8, out, scenes=scenes, workers=1, seed=3, config=small_config(), progress=False)
+    assert (out / "my-recording.mcap").read_bytes() == b"not ours"
+    assert not (out / "train-00042.mcap").exists()
+
+
 def test_a_dataset_begun_by_another_sampler_is_not_resumed(scenes, dataset, tmp_path):
     """A dataset begun before the hand and the jitter had streams of their own resumed, and its
     new samples were drawn another way under the same config hash (review)."""
@@ -428,6 +440,17 @@ def test_a_dataset_begun_by_another_sampler_is_not_resumed(scenes, dataset, tmp_
     report = generate(8, out, scenes=scenes, workers=1, seed=3, config=small_config(), progress=False)
     assert report["made_now"] == 0 and shard_digests(out) == before
     assert "sampler" not in json.loads((out / S.MANIFEST).read_text())
+    # With a damaged shard it is refused before anything is touched: the shard was removed first,
+    # its samples could not be made again the old way, and the manifest still listed it.
+    shard = sorted(out.glob("*.mcap"))[0]
+    data = bytearray(shard.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    shard.write_bytes(bytes(data))
+    before = shard_digests(out)
+    for n, why in ((8, rf"shard {shard.name} is missing or damaged"), (12, r"\(1 there, \d+ now\)")):
+        with pytest.raises(UserError, match=rf"different sampler .*{why}"):
+            generate(n, out, scenes=scenes, workers=1, seed=3, config=small_config(), progress=False)
+        assert shard_digests(out) == before
 
 
 def test_a_scene_whose_boxes_or_images_changed_since_the_dataset_began_is_not_mixed_in(tmp_path):
