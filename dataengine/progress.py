@@ -11,6 +11,7 @@ from datetime import timedelta
 
 from rich.progress import (BarColumn, MofNCompleteColumn, Progress, ProgressColumn, TaskProgressColumn,
                            TextColumn, TimeElapsedColumn)
+from rich.console import Console
 from rich.text import Text
 
 
@@ -48,11 +49,57 @@ class RemainingColumn(ProgressColumn):
         return Text(str(timedelta(seconds=int(round((task.total - task.completed) / rate)))))
 
 
+# Seconds between the progress lines written where stderr is no terminal (a log file, a batch job).
+LOG_EVERY_S = 30.0
+
+
+class _Progress(Progress):
+    """rich's Progress on stderr. Where stderr is no terminal, rich draws nothing until the end and
+    then one bar (it went to stdout, into the report); instead a plain line per task is logged every
+    LOG_EVERY_S seconds and at the end: "samples: 120/16000 (0.8 %), 5.80 samples/s, elapsed
+    0:00:21, ETA 0:45:37"."""
+
+    def __init__(self, *columns, unit: str, enabled: bool):
+        console = Console(stderr=True)
+        self._plain = enabled and not console.is_terminal
+        self._unit = unit
+        self._logged = time.monotonic()
+        super().__init__(*columns, console=console, disable=not enabled or self._plain)
+
+    def update(self, task_id, **kwargs) -> None:
+        super().update(task_id, **kwargs)
+        self._log()
+
+    def advance(self, task_id, advance: float = 1) -> None:
+        super().advance(task_id, advance)
+        self._log()
+
+    def stop(self) -> None:
+        super().stop()
+        self._log(at_end=True)
+
+    def _log(self, at_end: bool = False) -> None:
+        if not self._plain or not (at_end or time.monotonic() - self._logged >= LOG_EVERY_S):
+            return
+        self._logged = time.monotonic()
+        for task in self.tasks:
+            if task.total is None:
+                continue
+            rate = mean_rate(task)
+            eta = RemainingColumn().render(task).plain
+            self.console.print(f"{task.description}: {int(task.completed)}/{int(task.total)} "
+                               f"({100 * task.completed / max(task.total, 1):.1f} %), "
+                               + ("-- " if rate is None else f"{rate:.2f} ") + f"{self._unit}/s, elapsed "
+                               f"{timedelta(seconds=int(task.finished_time or task.elapsed or 0))}, ETA {eta}",
+                               highlight=False, soft_wrap=True)
+
+
 def progress_bar(unit: str, enabled: bool = True) -> Progress:
-    """A bar that shows done/total, percent, rate in `unit`/s, elapsed time and ETA."""
-    return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TaskProgressColumn(),
-                    RateColumn(unit), TimeElapsedColumn(), TextColumn("ETA"), RemainingColumn(),
-                    disable=not enabled)
+    """A bar that shows done/total, percent, rate in `unit`/s, elapsed time and ETA (on stderr;
+    plain lines every LOG_EVERY_S seconds where stderr is no terminal)."""
+    return _Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TaskProgressColumn(),
+                     RateColumn(unit), TimeElapsedColumn(), TextColumn("ETA"), RemainingColumn(),
+                     unit=unit, enabled=enabled)
 
 
 class GracefulInterrupt:

@@ -32,6 +32,24 @@ def test_the_rate_stays_put_once_the_work_is_done():
     assert str(RateColumn("samples").render(bar.tasks[0])) == "1.00 samples/s"
 
 
+def test_without_a_terminal_progress_is_a_plain_line_now_and_then_on_stderr(capsys, monkeypatch):
+    """In a log file (a batch job) rich drew nothing until the end, then one bar, on stdout, in
+    the middle of the report."""
+    import dataengine.progress as P
+    monkeypatch.setattr(P, "LOG_EVERY_S", 0.0)
+    now = [0.0]
+    with progress_bar("samples") as bar:      # pytest's captured stderr is no terminal
+        bar.get_time = lambda: now[0]
+        task = bar.add_task("generating", total=100)
+        now[0] = 10.0
+        bar.update(task, completed=20)
+        now[0] = 20.0
+    out, err = capsys.readouterr()
+    lines = err.splitlines()
+    assert out == "" and "generating: 20/100 (20.0 %), 2.00 samples/s, elapsed 0:00:10, ETA 0:00:40" in lines, err
+    assert all("━" not in line for line in lines)     # no bar drawn into the log
+
+
 def _worker(stopping, ready):
     import time
     from dataengine.progress import ignore_interrupts
