@@ -242,6 +242,8 @@ def inspect(
     from dataengine.errors import UserError
     if sample != 0 and video is None:
         raise UserError("--sample chooses the sample --video shows; add --video out.mp4")
+    if max_samples != 12 and sheet is None:
+        raise UserError("--max-samples is how many samples the contact sheet shows; add --sheet out.png")
     if sheet is not None:
         I.check_sheet(sheet, max_samples)
     if video is not None:
@@ -305,8 +307,11 @@ def detect(
     """Find candidate objects in scenes that come without them; draw them; optionally score them."""
     from dataengine.detect import detect_folder, format_report
     from dataengine.errors import UserError
-    if labels is not None and method == "tabletop":
-        raise UserError("--labels is the GroundingDINO prompt; the tabletop detector names objects by colour")
+    if labels is not None and (method == "tabletop" or (method == "auto" and weights is None)):
+        raise UserError("--labels is the GroundingDINO prompt (with --weights); the tabletop detector names "
+                        "objects by colour")
+    if weights is not None and method in ("tabletop", "annotations"):
+        raise UserError(f"--weights is GroundingDINO's; --method {method} does not use it")
     report = detect_folder(scenes, method, labels=labels, weights=weights, annotations=annotations, out=out,
                            evaluate_only=evaluate, overwrite=overwrite, intrinsics=_parse_intrinsics(intrinsics),
                            depth_scale=depth_scale, progress=not quiet)

@@ -94,6 +94,7 @@ def _scene_sources(scenes, cfg: GenConfig, intrinsics, depth_scale, validate: bo
     new_run()
     refs, problems = discover(scenes, intrinsics=intrinsics, depth_scale=depth_scale)
     usable = []
+    fitted, unfit = set(), {}   # tasks some usable scene fits; why the first scene that did not fit one
     for ref in refs:
         if validate:
             try:
@@ -116,10 +117,15 @@ def _scene_sources(scenes, cfg: GenConfig, intrinsics, depth_scale, validate: bo
                 problems.append(f"skipping scene {ref.scene_id}: no candidate objects (add boxes.json, "
                                 "run `gesdata detect`, or leave --detect at auto)")
                 continue
-            if not feasible_tasks(scene, cfg.tasks, cfg.target, table_places=cfg.target.table_spots):
+            fits = feasible_tasks(scene, cfg.tasks, cfg.target, table_places=cfg.target.table_spots)
+            if not fits:
                 problems.append(f"skipping scene {ref.scene_id}: its candidates fit none of the tasks: "
                                 f"{why_no_task(scene, cfg.tasks, cfg.target, cfg.target.table_spots)}")
                 continue
+            for task in cfg.tasks:
+                if task not in fits and task not in unfit:
+                    unfit[task] = why_no_task(scene, (task,), cfg.target, cfg.target.table_spots)
+            fitted.update(fits)
             if scene.width % 2 or scene.height % 2:
                 warn_once(f"{show_path(ref.color)}: {scene.width}x{scene.height} is cut to {scene.width // 2 * 2}x"
                           f"{scene.height // 2 * 2} in the samples (H.264 needs an even frame size; cx, cy kept)")
@@ -137,6 +143,11 @@ def _scene_sources(scenes, cfg: GenConfig, intrinsics, depth_scale, validate: bo
         log.warning(f"{len(problems)} scene(s) skipped, {len(usable)} usable")
     if not usable:
         raise UserError(f"{scenes}: none of its {len(problems)} scenes is usable (the reasons are above)")
+    # A task no scene fits (point_targets: [50, 60]) left the dataset without it, without a word.
+    for task in cfg.tasks:
+        if validate and task not in fitted:
+            log.warning(f"task {task} fits none of the usable scenes, so the dataset will have none of it "
+                        f"({unfit.get(task, 'no scene fits it')})")
     return usable, len(problems)
 
 

@@ -478,6 +478,7 @@ def two_samples(tmp_path_factory):
     (["--sheet", "{tmp}/sheet.txt"], "give an image file name ending in .png"),
     (["--sheet", "{tmp}"], "is a folder"),
     (["--sheet", "{tmp}/s.png", "--max-samples", "0"], "--max-samples must be at least 1"),
+    (["--max-samples", "3"], "--max-samples is how many samples the contact sheet shows"),   # was ignored
 ])
 def test_inspect_outputs_with_bad_arguments_are_one_line(two_samples, tmp_path, args, expected):
     result = run("inspect", two_samples, *[a.format(tmp=tmp_path) for a in args])

@@ -490,6 +490,18 @@ def unannotated(folder: Path, *names: str, **kw) -> Path:
     return folder
 
 
+@pytest.mark.parametrize("args, expect", [
+    (["--labels", "cup"], "--labels is the GroundingDINO prompt (with --weights)"),   # auto with no weights
+    (["--method", "tabletop", "--weights", "w"], "--weights is GroundingDINO's; --method tabletop does not use it"),
+])
+def test_detect_options_a_method_would_ignore_are_refused(tmp_path, args, expect):
+    """They were ignored without a word (audit)."""
+    scenes = unannotated(tmp_path / "rgbd", "a")
+    result = run_cli("detect", "--scenes", scenes, "--quiet", *args)
+    assert result.exit_code == 2 and expect in result.output, result.output
+    assert not (scenes / "a" / "boxes.json").exists()
+
+
 def test_detect_writes_candidates_beside_the_scenes_an_overlay_each_and_one_sheet(tmp_path):
     scenes = unannotated(tmp_path / "rgbd", "a", "b")
     result = run_cli("detect", "--scenes", scenes, "--quiet")

@@ -1171,6 +1171,16 @@ def test_the_hand_on_a_greyscale_scene_is_grey(scenes, tmp_path):
         assert spread.max() <= 3, spread.max()    # grey, but for the codecs' chroma rounding
 
 
+def test_a_task_no_scene_fits_is_said_to_be_missing(scenes, tmp_path, caplog):
+    """With point_targets [50, 60] point vanished from the dataset without a word (audit)."""
+    import logging
+    cfg = load_config(None, samples_per_scene_block=2, tasks=("grab", "point"), target={"point_targets": (50, 60)})
+    with caplog.at_level(logging.WARNING, logger="gesdata"):
+        generate(2, tmp_path / "out", scenes=scenes, workers=1, seed=0, config=cfg, progress=False)
+    said = [r.getMessage() for r in caplog.records if "fits none of the usable scenes" in r.getMessage()]
+    assert len(said) == 1 and said[0].startswith("task point fits none") and "point needs 50 candidate(s)" in said[0]
+
+
 def test_builtin_sim_scenes_generate(tmp_path):
     report = generate(2, tmp_path / "sim", workers=1, seed=0, config=load_config(None, sim_scenes=2), progress=False)
     assert report["samples"] == 2
