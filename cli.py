@@ -128,6 +128,11 @@ def _user_errors(fn):
     return wrapper
 
 
+def _count(n: int, one: str, many: str | None = None) -> str:
+    """ "1 sample", "2 samples" """
+    return f"{n} {one if n == 1 else (many or one + 's')}"
+
+
 def _parse_intrinsics(text: str | None):
     if text is None:
         return None
@@ -212,7 +217,7 @@ def generate(
                f"{report['rendered_frames_per_s']:.0f} rendered frames/s)")
     if report["failures"]:
         from dataengine.generation import from_scenes, top_reasons
-        typer.echo(f"{report['failures']} sample indices gave no sample and were skipped: "
+        typer.echo(f"{_count(report['failures'], 'sample index', 'sample indices')} gave no sample and were skipped: "
                    f"{top_reasons(report['failure_reasons'])}{from_scenes(report)}")
     if report["keypoint_redraws"]:
         typer.echo(f"MediaPipe missed the hand on a keyframe {report['keypoint_redraws']} time(s); each time the "
@@ -263,7 +268,7 @@ def inspect(
     if video is not None:
         typer.echo(f"video of sample {sample}: {I.write_video(path, video, sample)}", err=as_json)
     if check:
-        typer.echo(f"check passed: {summary['samples']} samples decoded and consistent", err=as_json)
+        typer.echo(f"check passed: {_count(summary['samples'], 'sample')} decoded and consistent", err=as_json)
 
 
 @gesdata.command()
@@ -279,7 +284,7 @@ def scenes(
     """Write built-in MuJoCo tabletop scenes as RGB-D folders (colour, depth, intrinsics, boxes)."""
     from sim.tabletop import export_scenes
     paths = export_scenes(n, out, seed=seed, progress=not quiet, overwrite=overwrite)
-    typer.echo(f"wrote {len(paths)} scenes to {out}")
+    typer.echo(f"wrote {_count(len(paths), 'scene')} to {out}")
 
 
 @gesdata.command()

@@ -215,8 +215,8 @@ def _list_like(default: tuple, value, where: str) -> tuple:
             raise UserError(f"{where}: expected a list of names, got {value!r}")
         return tuple(value)
     if len(value) != len(default) or not all(_is_number(v) for v in value):
-        what = "[low, high]" if len(default) == 2 else f"a list of {len(default)} numbers"
-        raise UserError(f"{where}: expected {what} of finite numbers, got {value!r}")
+        what = "[low, high] of finite numbers" if len(default) == 2 else f"a list of {len(default)} finite numbers"
+        raise UserError(f"{where}: expected {what}, got {value!r}")
     out = tuple(_number_like(d, v, where) for d, v in zip(default, value))
     if len(out) == 2 and out[0] > out[1]:
         raise UserError(f"{where}: the low end {out[0]} is above the high end {out[1]}")
@@ -254,6 +254,8 @@ def _absolute_asset(cfg: GenConfig, base: Path) -> GenConfig:
     """A relative hand.asset taken from `base`, stored absolute: the same file then gives the same
     config hash however it was named (--hand-asset was made absolute, a config's path was not)."""
     asset = cfg.hand.asset
+    if asset is not None and not str(asset).strip():   # '' named the config's own folder as the asset
+        raise UserError("hand.asset is empty: give a glTF file (.glb or .gltf), or leave it out for the built-in hand")
     if asset is None or Path(asset).is_absolute():
         return cfg
     return dataclasses.replace(cfg, hand=dataclasses.replace(cfg.hand, asset=str((base / asset).resolve())))

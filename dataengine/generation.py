@@ -296,6 +296,21 @@ def _write_json_atomic(path: Path, data: dict) -> None:
         raise
 
 
+def _changed_scenes(there: list, now: list) -> str:
+    """Which scene ids a refused resume found gone and new, for its message ("; gone: rgbd/a, ...;
+    new: ...; a scene id starts with the --scenes folder's name, so a renamed folder changes all")."""
+    gone, new = [s for s in there if s not in set(now)], [s for s in now if s not in set(there)]
+
+    def some(ids: list) -> str:
+        return ", ".join(ids[:3]) + (f" and {len(ids) - 3} more" if len(ids) > 3 else "")
+    parts = ([f"gone: {some(gone)}"] if gone else []) + ([f"new: {some(new)}"] if new else [])
+    if not parts:
+        return "; the same scenes in another order"
+    renamed = gone and new and {g.split("/", 1)[0] for g in gone} != {n.split("/", 1)[0] for n in new}
+    return "; " + "; ".join(parts) + ("; a scene id starts with the --scenes folder's name, so a renamed or "
+                                      "copied folder changes every id" if renamed else "")
+
+
 def _sources_hash(sources: list) -> str:
     return hashlib.sha256("\n".join(r.scene_id for r in sources).encode()).hexdigest()[:16]
 
@@ -457,6 +472,8 @@ class _Run:
                 what = {"cameras_hash": "scene intrinsics or depth scale (--intrinsics, --depth-scale or the scenes' files)",
                         "sampler": SAMPLER_WHAT}.get(key, key.replace("_", " "))
                 changed = _changed_settings(m.get("config"), self.cfg.to_dict()) if key == "config_hash" else ""
+                if key == "scenes_hash" and isinstance(m.get("scene_ids"), list):
+                    changed = _changed_scenes(m["scene_ids"], [r.scene_id for r in self.sources])
                 raise UserError(_refusal(self.out, what, f"{there} there, {self.identity[key]} now{changed}"))
         m["config"] = self.cfg.to_dict()   # the same settings (the hash says so), each one spelt out
         before = m.get("scene_digests")   # written since 2026-12-17; older datasets resume as before

@@ -501,6 +501,9 @@ def _why(e: Exception) -> str:
     return str(e) or type(e).__name__     # some of them carry no message
 
 
+MCAP_MAGIC = b"\x89MCAP0\r\n"   # every MCAP file's first (and last) 8 bytes
+
+
 class ShardReader:
     """Random access to the samples of one shard through its summary and chunk indexes."""
 
@@ -517,7 +520,11 @@ class ShardReader:
             summary = self._r.get_summary()
             meta = {m.name: m.metadata for m in self._r.iter_metadata()}
         except (*_DAMAGED, AssertionError, KeyError) as e:
+            self._f.seek(0)
+            head = self._f.read(len(MCAP_MAGIC))
             self._f.close()
+            if head and head != MCAP_MAGIC[:len(head)]:   # not cut short: another kind of file
+                raise UserError(f"{self.path}: not an MCAP file (it does not start with MCAP's magic bytes)") from None
             why = "empty file" if self.path.stat().st_size == 0 else _why(e)
             raise UserError(f"{self.path}: not a complete MCAP shard (truncated or corrupt: {why})") from None
         if summary is None or S.META_FORMAT not in meta or S.META_SAMPLES not in meta:

@@ -192,15 +192,19 @@ def test_inspect_on_a_truncated_shard_is_one_line(tmp_path):
     assert result.exit_code == 2 and "cut.mcap" in one_error_line(result) and "truncated" in result.stderr
 
 
-@pytest.mark.parametrize("content", [b"", b"garbage", b"\x89MCAP0\r\n" + bytes(range(256)) * 4])
-def test_inspect_on_a_file_that_is_not_a_shard_is_one_line(tmp_path, content):
+@pytest.mark.parametrize("content, said", [
+    (b"", "not a complete MCAP shard"), (b"\x89MCA", "not a complete MCAP shard"),
+    (b"\x89MCAP0\r\n" + bytes(range(256)) * 4, "not a complete MCAP shard"),
+    # Not MCAP at all: it said "truncated or corrupt: unpack requires a buffer of 8 bytes"
+    (b"garbage", "not an MCAP file"), (b"some notes of mine\n" * 20, "not an MCAP file")])
+def test_inspect_on_a_file_that_is_not_a_shard_is_one_line(tmp_path, content, said):
     bad = tmp_path / "bad.mcap"
     bad.write_bytes(content)
     result = run("inspect", bad)
-    assert result.exit_code == 2 and "bad.mcap: not a complete MCAP shard" in one_error_line(result)
+    assert result.exit_code == 2 and f"bad.mcap: {said}" in one_error_line(result)
     result = run("inspect", bad, "--check")      # a problem the check found: listed, exit 1
     assert result.exit_code == 1 and "Traceback" not in result.output
-    assert "problem: " in result.stderr and "bad.mcap: not a complete MCAP shard" in result.stderr
+    assert "problem: " in result.stderr and f"bad.mcap: {said}" in result.stderr
 
 
 def test_inspect_check_exits_non_zero_on_a_damaged_dataset(tmp_path):
@@ -328,6 +332,7 @@ def test_bad_config_file_is_named(tmp_path):
     (b"render: {occlusion_margin: 100}\n", "render.occlusion_margin must be at most 0.1"),
     (b"target: {depth_window: 100000}\n", "target.depth_window must be at most 50"),
     (b"a: 1\n---\nb: 2\n", "holds 2 YAML documents (separated by `---`); keep one"),
+    (b"hand: {asset: ''}\n", "hand.asset is empty: give a glTF file"),    # it named the config's folder
 ])
 def test_each_bad_setting_in_a_config_file_is_one_line_naming_the_file(tmp_path, text, expected):
     cfg = tmp_path / "gen.yaml"

@@ -407,6 +407,24 @@ def test_rerun_with_other_settings_is_refused(scenes, dataset):
         generate(8, out, scenes=scenes, workers=1, seed=3, config=other, progress=False)
 
 
+def test_a_resume_from_other_scenes_names_them(scenes, dataset, tmp_path):
+    """It named two hashes; a renamed scenes folder changes every scene id, which it now says."""
+    import shutil
+    from dataengine.errors import UserError
+    out, _ = dataset
+    renamed = tmp_path / "rgbd2"
+    shutil.copytree(scenes, renamed)
+    with pytest.raises(UserError, match=r"different scenes hash \(\w+ there, \w+ now; gone: \S+/scene0, \S+/scene1, "
+                                        r"\S+/scene2; new: rgbd2/scene0, rgbd2/scene1, rgbd2/scene2; a scene id starts "
+                                        r"with the --scenes folder's name"):
+        generate(8, out, scenes=renamed, workers=1, seed=3, config=small_config(), progress=False)
+    fewer = tmp_path / "x" / scenes.name       # the same folder name, one scene less
+    shutil.copytree(scenes, fewer)
+    shutil.rmtree(fewer / "scene2")
+    with pytest.raises(UserError, match=rf"now; gone: {scenes.name}/scene2\); use a new --out"):
+        generate(8, out, scenes=fewer, workers=1, seed=3, config=small_config(), progress=False)
+
+
 def test_a_resumed_run_removes_only_its_own_stray_shards(scenes, dataset, tmp_path):
     """Any .mcap in --out that the manifest did not list was removed, a user's own recording too."""
     import shutil
