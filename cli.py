@@ -96,15 +96,16 @@ def _setup_logging(verbose: bool = False) -> None:
 _GL_BACKENDS = {"Linux": ("glx", "egl", "osmesa"), "Windows": ("wgl",), "Darwin": ("cgl",)}
 
 
-def _gl_backend_problem() -> str | None:
+def _require_gl_backend() -> None:
+    """For the commands that render with MuJoCo (generate, scenes): an unknown MUJOCO_GL is one line."""
     import platform
+    from dataengine.errors import UserError
     value = os.environ.get("MUJOCO_GL", "").lower().strip()
     valid = ("disable", "disabled", "off", "false", "0", "enable", "enabled", "on", "true", "1", "glfw", "") \
         + _GL_BACKENDS.get(platform.system(), ())
     if value not in valid:
-        return (f"MUJOCO_GL={os.environ['MUJOCO_GL']!r} is not a MuJoCo rendering backend; use egl (offscreen, "
-                "no display needed), osmesa or glfw")
-    return None
+        raise UserError(f"MUJOCO_GL={os.environ['MUJOCO_GL']!r} is not a MuJoCo rendering backend; use egl "
+                        "(offscreen, no display needed), osmesa or glfw")
 
 
 def _user_errors(fn):
@@ -114,14 +115,11 @@ def _user_errors(fn):
         _started()
         from dataengine.errors import UserError
         _setup_logging()
-        if (problem := _gl_backend_problem()) is not None:
-            typer.echo(f"error: {problem}", err=True)
-            raise typer.Exit(2)
         try:
             return fn(*args, **kwargs)
         except UserError as e:
             typer.echo(f"error: {e}", err=True)
-            raise typer.Exit(2)
+            raise typer.Exit(getattr(e, "exit_code", 2))
         except KeyboardInterrupt:    # Ctrl-C where a command has nothing to save: no traceback
             typer.echo("error: interrupted", err=True)
             raise typer.Exit(130)
@@ -194,6 +192,7 @@ def generate(
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
 ):
     """Make (or continue) a dataset of pointing-gesture samples in MCAP shards."""
+    _require_gl_backend()
     from dataengine.config import load_config
     from dataengine.generation import generate as run
     overrides = {"tasks": tuple(tasks) if tasks else None, "sim_scenes": sim_scenes, "keypoints": keypoints}
@@ -282,6 +281,7 @@ def scenes(
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
 ):
     """Write built-in MuJoCo tabletop scenes as RGB-D folders (colour, depth, intrinsics, boxes)."""
+    _require_gl_backend()
     from sim.tabletop import export_scenes
     paths = export_scenes(n, out, seed=seed, progress=not quiet, overwrite=overwrite)
     typer.echo(f"wrote {_count(len(paths), 'scene')} to {out}")
@@ -312,7 +312,7 @@ def detect(
     """Find candidate objects in scenes that come without them; draw them; optionally score them."""
     from dataengine.detect import detect_folder, format_report
     from dataengine.errors import UserError
-    if labels is not None and (method == "tabletop" or (method == "auto" and weights is None)):
+    if labels is not None and (method in ("tabletop", "annotations") or (method == "auto" and weights is None)):
         raise UserError("--labels is the GroundingDINO prompt (with --weights); the tabletop detector names "
                         "objects by colour")
     if weights is not None and method in ("tabletop", "annotations"):

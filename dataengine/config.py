@@ -47,6 +47,9 @@ class MotionConfig:
     # far side (270°). People stand beside the table, seen from the side by the camera (the
     # paper's right-side view); the camera's own side is left out: an arm from there fills the view.
     person_azimuth_deg: tuple[tuple[float, float], ...] = ((-50.0, 35.0), (145.0, 230.0))
+    # Where the sight point is first drawn. The person then steps back along a sight line until the
+    # drawn elbow is ELBOW_AHEAD before the eye (`Engine._plan`), so it ends farther and higher:
+    # on the built-in scenes most plans step back, and the eye ends up to 0.85 m above the table.
     origin_distance: tuple[float, float] = (0.40, 0.75)  # horizontal, from the first target (m)
     origin_height: tuple[float, float] = (0.25, 0.50)    # above the table (m)
     roll_deg: tuple[float, float] = (-25.0, 60.0)        # wrist roll about the finger, + thumb up
@@ -254,9 +257,7 @@ def _absolute_asset(cfg: GenConfig, base: Path) -> GenConfig:
     """A relative hand.asset taken from `base`, stored absolute: the same file then gives the same
     config hash however it was named (--hand-asset was made absolute, a config's path was not)."""
     asset = cfg.hand.asset
-    if asset is not None and not str(asset).strip():   # '' named the config's own folder as the asset
-        raise UserError("hand.asset is empty: give a glTF file (.glb or .gltf), or leave it out for the built-in hand")
-    if asset is None or Path(asset).is_absolute():
+    if asset is None or not str(asset).strip() or Path(asset).is_absolute():   # '' is refused by validate
         return cfg
     return dataclasses.replace(cfg, hand=dataclasses.replace(cfg.hand, asset=str((base / asset).resolve())))
 
@@ -281,6 +282,8 @@ def validate(cfg: GenConfig) -> None:
     from schemas.gesture import SOURCES
     if cfg.keypoints not in SOURCES:
         raise UserError(f"keypoints (--keypoints) must be one of {', '.join(SOURCES)}, got {cfg.keypoints!r}")
+    if cfg.hand.asset is not None and not str(cfg.hand.asset).strip():   # it named the config's folder as the asset
+        raise UserError("hand.asset is empty: give a glTF file (.glb or .gltf), or leave it out for the built-in hand")
     if cfg.hand.asset is not None:
         from dataengine.hand_asset import load_hand_asset
         load_hand_asset(cfg.hand.asset)  # one clear line now, not a failure in every worker

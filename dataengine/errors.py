@@ -12,6 +12,12 @@ class UserError(Exception):
     """Bad input or an impossible request. The message names the file and the problem."""
 
 
+class Interrupted(UserError):
+    """A stop at once (a second Ctrl-C): one line, and the exit code of an interrupted program."""
+
+    exit_code = 130
+
+
 class SceneError(UserError):
     """A scene that cannot be used. Generation skips it (with a warning) when others are fine."""
 

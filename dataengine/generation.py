@@ -88,7 +88,8 @@ def _scene_sources(scenes, cfg: GenConfig, intrinsics, depth_scale, validate: bo
     if scenes is None:
         return [SimSceneRef(j) for j in range(cfg.sim_scenes)], 0
     from dataengine.annotations import load_annotated
-    from dataengine.scenes import DETECTED_BY, discover, new_run, show_path, warn_once, write_candidates
+    from dataengine.scenes import (DETECTED_BY, candidates_source, discover, new_run, show_path, warn_once,
+                                   write_candidates)
     from dataengine.targets import feasible_tasks, why_no_task
     from dataengine.tabletop_detector import tabletop
     new_run()
@@ -99,23 +100,27 @@ def _scene_sources(scenes, cfg: GenConfig, intrinsics, depth_scale, validate: bo
         if validate:
             try:
                 scene, source = load_annotated(ref)
-                if not scene.candidates and ref.boxes:
+                maker = candidates_source(ref.boxes) if ref.boxes else None
+                by_detector = (maker or "").startswith(DETECTED_BY)
+                thinned = False
+                if by_detector:   # written by `gesdata detect`: its thin strips go as generate's own do
+                    kept = _pointable(scene.candidates)
+                    thinned, scene.candidates = len(kept) < len(scene.candidates), kept
+                if not scene.candidates and ref.boxes and not by_detector:
                     # The scene's own candidates file left nothing (all its boxes dropped, each
                     # with its warning, or none listed): the detector's guesses took its place
                     # without a word.
                     raise SceneError(f"{show_path(ref.boxes)}: no usable candidate in it (none listed, or each dropped "
                                      "for the reason above); fix it, or remove it for --detect auto to find some")
                 if not scene.candidates and detect == "auto":
-                    # A detected box a few pixels thin is a strip of table or of another object's
-                    # edge (an audit found 21 of 80 osd and uoc_demo samples pointing at one).
-                    scene.candidates = [c for c in tabletop(scene)
-                                        if min(c.box[2] - c.box[0], c.box[3] - c.box[1]) >= MIN_DETECTED_PX]
+                    scene.candidates = _pointable(tabletop(scene))
             except SceneError as e:
                 problems.append(f"skipping scene {ref.scene_id}: {e}")
                 continue
             if not scene.candidates:
                 problems.append(f"skipping scene {ref.scene_id}: no candidate objects (add boxes.json, "
-                                "run `gesdata detect`, or leave --detect at auto)")
+                                + ("or run `gesdata detect`, or leave --detect at auto)" if detect != "auto" else
+                                   f"as the tabletop detector found none of {MIN_DETECTED_PX} px or more)"))
                 continue
             fits = feasible_tasks(scene, cfg.tasks, cfg.target, table_places=cfg.target.table_spots)
             if not fits:
@@ -130,9 +135,10 @@ def _scene_sources(scenes, cfg: GenConfig, intrinsics, depth_scale, validate: bo
                 warn_once(f"{show_path(ref.color)}: {scene.width}x{scene.height} is cut to {scene.width // 2 * 2}x"
                           f"{scene.height // 2 * 2} in the samples (H.264 needs an even frame size; cx, cy kept)")
             own_file = Path(ref.boxes) if ref.boxes else None
-            if source is None or source != own_file:
+            if source is None or source != own_file or thinned:   # the scene's folder is left as it was
                 path = detected / f"{ref.scene_id}.boxes.json"
-                write_candidates(path, scene.candidates, None if source is not None else f"{DETECTED_BY} (tabletop)")
+                write_candidates(path, scene.candidates, maker if thinned else
+                                 None if source is not None else f"{DETECTED_BY} (tabletop)")
                 ref = dataclasses.replace(ref, boxes=str(path))
         usable.append(ref)
     if not usable and len(problems) == 1:   # one scene, one reason: that is the error (not "skipped")
@@ -296,6 +302,13 @@ def _write_json_atomic(path: Path, data: dict) -> None:
         raise
 
 
+def _pointable(candidates: list) -> list:
+    """A detector's candidates less those whose box is under MIN_DETECTED_PX on its shorter side:
+    strips of table or of another object's edge (an audit found 21 of 80 osd and uoc_demo samples
+    pointing at one)."""
+    return [c for c in candidates if min(c.box[2] - c.box[0], c.box[3] - c.box[1]) >= MIN_DETECTED_PX]
+
+
 def _changed_scenes(there: list, now: list) -> str:
     """Which scene ids a refused resume found gone and new, for its message ("; gone: rgbd/a, ...;
     new: ...; a scene id starts with the --scenes folder's name, so a renamed folder changes all")."""
@@ -435,7 +448,8 @@ class _Run:
         else:
             # A run writes its manifest before its first shard: shards without one are not a run
             # to resume (its manifest was removed); they were overwritten and left as strays.
-            shards = sorted(p.name for p in out.glob("*.mcap")) + sorted(p.name for p in out.glob("*.mcap.partial"))
+            shards = [p.name for p in sorted(out.glob("*.mcap")) + sorted(out.glob("*.mcap.partial"))
+                      if _SHARD_NAME.fullmatch(p.name.removesuffix(".partial"))]   # a user's own .mcap is no stray
             if shards:
                 raise UserError(f"{out}: holds {len(shards)} shard(s) ({', '.join(shards[:3])}"
                                 f"{', ...' if len(shards) > 3 else ''}) but no {S.MANIFEST}, so no dataset to "
@@ -495,7 +509,8 @@ class _Run:
         # manifest still listed the shard, so every later inspect failed to open it.
         listed = {sh["file"] for sh in m["shards"]}
         strays = [(p, f"removing unfinished shard {p.name} (its samples will be made again)")
-                  for p in sorted(self.out.glob("*.mcap.partial")) if _SHARD_NAME.fullmatch(p.name[:-len(".partial")])]
+                  for p in sorted(self.out.glob("*.mcap.partial"))
+                  if _SHARD_NAME.fullmatch(p.name.removesuffix(".partial"))]
         # Only names this engine gives its shards: any other .mcap (a user's recording) is not ours.
         strays += [(p, f"removing shard {p.name}: not in the manifest (a run stopped while closing it, or the "
                        "manifest was edited); its samples will be made again")
@@ -756,7 +771,7 @@ MIN_DETECTED_PX = 10
 
 # The names `_Run.shard_name` gives shards (`.partial` while written): the only .mcap files a
 # resumed run removes from its folder.
-_SHARD_NAME = re.compile(r"(?:train|val)-\d{5}\.mcap")
+_SHARD_NAME = re.compile(r"(?:train|val)-\d{5,}\.mcap")
 
 
 def _generate(n, out, scenes, workers, seed, cfg, progress, intrinsics, depth_scale, detect) -> dict:

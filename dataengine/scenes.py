@@ -260,7 +260,8 @@ class _Discovery:
         for folder, kind in self._lonely.items():
             if any(Path(r.color).is_relative_to(folder) for r in self.refs.values()):
                 continue
-            if any(show_path(folder) in w for w in self.warnings):
+            shown = show_path(folder)
+            if any(w.startswith((shown + "/", shown + ":")) for w in self.warnings):   # its files were named
                 continue
             this, other = ("colour", "depth") if kind == "color" else ("depth", "colour")
             self.warnings.append(f"{show_path(folder)}: a {this} folder with no {other} folder beside it "
@@ -311,6 +312,10 @@ class _Discovery:
                 self.warnings.append(f"{camera}; {show_path(color)} skipped")
                 return
             intrinsics, depth_scale, metric = camera
+        intrinsics = dict(intrinsics)
+        skew = intrinsics.pop("skew", None)   # one that matters is refused at load; the rest is no camera change
+        if skew is not None:
+            extra = {**extra, "skew": skew}
         if self.depth_scale is not None:
             depth_scale = self.depth_scale
         boxes = _any_case(boxes)
@@ -383,8 +388,8 @@ def _read_camera_file(path: Path) -> tuple[dict, float | None, bool]:
             raise SceneError(f"{show_path(path)}: an intrinsic is too large to be a number of pixels") from None
         _check_camera_matrix(m, path)
         intrinsics = {"fx": m[0, 0], "fy": m[1, 1], "cx": m[0, 2], "cy": m[1, 2]}
-        if m[0, 1] != 0:
-            intrinsics["skew"] = m[0, 1]
+        if m[0, 1] != 0:   # checked against the image at load (SceneRef.extra, not the camera's hash)
+            intrinsics["skew"] = float(m[0, 1])
     for key, names in INTRINSICS_ALIASES.items():
         name = next((n for n in names if n in doc), None)
         if name is not None:
@@ -401,10 +406,14 @@ def _check_camera_matrix(m: np.ndarray, path: Path) -> None:
     its transpose, which read row by row gave cx = cy = 0 and every 3D point 20-40 cm off."""
     if not np.isfinite(m).all():
         return   # the focal lengths' own check names the value
-    shown = "[" + ", ".join("[" + ", ".join(f"{x:g}" for x in row) + "]" for row in m) + "]"
-    if m[2, 0] == 0 and m[2, 1] == 0 and m[2, 2] == 1 and m[1, 0] == 0:
+    tiny = 1e-9 * max(1.0, float(np.abs(m).max()))   # a calibration's rounding, not a layout
+
+    def zero(*xs) -> bool:
+        return all(abs(x) <= tiny for x in xs)
+    shown = "[" + ", ".join("[" + ", ".join(f"{x:.10g}" for x in row) + "]" for row in m) + "]"
+    if zero(m[2, 0], m[2, 1], m[1, 0], m[2, 2] - 1):
         return
-    if m[0, 2] == 0 and m[1, 2] == 0 and m[2, 2] == 1 and m[0, 1] == 0:
+    if zero(m[0, 2], m[1, 2], m[0, 1], m[2, 2] - 1):
         hint = ("it is transposed (as MATLAB's IntrinsicMatrix is): the principal point belongs in the "
                 "last column, [[fx, 0, cx], [0, fy, cy], [0, 0, 1]]")
     else:
@@ -417,8 +426,8 @@ def _check_camera_matrix(m: np.ndarray, path: Path) -> None:
 MAX_IGNORED_SKEW_PX = 0.5
 
 
-def _check_skew(d: dict, K: Intrinsics, where: str) -> None:
-    s = float(d.get("skew", 0.0))
+def _check_skew(s: float, K: Intrinsics, where: str) -> None:
+    s = float(s)
     worst = abs(s) * max(K.cy, K.height - 1 - K.cy) / K.fy
     if worst > MAX_IGNORED_SKEW_PX:
         raise SceneError(f"{where}: the camera matrix has skew {s:g}, which moves pixels by up to "
@@ -484,7 +493,7 @@ def load_scene(ref: SceneRef) -> Scene:
     intrinsics = _make_intrinsics(ref.intrinsics, width, height, where)
     _check_principal_point(intrinsics, where)
     _check_field_of_view(intrinsics, where)
-    _check_skew(ref.intrinsics, intrinsics, where)
+    _check_skew(ref.extra.get("skew", 0.0), intrinsics, where)
     candidates = []
     if ref.boxes:
         candidates = fit_candidates(read_candidates(ref.boxes), width, height, Path(ref.boxes))
@@ -646,6 +655,8 @@ def _read_exr_depth(path: Path) -> np.ndarray:
     # Layered files (Blender's ViewLayer.Combined.RGBA beside ViewLayer.Depth.Z): the depth
     # layer's channel; the first by name was the colour layer's, read as metres.
     deep = [n for n in channels if n.rsplit(".", 1)[-1] == "Z" or "depth" in n.lower()]
+    if len(deep) > 1:   # Blender's own Depth pass, over others that name depth ("Denoising Depth")
+        deep = [n for n in deep if "Depth" in n.split(".")[:-1] or n.split(".")[0] == "Depth"] or deep
     if len(deep) == 1:
         pixels = channels[deep[0]]
         return pixels[..., 0] if pixels.ndim == 3 else pixels

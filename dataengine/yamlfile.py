@@ -20,14 +20,19 @@ class SafeLoader(yaml.SafeLoader):
         """A mapping in which a key appears once: the last of two silently won, and with it a
         whole section (`render:` twice kept only the second's settings)."""
         if isinstance(node, yaml.MappingNode):
-            self.flatten_mapping(node)
+            # The mapping's own keys, before merge keys (`<<: *base`) bring theirs: a key of its own
+            # overrides a merged one, as YAML's merge means.
             seen = set()
             for key_node, _ in node.value:
+                if key_node.tag == "tag:yaml.org,2002:merge":
+                    continue
                 key = self.construct_object(key_node, deep=True)
-                if isinstance(key, (str, int, float, bool)) and key in seen:
-                    raise yaml.constructor.ConstructorError(None, None, f"the key {key!r} appears twice",
-                                                            key_node.start_mark)
-                seen.add(key)
+                if isinstance(key, (str, int, float, bool)):
+                    key = (type(key), key)           # 1 and true are two keys
+                    if key in seen:
+                        raise yaml.constructor.ConstructorError(None, None, f"the key {key[1]!r} appears twice",
+                                                                key_node.start_mark)
+                    seen.add(key)
         return super().construct_mapping(node, deep)
 
     def construct_yaml_int(self, node):
@@ -49,6 +54,10 @@ class SafeLoader(yaml.SafeLoader):
 
 SafeLoader.add_constructor("tag:yaml.org,2002:int", SafeLoader.construct_yaml_int)
 SafeLoader.add_implicit_resolver("tag:yaml.org,2002:int", re.compile(r"^[-+]?0o[0-7]+$"), list("-+0"))
+# A decimal with leading zeros (09, 010) is an integer, ahead of the float resolver below, which
+# would read 09 as 9.0. (PyYAML's own resolvers are copied for the subclass by the line above.)
+for _first in "-+0":
+    SafeLoader.yaml_implicit_resolvers[_first].insert(0, ("tag:yaml.org,2002:int", re.compile(r"^[-+]?0[0-9_]+$")))
 
 
 SafeLoader.add_implicit_resolver(

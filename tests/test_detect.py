@@ -662,6 +662,12 @@ def test_generate_leaves_out_detected_boxes_too_thin_to_point_at(tmp_path, monke
     kept = read_candidates(sources[0].boxes)
     assert kept and all(min(c.box[2] - c.box[0], c.box[3] - c.box[1]) >= 10 for c in kept)
     assert len(kept) == len(real(load_scene(discover(scenes)[0][0])))
+    # and so do the thin boxes of a candidates file `gesdata detect` wrote (not a user's own)
+    from dataengine.scenes import DETECTED_BY, write_candidates
+    sliver = Candidate("white plate", (20.0, 5.0, 60.0, 12.0), role=PLACE)
+    write_candidates(scenes / "a" / "boxes.json", kept + [sliver], f"{DETECTED_BY} (tabletop)")
+    sources = scene_sources(scenes, GenConfig(), detect="auto", detected=tmp_path / "detected2")
+    assert [c.box for c in read_candidates(sources[0].boxes)] == [c.box for c in kept]
 
 
 def test_generate_with_detection_off_skips_scenes_without_annotations(tmp_path):

@@ -435,6 +435,12 @@ def test_a_resumed_run_removes_only_its_own_stray_shards(scenes, dataset, tmp_pa
     generate(8, out, scenes=scenes, workers=1, seed=3, config=small_config(), progress=False)
     assert (out / "my-recording.mcap").read_bytes() == b"not ours"
     assert not (out / "train-00042.mcap").exists()
+    # nor is it a stray that keeps a new dataset out of the folder
+    fresh = tmp_path / "fresh"
+    fresh.mkdir()
+    (fresh / "my-recording.mcap").write_bytes(b"not ours")
+    assert generate(2, fresh, scenes=scenes, workers=1, seed=3, config=small_config(), progress=False)["samples"] == 2
+    assert (fresh / "my-recording.mcap").read_bytes() == b"not ours"
 
 
 def test_a_dataset_begun_by_another_sampler_is_not_resumed(scenes, dataset, tmp_path):

@@ -489,6 +489,10 @@ def test_a_layered_exr_gives_its_depth_layer_not_its_colour(tmp_path):
     layers = {f"ViewLayer.Combined.{c}": colour for c in "RGBA"}
     write_exr(tmp_path / "depth.exr", {**layers, "ViewLayer.Depth.Z": depth}, "ZIP", np.float32)
     assert np.allclose(only_scene(tmp_path).depth, depth.astype(np.float32))
+    # beside the denoiser's depth pass, Blender's own Depth pass is the depth
+    write_exr(tmp_path / "depth.exr", {**layers, "ViewLayer.Depth.Z": depth, "ViewLayer.Denoising Depth.Z": depth + 1},
+              "ZIP", np.float32)
+    assert np.allclose(only_scene(tmp_path).depth, depth.astype(np.float32))
     write_exr(tmp_path / "depth.exr", layers, "ZIP", np.float32)     # no depth layer: refused, not guessed
     (ref,), _ = discover(tmp_path)
     with pytest.raises(SceneError, match=r"no depth channels among the EXR's layers \(ViewLayer.Combined") as e:
@@ -547,6 +551,8 @@ def test_a_cut_short_exr_is_one_error_and_no_lines_of_the_library_s_own(tmp_path
                                "K: [100.0, 0.0, 3.5, 0.0, 101.0, 2.5, 0.0, 0.0, 1.0]\n---\n"),
     # a skew under half a pixel anywhere in the image is let be
     ("intrinsics.json", json.dumps({"K": [[100, 0.02, 3.5], [0, 101, 2.5], [0, 0, 1]]})),
+    # and so is a calibration's rounding where a matrix has its zeros and one
+    ("intrinsics.json", json.dumps({"K": [[100, 0, 3.5], [1e-13, 101, 2.5], [0, 0, 0.9999999999999999]]})),
     # OpenCV 3's cv2.FileStorage: its own directive spelling and a tagged matrix
     ("intrinsics.yml", "%YAML:1.0\n---\nimage_width: 8\nimage_height: 6\ncamera_matrix: !!opencv-matrix\n"
                        "   rows: 3\n   cols: 3\n   dt: d\n   data: [ 100., 0., 3.5, 0., 101., 2.5, 0., 0., 1. ]\n"),
@@ -578,6 +584,17 @@ def test_a_camera_matrix_that_is_not_a_pinhole_camera_s_is_refused(tmp_path, mat
     else:
         (line,) = warnings
         assert line.startswith("intrinsics.json: camera matrix ") and re.search(expect, line), line
+
+
+def test_a_skew_too_small_to_matter_is_no_other_camera(tmp_path):
+    """A skew below half a pixel is ignored, and so it may not change the camera's identity, which a
+    resumed dataset is checked against (it made an unchanged scene "different scene intrinsics")."""
+    generic_scene(tmp_path, intrinsics=None)
+    write_json(tmp_path / "intrinsics.json", {"K": [[100, 0.05, 3.5], [0, 101, 2.5], [0, 0, 1]]})
+    (skewed,), _ = discover(tmp_path)
+    write_json(tmp_path / "intrinsics.json", {"K": [[100, 0, 3.5], [0, 101, 2.5], [0, 0, 1]]})
+    (plain,), _ = discover(tmp_path)
+    assert skewed.intrinsics == plain.intrinsics and skewed.extra["skew"] == 0.05
 
 
 def test_a_calibration_written_by_opencv_file_storage_is_read(tmp_path):

@@ -406,8 +406,9 @@ def test_a_second_ctrl_c_says_which_checkpoint_is_kept(at, kept, data, tmp_path,
     else:                    # just after the second checkpoint (step 4) is written
         monkeypatch.setattr(T, "_write_loss_png", interrupt_on(2, T._write_loss_png))
     step = 0 if at == "forward" else 4
-    with pytest.raises(UserError, match=rf"stopped at once at step {step} of 10: {kept}"):
+    with pytest.raises(UserError, match=rf"stopped at once at step {step} of 10: {kept}") as e:
         T.train(tiny(data, tmp_path / "run", steps=10, save_every=2), progress=False)
+    assert e.value.exit_code == 130     # the CLI's exit code: as Ctrl-C's before, not a mistake's 2
 
 
 def test_a_checkpoint_config_with_a_bad_shape_names_the_file(tmp_path):

@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from dataengine.errors import UserError
+from dataengine.errors import Interrupted, UserError
 from dataengine.progress import GracefulInterrupt, ignore_interrupts, progress_bar
 from trainer.config import TrainConfig, build, check_device, to_dict
 from trainer.data import IntentDataset, KeyframeCache, batches, collate, require_samples
@@ -386,7 +386,7 @@ def _run(cfg: TrainConfig, resume: bool, progress: bool) -> dict:
         kept = (f"checkpoint {last.resolve()} (step {int(last.resolve().name)}) is kept; "
                 f"`gestrain stage1 --out {out} --resume` continues from it" if last.exists()
                 else "no checkpoint was saved")
-        raise UserError(f"stopped at once at step {step} of {cfg.steps}: {kept}") from None
+        raise Interrupted(f"stopped at once at step {step} of {cfg.steps}: {kept}") from None
     finally:
         if logf:
             logf.close()
