@@ -231,6 +231,7 @@ def generate(
 @gesdata.command()
 @_user_errors
 def inspect(
+    ctx: typer.Context,
     path: Path = typer.Argument(..., help="A dataset folder or one .mcap shard."),
     check: bool = typer.Option(False, "--check", help="Decode everything and check labels against frames "
                                "(and that the run finished); list every problem and exit 1 if any."),
@@ -244,9 +245,10 @@ def inspect(
     """Summarise a dataset; optionally check it, draw a contact sheet, or render a video."""
     from dataengine import inspect as I
     from dataengine.errors import UserError
-    if sample != 0 and video is None:
+    given = {p: ctx.get_parameter_source(p).name != "DEFAULT" for p in ("sample", "max_samples")}
+    if given["sample"] and video is None:   # also `--sample 0`: the option does nothing without --video
         raise UserError("--sample chooses the sample --video shows; add --video out.mp4")
-    if max_samples != 12 and sheet is None:
+    if given["max_samples"] and sheet is None:
         raise UserError("--max-samples is how many samples the contact sheet shows; add --sheet out.png")
     if sheet is not None:
         I.check_sheet(sheet, max_samples)
@@ -277,13 +279,15 @@ def scenes(
     out: Path = typer.Option(..., "--out", help="Folder to write them to, one generic-layout folder each."),
     seed: int = typer.Option(0, "--seed", help="Seed of the first scene; scene j uses seed + j."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace scene folders already in OUT (without it, "
-                                   "an existing one is an error: it may hold your edits)."),
+                                   "or --keep-existing, an existing one is an error: it may hold your edits)."),
+    keep_existing: bool = typer.Option(False, "--keep-existing", help="Keep scene folders already in OUT as they "
+                                       "are and write the others (an export that was stopped continues)."),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
 ):
     """Write built-in MuJoCo tabletop scenes as RGB-D folders (colour, depth, intrinsics, boxes)."""
     _require_gl_backend()
     from sim.tabletop import export_scenes
-    paths = export_scenes(n, out, seed=seed, progress=not quiet, overwrite=overwrite)
+    paths = export_scenes(n, out, seed=seed, progress=not quiet, overwrite=overwrite, keep_existing=keep_existing)
     typer.echo(f"wrote {_count(len(paths), 'scene')} to {out}")
 
 

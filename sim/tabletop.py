@@ -494,12 +494,16 @@ def make_scene(seed: int, config: TabletopConfig = TabletopConfig()) -> Scene:
 
 
 def export_scenes(n: int, out: str | Path, seed: int = 0, config: TabletopConfig = TabletopConfig(),
-                  progress: bool = True, overwrite: bool = False) -> list[Path]:
+                  progress: bool = True, overwrite: bool = False, keep_existing: bool = False) -> list[Path]:
     """Write scenes seed .. seed+n-1 in the generic folder layout, so they also go through the
-    real-folder path (`gesdata generate --scenes OUT`). Scene folders already in OUT are kept
-    (an error) unless `overwrite`: they may hold a user's edits."""
-    from dataengine.errors import UserError
-    from dataengine.scenes import write_scene
+    real-folder path (`gesdata generate --scenes OUT`). Scene folders already in OUT are an error,
+    as they may hold a user's edits, unless `overwrite` (replace them) or `keep_existing` (keep
+    them as they are and write the others: an export that was stopped continues; each folder is
+    written whole under a hidden name and renamed)."""
+    from dataengine.errors import Interrupted, UserError
+    if overwrite and keep_existing:
+        raise UserError("--overwrite replaces the scene folders already there and --keep-existing keeps them; "
+                        "give one")
     if n <= 0:
         raise UserError(f"--n must be positive, got {n}")
     if seed < 0:
@@ -513,32 +517,53 @@ def export_scenes(n: int, out: str | Path, seed: int = 0, config: TabletopConfig
     there = sorted(out / name for name in names
                    if (m := re.fullmatch(r"sim-(\d+)", name)) and seed <= int(m[1]) < seed + n
                    and name == f"sim-{int(m[1]):05d}")
-    if there and not overwrite:
+    if there and not (overwrite or keep_existing):
         raise UserError(f"{there[0]}: already exists ({len(there)} of the {n} scene folders do); "
-                        "pass --overwrite to replace them or choose another --out or --seed")
+                        "pass --keep-existing to keep them and write the others, --overwrite to replace "
+                        "them, or choose another --out or --seed")
+    kept = set(there) if keep_existing else set()
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as e:
         raise UserError(f"{out}: cannot create ({e.strerror})") from None
     from dataengine.progress import progress_bar
+    from dataengine.progress import GracefulInterrupt
     paths = []
-    with progress_bar("scenes", progress) as bar:
-        task = bar.add_task("writing scenes", total=n)
-        for j in range(n):
-            scene = make_scene(seed + j, config)
-            dest = out / scene.scene_id
-            # Written whole under a hidden name, then renamed: a stopped export leaves no half scene.
-            tmp = out / f".{scene.scene_id}.partial"
-            try:
-                shutil.rmtree(tmp, ignore_errors=True)
-                write_scene(scene, tmp)
-                if dest.exists():            # only with overwrite (checked above)
-                    shutil.rmtree(dest)
-                os.replace(tmp, dest)
-            except OSError as e:
-                raise UserError(f"{dest}: cannot write ({e.strerror})") from None
-            finally:
-                shutil.rmtree(tmp, ignore_errors=True)
-            paths.append(dest)
-            bar.advance(task)
+    # A first Ctrl-C (or SIGTERM) ends the export after the scene in hand: raised inside the GL
+    # calls of a render, it came out as ctypes' ArgumentError, a traceback.
+    interrupt = GracefulInterrupt("stopping after the scene in hand")
+    try:
+        with progress_bar("scenes", progress) as bar, interrupt:
+            task = bar.add_task("writing scenes", total=n)
+            for j in range(n):
+                if interrupt.asked:
+                    break
+                dest = out / f"sim-{seed + j:05d}"
+                if dest not in kept:
+                    _write_whole(make_scene(seed + j, config), out, dest)
+                paths.append(dest)
+                bar.advance(task)
+    except KeyboardInterrupt:   # a second one: at once (the scene in hand is not left half-written)
+        interrupt.asked = True
+    if interrupt.asked:   # it said only "interrupted"
+        raise Interrupted(f"interrupted after {len(paths)} of {n} scenes, each folder whole; the same command with "
+                          "--keep-existing writes the others")
     return paths
+
+
+def _write_whole(scene: Scene, out: Path, dest: Path) -> None:
+    """`scene` in folder `dest` of `out`, or nothing there if it stops halfway."""
+    from dataengine.errors import UserError
+    from dataengine.scenes import write_scene
+    # Written whole under a hidden name, then renamed: a stopped export leaves no half scene.
+    tmp = out / f".{dest.name}.partial"
+    try:
+        shutil.rmtree(tmp, ignore_errors=True)
+        write_scene(scene, tmp)
+        if dest.exists():            # only with overwrite (checked by the caller)
+            shutil.rmtree(dest)
+        os.replace(tmp, dest)
+    except OSError as e:
+        raise UserError(f"{dest}: cannot write ({e.strerror})") from None
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)

@@ -420,6 +420,12 @@ def test_scenes_keeps_scene_folders_that_are_already_there(tmp_path):
     result = run("scenes", "--n", 2, "--out", tmp_path, "--quiet")
     assert result.exit_code == 2 and "sim-00000: already exists" in one_error_line(result)
     assert boxes.read_text() == '{"edited": true}' and not (tmp_path / "sim-00001").exists()
+    # --keep-existing keeps it as it is and writes the others (a stopped export continues)
+    result = run("scenes", "--n", 2, "--out", tmp_path, "--quiet", "--keep-existing")
+    assert result.exit_code == 0 and "wrote 2 scenes" in result.output
+    assert boxes.read_text() == '{"edited": true}' and (tmp_path / "sim-00001" / "boxes.json").is_file()
+    result = run("scenes", "--n", 1, "--out", tmp_path, "--quiet", "--keep-existing", "--overwrite")
+    assert result.exit_code == 2 and "give one" in one_error_line(result)
     assert run("scenes", "--n", 1, "--out", tmp_path, "--quiet", "--overwrite").exit_code == 0
     assert "edited" not in boxes.read_text()
     # A mistyped --n of 20 digits tested each of its names first: minutes with nothing shown.
@@ -428,7 +434,8 @@ def test_scenes_keeps_scene_folders_that_are_already_there(tmp_path):
     result = run("scenes", "--n", 10 ** 20, "--seed", 5, "--out", tmp_path, "--quiet")
     assert result.exit_code == 2 and one_error_line(result) == (
         f"error: {tmp_path / 'sim-00007'}: already exists (1 of the {10 ** 20} scene folders do); pass "
-        "--overwrite to replace them or choose another --out or --seed")
+        "--keep-existing to keep them and write the others, --overwrite to replace them, or choose another "
+        "--out or --seed")
 
 
 @pytest.mark.parametrize("command", ["generate", "scenes"])
@@ -484,6 +491,8 @@ def two_samples(tmp_path_factory):
     (["--sheet", "{tmp}"], "is a folder"),
     (["--sheet", "{tmp}/s.png", "--max-samples", "0"], "--max-samples must be at least 1"),
     (["--max-samples", "3"], "--max-samples is how many samples the contact sheet shows"),   # was ignored
+    (["--max-samples", "12"], "--max-samples is how many samples the contact sheet shows"),  # the default's value too
+    (["--sample", "0"], "--sample chooses the sample --video shows"),
 ])
 def test_inspect_outputs_with_bad_arguments_are_one_line(two_samples, tmp_path, args, expected):
     result = run("inspect", two_samples, *[a.format(tmp=tmp_path) for a in args])
@@ -596,10 +605,14 @@ def test_ctrl_c_during_scene_export_is_one_line_and_leaves_only_whole_scenes(tmp
     out = tmp_path / "rgbd"
     code, err = interrupt_cli("gesdata", ["scenes", "--n", 200, "--out", out, "--quiet"],
                               ready=lambda: len(list(out.glob("sim-*"))) >= 2)
-    assert code == 130 and err.strip().splitlines()[-1] == "error: interrupted" and "Traceback" not in err, err
+    last = err.strip().splitlines()[-1]
+    assert code == 130 and "Traceback" not in err, err
     scenes = sorted(out.iterdir())
     assert 2 <= len(scenes) < 200 and all(p.name.startswith("sim-") for p in scenes)    # no .partial left
     assert all((p / "meta.json").exists() and (p / "boxes.json").exists() for p in scenes)
+    # It said only "interrupted"; the count it gives is what is on disk, and it can be continued.
+    assert last == (f"error: interrupted after {len(scenes)} of 200 scenes, each folder whole; the same command "
+                    "with --keep-existing writes the others"), last
 
 
 def test_a_manifest_that_lists_samples_its_shard_lacks_is_a_problem_not_a_traceback(two_samples, tmp_path):
