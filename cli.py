@@ -126,6 +126,9 @@ def _user_errors(fn):
     return wrapper
 
 
+_INTRINSICS_HELP = "fx,fy,cx,cy (pixels) of the camera of every scene, in place of its intrinsics file, if any."
+
+
 def _count(n: int, one: str, many: str | None = None) -> str:
     """ "1 sample", "2 samples" """
     return f"{n} {one if n == 1 else (many or one + 's')}"
@@ -168,7 +171,7 @@ def generate(
                                               "(repeatable): grab, grab_and_move, grab_sequence, point."),
     config: Optional[Path] = typer.Option(None, "--config", help="YAML/JSON file overriding generation settings "
                                           "(see dataengine/config.py for every setting)."),
-    intrinsics: Optional[str] = typer.Option(None, "--intrinsics", help="fx,fy,cx,cy (pixels) of the camera of every scene, in place of its intrinsics file, if any."),
+    intrinsics: Optional[str] = typer.Option(None, "--intrinsics", help=_INTRINSICS_HELP),
     depth_scale: Optional[float] = typer.Option(None, "--depth-scale", help="Metres per depth unit for integer "
                                                 "depth, in place of the intrinsics files' depth_scale (default 0.001 "
                                                 "for 16-bit; 8-bit depth needs one)."),
@@ -308,7 +311,7 @@ def detect(
     evaluate: bool = typer.Option(False, "--eval", help="Score the detector against the scenes' annotations "
                                   "or masks (recall, precision at IoU >= 0.5); writes no candidates."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace a scene's existing candidates file."),
-    intrinsics: Optional[str] = typer.Option(None, "--intrinsics", help="fx,fy,cx,cy (pixels) of the camera of every scene, in place of its intrinsics file, if any."),
+    intrinsics: Optional[str] = typer.Option(None, "--intrinsics", help=_INTRINSICS_HELP),
     depth_scale: Optional[float] = typer.Option(None, "--depth-scale", help="Metres per depth unit for "
                                                 "integer depth."),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),

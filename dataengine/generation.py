@@ -312,7 +312,8 @@ def _pointable(candidates: list) -> list:
 def _changed_scenes(there: list, now: list) -> str:
     """Which scene ids a refused resume found gone and new, for its message ("; gone: rgbd/a, ...;
     new: ...; a scene id starts with the --scenes folder's name, so a renamed folder changes all")."""
-    gone, new = [s for s in there if s not in set(now)], [s for s in now if s not in set(there)]
+    there_ids, now_ids = set(there), set(now)
+    gone, new = [s for s in there if s not in now_ids], [s for s in now if s not in there_ids]
 
     def some(ids: list) -> str:
         return ", ".join(ids[:3]) + (f" and {len(ids) - 3} more" if len(ids) > 3 else "")
@@ -449,7 +450,7 @@ class _Run:
             # A run writes its manifest before its first shard: shards without one are not a run
             # to resume (its manifest was removed); they were overwritten and left as strays.
             shards = [p.name for p in sorted(out.glob("*.mcap")) + sorted(out.glob("*.mcap.partial"))
-                      if _SHARD_NAME.fullmatch(p.name.removesuffix(".partial"))]   # a user's own .mcap is no stray
+                      if _is_shard(p)]   # a user's own .mcap is no stray
             if shards:
                 raise UserError(f"{out}: holds {len(shards)} shard(s) ({', '.join(shards[:3])}"
                                 f"{', ...' if len(shards) > 3 else ''}) but no {S.MANIFEST}, so no dataset to "
@@ -509,12 +510,11 @@ class _Run:
         # manifest still listed the shard, so every later inspect failed to open it.
         listed = {sh["file"] for sh in m["shards"]}
         strays = [(p, f"removing unfinished shard {p.name} (its samples will be made again)")
-                  for p in sorted(self.out.glob("*.mcap.partial"))
-                  if _SHARD_NAME.fullmatch(p.name.removesuffix(".partial"))]
+                  for p in sorted(self.out.glob("*.mcap.partial")) if _is_shard(p)]
         # Only names this engine gives its shards: any other .mcap (a user's recording) is not ours.
         strays += [(p, f"removing shard {p.name}: not in the manifest (a run stopped while closing it, or the "
                        "manifest was edited); its samples will be made again")
-                   for p in sorted(self.out.glob("*.mcap")) if p.name not in listed and _SHARD_NAME.fullmatch(p.name)]
+                   for p in sorted(self.out.glob("*.mcap")) if p.name not in listed and _is_shard(p)]
         kept, damaged = [], []
         for sh in m["shards"]:
             p = self.out / sh["file"]
@@ -771,7 +771,12 @@ MIN_DETECTED_PX = 10
 
 # The names `_Run.shard_name` gives shards (`.partial` while written): the only .mcap files a
 # resumed run removes from its folder.
-_SHARD_NAME = re.compile(r"(?:train|val)-\d{5,}\.mcap")
+_SHARD_NAME = re.compile(r"(?:train|val)-\d{5,}\.mcap(?:\.partial)?")
+
+
+def _is_shard(path: Path) -> bool:
+    """Whether a file has a name `_Run.shard_name` gives (whole or `.partial`)."""
+    return _SHARD_NAME.fullmatch(path.name) is not None
 
 
 def _generate(n, out, scenes, workers, seed, cfg, progress, intrinsics, depth_scale, detect) -> dict:

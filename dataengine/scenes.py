@@ -149,7 +149,7 @@ class _Discovery:
         self.refs: dict[str, SceneRef] = {}
         self.warnings: list[str] = []
         self._nearest: dict[Path, Path | None] = {}
-        self._cameras: dict[Path, tuple[dict, float | None, bool] | SceneError] = {}
+        self._cameras: dict[Path, tuple[dict, float | None, bool, float | None] | SceneError] = {}
         self._lonely: dict[Path, str] = {}   # colour / depth folders that paired with none
 
     def walk(self) -> None:
@@ -264,7 +264,7 @@ class _Discovery:
             if any(w.startswith((shown + "/", shown + ":")) for w in self.warnings):   # its files were named
                 continue
             this, other = ("colour", "depth") if kind == "color" else ("depth", "colour")
-            self.warnings.append(f"{show_path(folder)}: a {this} folder with no {other} folder beside it "
+            self.warnings.append(f"{shown}: a {this} folder with no {other} folder beside it "
                                  "to pair with (split layout: e.g. rgb/ beside depth/); skipped")
 
     def _one_each(self, folder: Path, colors: list[str], depths: list[str], unread: list[str] = ()) -> bool:
@@ -298,7 +298,7 @@ class _Discovery:
             return
         intrinsics_file = None
         if self.intrinsics is not None:
-            intrinsics, depth_scale, metric = self.intrinsics, None, True
+            intrinsics, depth_scale, metric, skew = self.intrinsics, None, True, None
         else:
             intrinsics_file = self._nearest_intrinsics(color.parent)
             if intrinsics_file is None:
@@ -311,10 +311,8 @@ class _Discovery:
             if isinstance(camera, SceneError):
                 self.warnings.append(f"{camera}; {show_path(color)} skipped")
                 return
-            intrinsics, depth_scale, metric = camera
-        intrinsics = dict(intrinsics)
-        skew = intrinsics.pop("skew", None)   # one that matters is refused at load; the rest is no camera change
-        if skew is not None:
+            intrinsics, depth_scale, metric, skew = camera
+        if skew is not None:   # refused at load where it matters; kept out of the camera's identity
             extra = {**extra, "skew": skew}
         if self.depth_scale is not None:
             depth_scale = self.depth_scale
@@ -339,7 +337,7 @@ class _Discovery:
             self._nearest[folder] = here
         return self._nearest[folder]
 
-    def _camera(self, path: Path) -> tuple[dict, float | None, bool] | SceneError:
+    def _camera(self, path: Path) -> tuple[dict, float | None, bool, float | None] | SceneError:
         """The intrinsics file read once per walk, or the error that every scene using it shares."""
         if path not in self._cameras:
             try:
@@ -375,11 +373,12 @@ def _sidecar(folder: Path, stem: str, name: str) -> Path:
     return folder / (f"{stem}.{name}" if stem else name)
 
 
-def _read_camera_file(path: Path) -> tuple[dict, float | None, bool]:
-    """An intrinsics file -> (intrinsics dict in our key names, depth_scale or None, depth_metric)."""
+def _read_camera_file(path: Path) -> tuple[dict, float | None, bool, float | None]:
+    """An intrinsics file -> (intrinsics dict in our key names, depth_scale or None, depth_metric,
+    the camera matrix's skew or None)."""
     doc = read_document(path)
     validate(doc, "intrinsics_file", path)
-    intrinsics = {}
+    intrinsics, skew = {}, None
     matrix = next((doc[k] for k in CAMERA_MATRIX_KEYS if k in doc), None)
     if matrix is not None:
         try:
@@ -388,8 +387,8 @@ def _read_camera_file(path: Path) -> tuple[dict, float | None, bool]:
             raise SceneError(f"{show_path(path)}: an intrinsic is too large to be a number of pixels") from None
         _check_camera_matrix(m, path)
         intrinsics = {"fx": m[0, 0], "fy": m[1, 1], "cx": m[0, 2], "cy": m[1, 2]}
-        if m[0, 1] != 0:   # checked against the image at load (SceneRef.extra, not the camera's hash)
-            intrinsics["skew"] = float(m[0, 1])
+        if m[0, 1] != 0:   # checked against the image at load
+            skew = float(m[0, 1])
     for key, names in INTRINSICS_ALIASES.items():
         name = next((n for n in names if n in doc), None)
         if name is not None:
@@ -398,7 +397,7 @@ def _read_camera_file(path: Path) -> tuple[dict, float | None, bool]:
         intrinsics = {k: (int(v) if k in ("width", "height") else float(v)) for k, v in intrinsics.items()}
     except OverflowError:   # a 400-digit integer, which float() cannot hold
         raise SceneError(f"{show_path(path)}: an intrinsic is too large to be a number of pixels") from None
-    return intrinsics, doc.get("depth_scale"), doc.get("depth_metric", True)
+    return intrinsics, doc.get("depth_scale"), doc.get("depth_metric", True), skew
 
 
 def _check_camera_matrix(m: np.ndarray, path: Path) -> None:
@@ -427,7 +426,6 @@ MAX_IGNORED_SKEW_PX = 0.5
 
 
 def _check_skew(s: float, K: Intrinsics, where: str) -> None:
-    s = float(s)
     worst = abs(s) * max(K.cy, K.height - 1 - K.cy) / K.fy
     if worst > MAX_IGNORED_SKEW_PX:
         raise SceneError(f"{where}: the camera matrix has skew {s:g}, which moves pixels by up to "

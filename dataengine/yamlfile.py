@@ -95,11 +95,12 @@ def parse(text: str, suffix: str, loader: type = SafeLoader):
 
 
 def _once_each(pairs: list) -> dict:
-    keys = [k for k, _ in pairs]
-    for k in keys:
-        if keys.count(k) > 1:
+    obj = {}
+    for k, v in pairs:
+        if k in obj:
             raise BadDocument(f"not valid JSON (the key {k!r} appears twice in one object)")
-    return dict(pairs)
+        obj[k] = v
+    return obj
 
 
 def read_file(path, loader: type = SafeLoader, suffix: str | None = None):

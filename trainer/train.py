@@ -383,9 +383,11 @@ def _run(cfg: TrainConfig, resume: bool, progress: bool) -> dict:
         # A second Ctrl-C (or signal) stops at once: say which checkpoint a resume starts from,
         # which may be the one the first asked for, saved just before.
         last = out / "checkpoints" / "last"
-        kept = (f"checkpoint {last.resolve()} (step {int(last.resolve().name)}) is kept; "
-                f"`gestrain stage1 --out {out} --resume` continues from it" if last.exists()
-                else "no checkpoint was saved")
+        kept = "no checkpoint was saved"
+        if last.exists():
+            ck = last.resolve()
+            kept = (f"checkpoint {ck} (step {int(ck.name)}) is kept; "
+                    f"`gestrain stage1 --out {out} --resume` continues from it")
         raise Interrupted(f"stopped at once at step {step} of {cfg.steps}: {kept}") from None
     finally:
         if logf:
