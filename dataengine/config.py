@@ -35,6 +35,12 @@ class MotionConfig:
 
     fps: int = 30
     tau: tuple[float, float] = (0.08, 0.22)            # fingertip-to-target distance at the pause (m)
+    # Eye to fingertip at a pause at most (m), for a hand of scale 1 and scaled with it: an adult's
+    # outstretched arm, pointing down at a table from the shoulder, puts the fingertip about
+    # 0.75-0.8 m along the sight line. A target farther off is pointed at from there (its tau grows),
+    # and an approach is shortened to fit within it: with no bound, 78 % of the keyframes on the
+    # built-in scenes had the fingertip beyond 0.75 m from the eye, up to 1.15 m.
+    max_reach: float = 0.78
     approach_length: tuple[float, float] = (0.12, 0.30)  # k Delta at the first frame (m)
     approach_speed: tuple[float, float] = (0.35, 0.70)   # mean speed (m/s)
     transfer_speed: tuple[float, float] = (0.30, 0.60)
@@ -313,15 +319,18 @@ def validate(cfg: GenConfig) -> None:
            "motion.duration_limits", "motion.pause", "motion.origin_distance", "hand.scale", "hand.finger_length",
            "hand.finger_width", "hand.palm_width")
     _above(cfg, 0.0, "motion.origin_height")
+    # The drawn arm runs about 0.52 m behind the fingertip (at hand scale 1) and must end 10 cm in
+    # front of the eye: with less reach than this no gesture fits, and every sample failed.
+    _at_least(cfg, 0.7, "motion.max_reach")
     # Bounds past any camera, person or hand: a value in the wrong unit (centimetres for metres)
     # failed 500 sample indices later naming no setting, and fps 100000 or a 500-pixel camera
     # blur ran for many minutes without a sample.
     _at_most(cfg, 240, "motion.fps")
     _at_most(cfg, 10.0, "render.camera_blur", "motion.approach_speed", "motion.transfer_speed",
              "motion.duration_limits", "motion.pause")
-    _at_most(cfg, 3.0, "motion.tau", "motion.approach_length", "motion.origin_distance", "motion.origin_height",
-             "motion.lift_height", "motion.min_camera_distance", "hand.scale", "hand.finger_length",
-             "hand.finger_width", "hand.palm_width")
+    _at_most(cfg, 3.0, "motion.tau", "motion.max_reach", "motion.approach_length", "motion.origin_distance",
+             "motion.origin_height", "motion.lift_height", "motion.min_camera_distance", "hand.scale",
+             "hand.finger_length", "hand.finger_width", "hand.palm_width")
     _at_most(cfg, 0.5, "motion.table_clearance")
     # Draws a sample may take: with no bound, motion.retries 1e9 and a hand that fits nowhere ran
     # one sample for as long as it was let (a Ctrl-C waits for the sample in hand).

@@ -740,6 +740,13 @@ class HandModel:
         self.set_root(np.eye(3), np.zeros(3))
         return self.arm_end()
 
+    def arm_behind_tip(self) -> float:
+        """How far behind the index fingertip, along the finger's ray, the drawn arm ends (m), for the
+        current joints: the same in every pose of a gesture, whose rays are its pointing directions."""
+        local = self._local
+        ray = local[LM.INDEX_TIP] - local[LM.INDEX_MCP]
+        return float(np.max((local[LM.INDEX_TIP] - self.arm_end_local()) @ (ray / np.linalg.norm(ray))))
+
     def body_points_local(self) -> np.ndarray:
         """The landmarks (joint centres, inside the skin) and `forearm_points` in the hand's root
         frame for the current joints: where the hand and arm are, rigid through a gesture."""

@@ -96,19 +96,24 @@ def _frames(duration: float, fps: int, limits: tuple[float, float]) -> int:
 
 
 def plan_gesture(targets: np.ndarray, origin: np.ndarray, n_up: np.ndarray, rng: np.random.Generator,
-                 cfg) -> GesturePlan:
+                 cfg, scale: float = 1.0, near: float = 0.15) -> GesturePlan:
     """Approach the first target, pause, then transfer to and pause at each further target.
 
     Each pointing direction runs from the person's pointing origin through the target, as when
-    a person sights along the finger; `cfg` is a `MotionConfig`.
+    a person sights along the finger; `cfg` is a `MotionConfig`. At a pause the fingertip is at
+    most cfg.max_reach * `scale` (the hand's) from the origin, where an arm reaches: a farther
+    target's tau grows. An approach is shortened to fit between that and `near` from the origin.
     """
     targets = np.asarray(targets, dtype=float)
     dirs = targets - origin[None]
     reach = np.linalg.norm(dirs, axis=1)
     dirs /= reach[:, None]
-    taus = [float(min(rng.uniform(*cfg.tau), 0.5 * r)) for r in reach]
+    arm = cfg.max_reach * scale
+    taus = [float(max(min(rng.uniform(*cfg.tau), 0.5 * r), r - arm)) for r in reach]
     rolls = np.radians(rng.uniform(*cfg.roll_deg, size=len(targets)))
-    length = float(min(rng.uniform(*cfg.approach_length), max(0.0, reach[0] - taus[0] - 0.15)))
+    # The approach fits between `near` and an arm's reach (shortened where it does not) and starts
+    # in front of the origin; the caller moves an origin it starts too close to back.
+    length = float(min(rng.uniform(*cfg.approach_length), max(0.0, arm - near), max(0.0, reach[0] - taus[0] - 0.15)))
 
     tips, ds, rs, phases, pauses = [], [], [], [], []
 

@@ -340,8 +340,11 @@ class Engine:
         # same draws are planned again from an origin moved back.
         draws = rng.bit_generator.state
         arm_end = self.hand.arm_end_local()
+        # An approach starts with the arm's end that far before the eye (the pauses are at most an
+        # arm's reach away, cfg.max_reach, so a longer approach would start with the elbow behind it).
+        near = self.hand.arm_behind_tip() + ELBOW_AHEAD + 0.005
         for push in range(ELBOW_PUSHES + 1):
-            plan = plan_gesture(points, origin, up, rng, cfg)
+            plan = plan_gesture(points, origin, up, rng, cfg, scale=self.hand.shape.scale, near=near)
             # The arm's end is rigid in the hand's frame for the whole gesture, so all moving
             # frames are placed at once.
             moving = np.flatnonzero(plan.moving)

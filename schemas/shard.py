@@ -33,7 +33,9 @@ READABLE_VERSIONS = ("1", "2")
 # for the check that a target's pixel names its own candidate; an approach lasts the frame
 # intervals drawn for it (it was one frame short), no movement or pause is rounded below its
 # lower limit, and the person stands back until the drawn elbow is in front of the eye (2026-12-18).
-SAMPLER = 5
+# 6: the fingertip pauses no farther from the eye than an arm reaches (motion.max_reach), and the
+# approach is shortened to fit between that and the elbow's bound (2026-12-18).
+SAMPLER = 6
 PROFILE = "gesvla"
 
 VIDEO = "/camera/video"

@@ -319,6 +319,7 @@ def test_bad_config_file_is_named(tmp_path):
     (b"motion: {fps: 100000}\n", "motion.fps must be at most 240, got 100000"),
     (b"render: {camera_blur: [500, 1000]}\n", "render.camera_blur must be at most 10.0"),
     (b"motion: {origin_height: [-0.5, -0.3]}\n", "motion.origin_height must be above 0.0"),
+    (b"motion: {max_reach: 0.3}\n", "motion.max_reach must be at least 0.7, got 0.3"),   # every sample failed
     (b"motion: {table_clearance: 100}\n", "motion.table_clearance must be at most 0.5, got 100"),
     (b"hand: {scale: [50, 60]}\n", "hand.scale must be at most 3.0"),
     (b"motion: " + b"[" * 3000 + b"]" * 3000 + b"\n", "nested too deeply to read"),   # RecursionError

@@ -136,12 +136,13 @@ def test_takes_of_one_capture_share_a_split_with_split_group():
     assert load_config(None, shard={"split_group": r"[^-]*"}).shard.split_group == r"[^-]*"
     assert splits[::2] == splits[1::2] and 30 < splits.count("val") / 2 < 90
     # The default leaves the config hash of datasets made before the setting as it was: the
-    # hashes the code before it gave.
+    # hashes the code before it gave (the literals change with each setting added since, as
+    # motion.max_reach).
     before = load_config(None).to_dict()
     del before["shard"]["split_group"]
     blob = json.dumps(before, sort_keys=True, separators=(",", ":")).encode()
-    assert load_config(None).hash() == hashlib.sha256(blob).hexdigest()[:16] == "014cc2780b5855f6"
-    assert small_config().hash() == "a1221c2a2d1a0a79"
+    assert load_config(None).hash() == hashlib.sha256(blob).hexdigest()[:16] == "680dd6e61c0c2d6e"
+    assert small_config().hash() == "713fdf77a26dc8a5"
     assert load_config(None, shard={"split_group": r"\d{9}"}).hash() != load_config(None).hash()
 
 
@@ -659,12 +660,14 @@ def test_the_person_stands_back_far_enough_that_the_elbow_is_before_the_eye():
     """The person was placed from the first target alone: pointing at a nearer one, the wrist came
     as close as 4 cm to the eye (the pointing rays' origin), with the 30 cm forearm drawn behind
     it, in 29 % of keyframes on built-in scenes. The drawn arm's end now lies ELBOW_AHEAD in front
-    of the eye along the sight line, so the wrist is a forearm and more from it."""
+    of the eye along the sight line, so the wrist is a forearm and more from it. Nor does the
+    fingertip pause farther from the eye than the arm reaches (it did in 78 % of keyframes, up to
+    1.15 m), while the sight point stands back."""
     from dataengine.generation import SimSceneRef, load_source
-    from dataengine.hand import FOREARM_LEN
+    from dataengine.hand import FOREARM_LEN, LM
     from dataengine.worker import Engine, SampleFailure, sample_seed
     engine = Engine(load_config(None, render={"video": False}, tasks=("grab_and_move", "grab_sequence")))
-    reach = []
+    reach, far = [], 0
     try:
         for j in range(4):
             scene = load_source(SimSceneRef(j))
@@ -675,9 +678,14 @@ def test_the_person_stands_back_far_enough_that_the_elbow_is_before_the_eye():
                     continue
                 origin = np.array(s.label["pointing"]["origin"])
                 reach += [float(np.linalg.norm(s.landmarks_cam[k, 0] - origin)) for k in range(len(s.landmarks_cam))]
+                arm = engine.cfg.motion.max_reach * s.label["hand"]["shape"]["scale"]
+                tips = [float(np.linalg.norm(s.landmarks_cam[a, LM.INDEX_TIP] - origin)) for a, _ in s.label["pauses"]]
+                assert max(tips) <= arm + 1e-3, (tips, arm)    # float32 landmarks, a rounded scale
+                far += max(tips) > arm - 0.01
     finally:
         engine.close()
     assert len(reach) > 500 and min(reach) > FOREARM_LEN, min(reach)
+    assert far >= 2, far     # the bound is reached: some targets are beyond an arm's reach
 
 
 def test_a_camera_that_always_sees_the_arm_end_says_so(scenes, tmp_path, monkeypatch):

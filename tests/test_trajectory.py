@@ -65,6 +65,25 @@ def test_plan_pauses_at_each_target_with_the_ray_through_it():
     assert plan.keyframes == [(a + b - 1) // 2 for a, b in plan.pauses]
 
 
+def test_a_target_beyond_an_arms_reach_is_pointed_at_from_where_the_arm_reaches():
+    """With no bound the fingertip stopped tau short of any target, as far as 1.15 m from the eye."""
+    cfg = MotionConfig()
+    origin, up = np.array([0.1, -0.4, 0.5]), np.array([0.0, -1.0, 0.0])
+    targets = np.array([[0.0, 0.1, 0.8], [0.6, 0.1, 1.6]])     # 0.59 m and 1.33 m from the origin
+    for seed in range(10):
+        for scale in (0.85, 1.12):
+            plan = plan_gesture(targets, origin, up, np.random.default_rng(seed), cfg, scale=scale, near=0.6)
+            (a0, _), (a1, _) = plan.pauses
+            reach = np.linalg.norm(plan.tips[[a0, a1]] - origin, axis=1)
+            assert reach[1] == pytest.approx(cfg.max_reach * scale)          # as far as the arm goes
+            assert plan.taus[1] == pytest.approx(np.linalg.norm(targets[1] - origin) - cfg.max_reach * scale)
+            assert cfg.tau[0] <= plan.taus[0] <= cfg.tau[1]                  # a near target: as drawn
+            # The approach is shortened to fit between `near` and the arm's reach (the caller moves
+            # an origin it starts too close to back), and starts in front of the origin.
+            assert np.linalg.norm(plan.tips[a0] - plan.tips[0]) <= cfg.max_reach * scale - 0.6 + 1e-9
+            assert np.linalg.norm(plan.tips[0] - origin) >= 0.15 - 1e-9
+
+
 def test_movements_and_pauses_last_within_their_limits_in_whole_frames():
     """round(0.35 s x 30) = 10 frames, 0.333 s, and an approach of n frames lasted n - 1 intervals:
     movements drawn at the 0.35 s limit lasted 0.30 s."""
