@@ -14,6 +14,7 @@ import numpy as np
 from dataengine import fileio
 from dataengine.errors import UserError, writable_parent
 from dataengine.geometry import angle_between, project
+from dataengine.video import BT601_VUI, rgb_to_i420
 from dataengine.shards import (Dataset, Sample, ShardReader, crc_problem, label_problem, read_manifest,
                                shard_mismatch, split_totals)
 from schemas import landmarks as LM
@@ -480,12 +481,13 @@ def write_video(path: str | Path, out: str | Path, index: int = 0, overlay: bool
             stream = container.add_stream("libx264", rate=s.label["fps"])
             stream.width, stream.height = frames[0].shape[1], frames[0].shape[0]
             stream.pix_fmt = "yuv420p"
+            stream.options = {"x264-params": BT601_VUI}   # converted as the engine does, and said so
             for k, img in enumerate(frames):
                 if overlay:
                     upto = sum(1 for a, _ in s.label["pauses"] if a <= k)
                     img = draw_overlay(img, s.label, s.landmarks_px[k], s.visible[k], upto=upto)
                     img = caption(img, [f"{s.label['instruction']}   frame {k}"], above=False)
-                for packet in stream.encode(av.VideoFrame.from_ndarray(img, format="rgb24")):
+                for packet in stream.encode(av.VideoFrame.from_ndarray(rgb_to_i420(img), format="yuv420p")):
                     container.mux(packet)
             for packet in stream.encode():
                 container.mux(packet)

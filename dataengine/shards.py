@@ -201,6 +201,17 @@ def _read_depth(schema: str, data: bytes) -> np.ndarray:
     return fileio.decode_image(img.data, cv2.IMREAD_UNCHANGED)
 
 
+@lru_cache(maxsize=1)
+def _library() -> str:
+    """The MCAP header's library field: the writer and its version, as the MCAP spec asks."""
+    from importlib.metadata import PackageNotFoundError, version
+    try:
+        ours = version("gesvla-toolkit")
+    except PackageNotFoundError:   # run from a source tree that is not installed
+        ours = "unknown"
+    return f"gesvla-dataengine {ours}; mcap {version('mcap')}"
+
+
 def _stamp(msg, t_ns: int):
     msg.timestamp.seconds, msg.timestamp.nanos = divmod(int(t_ns), 1_000_000_000)
     return msg
@@ -286,7 +297,7 @@ class ShardWriter:
         # a resumed run checks it, and the footer's summary CRC, to find a changed byte.
         self._w = Writer(self._f, chunk_size=4 * 1024 * 1024, compression=CompressionType.ZSTD,
                          enable_data_crcs=True)
-        self._w.start(profile=S.PROFILE, library="gesvla-dataengine")
+        self._w.start(profile=S.PROFILE, library=_library())
         self.config_hash = config_hash
         self.clock = S.FIRST_SAMPLE_NS
         self.samples: list[tuple[int, int, int]] = []   # (sample index, start_ns, end_ns)
@@ -330,7 +341,8 @@ class ShardWriter:
                                 P=np.hstack([K.K, np.zeros((3, 1))]).reshape(-1).tolist())
         self._add(S.CALIBRATION, start, _stamp(cal, start).SerializeToString())
         # Raw 16UC1, which Foxglove shows with its depth colour maps: it decodes a CompressedImage
-        # PNG through the browser, to 8 bits (depth in millimetres came out near black). In the
+        # PNG through the browser, to 8 bits (depth in millimetres came out near black; as raw
+        # depth, its Image panel's default 0-10 m range still shows a tabletop dark: README). In the
         # zstd chunk it takes about the room the PNG did (70 against 93 kB on the built-in scenes).
         mm = np.ascontiguousarray(sample.depth_mm, dtype="<u2")
         depth = RawImage(frame_id=S.FRAME_ID, width=mm.shape[1], height=mm.shape[0], encoding="16UC1",
@@ -355,7 +367,7 @@ class ShardWriter:
                   "pixels": np.round(sample.landmarks_px[k].astype(np.float64), 2).tolist(),
                   "points": np.round(sample.landmarks_cam[k].astype(np.float64), 5).tolist(),
                   "visible": sample.visible[k].tolist()}
-            self._add(S.LANDMARKS, t, json.dumps(lm, separators=(",", ":")).encode())
+            self._add(S.LANDMARKS, t, json.dumps(lm, separators=(",", ":"), allow_nan=False).encode())
         # A chunk boundary per sample: reading one sample then touches only its own chunks.
         self._w.flush()
         self.samples.append((label["sample_index"], start, end))

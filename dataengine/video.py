@@ -12,6 +12,12 @@ import cv2
 import numpy as np
 
 
+# The stream says what it is: BT.601 primaries, transfer and matrix, limited range (the VUI). An
+# untagged stream leaves it to the player, and browsers, VLC and QuickTime take a 720p one for
+# BT.709: colours off by up to 19 grey levels (mean 1.8) in Foxglove's player, not in our decoder.
+BT601_VUI = "colorprim=smpte170m:transfer=smpte170m:colormatrix=smpte170m:range=tv"
+
+
 def rgb_to_i420(rgb: np.ndarray) -> np.ndarray:
     return cv2.cvtColor(rgb, cv2.COLOR_RGB2YUV_I420)
 
@@ -71,7 +77,7 @@ class H264Encoder:
         cc.time_base = fractions.Fraction(1, fps)
         # zerolatency: one packet out per frame in; keyint beyond any sample: only the first is IDR.
         cc.options = {"preset": preset, "qp": str(qp), "tune": "zerolatency",
-                      "x264-params": "keyint=100000:min-keyint=100000:scenecut=0"}
+                      "x264-params": "keyint=100000:min-keyint=100000:scenecut=0:" + BT601_VUI}
         cc.thread_count = 1  # workers are processes; threads would only contend
         self._cc = cc
 

@@ -270,9 +270,22 @@ def test_inspect_writes_sheet_and_video(tmp_path):
     assert sheet is not None and sheet.shape[0] > 100
     import av
     with av.open(str(tmp_path / "v.mp4")) as c:
-        frames = sum(1 for _ in c.decode(video=0))
+        decoded = list(c.decode(video=0))
     import dataengine
-    assert frames == dataengine.read_sample(out, 0).label["num_frames"]
+    sample = dataengine.read_sample(out, 0)
+    assert len(decoded) == sample.label["num_frames"]
+    # The video says it is BT.601, limited range, as it was converted: untagged, a player takes
+    # a 720p video for BT.709, colours off by up to 19 grey levels.
+    BT601_TV = (6, 1)       # FFmpeg's AVCOL_SPC_SMPTE170M, AVCOL_RANGE_MPEG (untagged: 2, 0)
+    assert (decoded[0].colorspace, decoded[0].color_range) == BT601_TV
+    # ...and so does every sample's stream in the shards, and their header names the writer's version.
+    from importlib.metadata import version
+    from mcap.reader import make_reader
+    cc = av.CodecContext.create("h264", "r")
+    first = [f for _, p in sample.video[:2] for f in cc.decode(av.Packet(p))][0]
+    assert (first.colorspace, first.color_range) == BT601_TV
+    with open(sorted(out.glob("*.mcap"))[0], "rb") as f:
+        assert make_reader(f).get_header().library == f"gesvla-dataengine {version('gesvla-toolkit')}; mcap {version('mcap')}"
 
 
 def test_bad_config_file_is_named(tmp_path):
