@@ -39,6 +39,15 @@ METHODS = ("auto", "annotations", "tabletop", "gdino")
 # What GroundingDINO looks for when no --labels are given: things on a table that people point at.
 DEFAULT_PROMPT = "block . cup . mug . bowl . plate . bottle . can . box . fruit . toy"
 OUT_FOLDER = ".detect"  # hidden, so that discover does not take overlays for scenes
+# Pixels: the shorter side a detected box needs to be pointed at. Thinner ones were strips of table
+# at a far edge or of another object's rim: on the shared uoc_demo and osd scenes 33 of 120 and 19
+# of 89 tabletop boxes, and 21 of 80 generated samples pointed at one.
+MIN_DETECTED_PX = 10
+
+
+def pointable(candidates: list[Candidate]) -> list[Candidate]:
+    """Candidates less those whose box is under MIN_DETECTED_PX on its shorter side."""
+    return [c for c in candidates if min(c.box[2] - c.box[0], c.box[3] - c.box[1]) >= MIN_DETECTED_PX]
 
 
 def detect(scene: Scene, method: str = "auto", *, labels: str | None = None, weights=None,
@@ -54,12 +63,17 @@ def detect(scene: Scene, method: str = "auto", *, labels: str | None = None, wei
             raise SceneError("no annotations (boxes.json, LabelMe, instance masks "
                              "or a COCO entry)")
         return scene.candidates
+    # A detector's boxes too thin to point at are left out (annotations are the user's own).
     if method == "tabletop":
-        return tabletop(scene, config)
+        found = pointable(tabletop(scene, config))
+        if not found:
+            raise SceneError(f"no object of {MIN_DETECTED_PX} px or more found above the table plane")
+        return found
     found = grounding_dino(weights)(scene, labels or DEFAULT_PROMPT)
-    if not found:
-        raise SceneError(f"GroundingDINO found none of {labels or DEFAULT_PROMPT!r}")
-    return found
+    if not pointable(found):
+        raise SceneError(f"GroundingDINO found none of {labels or DEFAULT_PROMPT!r}"
+                         + (f" of {MIN_DETECTED_PX} px or more" if found else ""))
+    return pointable(found)
 
 
 def resolve_method(method: str, annotated: bool, weights) -> str:

@@ -91,7 +91,7 @@ def _scene_sources(scenes, cfg: GenConfig, intrinsics, depth_scale, validate: bo
     from dataengine.scenes import (DETECTED_BY, candidates_source, discover, new_run, show_path, warn_once,
                                    write_candidates)
     from dataengine.targets import feasible_tasks, why_no_task
-    from dataengine.tabletop_detector import tabletop
+    from dataengine.detect import detect as find_candidates, pointable
     new_run()
     refs, problems = discover(scenes, intrinsics=intrinsics, depth_scale=depth_scale)
     usable = []
@@ -103,8 +103,8 @@ def _scene_sources(scenes, cfg: GenConfig, intrinsics, depth_scale, validate: bo
                 maker = candidates_source(ref.boxes) if ref.boxes else None
                 by_detector = (maker or "").startswith(DETECTED_BY)
                 thinned = False
-                if by_detector:   # written by `gesdata detect`: its thin strips go as generate's own do
-                    kept = _pointable(scene.candidates)
+                if by_detector:   # written by `gesdata detect` (thin strips and all, before it left them out)
+                    kept = pointable(scene.candidates)
                     thinned, scene.candidates = len(kept) < len(scene.candidates), kept
                 if not scene.candidates and ref.boxes and not by_detector:
                     # The scene's own candidates file left nothing (all its boxes dropped, each
@@ -113,14 +113,14 @@ def _scene_sources(scenes, cfg: GenConfig, intrinsics, depth_scale, validate: bo
                     raise SceneError(f"{show_path(ref.boxes)}: no usable candidate in it (none listed, or each dropped "
                                      "for the reason above); fix it, or remove it for --detect auto to find some")
                 if not scene.candidates and detect == "auto":
-                    scene.candidates = _pointable(tabletop(scene))
+                    scene.candidates = find_candidates(scene, "tabletop")
             except SceneError as e:
                 problems.append(f"skipping scene {ref.scene_id}: {e}")
                 continue
             if not scene.candidates:
+                # (with --detect auto the detector found some or said why not, above)
                 problems.append(f"skipping scene {ref.scene_id}: no candidate objects (add boxes.json, "
-                                + ("or run `gesdata detect`, or leave --detect at auto)" if detect != "auto" else
-                                   f"as the tabletop detector found none of {MIN_DETECTED_PX} px or more)"))
+                                "or run `gesdata detect`, or leave --detect at auto)")
                 continue
             fits = feasible_tasks(scene, cfg.tasks, cfg.target, table_places=cfg.target.table_spots)
             if not fits:
@@ -300,13 +300,6 @@ def _write_json_atomic(path: Path, data: dict) -> None:
     except OSError:
         tmp.unlink(missing_ok=True)   # the old manifest stays as it was
         raise
-
-
-def _pointable(candidates: list) -> list:
-    """A detector's candidates less those whose box is under MIN_DETECTED_PX on its shorter side:
-    strips of table or of another object's edge (an audit found 21 of 80 osd and uoc_demo samples
-    pointing at one)."""
-    return [c for c in candidates if min(c.box[2] - c.box[0], c.box[3] - c.box[1]) >= MIN_DETECTED_PX]
 
 
 def _changed_scenes(there: list, now: list) -> str:
@@ -766,8 +759,6 @@ def generate(n: int, out: str | Path, scenes: str | Path | None = None, workers:
 
 
 MAX_WORKERS = 512
-# Pixels: the shorter side a detected candidate's box needs to be pointed at in generation.
-MIN_DETECTED_PX = 10
 
 # The names `_Run.shard_name` gives shards (`.partial` while written): the only .mcap files a
 # resumed run removes from its folder.

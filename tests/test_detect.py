@@ -650,13 +650,13 @@ def test_generate_detects_candidates_for_scenes_without_annotations(tmp_path):
 def test_generate_leaves_out_detected_boxes_too_thin_to_point_at(tmp_path, monkeypatch):
     """Strips of table at a far edge and of other objects' edges, 5-8 px thin, were targets in 21
     of 80 osd and uoc_demo samples (a "white plate" 28x5 px at 1.9 m, every place of its scene)."""
-    import dataengine.tabletop_detector as T
-    real = T.tabletop
+    import dataengine.detect as D
+    real = D.tabletop
 
     def with_a_sliver(scene, *args, **kwargs):
         return real(scene, *args, **kwargs) + [Candidate("white plate", (20.0, 5.0, 60.0, 12.0), role=PLACE)]
 
-    monkeypatch.setattr(T, "tabletop", with_a_sliver)
+    monkeypatch.setattr(D, "tabletop", with_a_sliver)
     scenes = unannotated(tmp_path / "rgbd", "a")
     sources = scene_sources(scenes, GenConfig(), detect="auto", detected=tmp_path / "detected")
     kept = read_candidates(sources[0].boxes)
@@ -668,6 +668,30 @@ def test_generate_leaves_out_detected_boxes_too_thin_to_point_at(tmp_path, monke
     write_candidates(scenes / "a" / "boxes.json", kept + [sliver], f"{DETECTED_BY} (tabletop)")
     sources = scene_sources(scenes, GenConfig(), detect="auto", detected=tmp_path / "detected2")
     assert [c.box for c in read_candidates(sources[0].boxes)] == [c.box for c in kept]
+
+
+def test_gesdata_detect_leaves_out_boxes_too_thin_to_point_at(tmp_path, monkeypatch):
+    """generate left them out, but `gesdata detect` wrote and scored them: the candidates file a
+    user reviewed was not what generate pointed at."""
+    import dataengine.detect as D
+    real = D.tabletop
+    sliver = Candidate("white plate", (20.0, 5.0, 60.0, 14.9), role=PLACE)      # 9.9 px high
+    monkeypatch.setattr(D, "tabletop", lambda scene, *a, **k: real(scene, *a, **k) + [sliver])
+    scenes = unannotated(tmp_path / "rgbd", "a")
+    report = detect_folder(scenes, "tabletop")
+    written = read_candidates(scenes / "a" / "boxes.json")
+    assert report.results[0].candidates == len(written) == len(real(load_scene(discover(scenes)[0][0])))
+    assert sliver.box not in [c.box for c in written]
+    # a scene with nothing else says why it has no candidates, as GroundingDINO's boxes do
+    monkeypatch.setattr(D, "tabletop", lambda scene, *a, **k: [sliver])
+    with pytest.raises(SceneError, match="no object of 10 px or more found above the table plane"):
+        D.detect(load_scene(discover(scenes)[0][0]), "tabletop")
+    monkeypatch.setattr(D, "grounding_dino", lambda weights: lambda scene, prompt: [sliver])
+    with pytest.raises(SceneError, match="GroundingDINO found none of 'cup' of 10 px or more"):
+        D.detect(load_scene(discover(scenes)[0][0]), "gdino", labels="cup", weights="w")
+    thick = Candidate("cup", (20.0, 5.0, 60.0, 15.0))
+    monkeypatch.setattr(D, "grounding_dino", lambda weights: lambda scene, prompt: [sliver, thick])
+    assert D.detect(load_scene(discover(scenes)[0][0]), "gdino", labels="cup", weights="w") == [thick]
 
 
 def test_generate_with_detection_off_skips_scenes_without_annotations(tmp_path):
