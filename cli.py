@@ -290,8 +290,11 @@ def scenes(
     """Write built-in MuJoCo tabletop scenes as RGB-D folders (colour, depth, intrinsics, boxes)."""
     _require_gl_backend()
     from sim.tabletop import export_scenes
-    paths = export_scenes(n, out, seed=seed, progress=not quiet, overwrite=overwrite, keep_existing=keep_existing)
-    typer.echo(f"wrote {_count(len(paths), 'scene')} to {out}")
+    paths, kept = export_scenes(n, out, seed=seed, progress=not quiet, overwrite=overwrite,
+                                keep_existing=keep_existing)
+    # "wrote 4 scenes" when 3 of them were kept as they were (an audit)
+    typer.echo(f"wrote {_count(len(paths) - kept, 'scene')} to {out}"
+               + (f" and kept {kept} already there as they were" if kept else ""))
 
 
 @gesdata.command()

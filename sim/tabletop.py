@@ -494,12 +494,14 @@ def make_scene(seed: int, config: TabletopConfig = TabletopConfig()) -> Scene:
 
 
 def export_scenes(n: int, out: str | Path, seed: int = 0, config: TabletopConfig = TabletopConfig(),
-                  progress: bool = True, overwrite: bool = False, keep_existing: bool = False) -> list[Path]:
+                  progress: bool = True, overwrite: bool = False, keep_existing: bool = False
+                  ) -> tuple[list[Path], int]:
     """Write scenes seed .. seed+n-1 in the generic folder layout, so they also go through the
     real-folder path (`gesdata generate --scenes OUT`). Scene folders already in OUT are an error,
     as they may hold a user's edits, unless `overwrite` (replace them) or `keep_existing` (keep
     them as they are and write the others: an export that was stopped continues; each folder is
-    written whole under a hidden name and renamed)."""
+    written whole under a hidden name and renamed). Returns the n scene folders and how many of
+    them were kept as they were."""
     from dataengine.errors import Interrupted, UserError
     if overwrite and keep_existing:
         raise UserError("--overwrite replaces the scene folders already there and --keep-existing keeps them; "
@@ -548,7 +550,7 @@ def export_scenes(n: int, out: str | Path, seed: int = 0, config: TabletopConfig
     if interrupt.asked:   # it said only "interrupted"
         raise Interrupted(f"interrupted after {len(paths)} of {n} scenes, each folder whole; the same command with "
                           "--keep-existing writes the others")
-    return paths
+    return paths, len(kept)
 
 
 def _write_whole(scene: Scene, out: Path, dest: Path) -> None:

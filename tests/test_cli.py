@@ -436,7 +436,7 @@ def test_scenes_keeps_scene_folders_that_are_already_there(tmp_path):
     assert boxes.read_text() == '{"edited": true}' and not (tmp_path / "sim-00001").exists()
     # --keep-existing keeps it as it is and writes the others (a stopped export continues)
     result = run("scenes", "--n", 2, "--out", tmp_path, "--quiet", "--keep-existing")
-    assert result.exit_code == 0 and "wrote 2 scenes" in result.output
+    assert result.exit_code == 0 and "wrote 1 scene to" in result.output and "kept 1 already there" in result.output
     assert boxes.read_text() == '{"edited": true}' and (tmp_path / "sim-00001" / "boxes.json").is_file()
     result = run("scenes", "--n", 1, "--out", tmp_path, "--quiet", "--keep-existing", "--overwrite")
     assert result.exit_code == 2 and "give one" in one_error_line(result)
