@@ -244,6 +244,9 @@ def inspect(
     sample: int = typer.Option(0, "--sample", help="Which sample --video shows (position in the dataset)."),
     max_samples: int = typer.Option(12, "--max-samples", help="How many samples the contact sheet shows."),
     as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON."),
+    motion: bool = typer.Option(False, "--motion", help="Also report how the hands move: fingertip speeds, "
+                                "movement and pause durations, approach lengths, and at the pauses the fingertip's "
+                                "and wrist's distance from the eye and tau (min / median / max; reads every sample)."),
 ):
     """Summarise a dataset; optionally check it, draw a contact sheet, or render a video."""
     from dataengine import inspect as I
@@ -265,7 +268,10 @@ def inspect(
             typer.echo(f"check failed: {len(problems)} problem(s)", err=True)
             raise typer.Exit(1)
     summary = I.summarize(path)
-    typer.echo(json.dumps(summary, indent=1) if as_json else I.format_summary(summary))
+    if motion:
+        summary["motion"] = I.motion_stats(path, progress=not as_json)
+    typer.echo(json.dumps(summary, indent=1) if as_json else
+               I.format_summary(summary) + ("\n" + I.format_motion(summary["motion"]) if motion else ""))
     # With --json, stdout is the JSON alone (these lines after it made it unparseable).
     if sheet is not None:
         typer.echo(f"contact sheet: {I.contact_sheet(path, sheet, max_samples=max_samples)}", err=as_json)

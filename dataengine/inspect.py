@@ -65,6 +65,65 @@ def summarize(path: str | Path) -> dict:
             "complete": None if ds.manifest is None else ds.manifest.get("complete", True)}
 
 
+def motion_stats(path: str | Path, max_samples: int | None = None, progress: bool = False) -> dict:
+    """How the hands move and where they pause, from the labels and the per-frame landmarks: the
+    fingertip's mean speed along its path in each movement (the approach, each transfer), the
+    movements' and pauses' durations, the approach's length, and at each pause the fingertip's and
+    the wrist's distance from the pointing origin (the eye) and tau (fingertip to target). Each
+    figure is its min, median and max (None for a dataset without samples)."""
+    from dataengine.progress import progress_bar
+    ds = open_dataset(path)
+    n = len(ds) if max_samples is None else min(max_samples, len(ds))
+    acc: dict[str, list[float]] = {key: [] for key in MOTION_FIGURES}
+    try:
+        with progress_bar("samples", progress) as bar:   # 16,000 samples take some minutes
+            task = bar.add_task("reading the motion", total=n)
+            for i in range(n):
+                _add_motion(ds[i], acc)
+                bar.advance(task)
+    finally:
+        ds.close()
+
+    def spread(values: list[float]) -> dict | None:
+        if not values:
+            return None
+        lo, med, hi = np.percentile(values, [0, 50, 100])
+        return {"min": round(float(lo), 4), "median": round(float(med), 4), "max": round(float(hi), 4)}
+    return {"samples": n, "movements": len(acc["speed_m_s"]), **{key: spread(v) for key, v in acc.items()}}
+
+
+# motion_stats' figures (JSON keys) and how format_motion names them.
+MOTION_FIGURES = {"speed_m_s": "fingertip speed, m/s", "movement_s": "movement, s", "pause_s": "pause, s",
+                  "approach_m": "approach length, m", "pause_fingertip_to_eye_m": "at a pause: fingertip to eye, m",
+                  "pause_wrist_to_eye_m": "at a pause: wrist to eye, m", "tau_m": "tau (fingertip to target), m"}
+
+
+def _add_motion(s: Sample, acc: dict[str, list[float]]) -> None:
+    """One sample's share of `motion_stats`."""
+    from schemas import landmarks as LM
+    fps, pauses = s.label["fps"], s.label["pauses"]
+    tip = s.landmarks_cam[:, LM.INDEX_TIP].astype(np.float64)
+    eye = np.array(s.label["pointing"]["origin"])
+    # A movement runs from the last frame at rest (the first frame, for the approach) to the first
+    # frame of the next pause.
+    for a, b in [(0, pauses[0][0])] + [(pauses[j - 1][1] - 1, pauses[j][0]) for j in range(1, len(pauses))]:
+        acc["speed_m_s"].append(float(np.linalg.norm(np.diff(tip[a:b + 1], axis=0), axis=1).sum()) / ((b - a) / fps))
+        acc["movement_s"].append((b - a) / fps)
+    acc["approach_m"].append(float(np.linalg.norm(tip[pauses[0][0]] - tip[0])))
+    acc["pause_s"] += [(b - a) / fps for a, b in pauses]
+    acc["pause_fingertip_to_eye_m"] += [float(np.linalg.norm(tip[a] - eye)) for a, _ in pauses]
+    acc["pause_wrist_to_eye_m"] += [float(np.linalg.norm(s.landmarks_cam[a, LM.WRIST] - eye)) for a, _ in pauses]
+    acc["tau_m"] += [float(t) for t in s.label["pointing"]["tau"]]
+
+
+def format_motion(m: dict) -> str:
+    lines = [f"  motion of {m['samples']} samples, {m['movements']} movements (min / median / max):"]
+    for key, name in MOTION_FIGURES.items():
+        v = m[key]
+        lines.append(f"    {name}: " + ("-" if v is None else f"{v['min']:.3f} / {v['median']:.3f} / {v['max']:.3f}"))
+    return "\n".join(lines)
+
+
 # --- check -------------------------------------------------------------------------------------
 
 def check_sample(sample: Sample) -> list[str]:

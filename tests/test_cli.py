@@ -288,6 +288,27 @@ def test_inspect_writes_sheet_and_video(tmp_path):
         assert make_reader(f).get_header().library == f"gesvla-dataengine {version('gesvla-toolkit')}; mcap {version('mcap')}"
 
 
+def test_inspect_motion_reports_how_the_hands_move(tmp_path):
+    """The README's motion figures came from scripts of our own: `--motion` gives them for any dataset."""
+    scenes = make_scenes(tmp_path / "rgbd", n=1)
+    out = tmp_path / "out"
+    assert run(*generate_args(scenes, out, n=3)).exit_code == 0
+    result = run("inspect", out, "--motion", "--json")
+    assert result.exit_code == 0, result.stderr
+    m = json.loads(result.stdout)["motion"]
+    import dataengine
+    labels = [dataengine.read_sample(out, i).label for i in range(3)]
+    taus = [t for label in labels for t in label["pointing"]["tau"]]
+    assert m["samples"] == 3 and m["movements"] == sum(len(label["pauses"]) for label in labels)
+    assert (m["tau_m"]["min"], m["tau_m"]["max"]) == (round(min(taus), 4), round(max(taus), 4))
+    pauses = [(b - a) / label["fps"] for label in labels for a, b in label["pauses"]]
+    assert m["pause_s"]["min"] == round(min(pauses), 4) and 0.35 <= m["pause_s"]["min"] <= m["pause_s"]["max"] <= 0.8
+    assert 0 < m["approach_m"]["min"] and m["pause_wrist_to_eye_m"]["max"] < m["pause_fingertip_to_eye_m"]["max"]
+    assert 0.1 < m["speed_m_s"]["median"] < 1.0 and m["movement_s"]["min"] >= 0.35
+    text = run("inspect", out, "--motion")
+    assert text.exit_code == 0 and f"motion of 3 samples, {m['movements']} movements" in text.output
+
+
 def test_bad_config_file_is_named(tmp_path):
     good_scene(tmp_path / "rgbd")
     cfg = tmp_path / "gen.yaml"
