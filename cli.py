@@ -300,7 +300,7 @@ def scenes(
                                 keep_existing=keep_existing)
     # "wrote 4 scenes" when 3 of them were kept as they were (an audit)
     typer.echo(f"wrote {_count(len(paths) - kept, 'scene')} to {out}"
-               + (f" and kept {kept} already there as they were" if kept else ""))
+               + (f" and kept the {_count(kept, 'scene')} already there" if kept else ""))
 
 
 @gesdata.command()

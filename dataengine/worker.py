@@ -70,6 +70,10 @@ def sample_seed(dataset_seed: int, index: int) -> int:
 # the sight line (m), and the person steps back, at most ELBOW_PUSHES times, until it does.
 ELBOW_AHEAD = 0.10
 ELBOW_PUSHES = 3
+# Metres: the least room an approach needs between that bound and an arm's reach (motion.max_reach
+# times the hand's scale). With less, the approach had no length: a hand that stood still, or, with
+# the room below zero, no gesture at all, after 500 sample indices and naming no setting.
+MIN_APPROACH_ROOM = 0.05
 
 
 def is_grey(rgb: np.ndarray) -> bool:
@@ -202,6 +206,14 @@ class Engine:
         # The sample's own candidate list: a table spot made for it must not leak into the cache.
         scene = dataclasses.replace(prep.scene, candidates=list(prep.scene.candidates))
         failures = {"targets": 0, "placement": 0, "arm end": 0, "in an object": 0}
+        reach = cfg.motion.max_reach * shape.scale
+        if reach - self._approach_start() < MIN_APPROACH_ROOM:
+            raise SampleFailure(
+                f"scene {scene.scene_id}: an arm's reach of {reach:.3f} m (motion.max_reach x hand scale "
+                f"{shape.scale:.3f}) leaves an approach less than {MIN_APPROACH_ROOM} m before the drawn elbow, "
+                f"which must be {self._approach_start():.3f} m from the eye",
+                kind="no room for an approach: motion.max_reach times the hand's scale is too short for the drawn "
+                     "arm; raise motion.max_reach or the smallest hand.scale")
         for _ in range(cfg.motion.retries):   # new targets and gestures for the same task
             try:
                 targets = select_targets(scene, task, rng, cfg.target, spot=(
@@ -340,9 +352,7 @@ class Engine:
         # same draws are planned again from an origin moved back.
         draws = rng.bit_generator.state
         arm_end = self.hand.arm_end_local()
-        # An approach starts with the arm's end that far before the eye (the pauses are at most an
-        # arm's reach away, cfg.max_reach, so a longer approach would start with the elbow behind it).
-        near = self.hand.arm_behind_tip() + ELBOW_AHEAD + 0.005
+        near = self._approach_start()
         for push in range(ELBOW_PUSHES + 1):
             plan = plan_gesture(points, origin, up, rng, cfg, scale=self.hand.shape.scale, near=near)
             # The arm's end is rigid in the hand's frame for the whole gesture, so all moving
@@ -373,6 +383,11 @@ class Engine:
         if self._inside_scene(prep, body.reshape(-1, 3)):
             return None, "in an object"
         return plan, "ok"
+
+    def _approach_start(self) -> float:
+        """How near the eye an approach may start: with the drawn arm's end ELBOW_AHEAD before it
+        (the pauses are at most an arm's reach away, so a longer approach is shortened)."""
+        return self.hand.arm_behind_tip() + ELBOW_AHEAD + 0.005
 
     def _pose_ok(self, prep: PreparedScene, tip, direction, roll) -> bool:
         cfg = self.cfg.motion

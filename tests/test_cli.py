@@ -1,6 +1,7 @@
 """The CLI on bad input: one clear line naming the file and the problem, a non-zero exit, no
 traceback, and nothing half-written that looks valid."""
 import json
+import re
 from pathlib import Path
 
 import cv2
@@ -285,7 +286,8 @@ def test_inspect_writes_sheet_and_video(tmp_path):
     first = [f for _, p in sample.video[:2] for f in cc.decode(av.Packet(p))][0]
     assert (first.colorspace, first.color_range) == BT601_TV
     with open(sorted(out.glob("*.mcap"))[0], "rb") as f:
-        assert make_reader(f).get_header().library == f"gesvla-dataengine {version('gesvla-toolkit')}; mcap {version('mcap')}"
+        library = make_reader(f).get_header().library      # the package's version: "unknown" uninstalled
+        assert re.fullmatch(rf"gesvla-dataengine \S+; mcap {re.escape(version('mcap'))}", library), library
 
 
 def test_inspect_motion_reports_how_the_hands_move(tmp_path):
@@ -457,7 +459,7 @@ def test_scenes_keeps_scene_folders_that_are_already_there(tmp_path):
     assert boxes.read_text() == '{"edited": true}' and not (tmp_path / "sim-00001").exists()
     # --keep-existing keeps it as it is and writes the others (a stopped export continues)
     result = run("scenes", "--n", 2, "--out", tmp_path, "--quiet", "--keep-existing")
-    assert result.exit_code == 0 and "wrote 1 scene to" in result.output and "kept 1 already there" in result.output
+    assert result.exit_code == 0 and "wrote 1 scene to" in result.output and "kept the 1 scene already there" in result.output
     assert boxes.read_text() == '{"edited": true}' and (tmp_path / "sim-00001" / "boxes.json").is_file()
     result = run("scenes", "--n", 1, "--out", tmp_path, "--quiet", "--keep-existing", "--overwrite")
     assert result.exit_code == 2 and "give one" in one_error_line(result)

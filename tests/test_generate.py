@@ -688,6 +688,31 @@ def test_the_person_stands_back_far_enough_that_the_elbow_is_before_the_eye():
     assert far >= 2, far     # the bound is reached: some targets are beyond an arm's reach
 
 
+def test_a_hand_whose_reach_leaves_no_room_for_an_approach_names_the_settings():
+    """hand.scale 0.5 with motion.max_reach 0.7 planned approaches of no length (a hand standing
+    still, written without a word), and 0.33 at the default reach gave no gesture after 500
+    indices, naming no setting."""
+    from dataengine.generation import SimSceneRef, load_source
+    from dataengine.worker import Engine, SampleFailure, sample_seed
+    scene = load_source(SimSceneRef(0))
+    for cfg in ({"hand": {"scale": (0.5, 0.5)}, "motion": {"max_reach": 0.7}}, {"hand": {"scale": (0.33, 0.33)}}):
+        engine = Engine(load_config(None, render={"video": False}, **cfg))
+        try:
+            with pytest.raises(SampleFailure, match=r"an arm's reach of 0\.\d+ m \(motion.max_reach x hand scale") as e:
+                engine.make_sample(scene, 0, sample_seed(0, 0))
+            assert "raise motion.max_reach or the smallest hand.scale" in e.value.kind
+        finally:
+            engine.close()
+    from dataengine.hand import LM
+    engine = Engine(load_config(None, render={"video": False}, hand={"scale": (0.7, 0.7)}))
+    try:
+        s = engine.make_sample(scene, 0, sample_seed(0, 0))      # room enough: about 0.08 m
+        tip = s.landmarks_cam[:, LM.INDEX_TIP]
+        assert np.linalg.norm(tip[s.label["pauses"][0][0]] - tip[0]) > 0.03
+    finally:
+        engine.close()
+
+
 def test_a_camera_that_always_sees_the_arm_end_says_so(scenes, tmp_path, monkeypatch):
     import dataengine.generation as generation
     from dataengine.errors import UserError

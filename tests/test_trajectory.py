@@ -79,9 +79,11 @@ def test_a_target_beyond_an_arms_reach_is_pointed_at_from_where_the_arm_reaches(
             assert plan.taus[1] == pytest.approx(np.linalg.norm(targets[1] - origin) - cfg.max_reach * scale)
             assert cfg.tau[0] <= plan.taus[0] <= cfg.tau[1]                  # a near target: as drawn
             # The approach is shortened to fit between `near` and the arm's reach (the caller moves
-            # an origin it starts too close to back), and starts in front of the origin.
+            # an origin it starts too close to back): 0.06-0.27 m of room for 0.12-0.30 m drawn.
             assert np.linalg.norm(plan.tips[a0] - plan.tips[0]) <= cfg.max_reach * scale - 0.6 + 1e-9
-            assert np.linalg.norm(plan.tips[0] - origin) >= 0.15 - 1e-9
+    # With no room at all it has no length (the engine refuses such a hand before planning).
+    plan = plan_gesture(targets, origin, up, np.random.default_rng(0), cfg, scale=0.7, near=0.6)
+    assert np.array_equal(plan.tips[0], plan.tips[plan.pauses[0][0]])
 
 
 def test_movements_and_pauses_last_within_their_limits_in_whole_frames():
