@@ -41,7 +41,7 @@ class MotionConfig:
     # and an approach is shortened to fit within it: with no bound, 78 % of the keyframes on the
     # built-in scenes had the fingertip beyond 0.75 m from the eye, up to 1.15 m.
     max_reach: float = 0.78
-    approach_length: tuple[float, float] = (0.12, 0.30)  # k Delta at the first frame (m)
+    approach_length: tuple[float, float] = (0.12, 0.30)  # k Delta at the first frame (m); see max_reach
     approach_speed: tuple[float, float] = (0.35, 0.70)   # mean speed (m/s)
     transfer_speed: tuple[float, float] = (0.30, 0.60)
     duration_limits: tuple[float, float] = (0.35, 1.2)   # any single movement (s)
