@@ -70,10 +70,11 @@ def detect(scene: Scene, method: str = "auto", *, labels: str | None = None, wei
             raise SceneError(f"no object of {MIN_DETECTED_PX} px or more found above the table plane")
         return found
     found = grounding_dino(weights)(scene, labels or DEFAULT_PROMPT)
-    if not pointable(found):
+    kept = pointable(found)
+    if not kept:
         raise SceneError(f"GroundingDINO found none of {labels or DEFAULT_PROMPT!r}"
                          + (f" of {MIN_DETECTED_PX} px or more" if found else ""))
-    return pointable(found)
+    return kept
 
 
 def resolve_method(method: str, annotated: bool, weights) -> str:

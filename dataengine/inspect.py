@@ -100,7 +100,6 @@ MOTION_FIGURES = {"speed_m_s": "fingertip speed, m/s", "movement_s": "movement, 
 
 def _add_motion(s: Sample, acc: dict[str, list[float]]) -> None:
     """One sample's share of `motion_stats`."""
-    from schemas import landmarks as LM
     fps, pauses = s.label["fps"], s.label["pauses"]
     tip = s.landmarks_cam[:, LM.INDEX_TIP].astype(np.float64)
     eye = np.array(s.label["pointing"]["origin"])

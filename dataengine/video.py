@@ -14,7 +14,7 @@ import numpy as np
 
 # The stream says what it is: BT.601 primaries, transfer and matrix, limited range (the VUI). An
 # untagged stream leaves it to the player, and browsers, VLC and QuickTime take a 720p one for
-# BT.709: colours off by up to 19 grey levels (mean 1.8) in Foxglove's player, not in our decoder.
+# BT.709: decoded so, a built-in scene's frame is off by up to 19 grey levels (mean 1.8).
 BT601_VUI = "colorprim=smpte170m:transfer=smpte170m:colormatrix=smpte170m:range=tv"
 
 

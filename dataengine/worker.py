@@ -206,12 +206,12 @@ class Engine:
         # The sample's own candidate list: a table spot made for it must not leak into the cache.
         scene = dataclasses.replace(prep.scene, candidates=list(prep.scene.candidates))
         failures = {"targets": 0, "placement": 0, "arm end": 0, "in an object": 0}
-        reach = cfg.motion.max_reach * shape.scale
-        if reach - self._approach_start() < MIN_APPROACH_ROOM:
+        reach, near = cfg.motion.max_reach * shape.scale, self._approach_start()   # the hand's, whatever the targets
+        if reach - near < MIN_APPROACH_ROOM:
             raise SampleFailure(
                 f"scene {scene.scene_id}: an arm's reach of {reach:.3f} m (motion.max_reach x hand scale "
                 f"{shape.scale:.3f}) leaves an approach less than {MIN_APPROACH_ROOM} m before the drawn elbow, "
-                f"which must be {self._approach_start():.3f} m from the eye",
+                f"which must be {near:.3f} m from the eye",
                 kind="no room for an approach: motion.max_reach times the hand's scale is too short for the drawn "
                      "arm; raise motion.max_reach or the smallest hand.scale")
         for _ in range(cfg.motion.retries):   # new targets and gestures for the same task
@@ -223,7 +223,7 @@ class Engine:
                 failures["targets"] += 1
                 continue
             points = np.array([t.point for t in targets])
-            plan, why = self._plan(prep, points, rng)
+            plan, why = self._plan(prep, points, rng, near)
             if plan is not None:
                 break
             failures["placement"] += 1
@@ -326,7 +326,7 @@ class Engine:
         m.light_dir[0] = down / np.linalg.norm(down)
         m.light_diffuse[0] = rng.uniform(0.3, 0.6) * b * tint
 
-    def _plan(self, prep: PreparedScene, points: np.ndarray, rng: np.random.Generator
+    def _plan(self, prep: PreparedScene, points: np.ndarray, rng: np.random.Generator, near: float
               ) -> tuple[GesturePlan | None, str]:
         """A gesture whose pause poses are physically plausible and in view, whose arm never ends
         in the picture and whose hand never goes into an object, or None, with why: "ok", "pose",
@@ -352,7 +352,6 @@ class Engine:
         # same draws are planned again from an origin moved back.
         draws = rng.bit_generator.state
         arm_end = self.hand.arm_end_local()
-        near = self._approach_start()
         for push in range(ELBOW_PUSHES + 1):
             plan = plan_gesture(points, origin, up, rng, cfg, scale=self.hand.shape.scale, near=near)
             # The arm's end is rigid in the hand's frame for the whole gesture, so all moving

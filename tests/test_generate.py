@@ -550,7 +550,7 @@ def test_scenes_that_host_no_gesture_stop_the_run_with_the_reason(scenes, tmp_pa
     from dataengine.errors import UserError
     from dataengine.worker import Engine
     monkeypatch.setattr(generation, "GIVE_UP_AFTER", 6)
-    monkeypatch.setattr(Engine, "_plan", lambda self, prep, points, rng: (None, "pose"))
+    monkeypatch.setattr(Engine, "_plan", lambda self, prep, points, rng, near: (None, "pose"))
     with pytest.raises(UserError, match=r"last 6 sample indices gave no sample \(no valid gesture \(targets or "
                                         r"hand placement\) within the retries \(6\); from scene\(s\) "
                                         r"rgbd\d*/scene\d \(2\), rgbd\d*/scene\d \(2\), rgbd\d*/scene\d \(2\)\)"):
@@ -565,8 +565,8 @@ def test_the_report_names_the_scene_whose_samples_were_skipped(scenes, tmp_path,
     from dataengine.worker import Engine
     plan = Engine._plan
     bad = sorted(p.name for p in scenes.iterdir())[1]
-    monkeypatch.setattr(Engine, "_plan", lambda self, prep, points, rng: (None, "pose")
-                        if prep.scene.scene_id.endswith("/" + bad) else plan(self, prep, points, rng))
+    monkeypatch.setattr(Engine, "_plan", lambda self, prep, points, rng, near: (None, "pose")
+                        if prep.scene.scene_id.endswith("/" + bad) else plan(self, prep, points, rng, near))
     report = generate(6, tmp_path, scenes=scenes, workers=1, seed=3, config=small_config(), progress=False)
     assert report["samples"] == 6 and report["failures"] > 0
     (sid, count), = report["failure_scenes"].items()
