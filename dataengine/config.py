@@ -318,7 +318,7 @@ def validate(cfg: GenConfig) -> None:
     _above(cfg, 0.0, "motion.approach_length", "motion.approach_speed", "motion.transfer_speed",
            "motion.duration_limits", "motion.pause", "motion.origin_distance", "hand.scale", "hand.finger_length",
            "hand.finger_width", "hand.palm_width")
-    _above(cfg, 0.0, "motion.origin_height")
+    _above(cfg, 0.0, "motion.origin_height", "motion.min_camera_distance")
     # The drawn arm runs about 0.52 m behind the fingertip (at hand scale 1) and must end 10 cm in
     # front of the eye: with less reach than this no gesture fits, and every sample failed.
     _at_least(cfg, 0.7, "motion.max_reach")
@@ -335,7 +335,6 @@ def validate(cfg: GenConfig) -> None:
     # Draws a sample may take: with no bound, motion.retries 1e9 and a hand that fits nowhere ran
     # one sample for as long as it was let (a Ctrl-C waits for the sample in hand).
     _at_most(cfg, 1000, "motion.retries", "target.depth_retries", "keypoint_attempts")
-    _above(cfg, 0.0, "motion.min_camera_distance")
     _at_most(cfg, 0.1, "render.occlusion_margin")       # metres: a hand 10 cm behind a surface is behind it
     _at_most(cfg, 50, "target.depth_window")            # pixels: a 101x101 median is no pixel's depth
     for key in ("hand.right_fraction", "hand.sleeve_probability"):

@@ -528,8 +528,7 @@ def export_scenes(n: int, out: str | Path, seed: int = 0, config: TabletopConfig
         out.mkdir(parents=True, exist_ok=True)
     except OSError as e:
         raise UserError(f"{out}: cannot create ({e.strerror})") from None
-    from dataengine.progress import progress_bar
-    from dataengine.progress import GracefulInterrupt
+    from dataengine.progress import GracefulInterrupt, progress_bar
     paths = []
     # A first Ctrl-C (or SIGTERM) ends the export after the scene in hand: raised inside the GL
     # calls of a render, it came out as ctypes' ArgumentError, a traceback.
