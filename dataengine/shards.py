@@ -313,6 +313,7 @@ class ShardWriter:
                                             json.dumps(foxglove_schema(label_schema(), LABEL_SCHEMA_AT)).encode())
         ch[S.LABEL] = self._w.register_channel(S.LABEL, "json", label_sid)
         self._ch = ch
+        self._sequence: dict[int, int] = {}
 
     def _schema(self, cls) -> int:
         return self._w.register_schema(cls.DESCRIPTOR.full_name, "protobuf",
@@ -323,7 +324,11 @@ class ShardWriter:
         return self._f.tell()
 
     def _add(self, topic: str, t_ns: int, data: bytes) -> None:
-        self._w.add_message(self._ch[topic], log_time=t_ns, data=data, publish_time=t_ns)
+        # Each channel numbers its messages 1, 2, 3, ... in the shard (MCAP's `sequence`, which
+        # means "not numbered" at 0): a reader or tool can tell a message missing from a topic.
+        channel = self._ch[topic]
+        self._sequence[channel] = sequence = self._sequence.get(channel, 0) + 1
+        self._w.add_message(channel, log_time=t_ns, data=data, publish_time=t_ns, sequence=sequence)
 
     def write(self, sample: Sample) -> None:
         label = sample.label

@@ -391,6 +391,21 @@ def test_the_json_channels_schemas_are_ones_foxglove_can_type(dataset):
         foxglove_types(LANDMARKS_SCHEMA)          # the full schema is what Foxglove refused
 
 
+def test_each_channel_numbers_its_messages_in_the_shard(dataset):
+    """Every message had MCAP sequence 0 (not numbered), so no tool could tell one missing from a
+    topic. Each channel now counts 1, 2, 3, ... in file order (each shard from 1)."""
+    from mcap.reader import make_reader
+    out, _ = dataset
+    for shard in sorted(out.glob("*.mcap")):
+        with open(shard, "rb") as f:
+            seqs: dict[int, list[int]] = {}
+            for _, channel, m in make_reader(f).iter_messages(log_time_order=False):
+                seqs.setdefault(channel.id, []).append(m.sequence)
+        assert len(seqs) == 7
+        for numbers in seqs.values():
+            assert numbers == list(range(1, len(numbers) + 1))
+
+
 def test_rerun_with_other_settings_is_refused(scenes, dataset):
     out, _ = dataset
     from dataengine.errors import UserError
