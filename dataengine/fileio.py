@@ -6,9 +6,9 @@
   Linux file name may hold any bytes) crashes the process (a segfault in OpenCV 5.1), a failed
   write says nothing of why, and libpng prints its own lines. Images go through bytes here, so
   Python opens the file and an OSError names the reason.
-- `write_atomic` writes beside the target and renames, so a full disk or a process that dies
-  never leaves a half-written file that looks valid, and an earlier good file stays until the
-  new one is whole.
+- `write_atomic` writes beside the target, syncs it to the disk and renames, so a full disk, a
+  process that dies or a power cut never leaves a half-written file that looks valid, and an
+  earlier good file stays until the new one is whole.
 """
 from __future__ import annotations
 
@@ -56,19 +56,38 @@ def read_text(path: str | Path, encoding: str = "utf-8") -> str:
 
 
 def write_atomic(path: str | Path, data: bytes) -> None:
-    """Write to a hidden temporary name in the same folder (made if need be), then rename: a
-    process that dies or a disk that fills leaves the old file or none. (A link at `path` is
-    replaced by the file, not written through.)"""
+    """Write to a hidden temporary name in the same folder (made if need be), flush it to the disk,
+    then rename: a process that dies, a disk that fills or a power cut leaves the old file or the
+    new one, never one cut short or empty. (A link at `path` is replaced by the file, not written
+    through, as `sed -i` does: a file shared through a link is never changed from here.)"""
     path = Path(path)
     if "\0" in str(path):
         raise OSError(errno.EINVAL, "a NUL byte in the file name", str(path))
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     try:
-        tmp.write_bytes(data)
+        with open(tmp, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())    # else the rename can reach the disk before the data (ext4, XFS)
         os.replace(tmp, path)
+        fsync_folder(path.parent)
     finally:
         tmp.unlink(missing_ok=True)
+
+
+def fsync_folder(folder: str | Path) -> None:
+    """Make a rename or a new file in `folder` durable (its entry is the folder's data). Where a
+    filesystem cannot sync a folder (EINVAL: some network and FUSE filesystems), the rename stays
+    as durable as the filesystem makes it."""
+    fd = os.open(folder, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    except OSError as e:
+        if e.errno != errno.EINVAL:
+            raise
+    finally:
+        os.close(fd)
 
 
 class BadImage(ValueError):

@@ -32,6 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
+from dataengine import fileio
 from dataengine.config import GenConfig
 from dataengine.errors import SceneError, UserError, writable_folder
 from dataengine.progress import GracefulInterrupt, ignore_interrupts, progress_bar
@@ -292,14 +293,6 @@ def _spool_folder() -> str:
 
 # --- the run -----------------------------------------------------------------------------------
 
-def _write_json_atomic(path: Path, data: dict) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    try:
-        tmp.write_text(json.dumps(data, indent=1))
-        os.replace(tmp, path)
-    except OSError:
-        tmp.unlink(missing_ok=True)   # the old manifest stays as it was
-        raise
 
 
 def _changed_scenes(there: list, now: list) -> str:
@@ -620,7 +613,7 @@ class _Run:
         # Everything before resume_from is on disk in a closed shard, or failed (deterministically).
         self.manifest["resume_from"] = min([next_index] + list(self.open_first.values()))
         self.manifest["splits"] = split_totals(self.manifest["shards"])
-        _write_json_atomic(self.manifest_path, self.manifest)
+        fileio.write_atomic(self.manifest_path, json.dumps(self.manifest, indent=1).encode())   # or the old one stays
 
     def abort(self) -> None:
         for w in self.writers.values():
@@ -688,7 +681,6 @@ def _lock_or_refuse(f) -> None:
 def running_writer(out: str | Path) -> str | None:
     """Whether a `gesdata generate` is writing into `out` now (it holds OUT/.gesdata.lock): its
     pid as text ("" when it wrote none yet), or None."""
-    from dataengine import fileio
     try:
         f = fileio.open_regular(Path(out) / LOCK)
     except OSError:

@@ -388,6 +388,7 @@ class ShardWriter:
         os.fsync(self._f.fileno())
         self._f.close()
         os.replace(self.partial, self.path)
+        fileio.fsync_folder(self.path.parent)   # the name too: a power cut then keeps the shard
         return self.path
 
     def abort(self) -> None:

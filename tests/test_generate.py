@@ -391,6 +391,25 @@ def test_the_json_channels_schemas_are_ones_foxglove_can_type(dataset):
         foxglove_types(LANDMARKS_SCHEMA)          # the full schema is what Foxglove refused
 
 
+def test_the_manifest_and_each_shard_reach_the_disk_before_their_names(scenes, tmp_path, monkeypatch):
+    """The manifest was renamed into place unsynced, and no folder was synced after a rename: after
+    a power cut, manifest.json could be empty or a closed shard gone (a closing note's list)."""
+    import os
+    synced, real = [], os.fsync
+
+    def fsync(fd):
+        synced.append(os.readlink(f"/proc/self/fd/{fd}"))
+        real(fd)
+    monkeypatch.setattr(os, "fsync", fsync)
+    out = tmp_path / "ds"
+    generate(2, out, scenes=scenes, workers=1, seed=3, config=small_config(), progress=False)
+    files = [i for i, p in enumerate(synced) if re.fullmatch(r"\.manifest\.json\.\d+\.tmp|.*\.mcap\.partial",
+                                                              Path(p).name)]
+    assert {Path(synced[i]).name.split(".")[-1] for i in files} == {"tmp", "partial"}
+    for i in files:   # each file's data, then the folder that holds its new name
+        assert Path(synced[i]).parent == out and synced[i + 1] == str(out)
+
+
 def test_each_channel_numbers_its_messages_in_the_shard(dataset):
     """Every message had MCAP sequence 0 (not numbered), so no tool could tell one missing from a
     topic. Each channel now counts 1, 2, 3, ... in file order (each shard from 1)."""
