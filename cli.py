@@ -134,6 +134,14 @@ def _count(n: int, one: str, many: str | None = None) -> str:
     return f"{n} {one if n == 1 else (many or one + 's')}"
 
 
+def _skipped_line(report: dict) -> str:
+    """The summary's line for the sample indices that gave no sample, with the commonest reasons."""
+    from dataengine.generation import from_scenes, top_reasons
+    n = report["failures"]
+    return (f"{_count(n, 'sample index', 'sample indices')} gave no sample and {'was' if n == 1 else 'were'} "
+            f"skipped: {top_reasons(report['failure_reasons'])}{from_scenes(report)}")
+
+
 def _parse_intrinsics(text: str | None):
     if text is None:
         return None
@@ -218,9 +226,7 @@ def generate(
                f"{report['seconds']:.0f} s ({report['samples_per_s']:.2f} samples/s, "
                f"{report['rendered_frames_per_s']:.0f} rendered frames/s)")
     if report["failures"]:
-        from dataengine.generation import from_scenes, top_reasons
-        typer.echo(f"{_count(report['failures'], 'sample index', 'sample indices')} gave no sample and were skipped: "
-                   f"{top_reasons(report['failure_reasons'])}{from_scenes(report)}")
+        typer.echo(_skipped_line(report))
     if report["keypoint_redraws"]:
         typer.echo(f"MediaPipe missed the hand on a keyframe {report['keypoint_redraws']} time(s); each time the "
                    "sample drew a new gesture with the same hand")

@@ -128,6 +128,16 @@ def test_bad_scene_among_good_ones_is_skipped_with_a_count(tmp_path):
     assert "2 samples" in result.output and "1 scene(s) were skipped" in result.output   # and again at the end
 
 
+@pytest.mark.parametrize("n, verb", [(1, "was"), (3, "were")])
+def test_the_skipped_sample_line_agrees_with_its_count(n, verb):
+    """It read "1 sample index gave no sample and were skipped" (a uoc_demo run)."""
+    from cli import _skipped_line
+    line = _skipped_line({"failures": n, "failure_reasons": {"no valid gesture": n},
+                          "failure_scenes": {"uoc_demo/000000": n}})
+    noun = "sample index" if n == 1 else "sample indices"
+    assert line == f"{n} {noun} gave no sample and {verb} skipped: no valid gesture ({n}); from scene(s) uoc_demo/000000 ({n})"
+
+
 def test_a_cut_off_png_is_one_line_with_nothing_from_libpng(tmp_path):
     """libpng wrote its own 'PNG input buffer is incomplete' to fd 2 before the clear line (a
     subprocess: CliRunner does not see native writes)."""
