@@ -43,8 +43,8 @@ test: install
 demo: install
 	@mkdir -p $(DEMO_DIR) && $(WRITE_SMALL_SET_CONFIG) $(DEMO_DIR)/gen.yaml
 	$(BIN)/gesdata generate --n $(DEMO_N) --out $(DEMO_DIR)/data --workers $(WORKERS) --seed 0 --config $(DEMO_DIR)/gen.yaml
-	$(BIN)/gesdata inspect $(DEMO_DIR)/data --check --sheet $(DEMO_DIR)/sheet.png --video $(DEMO_DIR)/sample0.mp4
-	@echo "demo: dataset in $(DEMO_DIR)/data (open the .mcap files in Foxglove), contact sheet $(DEMO_DIR)/sheet.png, video $(DEMO_DIR)/sample0.mp4"
+	$(BIN)/gesdata inspect $(DEMO_DIR)/data --check --sheet $(DEMO_DIR)/sheet.png --video $(DEMO_DIR)/sample0.mp4 --layout $(DEMO_DIR)/foxglove-layout.json
+	@echo "demo: dataset in $(DEMO_DIR)/data (open the .mcap files in Foxglove, with the layout $(DEMO_DIR)/foxglove-layout.json), contact sheet $(DEMO_DIR)/sheet.png, video $(DEMO_DIR)/sample0.mp4"
 
 bench: install
 	$(PY) -m dataengine.bench

@@ -249,12 +249,15 @@ def inspect(
     video: Optional[Path] = typer.Option(None, "--video", help="Write one sample as an MP4 with overlays."),
     sample: int = typer.Option(0, "--sample", help="Which sample --video shows (position in the dataset)."),
     max_samples: int = typer.Option(12, "--max-samples", help="How many samples the contact sheet shows."),
+    layout: Optional[Path] = typer.Option(None, "--layout", help="Write a Foxglove layout (.json; Layouts > Import "
+                                          "from file) for this dataset: the video and keyframes with their "
+                                          "annotations, the depth over the dataset's own range, the label."),
     as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON."),
     motion: bool = typer.Option(False, "--motion", help="Also report how the hands move: fingertip speeds, "
                                 "movement and pause durations, approach lengths, and at the pauses the fingertip's "
                                 "and wrist's distance from the eye and tau (min / median / max; reads every sample)."),
 ):
-    """Summarise a dataset; optionally check it, draw a contact sheet, or render a video."""
+    """Summarise a dataset; optionally check it, draw a contact sheet, render a video or write a Foxglove layout."""
     from dataengine import inspect as I
     from dataengine.errors import UserError
     given = {p: ctx.get_parameter_source(p).name != "DEFAULT" for p in ("sample", "max_samples")}
@@ -266,6 +269,8 @@ def inspect(
         I.check_sheet(sheet, max_samples)
     if video is not None:
         I.video_path(video)
+    if layout is not None:
+        I.layout_path(layout)
     if check:   # first: a damaged dataset may not even summarise, and every problem is listed
         problems = I.check(path)
         for p in problems:
@@ -283,6 +288,9 @@ def inspect(
         typer.echo(f"contact sheet: {I.contact_sheet(path, sheet, max_samples=max_samples)}", err=as_json)
     if video is not None:
         typer.echo(f"video of sample {sample}: {I.write_video(path, video, sample)}", err=as_json)
+    if layout is not None:
+        written, (lo, hi) = I.write_layout(path, layout)
+        typer.echo(f"Foxglove layout: {written} (depth shown over {lo}-{hi} mm)", err=as_json)
     if check:
         typer.echo(f"check passed: {_count(summary['samples'], 'sample')} decoded and consistent", err=as_json)
 

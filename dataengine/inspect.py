@@ -514,6 +514,81 @@ def write_png(out: str | Path, rgb: np.ndarray) -> Path:
     return out
 
 
+# --- Foxglove -----------------------------------------------------------------------------------
+
+# Depth shown in the layout's depth panel: these percentiles of the valid depth inside the samples'
+# target boxes (what is pointed at, on the table), each end then 100 mm further out and rounded
+# to 100 mm. Over all pixels, a room behind the table (3-7 m) took most of the colour map.
+LAYOUT_DEPTH_PERCENTILES = (1.0, 99.0)
+
+
+def foxglove_layout(depth_range_mm: tuple[int, int]) -> dict:
+    """A Foxglove layout (Layouts > Import from file) that opens a shard meaningfully: the video
+    with the landmark and target annotations, the keyframes (a --no-video dataset's pictures) with
+    the same annotations, the depth mapped over `depth_range_mm` (Foxglove's own defaults for 16-bit
+    depth, 0-10,000 in older versions and 0-65,535 in those with colour modes, show a tabletop near
+    black; a RawImage has no field for a range) and the label. The panels' other settings take
+    Foxglove's defaults (it merges a partial panel config with them)."""
+    lo, hi = depth_range_mm
+    annotated = {"calibrationTopic": S.CALIBRATION, "annotations": {S.ANNOTATIONS: {"visible": True}}}
+    return {
+        "configById": {
+            "Image!video": {"imageMode": {"imageTopic": S.VIDEO, **annotated}},
+            "Image!keyframes": {"imageMode": {"imageTopic": S.KEYFRAMES, **annotated}},
+            "Image!depth": {"imageMode": {"imageTopic": S.DEPTH, "calibrationTopic": S.CALIBRATION,
+                                          "minValue": lo, "maxValue": hi,
+                                          "colorMode": "colormap", "colorMap": "turbo"}},
+            "RawMessages!label": {"topicPath": S.LABEL, "diffEnabled": False, "diffMethod": "custom",
+                                  "diffTopicPath": "", "showFullMessageForDiff": False},
+        },
+        "globalVariables": {},
+        "userNodes": {},
+        "playbackConfig": {"speed": 1},
+        "layout": {"direction": "row", "splitPercentage": 62,
+                   "first": {"direction": "column", "splitPercentage": 65,
+                             "first": "Image!video", "second": "Image!keyframes"},
+                   "second": {"direction": "column", "splitPercentage": 45,
+                              "first": "Image!depth", "second": "RawMessages!label"}},
+    }
+
+
+def layout_path(out: str | Path) -> Path:
+    """`out` if a layout can be written there; else one clear error, before anything is read."""
+    out = Path(out)
+    if out.is_dir():
+        raise UserError(f"{out}: is a folder; give a layout file name ending in .json")
+    if out.suffix.lower() != ".json":
+        raise UserError(f"{out}: give a layout file name ending in .json, not {out.suffix or 'no extension'}")
+    return writable_parent(out, "the layout")
+
+
+def write_layout(path: str | Path, out: str | Path, max_samples: int = 12) -> tuple[Path, tuple[int, int]]:
+    """The Foxglove layout for this dataset, its depth range from the target boxes of up to
+    `max_samples` samples spread over it: (the file written, the range in millimetres)."""
+    out = layout_path(out)
+    ds = open_dataset(path, "to lay out")
+    depth = []
+    try:
+        for i in np.unique(np.linspace(0, len(ds) - 1, min(max_samples, len(ds))).round().astype(int)):
+            s = ds[int(i)]
+            for t in s.label["targets"]:
+                x0, y0, x1, y1 = (int(round(v)) for v in t["box"])
+                box = s.depth_mm[max(y0, 0):max(y1, 0), max(x0, 0):max(x1, 0)]
+                depth.append(box[box > 0])
+    finally:
+        ds.close()
+    depth = np.concatenate(depth) if depth else np.zeros(0, np.uint16)
+    if not depth.size:
+        raise UserError(f"{path}: its samples have no valid depth in their target boxes to lay out")
+    lo, hi = np.percentile(depth, LAYOUT_DEPTH_PERCENTILES)
+    lo, hi = max(int((lo - 100) // 100 * 100), 0), int(-(-(hi + 100) // 100) * 100)
+    try:
+        fileio.write_atomic(out, (json.dumps(foxglove_layout((lo, hi)), indent=2) + "\n").encode())
+    except OSError as e:
+        raise UserError(f"{out}: cannot write ({e.strerror or e})") from None
+    return out, (lo, hi)
+
+
 def write_video(path: str | Path, out: str | Path, index: int = 0, overlay: bool = True) -> Path:
     """One sample as an MP4 (H.264) at its own frame rate, with landmarks and targets drawn."""
     import av

@@ -347,7 +347,8 @@ class ShardWriter:
         self._add(S.CALIBRATION, start, _stamp(cal, start).SerializeToString())
         # Raw 16UC1, which Foxglove shows with its depth colour maps: it decodes a CompressedImage
         # PNG through the browser, to 8 bits (depth in millimetres came out near black; as raw
-        # depth, its Image panel's default 0-10 m range still shows a tabletop dark: README). In the
+        # depth, its Image panel's default range still shows a tabletop dark, which the layout of
+        # `inspect --layout` sets right: README). In the
         # zstd chunk it takes about the room the PNG did (70 against 93 kB on the built-in scenes).
         mm = np.ascontiguousarray(sample.depth_mm, dtype="<u2")
         depth = RawImage(frame_id=S.FRAME_ID, width=mm.shape[1], height=mm.shape[0], encoding="16UC1",

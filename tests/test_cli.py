@@ -540,6 +540,8 @@ def two_samples(tmp_path_factory):
     (["--max-samples", "3"], "--max-samples is how many samples the contact sheet shows"),   # was ignored
     (["--max-samples", "12"], "--max-samples is how many samples the contact sheet shows"),  # the default's value too
     (["--sample", "0"], "--sample chooses the sample --video shows"),
+    (["--layout", "{tmp}/layout.txt"], "give a layout file name ending in .json, not .txt"),
+    (["--layout", "{tmp}"], "is a folder; give a layout file name ending in .json"),
 ])
 def test_inspect_outputs_with_bad_arguments_are_one_line(two_samples, tmp_path, args, expected):
     result = run("inspect", two_samples, *[a.format(tmp=tmp_path) for a in args])
@@ -547,6 +549,15 @@ def test_inspect_outputs_with_bad_arguments_are_one_line(two_samples, tmp_path, 
     assert list(tmp_path.iterdir()) == []
     if "--sample" not in args:     # a bad output path is refused before the summary is printed
         assert result.stdout == ""
+
+
+def test_inspect_writes_a_foxglove_layout_and_says_its_depth_range(two_samples, tmp_path):
+    result = run("inspect", two_samples, "--layout", tmp_path / "fox.json")
+    assert result.exit_code == 0, result.output
+    lo, hi = map(int, re.search(r"Foxglove layout: .*fox\.json \(depth shown over (\d+)-(\d+) mm\)",
+                                result.output).groups())
+    depth = json.loads((tmp_path / "fox.json").read_text())["configById"]["Image!depth"]["imageMode"]
+    assert (depth["minValue"], depth["maxValue"]) == (lo, hi) and lo < hi
 
 
 def test_a_folder_named_like_a_video_or_keypoints_under_a_file_is_one_line_before_any_work(two_samples, tmp_path):

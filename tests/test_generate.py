@@ -425,6 +425,45 @@ def test_each_channel_numbers_its_messages_in_the_shard(dataset):
             assert numbers == list(range(1, len(numbers) + 1))
 
 
+def test_the_foxglove_layout_shows_the_shard_s_topics_and_depth_around_the_targets(dataset, tmp_path):
+    """Foxglove maps 16-bit depth over 0-10 m by default: a tabletop at about a metre showed near
+    black, and the README could only say which numbers to type in. The layout carries them, from
+    the depth the samples point at."""
+    from mcap.reader import make_reader
+    from dataengine.inspect import write_layout
+    from dataengine.shards import Dataset
+    out, _ = dataset
+    path, (lo, hi) = write_layout(out, tmp_path / "layout.json")
+    layout = json.loads(path.read_text())
+    panels = layout["configById"]
+
+    def leaves(node):
+        return [node] if isinstance(node, str) else leaves(node["first"]) + leaves(node["second"])
+    assert sorted(leaves(layout["layout"])) == sorted(panels)
+    with open(sorted(out.glob("*.mcap"))[0], "rb") as f:
+        topics = {c.topic for c in make_reader(f).get_summary().channels.values()}
+    named = {panels["RawMessages!label"]["topicPath"]}
+    for panel in panels.values():
+        mode = panel.get("imageMode", {})
+        named |= {mode[k] for k in ("imageTopic", "calibrationTopic") if k in mode} | set(mode.get("annotations", {}))
+    assert named == topics - {"/hand/landmarks"}
+    depth = panels["Image!depth"]["imageMode"]
+    assert (depth["minValue"], depth["maxValue"]) == (lo, hi) and lo % 100 == 0 and hi % 100 == 0
+    ds = Dataset(out)
+    inside, total = 0, 0
+    for i in range(len(ds)):
+        s = ds[i]
+        for t in s.label["targets"]:
+            x0, y0, x1, y1 = (int(round(v)) for v in t["box"])
+            z = s.depth_mm[y0:y1, x0:x1]
+            z = z[z > 0]
+            inside, total = inside + int(((z >= lo) & (z <= hi)).sum()), total + z.size
+        full = s.depth_mm[s.depth_mm > 0]
+    ds.close()
+    assert inside == total > 0                       # every target's depth is in the range...
+    assert hi - lo < full.max() - full.min()         # ...which is narrower than the whole picture's
+
+
 def test_rerun_with_other_settings_is_refused(scenes, dataset):
     out, _ = dataset
     from dataengine.errors import UserError
