@@ -58,7 +58,8 @@ def read_text(path: str | Path, encoding: str = "utf-8") -> str:
 def write_atomic(path: str | Path, data: bytes) -> None:
     """Write to a hidden temporary name in the same folder (made if need be), flush it to the disk,
     then rename: a process that dies, a disk that fills or a power cut leaves the old file or the
-    new one, never one cut short or empty. (A link at `path` is replaced by the file, not written
+    new one, never one cut short or empty (a power cut: on Linux; macOS's fsync leaves the drive's
+    own cache unflushed). (A link at `path` is replaced by the file, not written
     through, as `sed -i` does: a file shared through a link is never changed from here.)"""
     path = Path(path)
     if "\0" in str(path):
@@ -76,15 +77,26 @@ def write_atomic(path: str | Path, data: bytes) -> None:
         tmp.unlink(missing_ok=True)
 
 
+# A folder that cannot be synced: one the user may write into but not read (mode -wx; also any
+# folder on Windows), and filesystems without a folder sync (some network and FUSE ones).
+_NO_FOLDER_SYNC = (errno.EACCES, errno.EPERM, errno.EINVAL, errno.ENOTSUP, errno.EOPNOTSUPP, errno.EISDIR)
+
+
 def fsync_folder(folder: str | Path) -> None:
-    """Make a rename or a new file in `folder` durable (its entry is the folder's data). Where a
-    filesystem cannot sync a folder (EINVAL: some network and FUSE filesystems), the rename stays
-    as durable as the filesystem makes it."""
-    fd = os.open(folder, os.O_RDONLY)
+    """Make a rename or a new file in `folder` durable (its entry is the folder's data). It runs
+    after the rename, when the file is whole at its name: where the folder cannot be synced
+    (`_NO_FOLDER_SYNC`), the name is as durable as the filesystem makes it and the write stands (it
+    was refused with "cannot write" though the file was there). An I/O error still raises."""
+    try:
+        fd = os.open(folder, os.O_RDONLY)
+    except OSError as e:
+        if e.errno in _NO_FOLDER_SYNC:
+            return
+        raise
     try:
         os.fsync(fd)
     except OSError as e:
-        if e.errno != errno.EINVAL:
+        if e.errno not in _NO_FOLDER_SYNC:
             raise
     finally:
         os.close(fd)

@@ -410,6 +410,33 @@ def test_the_manifest_and_each_shard_reach_the_disk_before_their_names(scenes, t
         assert Path(synced[i]).parent == out and synced[i + 1] == str(out)
 
 
+def test_a_written_file_is_not_refused_where_its_folder_cannot_be_synced(tmp_path, monkeypatch):
+    """The folder is synced after the rename: a folder one may write into but not read (-wx; any
+    folder on Windows) raised EACCES there, and a sheet that was written was reported as "cannot
+    write" (review). That stands now; an I/O error from the sync still raises."""
+    import errno
+    import os
+    from dataengine import fileio
+    real_open, real_fsync = os.open, os.fsync
+
+    def no_folder(path, flags, *a):
+        if os.path.isdir(path):
+            raise PermissionError(errno.EACCES, "Permission denied", str(path))
+        return real_open(path, flags, *a)
+    monkeypatch.setattr(os, "open", no_folder)
+    fileio.write_atomic(tmp_path / "a.json", b"{}")
+    assert (tmp_path / "a.json").read_bytes() == b"{}"
+    monkeypatch.setattr(os, "open", real_open)
+
+    def failing(fd):
+        if os.path.isdir(os.readlink(f"/proc/self/fd/{fd}")):
+            raise OSError(errno.EIO, "Input/output error")
+        real_fsync(fd)
+    monkeypatch.setattr(os, "fsync", failing)
+    with pytest.raises(OSError, match="Input/output error"):
+        fileio.write_atomic(tmp_path / "b.json", b"{}")
+
+
 def test_each_channel_numbers_its_messages_in_the_shard(dataset):
     """Every message had MCAP sequence 0 (not numbered), so no tool could tell one missing from a
     topic. Each channel now counts 1, 2, 3, ... in file order (each shard from 1)."""
