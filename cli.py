@@ -376,13 +376,12 @@ def keypoints(
     fps: Optional[float] = typer.Option(None, "--fps", help=_FPS_HELP),
 ):
     """Hand keypoints with MediaPipe (optional extra `handpose`): 21 landmarks per frame, handedness, score."""
-    from dataengine.errors import UserError, writable_parent
+    from dataengine.errors import UserError, suffix_said, writable_parent
     from dataengine.keypoints import IMAGE_SUFFIXES, keypoints_from_path
     if out.is_dir():       # before MediaPipe spends its time on the video, not after
         raise UserError(f"{out}: is a folder; give a file name for the keypoints (.json)")
     if out.suffix.lower() != ".json":   # never the video, an image or a frame of the folder read
-        raise UserError(f"{out}: give a file name ending in .json for the keypoints, not "
-                        f"{out.suffix or 'no extension'}")
+        raise UserError(f"{out}: give a file name ending in .json for the keypoints, not {suffix_said(out)}")
     writable_parent(out, "the keypoints")
     track = keypoints_from_path(source, static=static, fps=fps, zoom=not no_zoom, refine=refine, views=views)
     track.save(out)

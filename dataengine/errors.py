@@ -35,6 +35,11 @@ def writable_folder(out: str | Path, what: str) -> Path:
     return out
 
 
+def suffix_said(path: str | Path) -> str:
+    """A file name's extension as an error line says it: ".txt", or "a name with no extension"."""
+    return Path(path).suffix or "a name with no extension"
+
+
 def writable_parent(out: str | Path, what: str) -> Path:
     """`out` once the nearest of its folders that exists takes a file (nothing is made yet); else
     one line, before any work is done: "OUT: cannot write WHAT there: F is a file, not a folder"."""

@@ -12,7 +12,7 @@ import cv2
 import numpy as np
 
 from dataengine import fileio
-from dataengine.errors import UserError, writable_parent
+from dataengine.errors import UserError, suffix_said, writable_parent
 from dataengine.geometry import angle_between, project
 from dataengine.video import BT601_VUI, rgb_to_i420
 from dataengine.shards import (Dataset, Sample, ShardReader, crc_problem, label_problem, read_manifest,
@@ -484,7 +484,7 @@ def image_path(out: str | Path) -> Path:
     if out.is_dir():
         raise UserError(f"{out}: is a folder; give an image file name (.png)")
     if out.suffix.lower() not in IMAGE_SUFFIXES:
-        raise UserError(f"{out}: give an image file name ending in .png (or .jpg), not {out.suffix or 'no extension'}")
+        raise UserError(f"{out}: give an image file name ending in .png (or .jpg), not {suffix_said(out)}")
     return writable_parent(out, "the picture")
 
 
@@ -553,13 +553,25 @@ def foxglove_layout(depth_range_mm: tuple[int, int]) -> dict:
 
 
 def layout_path(out: str | Path) -> Path:
-    """`out` if a layout can be written there; else one clear error, before anything is read."""
+    """`out` if a layout can be written there; else one clear error, before anything is read. A
+    file already there is replaced only if it is a layout: `--layout DATA/manifest.json` replaced
+    the dataset's manifest, and the dataset no longer read."""
     out = Path(out)
     if out.is_dir():
         raise UserError(f"{out}: is a folder; give a layout file name ending in .json")
+    if out.exists() and not _is_layout(out):
+        raise UserError(f"{out}: exists and is not a Foxglove layout; give another name (it is never replaced)")
     if out.suffix.lower() != ".json":
-        raise UserError(f"{out}: give a layout file name ending in .json, not {out.suffix or 'no extension'}")
+        raise UserError(f"{out}: give a layout file name ending in .json, not {suffix_said(out)}")
     return writable_parent(out, "the layout")
+
+
+def _is_layout(path: Path) -> bool:
+    try:
+        doc = json.loads(fileio.read_text(path))
+    except (OSError, ValueError, RecursionError):
+        return False
+    return isinstance(doc, dict) and isinstance(doc.get("configById"), dict)
 
 
 def write_layout(path: str | Path, out: str | Path, max_samples: int = 12) -> tuple[Path, tuple[int, int]]:

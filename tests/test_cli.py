@@ -541,6 +541,7 @@ def two_samples(tmp_path_factory):
     (["--max-samples", "12"], "--max-samples is how many samples the contact sheet shows"),  # the default's value too
     (["--sample", "0"], "--sample chooses the sample --video shows"),
     (["--layout", "{tmp}/layout.txt"], "give a layout file name ending in .json, not .txt"),
+    (["--layout", "{tmp}/layout"], "ending in .json, not a name with no extension"),
     (["--layout", "{tmp}"], "is a folder; give a layout file name ending in .json"),
 ])
 def test_inspect_outputs_with_bad_arguments_are_one_line(two_samples, tmp_path, args, expected):
@@ -557,7 +558,11 @@ def test_inspect_writes_a_foxglove_layout_and_says_its_depth_range(two_samples, 
     lo, hi = map(int, re.search(r"Foxglove layout: .*fox\.json \(depth shown over (\d+)-(\d+) mm\)",
                                 result.output).groups())
     depth = json.loads((tmp_path / "fox.json").read_text())["configById"]["Image!depth"]["imageMode"]
-    assert (depth["minValue"], depth["maxValue"]) == (lo, hi) and lo < hi
+    assert (depth["minValue"], depth["maxValue"]) == (lo, hi)     # the line says what the file holds
+    result = run("inspect", two_samples, "--layout", two_samples / "manifest.json")
+    assert result.exit_code == 2 and one_error_line(result).endswith(
+        "manifest.json: exists and is not a Foxglove layout; give another name (it is never replaced)")
+    assert result.stdout == ""                                   # refused before the summary
 
 
 def test_a_folder_named_like_a_video_or_keypoints_under_a_file_is_one_line_before_any_work(two_samples, tmp_path):

@@ -457,6 +457,7 @@ def test_the_foxglove_layout_shows_the_shard_s_topics_and_depth_around_the_targe
     black, and the README could only say which numbers to type in. The layout carries them, from
     the depth the samples point at."""
     from mcap.reader import make_reader
+    from dataengine.errors import UserError
     from dataengine.inspect import write_layout
     from dataengine.shards import Dataset
     out, _ = dataset
@@ -477,18 +478,24 @@ def test_the_foxglove_layout_shows_the_shard_s_topics_and_depth_around_the_targe
     depth = panels["Image!depth"]["imageMode"]
     assert (depth["minValue"], depth["maxValue"]) == (lo, hi) and lo % 100 == 0 and hi % 100 == 0
     ds = Dataset(out)
-    inside, total = 0, 0
+    boxes, full = [], []
     for i in range(len(ds)):
         s = ds[i]
+        full.append(s.depth_mm[s.depth_mm > 0])
         for t in s.label["targets"]:
-            x0, y0, x1, y1 = (int(round(v)) for v in t["box"])
-            z = s.depth_mm[y0:y1, x0:x1]
-            z = z[z > 0]
-            inside, total = inside + int(((z >= lo) & (z <= hi)).sum()), total + z.size
-        full = s.depth_mm[s.depth_mm > 0]
+            x0, y0, x1, y1 = (max(int(round(v)), 0) for v in t["box"])
+            boxes.append(s.depth_mm[y0:y1, x0:x1][s.depth_mm[y0:y1, x0:x1] > 0])
     ds.close()
-    assert inside == total > 0                       # every target's depth is in the range...
-    assert hi - lo < full.max() - full.min()         # ...which is narrower than the whole picture's
+    boxes, full = np.concatenate(boxes), np.concatenate(full)
+    assert boxes.size and ((boxes >= lo) & (boxes <= hi)).all()            # every target's depth is in it,
+    assert lo >= boxes.min() - 200 and hi <= boxes.max() + 200              # with at most 200 mm to spare,
+    assert hi - lo < full.max() - full.min()                                # narrower than the whole picture's
+    # A layout is replaced by the next; any other file there (the dataset's manifest) never is.
+    assert write_layout(out, path)[0] == path
+    manifest = (out / "manifest.json").read_bytes()
+    with pytest.raises(UserError, match="manifest.json: exists and is not a Foxglove layout; give another name"):
+        write_layout(out, out / "manifest.json")
+    assert (out / "manifest.json").read_bytes() == manifest
 
 
 def test_rerun_with_other_settings_is_refused(scenes, dataset):
