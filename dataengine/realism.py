@@ -155,13 +155,41 @@ def _by_landmark(hits: list[dict]) -> dict:
     was never in the picture), and the mean of MediaPipe minus the exact pixels over every
     landmark in the picture: the direction, if any, in which MediaPipe misreads these renders."""
     if not hits:
-        return {"median_error_px_by_landmark": None, "mean_offset_px": None}
+        return {"median_error_px_by_landmark": None, "mean_offset_px": None, "median_offset_palm_by_landmark": None}
     off = np.stack([r["offsets"] for r in hits])                      # (keyframes, 21, 2)
     err = np.linalg.norm(off, axis=2)
     seen = np.isfinite(err)
     by = [round(float(np.median(err[seen[:, i], i])), 2) if seen[:, i].any() else None for i in range(LM.COUNT)]
     mean = [round(float(x), 2) for x in np.nanmean(off.reshape(-1, 2), axis=0)] if seen.any() else None
-    return {"median_error_px_by_landmark": by, "mean_offset_px": mean}
+    return {"median_error_px_by_landmark": by, "mean_offset_px": mean,
+            "median_offset_palm_by_landmark": _offsets_in_the_hand(hits, off)}
+
+
+def _offsets_in_the_hand(hits: list[dict], off: np.ndarray) -> list[list[float] | None] | None:
+    """Each landmark's median offset, MediaPipe minus exact, in the picture's own hand frame and in
+    palm sizes: [along the hand (from the wrist to the middle knuckle), across it (toward the index
+    knuckle)]. Where a landmark sits in a rendered hand other than where MediaPipe, trained on real
+    hands, puts it, it shows here as a bias of one sign (a hand model's error), where the error of
+    a reader is spread around zero. Keyframes whose wrist, middle or index knuckle lies outside the
+    picture are left out; None for a landmark never seen."""
+    exact = np.stack([r["mediapipe"] for r in hits]) - off            # NaN outside the picture
+    axis = exact[:, LM.MIDDLE_MCP] - exact[:, LM.WRIST]
+    palm = np.linalg.norm(axis, axis=1)
+    ok = np.isfinite(palm) & (palm >= 1.0) & np.isfinite(exact[:, LM.INDEX_MCP]).all(axis=1)
+    if not ok.any():
+        return None
+    along = axis[ok] / palm[ok, None]
+    across = np.stack([-along[:, 1], along[:, 0]], axis=1)
+    toward_index = np.sign(np.einsum("kd,kd->k", exact[ok, LM.INDEX_MCP] - exact[ok, LM.MIDDLE_MCP], across))
+    across *= np.where(toward_index == 0, 1.0, toward_index)[:, None]
+    o = off[ok] / palm[ok, None, None]
+    a, c = np.einsum("kid,kd->ki", o, along), np.einsum("kid,kd->ki", o, across)
+    out = []
+    for i in range(LM.COUNT):
+        seen = np.isfinite(a[:, i])
+        out.append([round(float(np.median(a[seen, i])), 3), round(float(np.median(c[seen, i])), 3)]
+                   if seen.any() else None)
+    return out
 
 
 def _by_skin_quarter(records: list[dict]) -> list[float] | None:
@@ -266,5 +294,13 @@ def _landmark_lines(summary: dict) -> list[str]:
         return "-" if by[i] is None else f"{by[i]:.1f}"
 
     joints = " | ".join(f"{f} " + " ".join(px(i) for i in idx) for f, idx in LM.FINGERS.items())
-    return [f"  median error by landmark, px (wrist | each finger from its base): {px(LM.WRIST)} | {joints}",
-            f"  MediaPipe minus exact, mean over landmarks: dx {mean[0]:+.2f} px, dy {mean[1]:+.2f} px"]
+    lines = [f"  median error by landmark, px (wrist | each finger from its base): {px(LM.WRIST)} | {joints}",
+             f"  MediaPipe minus exact, mean over landmarks: dx {mean[0]:+.2f} px, dy {mean[1]:+.2f} px"]
+    bias = summary.get("median_offset_palm_by_landmark")
+    if bias:
+        def along(i):
+            return "-" if bias[i] is None else f"{bias[i][0]:+.2f}"
+        fingers = " | ".join(f"{f} " + " ".join(along(i) for i in idx) for f, idx in LM.FINGERS.items())
+        lines.append(f"  MediaPipe minus exact, median along the hand (wrist to middle knuckle), palm sizes: "
+                     f"{along(LM.WRIST)} | {fingers}")
+    return lines

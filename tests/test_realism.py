@@ -93,6 +93,31 @@ def test_the_summary_says_which_landmarks_err_and_in_which_direction():
     assert _summary(records[2:], 0.1, "data")["median_error_px_by_landmark"] is None
 
 
+def test_the_bias_by_landmark_is_in_the_hand_s_own_frame_whatever_its_turn_or_side():
+    """A rendered landmark MediaPipe puts elsewhere on every view shows as one signed offset along
+    or across the hand (the 'labelled hand is short' question: is the wrist label too near the
+    knuckles?), where image-frame offsets cancel between views."""
+    hand = np.zeros((21, 2))
+    hand[LM.MIDDLE_MCP], hand[LM.INDEX_MCP] = (0.0, -90.0), (-25.0, -85.0)   # palm size 90 px
+    hand[LM.FINGERS["index"][3]] = (-30.0, -160.0)
+    shift = np.zeros((21, 2))
+    shift[LM.WRIST] = (0.0, 9.0)                       # 0.1 palm sizes back toward the forearm
+    shift[LM.FINGERS["index"][3]] = (-4.5, 0.0)        # 0.05 toward the index side
+    records = []
+    for turn in (0.0, 90.0, 200.0):
+        for mirror in (1.0, -1.0):                     # a left hand, or the palm seen from the other side
+            c, s_ = np.cos(np.radians(turn)), np.sin(np.radians(turn))
+            M = np.array([[c, -s_], [s_, c]]) @ np.diag([mirror, 1.0])
+            gt = hand @ M.T + (640.0, 360.0)
+            track = detections([gt + shift @ M.T], ["right"])
+            records.append(_record(0, 0, len(records), "right", gt, track, 0))
+    summary = _summary(records, 0.1, "data")
+    bias = summary["median_offset_palm_by_landmark"]
+    assert bias[LM.WRIST] == [-0.1, 0.0] and bias[LM.FINGERS["index"][3]] == [0.0, 0.05]
+    assert bias[LM.MIDDLE_MCP] == [0.0, 0.0]
+    assert "palm sizes: -0.10 | thumb" in format_report(summary)
+
+
 def test_errors_at_another_resolution_are_scaled_to_1280x720():
     track = detections([GT + (3.0, 4.0)], ["right"], (640, 360))
     summary = _summary([_record(0, 0, 0, "right", GT, track, 0)], 0.1, "data")
