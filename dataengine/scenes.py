@@ -329,9 +329,18 @@ class _Discovery:
             extra={**extra, **({} if metric else {"depth_metric": False})})
 
     def _nearest_intrinsics(self, folder: Path) -> Path | None:
-        """The intrinsics file of folder, else of its nearest ancestor up to root."""
+        """The intrinsics file of folder, else of its nearest ancestor up to root. Of several in
+        one folder the first in INTRINSICS_FILES is read; where they say different things, every
+        scene using them is skipped with one reason (the first had been used, silently)."""
         if folder not in self._nearest:
-            here = next((f for n in INTRINSICS_FILES if (f := _any_case(folder / n)).is_file()), None)
+            found = [f for n in INTRINSICS_FILES if (f := _any_case(folder / n)).is_file()]
+            here = found[0] if found else None
+            if len(found) > 1:
+                cameras = [self._camera(f) for f in found]
+                if any(isinstance(c, SceneError) for c in cameras) or any(c != cameras[0] for c in cameras):
+                    self._cameras[here] = SceneError(
+                        f"{show_path(folder)}: several intrinsics files that do not agree "
+                        f"({', '.join(f.name for f in found)}); keep one")
             if here is None and folder != self.root:
                 here = self._nearest_intrinsics(folder.parent)
             self._nearest[folder] = here

@@ -144,6 +144,21 @@ def test_nearest_intrinsics_file_wins(tmp_path):
     assert load_scene(by_id["b"]).intrinsics.fx == 200.0
 
 
+def test_two_intrinsics_files_in_one_folder_must_agree(tmp_path):
+    """intrinsics.json beside an intrinsics.yaml with another fx: the .json one was used and the
+    other ignored, silently (two colour or depth files for one scene were already refused)."""
+    generic_scene(tmp_path / "same", intrinsics=None)
+    write_json(tmp_path / "same" / "intrinsics.json", K)
+    (tmp_path / "same" / "intrinsics.yaml").write_text(yaml.safe_dump(K))      # the same camera, twice
+    generic_scene(tmp_path / "other", intrinsics=None)
+    write_json(tmp_path / "other" / "intrinsics.json", K)
+    (tmp_path / "other" / "intrinsics.yaml").write_text(yaml.safe_dump({**K, "fx": 500.0}))
+    refs, warnings = discover(tmp_path)
+    assert [r.scene_id for r in refs] == [f"{tmp_path.name}/same"]
+    assert warnings == [f"other: several intrinsics files that do not agree (intrinsics.json, intrinsics.yaml); "
+                        f"keep one; other{os.sep}color.png skipped"], warnings
+
+
 def test_episodes_share_the_root_intrinsics(tmp_path):
     root = tmp_path / "demo"
     write_json(root / "camera_params.json", {"fx": 100, "fy": 101, "x_offset": 3.5, "y_offset": 2.5})
