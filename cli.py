@@ -184,7 +184,7 @@ def generate(
                                                 "depth, in place of the intrinsics files' depth_scale (default 0.001 "
                                                 "for 16-bit; 8-bit depth needs one)."),
     sim_scenes: Optional[int] = typer.Option(None, "--sim-scenes", help="How many built-in scenes to use "
-                                             "(default 300)."),
+                                             "(default 300, at most 100,000)."),
     detect: str = typer.Option("auto", "--detect", metavar="auto|off", help="auto: scenes without annotations "
                                "get the candidates the tabletop detector finds (kept in OUT/detected); off: they "
                                "are skipped."),

@@ -17,6 +17,9 @@ from dataengine import yamlfile
 from dataengine.errors import UserError
 
 TASKS = ("grab", "grab_and_move", "grab_sequence", "point")
+# The most built-in scenes a run draws from, each one line of the manifest (10 million gave a
+# 169 MB manifest and took 3.9 GB of memory for 2 samples; a billion ran out of memory).
+MAX_SIM_SCENES = 100_000
 
 
 @dataclass(frozen=True)
@@ -305,8 +308,9 @@ def validate(cfg: GenConfig) -> None:
         raise UserError(f"motion.fps must be positive, got {cfg.motion.fps}")
     if any(w < 0 for w in cfg.task_weights) or not any(cfg.task_weight(t) > 0 for t in cfg.tasks):
         raise UserError(f"task_weights must be >= 0 and give a selected task a weight above 0, got {cfg.task_weights}")
-    if cfg.sim_scenes < 1:
-        raise UserError(f"sim_scenes (--sim-scenes) must be at least 1, got {cfg.sim_scenes}")
+    if not 1 <= cfg.sim_scenes <= MAX_SIM_SCENES:
+        raise UserError(f"sim_scenes (--sim-scenes) must be 1 to {MAX_SIM_SCENES:,} (each is listed in the manifest), "
+                        f"got {cfg.sim_scenes}")
     _at_least(cfg, 1, "samples_per_scene_block", "target.depth_retries", "target.sequence_objects",
               "target.point_targets")
     _at_least(cfg, 0, "target.depth_window")

@@ -344,7 +344,8 @@ def test_bad_config_file_is_named(tmp_path):
     (b"render: {qp: 1000}\n", "render.qp must be in 0..51"),
     (b"render: {keyframe_jpeg_quality: 500}\n", "keyframe_jpeg_quality must be in 1..100"),
     (b"render: {video_codec: vp9}\n", "only h264"),
-    (b"sim_scenes: 0\n", "sim_scenes (--sim-scenes) must be at least 1"),
+    (b"sim_scenes: 0\n", "sim_scenes (--sim-scenes) must be 1 to 100,000 (each is listed in the manifest), got 0"),
+    (b"sim_scenes: 1000000000000000000\n", "sim_scenes (--sim-scenes) must be 1 to 100,000"),   # ran for minutes
     (b"samples_per_scene_block: 0\n", "samples_per_scene_block must be at least 1"),
     (b"task_weights: [0, 0, 0, 0]\n", "task_weights must be"),
     (b"shard: {max_bytes: 0}\n", "shard.max_bytes must be positive"),
