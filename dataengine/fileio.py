@@ -102,6 +102,16 @@ def fsync_folder(folder: str | Path) -> None:
         os.close(fd)
 
 
+def json_there(path: str | Path):
+    """The JSON document in a file already at `path`, or None where there is none or it is not
+    JSON: for an output that replaces only a file of its own kind (never a dataset's manifest)."""
+    import json
+    try:
+        return json.loads(read_text(path))
+    except (OSError, ValueError, RecursionError):
+        return None
+
+
 class BadImage(ValueError):
     """Bytes that OpenCV does not decode to an image (empty, cut short, corrupt, a header past
     OpenCV's pixel limit, or a format it does not read)."""

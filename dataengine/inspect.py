@@ -567,10 +567,7 @@ def layout_path(out: str | Path) -> Path:
 
 
 def _is_layout(path: Path) -> bool:
-    try:
-        doc = json.loads(fileio.read_text(path))
-    except (OSError, ValueError, RecursionError):
-        return False
+    doc = fileio.json_there(path)
     return isinstance(doc, dict) and isinstance(doc.get("configById"), dict)
 
 

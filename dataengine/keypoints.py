@@ -48,6 +48,12 @@ class HandNotFound(UserError):
     """MediaPipe found no hand where one was needed. Inside `generate`: skip the sample, count it."""
 
 
+def is_keypoints_file(path: str | Path) -> bool:
+    """Whether the file at `path` is a keypoints file (`KeypointTrack.save`'s), which a new one may replace."""
+    doc = fileio.json_there(path)
+    return isinstance(doc, dict) and doc.get("format") == FILE_FORMAT
+
+
 @dataclass
 class KeypointTrack:
     """21 hand landmarks per frame (MediaPipe order), from MediaPipe or from a sample's exact hand.

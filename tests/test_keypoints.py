@@ -270,6 +270,20 @@ def test_keypoints_command_writes_the_track(photos, tmp_path):
     assert result.exit_code == 0, result.stderr
     assert "1 of 1 frame(s) with a hand" in result.output and "fps" not in result.output   # no rate for one image
     assert KeypointTrack.load(tmp_path / "kp.json").detected.tolist() == [True]
+    result = runner.invoke(gesdata, ["keypoints", str(photos[0]), "--out", str(tmp_path / "kp.json")])
+    assert result.exit_code == 0, result.stderr    # a keypoints file is replaced by the next
+
+
+@pytest.mark.parametrize("text", ['{"format": "gesvla-shard", "shards": []}', "not json", ""])
+def test_keypoints_never_replace_a_file_that_is_not_keypoints(tmp_path, text):
+    """--out DATA/manifest.json replaced the dataset's manifest (an audit). Refused before the
+    source is even read (here it does not exist)."""
+    (tmp_path / "manifest.json").write_text(text)
+    result = runner.invoke(gesdata, ["keypoints", str(tmp_path / "none.png"), "--out", str(tmp_path / "manifest.json")])
+    assert result.exit_code == 2 and one_error_line(result) == (
+        f"error: {tmp_path / 'manifest.json'}: exists and is not a keypoints file; give another name "
+        "(it is never replaced)")
+    assert (tmp_path / "manifest.json").read_text() == text
 
 
 def test_an_undecodable_video_is_one_line(tmp_path):
