@@ -142,6 +142,19 @@ def _skipped_line(report: dict) -> str:
             f"skipped: {top_reasons(report['failure_reasons'])}{from_scenes(report)}")
 
 
+def _one_sided(report: dict) -> str | None:
+    """A warning when every sample is validation: the split is by scene, and a small --n draws its
+    samples from a few scenes (samples_per_scene_block each), which may all be held out; `gestrain`
+    then finds nothing to train on (an audit: --n 2 --seed 5)."""
+    splits = report.get("splits") or {}
+    val = splits.get("val", {}).get("samples", 0)
+    if val == 0 or splits.get("train", {}).get("samples", 0) > 0:
+        return None
+    return (f"warning: all {_count(val, 'sample')} are in the val split: the split is by scene, and the "
+            "scenes they came from were drawn for validation (shard.val_fraction); a larger --n spreads them "
+            "over more scenes, most of them train")
+
+
 def _parse_intrinsics(text: str | None):
     if text is None:
         return None
@@ -227,6 +240,8 @@ def generate(
                f"{report['rendered_frames_per_s']:.0f} rendered frames/s)")
     if report["failures"]:
         typer.echo(_skipped_line(report))
+    if (split := _one_sided(report)) is not None:
+        typer.echo(split)
     if report["keypoint_redraws"]:
         typer.echo(f"MediaPipe missed the hand on a keyframe {report['keypoint_redraws']} time(s); each time the "
                    "sample drew a new gesture with the same hand")
@@ -395,6 +410,7 @@ def keypoints(
 @gesdata.command()
 @_user_errors
 def keyframes(
+    ctx: typer.Context,
     source: Optional[Path] = typer.Argument(None, help="Keypoints from `gesdata keypoints` (.json), or a video or "
                                             "frame folder to run MediaPipe on."),
     evaluate: Optional[Path] = typer.Option(None, "--eval", help="Score against the ground-truth pauses of this "
@@ -441,10 +457,12 @@ def keyframes(
         return
     if source is None:
         raise UserError("give keypoints (.json) or a video to select keyframes from, or --eval DATASET")
-    only_eval = [flag for flag, given in (("--keypoints", keypoint_source != "gt"), ("--max-samples", max_samples is not None))
-                 if given]
+    # Given at all, the default's value too (`--keypoints gt` was let pass, as `inspect --sample 0` was not)
+    only_eval = [flag for flag, name in (("--keypoints", "keypoint_source"), ("--max-samples", "max_samples"))
+                 if ctx.get_parameter_source(name).name != "DEFAULT"]
     if only_eval:
-        raise UserError(f"{' and '.join(only_eval)} go with --eval DATASET; {source} is read as it is")
+        raise UserError(f"{' and '.join(only_eval)} {'goes' if len(only_eval) == 1 else 'go'} with --eval DATASET; "
+                        f"{source} is read as it is")
     from dataengine.keypoints import KeypointTrack, check_fps, keypoints_from_path, read_frames
     check_fps(fps)
     is_track = source.suffix.lower() == ".json"

@@ -293,6 +293,11 @@ def _spool_folder() -> str:
 
 # --- the run -----------------------------------------------------------------------------------
 
+def _on_disk(n: int) -> str:
+    """ "1 sample is on disk", "2 samples are on disk" """
+    return f"{n} sample is on disk" if n == 1 else f"{n} samples are on disk"
+
+
 
 
 def _changed_scenes(there: list, now: list) -> str:
@@ -627,7 +632,7 @@ class _Run:
 
     def stopped(self, note: str = "") -> str:
         """What an interrupted run tells the user."""
-        return (f"interrupted; {self.on_disk()} samples are on disk in {self.out}{f' ({note})' if note else ''}. "
+        return (f"interrupted; {_on_disk(self.on_disk())} in {self.out}{f' ({note})' if note else ''}. "
                 "Run the same command again to resume")
 
 
@@ -927,7 +932,7 @@ def _generate(n, out, scenes, workers, seed, cfg, progress, intrinsics, depth_sc
     if broken:
         raise UserError(run.stopped("a worker process died: killed, or out of memory? Fewer --workers use less"))
     if gave_up is not None:
-        raise UserError(f"{gave_up}. {run.on_disk()} samples are on disk")
+        raise UserError(f"{gave_up}. {_on_disk(run.on_disk())}")
     if interrupt.asked:
         raise UserError(run.stopped())
     elapsed = time.perf_counter() - t0

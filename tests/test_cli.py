@@ -138,6 +138,21 @@ def test_the_skipped_sample_line_agrees_with_its_count(n, verb):
     assert line == f"{n} {noun} gave no sample and {verb} skipped: no valid gesture ({n}); from scene(s) uoc_demo/000000 ({n})"
 
 
+def test_a_dataset_with_no_train_sample_says_so():
+    """--n 2 --seed 5 on the built-in scenes drew both samples from one scene held out for
+    validation, and said nothing; gestrain stage1 then found no train split (an audit)."""
+    from cli import _one_sided
+    assert _one_sided({"splits": {"val": {"samples": 2}}}).startswith(
+        "warning: all 2 samples are in the val split: the split is by scene")
+    assert _one_sided({"splits": {"val": {"samples": 2}, "train": {"samples": 1}}}) is None
+    assert _one_sided({"splits": {"train": {"samples": 3}}}) is None and _one_sided({"splits": {}}) is None
+
+
+def test_samples_on_disk_are_counted_in_words():
+    from dataengine.generation import _on_disk
+    assert (_on_disk(1), _on_disk(2)) == ("1 sample is on disk", "2 samples are on disk")   # was "1 samples are"
+
+
 def test_a_cut_off_png_is_one_line_with_nothing_from_libpng(tmp_path):
     """libpng wrote its own 'PNG input buffer is incomplete' to fd 2 before the clear line (a
     subprocess: CliRunner does not see native writes)."""

@@ -473,6 +473,9 @@ def test_an_unwritable_detect_output_is_one_line_before_any_work(tmp_path):
     lines = [ln for ln in result.stderr.splitlines() if ln.startswith("error:")]
     assert len(lines) == 1 and "cannot write the overlays there" in lines[0] and "pass --out" not in lines[0]
     assert "overlays in" not in result.output
+    result = run_cli("detect", "--scenes", scenes, "--out", blocker, "--quiet")   # said "(File exists)"
+    assert result.exit_code == 2 and f"error: {blocker}: cannot write the overlays there (a file is there, not a " \
+        "folder)" in result.stderr and blocker.read_text() == "x"
 
 
 # ----------------------------------------------------------------------------------------------

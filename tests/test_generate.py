@@ -1051,7 +1051,7 @@ def test_ctrl_c_closes_the_shards_and_says_how_many_samples_are_kept(scenes, tmp
                                           "--workers", 2, "--config", cfg, "--quiet"],
                               ready=lambda: list(out.glob("*.partial")))
     assert code == 2 and "Traceback" not in err, err
-    kept = int(err.split("interrupted; ")[1].split(" samples")[0])
+    kept = int(re.search(r"interrupted; (\d+) samples? (?:is|are) on disk", err).group(1))
     manifest = json.loads((out / "manifest.json").read_text())
     assert kept > 0 and kept == sum(sh["count"] for sh in manifest["shards"]) and not manifest["complete"]
     # What is on disk is sound; the check says only that the run did not finish.
@@ -1117,7 +1117,7 @@ def test_a_worker_that_dies_ends_the_run_with_its_shards_closed(scenes, tmp_path
     finally:
         proc.kill()
     assert proc.returncode == 2 and "Traceback" not in err, err
-    assert "a worker process died: killed, or out of memory?" in err and "samples are on disk" in err, err
+    assert "a worker process died: killed, or out of memory?" in err and re.search(r"samples? (is|are) on disk", err), err
     assert not list(out.glob("*.partial"))
     manifest = json.loads((out / "manifest.json").read_text())
     assert not manifest["complete"] and check(out) and all("incomplete" in p for p in check(out))

@@ -265,6 +265,9 @@ def test_eval_flags_without_eval_are_refused_not_ignored(tmp_path):
                                      "--max-samples", "3"])
     assert result.exit_code == 2 and one_error_line(result) == (
         f"error: --keypoints and --max-samples go with --eval DATASET; {tmp_path / 'kp.json'} is read as it is")
+    result = runner.invoke(gesdata, ["keyframes", str(tmp_path / "kp.json"), "--keypoints", "gt"])   # the default's value
+    assert result.exit_code == 2 and one_error_line(result) == (
+        f"error: --keypoints goes with --eval DATASET; {tmp_path / 'kp.json'} is read as it is")
 
 
 def test_flags_for_one_track_are_refused_with_eval_not_ignored(tmp_path):
