@@ -330,17 +330,18 @@ class _Discovery:
 
     def _nearest_intrinsics(self, folder: Path) -> Path | None:
         """The intrinsics file of folder, else of its nearest ancestor up to root. Of several in
-        one folder the first in INTRINSICS_FILES is read; where they say different things, every
-        scene using them is skipped with one reason (the first had been used, silently)."""
+        one folder the first in INTRINSICS_FILES is read, once each says what it says the same way
+        as the others (the first had been used and the others ignored, silently): where one cannot
+        be read, or two give a value differently, every scene using them is skipped with that
+        reason."""
         if folder not in self._nearest:
             found = [f for n in INTRINSICS_FILES if (f := _any_case(folder / n)).is_file()]
             here = found[0] if found else None
             if len(found) > 1:
                 cameras = [self._camera(f) for f in found]
-                if any(isinstance(c, SceneError) for c in cameras) or any(c != cameras[0] for c in cameras):
-                    self._cameras[here] = SceneError(
-                        f"{show_path(folder)}: several intrinsics files that do not agree "
-                        f"({', '.join(f.name for f in found)}); keep one")
+                problem = next((c for c in cameras if isinstance(c, SceneError)), None) or _disagreement(found, cameras)
+                if problem is not None:
+                    self._cameras[here] = problem
             if here is None and folder != self.root:
                 here = self._nearest_intrinsics(folder.parent)
             self._nearest[folder] = here
@@ -380,6 +381,20 @@ def _any_case(path: Path) -> Path:
 
 def _sidecar(folder: Path, stem: str, name: str) -> Path:
     return folder / (f"{stem}.{name}" if stem else name)
+
+
+def _disagreement(files: list[Path], cameras: list[tuple]) -> SceneError | None:
+    """Where intrinsics files of one folder give one value differently (a value that only one of
+    them gives is no disagreement): the first such value, as a SceneError naming both files."""
+    (first, *_), name0 = cameras[0], files[0].name
+    for f, (intrinsics, depth_scale, _, skew) in zip(files[1:], cameras[1:]):
+        said = [(k, first[k], intrinsics[k]) for k in first if k in intrinsics]
+        said += [("depth_scale", cameras[0][1], depth_scale), ("skew", cameras[0][3], skew)]
+        for key, a, b in said:
+            if a is not None and b is not None and a != b:
+                return SceneError(f"{show_path(files[0].parent)}: {name0} and {f.name} give {key} differently "
+                                  f"({a} and {b}); keep one")
+    return None
 
 
 def _read_camera_file(path: Path) -> tuple[dict, float | None, bool, float | None]:

@@ -153,10 +153,19 @@ def test_two_intrinsics_files_in_one_folder_must_agree(tmp_path):
     generic_scene(tmp_path / "other", intrinsics=None)
     write_json(tmp_path / "other" / "intrinsics.json", K)
     (tmp_path / "other" / "intrinsics.yaml").write_text(yaml.safe_dump({**K, "fx": 500.0}))
+    generic_scene(tmp_path / "more", intrinsics=None)                       # one says more: no disagreement
+    write_json(tmp_path / "more" / "intrinsics.json", K)
+    write_json(tmp_path / "more" / "camera_params.json", {**K, "width": 320, "height": 180, "depth_scale": 0.001})
+    generic_scene(tmp_path / "broken", intrinsics=None)                     # one unreadable: its own reason
+    write_json(tmp_path / "broken" / "intrinsics.json", K)
+    (tmp_path / "broken" / "camera_params.json").write_text("{broken")
     refs, warnings = discover(tmp_path)
-    assert [r.scene_id for r in refs] == [f"{tmp_path.name}/same"]
-    assert warnings == [f"other: several intrinsics files that do not agree (intrinsics.json, intrinsics.yaml); "
-                        f"keep one; other{os.sep}color.png skipped"], warnings
+    assert sorted(r.scene_id for r in refs) == [f"{tmp_path.name}/more", f"{tmp_path.name}/same"]
+    assert sorted(warnings) == [
+        f"broken{os.sep}camera_params.json: not valid JSON (Expecting property name enclosed in double quotes at "
+        f"line 1, column 2); broken{os.sep}color.png skipped",
+        f"other: intrinsics.json and intrinsics.yaml give fx differently (100.0 and 500.0); keep one; "
+        f"other{os.sep}color.png skipped"], warnings
 
 
 def test_episodes_share_the_root_intrinsics(tmp_path):
