@@ -150,9 +150,9 @@ def _one_sided(report: dict) -> str | None:
     val = splits.get("val", {}).get("samples", 0)
     if val == 0 or splits.get("train", {}).get("samples", 0) > 0:
         return None
-    return (f"warning: all {_count(val, 'sample')} are in the val split: the split is by scene, and the "
-            "scenes they came from were drawn for validation (shard.val_fraction); a larger --n spreads them "
-            "over more scenes, most of them train")
+    return (f"warning: all {_count(val, 'sample')} are in the val split: the split is by scene, and each scene "
+            "they came from was drawn for validation (shard.val_fraction); more scenes (a larger --n on the "
+            "built-in ones, more folders in --scenes) or a lower shard.val_fraction give train samples")
 
 
 def _parse_intrinsics(text: str | None):
@@ -439,8 +439,8 @@ def keyframes(
         # --max and --fps have nothing to act on there (the targets and the labels' rates set them)
         unused = [flag for flag, given in (("--max", max_keyframes is not None), ("--fps", fps is not None)) if given]
         if unused:
-            raise UserError(f"{' and '.join(unused)} go with a keypoints file or a video; with --eval each sample's "
-                            "targets and frame rate are used")
+            raise UserError(f"{' and '.join(unused)} {'goes' if len(unused) == 1 else 'go'} with a keypoints file or "
+                            "a video; with --eval each sample's targets and frame rate are used")
         report = KF.evaluate_keyframes(evaluate, keypoint_source, max_samples, zoom=not no_zoom,
                                        image_motion=not no_image_motion)
         sm = report["summary"]

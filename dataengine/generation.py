@@ -298,8 +298,6 @@ def _on_disk(n: int) -> str:
     return f"{n} sample is on disk" if n == 1 else f"{n} samples are on disk"
 
 
-
-
 def _changed_scenes(there: list, now: list) -> str:
     """Which scene ids a refused resume found gone and new, for its message ("; gone: rgbd/a, ...;
     new: ...; a scene id starts with the --scenes folder's name, so a renamed folder changes all")."""

@@ -559,10 +559,10 @@ def layout_path(out: str | Path) -> Path:
     out = Path(out)
     if out.is_dir():
         raise UserError(f"{out}: is a folder; give a layout file name ending in .json")
-    if out.exists() and not _is_layout(out):
-        raise UserError(f"{out}: exists and is not a Foxglove layout; give another name (it is never replaced)")
     if out.suffix.lower() != ".json":
         raise UserError(f"{out}: give a layout file name ending in .json, not {suffix_said(out)}")
+    if out.exists() and not _is_layout(out):
+        raise UserError(f"{out}: exists and is not a Foxglove layout; give another name (it is never replaced)")
     return writable_parent(out, "the layout")
 
 

@@ -298,9 +298,9 @@ def _landmark_lines(summary: dict) -> list[str]:
              f"  MediaPipe minus exact, mean over landmarks: dx {mean[0]:+.2f} px, dy {mean[1]:+.2f} px"]
     bias = summary.get("median_offset_palm_by_landmark")
     if bias:
-        def along(i):
-            return "-" if bias[i] is None else f"{bias[i][0]:+.2f}"
-        fingers = " | ".join(f"{f} " + " ".join(along(i) for i in idx) for f, idx in LM.FINGERS.items())
-        lines.append(f"  MediaPipe minus exact, median along the hand (wrist to middle knuckle), palm sizes: "
-                     f"{along(LM.WRIST)} | {fingers}")
+        for j, way in enumerate(("along the hand (wrist to middle knuckle)", "across it (toward the index knuckle)")):
+            def off(i):
+                return "-" if bias[i] is None else f"{bias[i][j]:+.2f}"
+            fingers = " | ".join(f"{f} " + " ".join(off(i) for i in idx) for f, idx in LM.FINGERS.items())
+            lines.append(f"  MediaPipe minus exact, median {way}, palm sizes: {off(LM.WRIST)} | {fingers}")
     return lines

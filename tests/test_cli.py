@@ -138,9 +138,15 @@ def test_the_skipped_sample_line_agrees_with_its_count(n, verb):
     assert line == f"{n} {noun} gave no sample and {verb} skipped: no valid gesture ({n}); from scene(s) uoc_demo/000000 ({n})"
 
 
-def test_a_dataset_with_no_train_sample_says_so():
+def test_a_dataset_with_no_train_sample_says_so(tmp_path):
     """--n 2 --seed 5 on the built-in scenes drew both samples from one scene held out for
     validation, and said nothing; gestrain stage1 then found no train split (an audit)."""
+    scenes = make_scenes(tmp_path / "rgbd", n=2)
+    (tmp_path / "gen.yaml").write_text("shard: {val_fraction: 0.999}\nrender: {video: false}\n")   # both held out
+    result = run(*generate_args(scenes, tmp_path / "out", n=2), "--config", tmp_path / "gen.yaml")
+    assert result.exit_code == 0, result.output
+    assert "warning: all 2 samples are in the val split: the split is by scene" in result.output
+    assert "or a lower shard.val_fraction give train samples" in result.output
     from cli import _one_sided
     assert _one_sided({"splits": {"val": {"samples": 2}}}).startswith(
         "warning: all 2 samples are in the val split: the split is by scene")

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 from pathlib import Path
 
 import cv2
@@ -474,8 +475,12 @@ def test_an_unwritable_detect_output_is_one_line_before_any_work(tmp_path):
     assert len(lines) == 1 and "cannot write the overlays there" in lines[0] and "pass --out" not in lines[0]
     assert "overlays in" not in result.output
     result = run_cli("detect", "--scenes", scenes, "--out", blocker, "--quiet")   # said "(File exists)"
-    assert result.exit_code == 2 and f"error: {blocker}: cannot write the overlays there (a file is there, not a " \
+    assert result.exit_code == 2 and f"error: {blocker}: cannot write the overlays there (it is a file, not a " \
         "folder)" in result.stderr and blocker.read_text() == "x"
+    os.mkfifo(tmp_path / "fifo")
+    result = run_cli("detect", "--scenes", scenes, "--out", tmp_path / "fifo", "--quiet")
+    assert result.exit_code == 2 and "cannot write the overlays there (it is a pipe, socket or device, not a " \
+        "folder)" in result.stderr
 
 
 # ----------------------------------------------------------------------------------------------

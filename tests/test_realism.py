@@ -115,7 +115,9 @@ def test_the_bias_by_landmark_is_in_the_hand_s_own_frame_whatever_its_turn_or_si
     bias = summary["median_offset_palm_by_landmark"]
     assert bias[LM.WRIST] == [-0.1, 0.0] and bias[LM.FINGERS["index"][3]] == [0.0, 0.05]
     assert bias[LM.MIDDLE_MCP] == [0.0, 0.0]
-    assert "palm sizes: -0.10 | thumb" in format_report(summary)
+    report = format_report(summary)
+    assert "along the hand (wrist to middle knuckle), palm sizes: -0.10 | thumb" in report
+    assert "across it (toward the index knuckle), palm sizes: +0.00 | thumb" in report and " +0.05 |" in report
 
 
 def test_errors_at_another_resolution_are_scaled_to_1280x720():
