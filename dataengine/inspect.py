@@ -522,18 +522,21 @@ def write_png(out: str | Path, rgb: np.ndarray) -> Path:
 LAYOUT_DEPTH_PERCENTILES = (1.0, 99.0)
 
 
-def foxglove_layout(depth_range_mm: tuple[int, int]) -> dict:
+def foxglove_layout(depth_range_mm: tuple[int, int], video: bool = True) -> dict:
     """A Foxglove layout (Layouts > Import from file) that opens a shard meaningfully: the video
-    with the landmark and target annotations, the keyframes (a --no-video dataset's pictures) with
-    the same annotations, the depth mapped over `depth_range_mm` (Foxglove's own defaults for 16-bit
-    depth, 0-10,000 in older versions and 0-65,535 in those with colour modes, show a tabletop near
-    black; a RawImage has no field for a range) and the label. The panels' other settings take
-    Foxglove's defaults (it merges a partial panel config with them)."""
+    with the landmark and target annotations, the keyframes with the same annotations, the depth
+    mapped over `depth_range_mm` (Foxglove's own defaults for 16-bit depth, 0-10,000 in older
+    versions and 0-65,535 in those with colour modes, show a tabletop near black; a RawImage has
+    no field for a range) and the label. Without `video` (a --no-video dataset, whose video topic
+    is empty) the keyframes take the video's place. The panels' other settings take Foxglove's
+    defaults (it merges a partial panel config with them)."""
     lo, hi = depth_range_mm
     annotated = {"calibrationTopic": S.CALIBRATION, "annotations": {S.ANNOTATIONS: {"visible": True}}}
+    pictures = ({"direction": "column", "splitPercentage": 65, "first": "Image!video", "second": "Image!keyframes"}
+                if video else "Image!keyframes")
     return {
         "configById": {
-            "Image!video": {"imageMode": {"imageTopic": S.VIDEO, **annotated}},
+            **({"Image!video": {"imageMode": {"imageTopic": S.VIDEO, **annotated}}} if video else {}),
             "Image!keyframes": {"imageMode": {"imageTopic": S.KEYFRAMES, **annotated}},
             "Image!depth": {"imageMode": {"imageTopic": S.DEPTH, "calibrationTopic": S.CALIBRATION,
                                           "minValue": lo, "maxValue": hi,
@@ -544,9 +547,7 @@ def foxglove_layout(depth_range_mm: tuple[int, int]) -> dict:
         "globalVariables": {},
         "userNodes": {},
         "playbackConfig": {"speed": 1},
-        "layout": {"direction": "row", "splitPercentage": 62,
-                   "first": {"direction": "column", "splitPercentage": 65,
-                             "first": "Image!video", "second": "Image!keyframes"},
+        "layout": {"direction": "row", "splitPercentage": 62, "first": pictures,
                    "second": {"direction": "column", "splitPercentage": 45,
                               "first": "Image!depth", "second": "RawMessages!label"}},
     }
@@ -576,10 +577,11 @@ def write_layout(path: str | Path, out: str | Path, max_samples: int = 12) -> tu
     `max_samples` samples spread over it: (the file written, the range in millimetres)."""
     out = layout_path(out)
     ds = open_dataset(path, "to lay out")
-    depth = []
+    depth, video = [], False
     try:
         for i in np.unique(np.linspace(0, len(ds) - 1, min(max_samples, len(ds))).round().astype(int)):
             s = ds[int(i)]
+            video = video or bool(s.video)
             for t in s.label["targets"]:
                 x0, y0, x1, y1 = (int(round(v)) for v in t["box"])
                 box = s.depth_mm[max(y0, 0):max(y1, 0), max(x0, 0):max(x1, 0)]
@@ -592,7 +594,7 @@ def write_layout(path: str | Path, out: str | Path, max_samples: int = 12) -> tu
     lo, hi = np.percentile(depth, LAYOUT_DEPTH_PERCENTILES)
     lo, hi = max(int((lo - 100) // 100 * 100), 0), int(-(-(hi + 100) // 100) * 100)
     try:
-        fileio.write_atomic(out, (json.dumps(foxglove_layout((lo, hi)), indent=2) + "\n").encode())
+        fileio.write_atomic(out, (json.dumps(foxglove_layout((lo, hi), video), indent=2) + "\n").encode())
     except OSError as e:
         raise UserError(f"{out}: cannot write ({e.strerror or e})") from None
     return out, (lo, hi)

@@ -581,10 +581,20 @@ def test_inspect_writes_a_foxglove_layout_and_says_its_depth_range(two_samples, 
                                 result.output).groups())
     depth = json.loads((tmp_path / "fox.json").read_text())["configById"]["Image!depth"]["imageMode"]
     assert (depth["minValue"], depth["maxValue"]) == (lo, hi)     # the line says what the file holds
+    assert "Image!video" in json.loads((tmp_path / "fox.json").read_text())["configById"]
     result = run("inspect", two_samples, "--layout", two_samples / "manifest.json")
     assert result.exit_code == 2 and one_error_line(result).endswith(
         "manifest.json: exists and is not a Foxglove layout; give another name (it is never replaced)")
     assert result.stdout == ""                                   # refused before the summary
+
+
+def test_a_no_video_dataset_s_layout_shows_the_keyframes_in_the_video_s_place(tmp_path):
+    """Its largest panel was the video, whose topic a --no-video dataset leaves empty (review)."""
+    scenes = make_scenes(tmp_path / "rgbd", n=1)
+    assert run(*generate_args(scenes, tmp_path / "out", n=1), "--no-video").exit_code == 0
+    assert run("inspect", tmp_path / "out", "--layout", tmp_path / "fox.json").exit_code == 0
+    layout = json.loads((tmp_path / "fox.json").read_text())
+    assert "Image!video" not in layout["configById"] and layout["layout"]["first"] == "Image!keyframes"
 
 
 def test_a_folder_named_like_a_video_or_keypoints_under_a_file_is_one_line_before_any_work(two_samples, tmp_path):
