@@ -43,11 +43,31 @@ OUT_FOLDER = ".detect"  # hidden, so that discover does not take overlays for sc
 # at a far edge or of another object's rim: on the shared uoc_demo and osd scenes 33 of 120 and 19
 # of 89 tabletop boxes, and 21 of 80 generated samples pointed at one.
 MIN_DETECTED_PX = 10
+# Millimetres: the longer side a detected box needs at its depth (the median valid depth inside it).
+# On transparent captures (cleargrasp_d435) the tabletop detector's boxes included flecks where the
+# sensor saw an edge or a reflection of the glass, 27 of its 98 boxes under 25 mm and samples
+# pointing at them; the built-in scenes' 298 boxes found of 299 objects all stay.
+MIN_DETECTED_MM = 20.0
 
 
-def pointable(candidates: list[Candidate]) -> list[Candidate]:
-    """Candidates less those whose box is under MIN_DETECTED_PX on its shorter side."""
-    return [c for c in candidates if min(c.box[2] - c.box[0], c.box[3] - c.box[1]) >= MIN_DETECTED_PX]
+def pointable(candidates: list[Candidate], scene: Scene | None = None) -> list[Candidate]:
+    """Candidates less those whose box is under MIN_DETECTED_PX on its shorter side, and, with the
+    `scene`, under MIN_DETECTED_MM on its longer side at its depth (a box with no valid depth inside
+    is kept: nothing says how big it is)."""
+    kept = [c for c in candidates if min(c.box[2] - c.box[0], c.box[3] - c.box[1]) >= MIN_DETECTED_PX]
+    return kept if scene is None else [c for c in kept if not _smaller_than(c, scene, MIN_DETECTED_MM / 1000)]
+
+
+def _smaller_than(c: Candidate, scene: Scene, metres: float) -> bool:
+    K, depth = scene.intrinsics, scene.depth
+    x0, y0 = max(int(c.box[0]), 0), max(int(c.box[1]), 0)
+    x1, y1 = min(int(np.ceil(c.box[2])), depth.shape[1]), min(int(np.ceil(c.box[3])), depth.shape[0])
+    z = depth[y0:y1, x0:x1]
+    z = z[z > 0]
+    if not z.size:
+        return False
+    zm = float(np.median(z))
+    return max((c.box[2] - c.box[0]) * zm / K.fx, (c.box[3] - c.box[1]) * zm / K.fy) < metres
 
 
 def detect(scene: Scene, method: str = "auto", *, labels: str | None = None, weights=None,
@@ -65,15 +85,16 @@ def detect(scene: Scene, method: str = "auto", *, labels: str | None = None, wei
         return scene.candidates
     # A detector's boxes too thin to point at are left out (annotations are the user's own).
     if method == "tabletop":
-        found = pointable(tabletop(scene, config))
+        found = pointable(tabletop(scene, config), scene)
         if not found:
-            raise SceneError(f"no object of {MIN_DETECTED_PX} px or more found above the table plane")
+            raise SceneError(f"no object of {MIN_DETECTED_PX} px and {MIN_DETECTED_MM:g} mm or more found above "
+                             "the table plane")
         return found
     found = grounding_dino(weights)(scene, labels or DEFAULT_PROMPT)
-    kept = pointable(found)
+    kept = pointable(found, scene)
     if not kept:
         raise SceneError(f"GroundingDINO found none of {labels or DEFAULT_PROMPT!r}"
-                         + (f" of {MIN_DETECTED_PX} px or more" if found else ""))
+                         + (f" of {MIN_DETECTED_PX} px and {MIN_DETECTED_MM:g} mm or more" if found else ""))
     return kept
 
 

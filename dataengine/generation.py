@@ -105,7 +105,7 @@ def _scene_sources(scenes, cfg: GenConfig, intrinsics, depth_scale, validate: bo
                 by_detector = (maker or "").startswith(DETECTED_BY)
                 thinned = False
                 if by_detector:   # written by `gesdata detect` (thin strips and all, before it left them out)
-                    kept = pointable(scene.candidates)
+                    kept = pointable(scene.candidates, scene)
                     thinned, scene.candidates = len(kept) < len(scene.candidates), kept
                 if not scene.candidates and ref.boxes and not by_detector:
                     # The scene's own candidates file left nothing (all its boxes dropped, each

@@ -692,14 +692,30 @@ def test_gesdata_detect_leaves_out_boxes_too_thin_to_point_at(tmp_path, monkeypa
     assert sliver.box not in [c.box for c in written]
     # a scene with nothing else says why it has no candidates, as GroundingDINO's boxes do
     monkeypatch.setattr(D, "tabletop", lambda scene, *a, **k: [sliver])
-    with pytest.raises(SceneError, match="no object of 10 px or more found above the table plane"):
+    with pytest.raises(SceneError, match="no object of 10 px and 20 mm or more found above the table plane"):
         D.detect(load_scene(discover(scenes)[0][0]), "tabletop")
     monkeypatch.setattr(D, "grounding_dino", lambda weights: lambda scene, prompt: [sliver])
-    with pytest.raises(SceneError, match="GroundingDINO found none of 'cup' of 10 px or more"):
+    with pytest.raises(SceneError, match="GroundingDINO found none of 'cup' of 10 px and 20 mm or more"):
         D.detect(load_scene(discover(scenes)[0][0]), "gdino", labels="cup", weights="w")
     thick = Candidate("cup", (20.0, 5.0, 60.0, 15.0))
     monkeypatch.setattr(D, "grounding_dino", lambda weights: lambda scene, prompt: [sliver, thick])
     assert D.detect(load_scene(discover(scenes)[0][0]), "gdino", labels="cup", weights="w") == [thick]
+
+
+def test_a_detected_box_smaller_than_an_object_at_its_depth_is_left_out():
+    """On transparent captures the tabletop detector boxed flecks of glass edge 1-2 cm across, 27
+    of its 98 boxes on cleargrasp_d435 under 25 mm, and samples pointed at them."""
+    from types import SimpleNamespace
+    import dataengine.detect as D
+    from schemas.scene import Intrinsics
+    scene = SimpleNamespace(intrinsics=Intrinsics(920.0, 920.0, 639.5, 359.5, 1280, 720),
+                            depth=np.full((720, 1280), 0.8, np.float32))    # a D435 at 80 cm
+    fleck = Candidate("white object", (600.0, 300.0, 617.0, 317.0))          # 17 px: 14.8 mm
+    block = Candidate("red block", (700.0, 300.0, 735.0, 317.0))             # 35 px: 30.4 mm
+    assert D.pointable([fleck, block]) == [fleck, block]                     # pixels alone keep both
+    assert D.pointable([fleck, block], scene) == [block]
+    scene.depth[:] = 0                                                       # no depth: nothing to say
+    assert D.pointable([fleck, block], scene) == [fleck, block]
 
 
 def test_generate_with_detection_off_skips_scenes_without_annotations(tmp_path):
