@@ -329,19 +329,18 @@ class _Discovery:
             extra={**extra, **({} if metric else {"depth_metric": False})})
 
     def _nearest_intrinsics(self, folder: Path) -> Path | None:
-        """The intrinsics file of folder, else of its nearest ancestor up to root. Of several in
-        one folder the first in INTRINSICS_FILES is read, once each says what it says the same way
-        as the others (the first had been used and the others ignored, silently): where one cannot
-        be read, or two give a value differently, every scene using them is skipped with that
-        reason."""
+        """The intrinsics file of folder, else of its nearest ancestor up to root. Several in one
+        folder are read together, as one camera (the first in INTRINSICS_FILES had been used and
+        the others ignored, silently, a depth_scale of theirs with them): where one cannot be
+        read, or two give a value differently, every scene using them is skipped with that
+        reason. The scenes name the first as their intrinsics file."""
         if folder not in self._nearest:
             found = [f for n in INTRINSICS_FILES if (f := _any_case(folder / n)).is_file()]
             here = found[0] if found else None
             if len(found) > 1:
                 cameras = [self._camera(f) for f in found]
-                problem = next((c for c in cameras if isinstance(c, SceneError)), None) or _disagreement(found, cameras)
-                if problem is not None:
-                    self._cameras[here] = problem
+                self._cameras[here] = next((c for c in cameras if isinstance(c, SceneError)), None) \
+                    or _one_camera(found, cameras)
             if here is None and folder != self.root:
                 here = self._nearest_intrinsics(folder.parent)
             self._nearest[folder] = here
@@ -383,18 +382,24 @@ def _sidecar(folder: Path, stem: str, name: str) -> Path:
     return folder / (f"{stem}.{name}" if stem else name)
 
 
-def _disagreement(files: list[Path], cameras: list[tuple]) -> SceneError | None:
-    """Where intrinsics files of one folder give one value differently (a value that only one of
-    them gives is no disagreement): the first such value, as a SceneError naming both files."""
-    (first, *_), name0 = cameras[0], files[0].name
-    for f, (intrinsics, depth_scale, _, skew) in zip(files[1:], cameras[1:]):
-        said = [(k, first[k], intrinsics[k]) for k in first if k in intrinsics]
-        said += [("depth_scale", cameras[0][1], depth_scale), ("skew", cameras[0][3], skew)]
-        for key, a, b in said:
-            if a is not None and b is not None and a != b:
-                return SceneError(f"{show_path(files[0].parent)}: {name0} and {f.name} give {key} differently "
-                                  f"({a} and {b}); keep one")
-    return None
+def _one_camera(files: list[Path], cameras: list[tuple]) -> tuple | SceneError:
+    """Several intrinsics files of one folder as one camera: each value any of them gives, where
+    every file that gives it gives the same (to a millionth: 615.3699951171875 from a float32 dump
+    is 615.37); else a SceneError naming the first value given differently and two of its files.
+    The depth is metric unless a file says it is not."""
+    merged: dict[str, tuple[object, str]] = {}            # key -> (value, the first file to give it)
+    for f, (intrinsics, depth_scale, _, skew) in zip(files, cameras):
+        for key, value in [*intrinsics.items(), ("depth_scale", depth_scale), ("skew", skew)]:
+            if value is None:
+                continue
+            if key not in merged:
+                merged[key] = (value, f.name)
+            elif not math.isclose(float(merged[key][0]), float(value), rel_tol=1e-6):
+                return SceneError(f"{show_path(f.parent)}: {merged[key][1]} and {f.name} give {key} differently "
+                                  f"({merged[key][0]} and {value}); keep one")
+    value = {k: v for k, (v, _) in merged.items()}
+    intrinsics = {k: v for k, v in value.items() if k not in ("depth_scale", "skew")}
+    return intrinsics, value.get("depth_scale"), all(c[2] for c in cameras), value.get("skew")
 
 
 def _read_camera_file(path: Path) -> tuple[dict, float | None, bool, float | None]:

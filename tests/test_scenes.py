@@ -144,28 +144,37 @@ def test_nearest_intrinsics_file_wins(tmp_path):
     assert load_scene(by_id["b"]).intrinsics.fx == 200.0
 
 
-def test_two_intrinsics_files_in_one_folder_must_agree(tmp_path):
+def test_intrinsics_files_of_one_folder_are_read_as_one_camera(tmp_path):
     """intrinsics.json beside an intrinsics.yaml with another fx: the .json one was used and the
-    other ignored, silently (two colour or depth files for one scene were already refused)."""
-    generic_scene(tmp_path / "same", intrinsics=None)
-    write_json(tmp_path / "same" / "intrinsics.json", K)
-    (tmp_path / "same" / "intrinsics.yaml").write_text(yaml.safe_dump(K))      # the same camera, twice
-    generic_scene(tmp_path / "other", intrinsics=None)
-    write_json(tmp_path / "other" / "intrinsics.json", K)
-    (tmp_path / "other" / "intrinsics.yaml").write_text(yaml.safe_dump({**K, "fx": 500.0}))
-    generic_scene(tmp_path / "more", intrinsics=None)                       # one says more: no disagreement
-    write_json(tmp_path / "more" / "intrinsics.json", K)
-    write_json(tmp_path / "more" / "camera_params.json", {**K, "width": 320, "height": 180, "depth_scale": 0.001})
-    generic_scene(tmp_path / "broken", intrinsics=None)                     # one unreadable: its own reason
-    write_json(tmp_path / "broken" / "intrinsics.json", K)
-    (tmp_path / "broken" / "camera_params.json").write_text("{broken")
+    other ignored, silently, a depth_scale of its own with it (two colour or depth files for one
+    scene were already refused). Now they are one camera: each value any gives, where every file
+    that gives it agrees (to a millionth); else their scenes are skipped with the value named."""
+    def folder(name, **files):
+        generic_scene(tmp_path / name, intrinsics=None)
+        for file, doc in files.items():
+            path = tmp_path / name / file.replace("_json", ".json").replace("_yaml", ".yaml")
+            path.write_text(doc if isinstance(doc, str) else json.dumps(doc))
+    folder("same", intrinsics_json=K, intrinsics_yaml=yaml.safe_dump(K))
+    folder("more", intrinsics_json=K, camera_params_json={**K, "width": 320, "height": 180, "depth_scale": 0.0001})
+    folder("close", intrinsics_json={**K, "fx": 615.3699951171875}, intrinsics_yaml=yaml.safe_dump({**K, "fx": 615.37}))
+    folder("other", intrinsics_json=K, intrinsics_yaml=yaml.safe_dump({**K, "fx": 500.0}))
+    folder("three", intrinsics_json=K, intrinsics_yaml=yaml.safe_dump({**K, "depth_scale": 0.001}),
+           camera_params_json={**K, "depth_scale": 0.0001})
+    folder("broken", intrinsics_json=K, camera_params_json="{broken")
+    folder("relative", intrinsics_json=K, camera_params_json={**K, "depth_metric": False})
     refs, warnings = discover(tmp_path)
-    assert sorted(r.scene_id for r in refs) == [f"{tmp_path.name}/more", f"{tmp_path.name}/same"]
+    by = {r.scene_id.split("/")[-1]: r for r in refs}
+    assert sorted(by) == ["close", "more", "relative", "same"]
+    assert by["relative"].extra.get("depth_metric") is False and "depth_metric" not in by["same"].extra
+    assert by["more"].depth_scale == 0.0001 and by["same"].depth_scale is None     # theirs, not dropped
+    assert by["more"].intrinsics["width"] == 320 and by["close"].intrinsics["fx"] == 615.3699951171875
     assert sorted(warnings) == [
         f"broken{os.sep}camera_params.json: not valid JSON (Expecting property name enclosed in double quotes at "
         f"line 1, column 2); broken{os.sep}color.png skipped",
         f"other: intrinsics.json and intrinsics.yaml give fx differently (100.0 and 500.0); keep one; "
-        f"other{os.sep}color.png skipped"], warnings
+        f"other{os.sep}color.png skipped",
+        f"three: intrinsics.yaml and camera_params.json give depth_scale differently (0.001 and 0.0001); keep one; "
+        f"three{os.sep}color.png skipped"], warnings
 
 
 def test_episodes_share_the_root_intrinsics(tmp_path):
