@@ -53,9 +53,11 @@ MIN_DETECTED_MM = 20.0
 def pointable(candidates: list[Candidate], scene: Scene | None = None) -> list[Candidate]:
     """Candidates less those whose box is under MIN_DETECTED_PX on its shorter side, and, with the
     `scene`, under MIN_DETECTED_MM on its longer side at its depth (a box with no valid depth inside
-    is kept: nothing says how big it is)."""
+    is kept: nothing says how big it is; so is every box of a scene whose depth is not metric)."""
     kept = [c for c in candidates if min(c.box[2] - c.box[0], c.box[3] - c.box[1]) >= MIN_DETECTED_PX]
-    return kept if scene is None else [c for c in kept if not _smaller_than(c, scene, MIN_DETECTED_MM / 1000)]
+    if scene is None or not scene.depth_metric:
+        return kept
+    return [c for c in kept if not _smaller_than(c, scene, MIN_DETECTED_MM / 1000)]
 
 
 def _smaller_than(c: Candidate, scene: Scene, metres: float) -> bool:

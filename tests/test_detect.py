@@ -17,7 +17,7 @@ from dataengine.annotations import (CocoIndex, _coco_mask, _rle_string, load_ann
 from dataengine.config import GenConfig, load_config
 from dataengine.detect import Counts, box_iou, detect, detect_folder, evaluate
 from dataengine.generation import generate, scene_sources
-from dataengine.errors import SceneError
+from dataengine.errors import SceneError, UserError
 from dataengine.geometry import estimate_table_plane
 from dataengine.scenes import discover, load_scene, read_candidates, write_scene
 from dataengine.shards import Dataset
@@ -709,13 +709,40 @@ def test_a_detected_box_smaller_than_an_object_at_its_depth_is_left_out():
     import dataengine.detect as D
     from schemas.scene import Intrinsics
     scene = SimpleNamespace(intrinsics=Intrinsics(920.0, 920.0, 639.5, 359.5, 1280, 720),
-                            depth=np.full((720, 1280), 0.8, np.float32))    # a D435 at 80 cm
+                            depth=np.full((720, 1280), 0.8, np.float32), depth_metric=True)   # a D435 at 80 cm
     fleck = Candidate("white object", (600.0, 300.0, 617.0, 317.0))          # 17 px: 14.8 mm
     block = Candidate("red block", (700.0, 300.0, 735.0, 317.0))             # 35 px: 30.4 mm
     assert D.pointable([fleck, block]) == [fleck, block]                     # pixels alone keep both
     assert D.pointable([fleck, block], scene) == [block]
+    scene.depth_metric = False                                               # relative depth: no millimetres
+    assert D.pointable([fleck, block], scene) == [fleck, block]
+    scene.depth_metric = True
     scene.depth[:] = 0                                                       # no depth: nothing to say
     assert D.pointable([fleck, block], scene) == [fleck, block]
+
+
+def test_the_size_at_depth_rule_holds_wherever_detected_boxes_are_used(tmp_path, monkeypatch):
+    """The rule above, wired: the tabletop and GroundingDINO paths of detect() and a candidates
+    file `gesdata detect` wrote all apply it; a user's own boxes never (a review: dropping the
+    scene from any of the three calls failed no test). With 1 m as the least size, no box stays."""
+    import dataengine.detect as D
+    from dataengine.scenes import DETECTED_BY, write_candidates
+    scenes = unannotated(tmp_path / "rgbd", "a")
+    scene = load_scene(discover(scenes)[0][0])
+    found = D.detect(scene, "tabletop")
+    assert found
+    monkeypatch.setattr(D, "MIN_DETECTED_MM", 1000.0)
+    with pytest.raises(SceneError, match="no object of 10 px and 1000 mm or more found above the table plane"):
+        D.detect(scene, "tabletop")
+    monkeypatch.setattr(D, "grounding_dino", lambda weights: lambda scene, prompt: found)
+    with pytest.raises(SceneError, match="GroundingDINO found none of 'cup' of 10 px and 1000 mm or more"):
+        D.detect(scene, "gdino", labels="cup", weights="w")
+    write_candidates(scenes / "a" / "boxes.json", found, f"{DETECTED_BY} (tabletop)")
+    with pytest.raises(UserError, match="rgbd/a: no candidate objects"):
+        scene_sources(scenes, GenConfig(), detect="off", detected=tmp_path / "d1")
+    write_candidates(scenes / "a" / "boxes.json", found)                 # the user's own: kept as they are
+    sources = scene_sources(scenes, GenConfig(), detect="off", detected=tmp_path / "d2")
+    assert [c.box for c in load_scene(sources[0]).candidates] == [c.box for c in found]
 
 
 def test_generate_with_detection_off_skips_scenes_without_annotations(tmp_path):
