@@ -26,7 +26,8 @@ def writable_folder(out: str | Path, what: str) -> Path:
     """`out`, created if need be, once a file could be written in it; else "OUT: WHAT (reason)"."""
     out = Path(out)
     if out.exists() and not out.is_dir():   # mkdir said only "(File exists)"
-        raise UserError(f"{out}: {what} (it is {'a file' if out.is_file() else 'a pipe, socket or device'}, not a folder)")
+        kind = "a file" if out.is_file() else "a pipe, socket or device"
+        raise UserError(f"{out}: {what} (it is {kind}, not a folder)")
     try:
         out.mkdir(parents=True, exist_ok=True)
         probe = out / ".write-test"

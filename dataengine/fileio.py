@@ -13,6 +13,7 @@
 from __future__ import annotations
 
 import errno
+import json
 import os
 import stat
 from pathlib import Path
@@ -59,8 +60,8 @@ def write_atomic(path: str | Path, data: bytes) -> None:
     """Write to a hidden temporary name in the same folder (made if need be), flush it to the disk,
     then rename: a process that dies, a disk that fills or a power cut leaves the old file or the
     new one, never one cut short or empty (a power cut: on Linux; macOS's fsync leaves the drive's
-    own cache unflushed). (A link at `path` is replaced by the file, not written
-    through, as `sed -i` does: a file shared through a link is never changed from here.)"""
+    own cache unflushed). A link at `path` is replaced by the file, not written through, as
+    `sed -i` does: a file shared through a link is never changed from here."""
     path = Path(path)
     if "\0" in str(path):
         raise OSError(errno.EINVAL, "a NUL byte in the file name", str(path))
@@ -105,7 +106,6 @@ def fsync_folder(folder: str | Path) -> None:
 def json_there(path: str | Path):
     """The JSON document in a file already at `path`, or None where there is none or it is not
     JSON: for an output that replaces only a file of its own kind (never a dataset's manifest)."""
-    import json
     try:
         return json.loads(read_text(path))
     except (OSError, ValueError, RecursionError):
