@@ -391,14 +391,13 @@ def keypoints(
     fps: Optional[float] = typer.Option(None, "--fps", help=_FPS_HELP),
 ):
     """Hand keypoints with MediaPipe (optional extra `handpose`): 21 landmarks per frame, handedness, score."""
-    from dataengine.errors import UserError, suffix_said, writable_parent
+    from dataengine.errors import UserError, only_replacing, suffix_said, writable_parent
     from dataengine.keypoints import IMAGE_SUFFIXES, is_keypoints_file, keypoints_from_path
     if out.is_dir():       # before MediaPipe spends its time on the video, not after
         raise UserError(f"{out}: is a folder; give a file name for the keypoints (.json)")
     if out.suffix.lower() != ".json":   # never the video, an image or a frame of the folder read
         raise UserError(f"{out}: give a file name ending in .json for the keypoints, not {suffix_said(out)}")
-    if out.exists() and not is_keypoints_file(out):   # a dataset's manifest.json was replaced (an audit)
-        raise UserError(f"{out}: exists and is not a keypoints file; give another name (it is never replaced)")
+    only_replacing(out, is_keypoints_file, "a keypoints file")
     writable_parent(out, "the keypoints")
     track = keypoints_from_path(source, static=static, fps=fps, zoom=not no_zoom, refine=refine, views=views)
     track.save(out)

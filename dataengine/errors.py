@@ -43,6 +43,13 @@ def suffix_said(path: str | Path) -> str:
     return Path(path).suffix or "a name with no extension"
 
 
+def only_replacing(out: Path, ours, kind: str) -> None:
+    """An output that replaces a file already at `out` only if `ours(out)` says it is of its own
+    kind ("a keypoints file"): a dataset's manifest.json given as the name had been replaced."""
+    if out.exists() and not ours(out):
+        raise UserError(f"{out}: exists and is not {kind}; give another name (it is never replaced)")
+
+
 def writable_parent(out: str | Path, what: str) -> Path:
     """`out` once the nearest of its folders that exists takes a file (nothing is made yet); else
     one line, before any work is done: "OUT: cannot write WHAT there: F is a file, not a folder"."""

@@ -12,7 +12,7 @@ import cv2
 import numpy as np
 
 from dataengine import fileio
-from dataengine.errors import UserError, suffix_said, writable_parent
+from dataengine.errors import UserError, only_replacing, suffix_said, writable_parent
 from dataengine.geometry import angle_between, project
 from dataengine.video import BT601_VUI, rgb_to_i420
 from dataengine.shards import (Dataset, Sample, ShardReader, crc_problem, label_problem, read_manifest,
@@ -562,8 +562,7 @@ def layout_path(out: str | Path) -> Path:
         raise UserError(f"{out}: is a folder; give a layout file name ending in .json")
     if out.suffix.lower() != ".json":
         raise UserError(f"{out}: give a layout file name ending in .json, not {suffix_said(out)}")
-    if out.exists() and not _is_layout(out):
-        raise UserError(f"{out}: exists and is not a Foxglove layout; give another name (it is never replaced)")
+    only_replacing(out, _is_layout, "a Foxglove layout")
     return writable_parent(out, "the layout")
 
 
